@@ -33,6 +33,7 @@ algebra is R&W's zero-mean algebra applied to g = f - m, whose sites are
 from __future__ import annotations
 
 import json
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,7 +51,20 @@ __all__ = [
 
 FORMAT = "blepos-gpc"
 FORMAT_VERSION = 1
+# the optimiser evaluates log Z on a low-rank K when n >= this and the rank
+# needed is at most this fraction of n (beyond it the dense form is cheaper)
+_LOW_RANK_MIN_N = 100
+_LOW_RANK_MAX_FRAC = 0.3
 _LOG_2PI = np.log(2.0 * np.pi)
+
+
+def _blas_limit(n_threads: int | None):
+    """Limit BLAS threads inside a block (threadpoolctl); None leaves them as they are."""
+    if n_threads is None:
+        return nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=n_threads, user_api="blas")
 
 
 def se_ard_kernel(
@@ -170,12 +184,162 @@ def _posterior(K: np.ndarray, tau_tilde: np.ndarray, nu_g: np.ndarray):
     return L, mu_g, var, b
 
 
+# ------------------------------------------------------------------ low rank
+# For smooth kernels on 2-D inputs K is numerically low-rank: at the optimum of
+# the benchmark set (ell = 12 dB, 6 m over 65 dB x 12 m) 58 pivots reproduce all
+# 10^6 entries of K to 1e-8 sf^2, the size of the jitter already added to its
+# diagonal. K = G G^T + diag(lam) then gives every quantity of Alg. 3.5 in
+# O(n m^2) instead of O(n^3): the same algorithm and the same fixed point, on a
+# kernel that differs from K by no more than the jitter does.
+
+
+@dataclass
+class LowRankKernel:
+    """K ~= G G^T + diag(lam). G: (n, m); lam: (n,) pivoted-Cholesky residual plus jitter.
+
+    Every entry of K - (G G^T + diag(lam)) is at most ``tol * sf^2`` in size
+    (the residual is positive semi-definite, so |E_ij| <= sqrt(E_ii E_jj)), and
+    the diagonal is exact.
+    """
+
+    G: np.ndarray
+    lam: np.ndarray
+
+    @property
+    def rank(self) -> int:
+        return int(self.G.shape[1])
+
+
+def low_rank_kernel(
+    X: np.ndarray, lengthscales, signal_std: float, *, jitter: float = 1e-8,
+    tol: float = 1e-8, max_rank: int | None = None,
+) -> LowRankKernel | None:
+    """Pivoted Cholesky of the SE-ARD K(X, X) (greedy largest-residual pivots).
+
+    Stops when every residual variance is <= tol * sf^2; returns None when that
+    needs more than ``max_rank`` pivots (the caller then uses the dense K).
+    Cost O(n m^2) and only m kernel columns; K itself is never formed.
+    """
+    X = np.asarray(X, dtype=float)
+    n = X.shape[0]
+    max_rank = n if max_rank is None else min(int(max_rank), n)
+    Xs = X / np.asarray(lengthscales, dtype=float)
+    sf2 = float(signal_std) ** 2
+    resid = np.full(n, sf2)
+    Gt = np.empty((max_rank, n))
+    thr = tol * sf2
+    m = 0
+    while True:
+        p = int(np.argmax(resid))
+        if resid[p] <= thr:
+            break
+        if m == max_rank:
+            return None
+        col = np.exp(-0.5 * ((Xs - Xs[p]) ** 2).sum(1))
+        col *= sf2
+        if m:
+            col -= Gt[:m, p] @ Gt[:m]
+        col /= np.sqrt(resid[p])
+        Gt[m] = col
+        resid -= col * col
+        resid[p] = 0.0
+        np.maximum(resid, 0.0, out=resid)
+        m += 1
+    return LowRankKernel(np.ascontiguousarray(Gt[:m].T), resid + jitter * sf2)
+
+
+@dataclass
+class _LowRankFactor:
+    """Factors of B = I + S^1/2 K S^1/2 for K = G G^T + diag(lam) (Woodbury form).
+
+    B = Dg + S^1/2 G G^T S^1/2, Dg = 1 + tau lam; with r = tau / Dg and
+    C = I_m + G^T diag(r) G = Lc Lc^T, R = S^1/2 B^-1 S^1/2 = diag(r) - Q Q^T,
+    Q = diag(r) G Lc^-T.
+    """
+
+    Lc: np.ndarray
+    r: np.ndarray
+    Q: np.ndarray
+
+
+def _posterior_low_rank(lk: LowRankKernel, tau: np.ndarray, nu_g: np.ndarray):
+    """Posterior of g for K = G G^T + diag(lam): (factor, mu_g, var, b, 1/2 log det B).
+
+    With g = G w + e, w ~ N(0, I), e ~ N(0, diag(lam)), the sites act on G w
+    with precision r = tau / Dg, so w | sites has precision C; then
+    var_i = |Lc^-1 G_i|^2 / Dg_i^2 + lam_i / Dg_i (two positive terms, no
+    cancellation) and b = nu_g - R K nu_g, mu_g = K b.
+    """
+    G, lam = lk.G, lk.lam
+    Dg = 1.0 + tau * lam
+    r = tau / Dg
+    C = G.T @ (r[:, None] * G)
+    C[np.diag_indices_from(C)] += 1.0
+    Lc = _cholesky_lower(C)
+    W = sla.blas.dtrsm(1.0, Lc, G.T, side=0, lower=1)  # Lc^-1 G^T: (m, n)
+    var = np.einsum("ij,ij->j", W, W) / Dg**2 + lam / Dg
+    Q = (W * r[None, :]).T  # diag(r) G Lc^-T: (n, m)
+    Knu = G @ (G.T @ nu_g) + lam * nu_g
+    b = nu_g - (r * Knu - Q @ (Q.T @ Knu))
+    mu_g = G @ (G.T @ b) + lam * b
+    half_logdet = 0.5 * np.log(Dg).sum() + np.log(np.diag(Lc)).sum()
+    return _LowRankFactor(Lc, r, Q), mu_g, var, b, float(half_logdet)
+
+
+def ep_posterior_low_rank(
+    lk: LowRankKernel, y: np.ndarray, mean: float = 0.0, *,
+    tau_tilde: np.ndarray | None = None, nu_tilde: np.ndarray | None = None,
+    damping: float = 1.0, max_iter: int = 200, tol: float = 1e-6,
+) -> EPResult:
+    """Parallel EP (as :func:`ep_posterior`) on K = G G^T + diag(lam), O(n m^2) per sweep.
+
+    The result's ``L`` holds the low-rank factors, not a Cholesky factor of B.
+    """
+    y = np.asarray(y, dtype=float)
+    n = y.shape[0]
+    tau = np.zeros(n) if tau_tilde is None else np.maximum(np.array(tau_tilde, dtype=float), 0.0)
+    nu = np.zeros(n) if nu_tilde is None else np.array(nu_tilde, dtype=float)
+    return _ep_iterate(lambda t, v: _posterior_low_rank(lk, t, v), None, y, mean, tau, nu,
+                       damping, max_iter, tol)
+
+
+def _log_Z_gradient_low_rank(X: np.ndarray, lk: LowRankKernel, ep: EPResult, ell) -> np.ndarray:
+    """d log Z_EP / d(m, log ell_j, log sf) for K = G G^T + diag(lam), in O(n m^2).
+
+    Same formula as :func:`_log_Z_gradient`, 1/2 b^T dK b - 1/2 tr(R dK), with
+    dK_j = K o D_j / ell_j^2, D_j = (x_ij - x_kj)^2. Expanding D_j turns every
+    Hadamard product into products with K: for vectors u, v,
+    u^T (K o D_j) v = (a^2 u)^T K v - 2 (a u)^T K (a v) + u^T K (a^2 v), a = X[:, j],
+    where the diag(lam) part cancels exactly (D_j is zero on the diagonal).
+    """
+    G, lam = lk.G, lk.lam
+    f = ep.L
+    b, Q, r = ep.b, f.Q, f.r
+    Gb, GQ = G.T @ b, G.T @ Q
+    Kb = G @ Gb + lam * b  # the posterior mean of g
+    grads = [b.sum()]
+    for j in range(X.shape[1]):
+        a = X[:, j]
+        a2 = a * a
+        gab = G.T @ (a * b)
+        b_term = 2.0 * (G.T @ (a2 * b)) @ Gb - 2.0 * gab @ gab
+        gaQ = G.T @ (a[:, None] * Q)
+        tr_QQ = 2.0 * np.einsum("ij,ij->", G.T @ (a2[:, None] * Q), GQ) - 2.0 * np.einsum("ij,ij->", gaQ, gaQ)
+        # tr(R dK_j) = sum_i r_i dK_ii - tr(Q Q^T dK_j) = -tr_QQ / ell^2
+        grads.append(0.5 * (b_term + tr_QQ) / ell[j] ** 2)
+    # dK / d log sf = 2 K (the residual and the jitter scale with sf^2 too)
+    kdiag = np.einsum("ij,ij->i", G, G) + lam
+    tr_RK = r @ kdiag - np.einsum("ij,ij->", GQ, GQ) - lam @ np.einsum("ij,ij->i", Q, Q)
+    grads.append(b @ Kb - tr_RK)
+    return np.array(grads)
+
+
 def _log_Z_ep(
-    y, m, tau_tilde, nu_g, L, mu_g, var
+    y, m, tau_tilde, nu_g, half_logdet_B, mu_g, var
 ) -> tuple[float, np.ndarray, np.ndarray]:
     """EP log marginal likelihood, R&W eq. 3.65 rewritten for a constant mean m.
 
-    log Z_EP = sum log Z_hat_i - sum log L_ii + 1/2 sum log(1 + tau_tilde/tau_cav)
+    log Z_EP = sum log Z_hat_i - 1/2 log det B + 1/2 sum log(1 + tau_tilde/tau_cav)
                + 1/2 nu_g^T Sigma nu_g
                + 1/2 sum (tau_tilde tau_cav mu_cav^2 - 2 tau_cav mu_cav nu_g - nu_g^2)
                          / (tau_cav + tau_tilde)
@@ -190,7 +354,7 @@ def _log_Z_ep(
     quad = nu_g @ mu_g
     log_Z = (
         log_Zhat.sum()
-        - np.log(np.diag(L)).sum()
+        - half_logdet_B
         + 0.5 * np.log1p(tau_tilde / tau_cav).sum()
         + 0.5 * quad
         + 0.5
@@ -231,28 +395,45 @@ def ep_posterior(
     nu = np.zeros(n) if nu_tilde is None else np.array(nu_tilde, dtype=float)
     tau = np.maximum(tau, 0.0)
 
-    L, mu_g, var, b = _posterior(K, tau, nu - tau * mean)
-    log_Z, _, _ = _log_Z_ep(y, mean, tau, nu - tau * mean, L, mu_g, var)
+    def posterior(tau_, nu_g_):
+        L_, mu_g_, var_, b_ = _posterior(K, tau_, nu_g_)
+        return L_, mu_g_, var_, b_, float(np.log(np.diag(L_)).sum())
+
+    sweep = None
+    if method == "sequential":
+        def sweep(tau_, nu_, mu_g_, step_):
+            return _sequential_sweep(K, y, mean, tau_, nu_, mu_g_, step_)
+    return _ep_iterate(posterior, sweep, y, mean, tau, nu, damping, max_iter, tol)
+
+
+def _ep_iterate(posterior, sweep, y, mean, tau, nu, damping, max_iter, tol) -> EPResult:
+    """The EP loop, shared by the dense and the low-rank representations of K.
+
+    posterior(tau, nu_g) -> (factor, mu_g, var, b, 1/2 log det B); sweep: None
+    for parallel updates, else a function (tau, nu, mu_g, step) -> (tau, nu).
+    """
+    L, mu_g, var, b, hld = posterior(tau, nu - tau * mean)
+    log_Z, _, _ = _log_Z_ep(y, mean, tau, nu - tau * mean, hld, mu_g, var)
     converged = False
     it = 0
     step = damping
     history: list[float] = []
     for it in range(1, max_iter + 1):
         tau_old, nu_old, log_Z_old = tau, nu, log_Z
-        if method == "parallel":
+        if sweep is None:
             tau, nu = _parallel_sweep(y, mean, tau_old, nu_old, mu_g, var, step)
         else:
-            tau, nu = _sequential_sweep(K, y, mean, tau_old, nu_old, mu_g, step)
+            tau, nu = sweep(tau_old, nu_old, mu_g, step)
         try:
-            post = _posterior(K, tau, nu - tau * mean)
-            log_Z_new, _, _ = _log_Z_ep(y, mean, tau, nu - tau * mean, *post[:3])
+            post = posterior(tau, nu - tau * mean)
+            log_Z_new, _, _ = _log_Z_ep(y, mean, tau, nu - tau * mean, post[4], post[1], post[2])
         except (np.linalg.LinAlgError, FloatingPointError):
             log_Z_new = -np.inf
         if not np.isfinite(log_Z_new) and step > 1e-3:
             # a too-long parallel step: retreat and damp harder (never silently accept)
             tau, nu, step = tau_old, nu_old, step * 0.5
             continue
-        L, mu_g, var, b = post
+        L, mu_g, var, b, _ = post
         log_Z = log_Z_new
         d_site = max(
             np.max(np.abs(tau - tau_old) / (1.0 + np.abs(tau))),
@@ -332,6 +513,20 @@ class GPClassifier:
         EP tolerance inside the optimiser's evaluations (warm-started); the
         final fit at the optimum uses ``tol``. On 1,000 points 1e-3 reached the
         same optimum (log Z equal to 1e-6) as 1e-4 with 30 % fewer EP sweeps.
+    low_rank:
+        Let the optimiser evaluate log Z_EP and its gradient on a pivoted-
+        Cholesky representation K = G G^T + diag(lam) whose entries match K to
+        1e-8 sf^2 (the jitter's size), in O(n m^2), whenever n >= 100 and the
+        rank m needed is <= 0.3 n (:func:`low_rank_kernel`). The final EP at
+        the optimum, predictions and log_marginal_likelihood() always use the
+        dense Alg. 3.5. On the 1,000-point benchmark set m = 58 at the optimum,
+        log Z agrees with the dense value to 1e-6 and the fit is 3.5x faster.
+    blas_threads:
+        BLAS threads during fit (threadpoolctl); None leaves the library's
+        setting. The default 1: the fit is many small BLAS calls for which
+        OpenBLAS's threads cost more than they give, and far more when other
+        processes keep the cores busy (1,000 points: 4.3 s with 1 thread vs
+        7.4 s with 2 on a quiet 2-core machine, before the low-rank path).
     n_restarts:
         Extra L-BFGS-B starts drawn around the data-driven initial guess with
         ``random_state``. For large n the restarts are screened on a random
@@ -356,6 +551,8 @@ class GPClassifier:
         optimizer_max_iter: int = 100,
         jitter: float = 1e-8,
         random_state: int = 0,
+        low_rank: bool = True,
+        blas_threads: int | None = 1,
     ):
         self.mean = float(mean)
         self.lengthscales = np.array(lengthscales, dtype=float).ravel()
@@ -370,6 +567,8 @@ class GPClassifier:
         self.optimizer_max_iter = int(optimizer_max_iter)
         self.jitter = float(jitter)
         self.random_state = int(random_state)
+        self.low_rank = bool(low_rank)
+        self.blas_threads = None if blas_threads is None else int(blas_threads)
         self._check_hyper()
         self.X_: np.ndarray | None = None
         self.y_: np.ndarray | None = None
@@ -437,11 +636,12 @@ class GPClassifier:
                     f"{self.lengthscales.shape[0]} lengthscales for {X.shape[1]} input columns"
                 )
         self.X_, self.y_ = X, y
-        if optimize:
-            self._optimize(X, y, progress)
-        K = self._K(X, self.lengthscales, self.signal_std)
-        warm = self.ep_ if (self.ep_ is not None and self.ep_.tau_tilde.shape[0] == len(y)) else None
-        self.ep_ = self._ep(K, y, self.mean, warm)
+        with _blas_limit(self.blas_threads):
+            if optimize:
+                self._optimize(X, y, progress)
+            K = self._K(X, self.lengthscales, self.signal_std)
+            warm = self.ep_ if (self.ep_ is not None and self.ep_.tau_tilde.shape[0] == len(y)) else None
+            self.ep_ = self._ep(K, y, self.mean, warm)
         return self
 
     def _ep(self, K, y, mean, warm: EPResult | None, tol: float | None = None) -> EPResult:
@@ -465,17 +665,38 @@ class GPClassifier:
     def _objective(self, X, y, state: dict):
         """Negative log Z_EP and gradient as a function of theta, with warm-started sites."""
         D = X.shape[1]
-        diff2 = [(X[:, j, None] - X[None, :, j]) ** 2 for j in range(D)]
+        n = X.shape[0]
+        cache: dict = {}
+
+        def diff2():  # squared input differences for the dense gradient, built on first use
+            if "d2" not in cache:
+                cache["d2"] = [(X[:, j, None] - X[None, :, j]) ** 2 for j in range(D)]
+            return cache["d2"]
 
         def f(theta):
             mean, ell, sf = theta[0], np.exp(theta[1 : 1 + D]), np.exp(theta[-1])
-            K = self._K(X, ell, sf)
+            warm = state.get("ep")
+            lk = None
+            if self.low_rank and n >= _LOW_RANK_MIN_N:
+                lk = low_rank_kernel(X, ell, sf, jitter=self.jitter,
+                                     max_rank=int(_LOW_RANK_MAX_FRAC * n))
             # looser EP tolerance inside the optimiser; the final fit uses self.tol
-            ep = self._ep(K, y, mean, state.get("ep"), tol=self.opt_tol)
+            if lk is not None:
+                ep = ep_posterior_low_rank(
+                    lk, y, mean, tau_tilde=None if warm is None else warm.tau_tilde,
+                    nu_tilde=None if warm is None else warm.nu_tilde, damping=self.damping,
+                    max_iter=self.max_iter, tol=self.opt_tol)
+            else:
+                K = self._K(X, ell, sf)
+                ep = self._ep(K, y, mean, warm, tol=self.opt_tol)
             if not np.isfinite(ep.log_Z):
                 return 1e300, np.zeros_like(theta)
             state["ep"] = ep
-            grad = _log_Z_gradient(K, ep, diff2, ell, self.jitter * sf**2)
+            if lk is not None:
+                grad = _log_Z_gradient_low_rank(X, lk, ep, ell)
+                state["n_low_rank"] = state.get("n_low_rank", 0) + 1
+            else:
+                grad = _log_Z_gradient(K, ep, diff2(), ell, self.jitter * sf**2)
             state["n_eval"] = state.get("n_eval", 0) + 1
             if state.get("progress"):
                 state["progress"](
@@ -538,6 +759,7 @@ class GPClassifier:
             "success": bool(res.success),
             "message": str(res.message),
             "n_eval": int(state.get("n_eval", 0)),
+            "n_eval_low_rank": int(state.get("n_low_rank", 0)),
             "log_Z": float(-res.fun),
             "n_starts": len(starts),
             "screened_on": int(len(ys)),
@@ -598,6 +820,7 @@ class GPClassifier:
                 "method": self.method, "damping": self.damping, "max_iter": self.max_iter,
                 "tol": self.tol, "jitter": self.jitter, "n_restarts": self.n_restarts,
                 "restart_subsample": self.restart_subsample, "random_state": self.random_state,
+                "low_rank": self.low_rank, "blas_threads": self.blas_threads,
             },
         }
         if self.ep_ is not None:
@@ -643,7 +866,8 @@ class GPClassifier:
             clf = cls(hp["mean"], hp["lengthscales"], hp["signal_std"],
                       method=st["method"], damping=st["damping"], max_iter=st["max_iter"],
                       tol=st["tol"], jitter=st["jitter"], n_restarts=st["n_restarts"],
-                      restart_subsample=st["restart_subsample"], random_state=st["random_state"])
+                      restart_subsample=st["restart_subsample"], random_state=st["random_state"],
+                      low_rank=st.get("low_rank", True), blas_threads=st.get("blas_threads", 1))
             X, y = z["X"], z["y"]
             tau, nu = z["tau_tilde"], z["nu_tilde"]
             arrays = {k[6:]: z[k] for k in z.files if k.startswith("extra_")}
@@ -654,7 +878,7 @@ class GPClassifier:
         K = clf._K(X, clf.lengthscales, clf.signal_std)
         nu_g = nu - tau * clf.mean
         L, mu_g, var, b = _posterior(K, tau, nu_g)
-        log_Z, _, _ = _log_Z_ep(y, clf.mean, tau, nu_g, L, mu_g, var)
+        log_Z, _, _ = _log_Z_ep(y, clf.mean, tau, nu_g, np.log(np.diag(L)).sum(), mu_g, var)
         ep_meta = meta.get("ep", {})
         clf.ep_ = EPResult(tau, nu, L, b, mu_g + clf.mean, var, log_Z,
                            bool(ep_meta.get("converged", False)), int(ep_meta.get("n_iter", 0)))
