@@ -222,7 +222,11 @@ def main(argv=None, out=None) -> int:
     args = p.parse_args(argv)
     parts = args.only or ["gpc", "surface", "pf"]
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
-    log(f"blepos bench core on {os.cpu_count()} cores, numpy {np.__version__}")
+    threads = {k: os.environ[k] for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+               if k in os.environ}
+    log(f"blepos bench core on {os.cpu_count()} cores, numpy {np.__version__}, load average "
+        f"{os.getloadavg()[0]:.2f} (a busy machine skews the ratios: run it alone), "
+        f"BLAS thread settings {threads or 'library defaults'}")
     rows: list[Row] = []
     if "gpc" in parts:
         rows += bench_gpc(seed=args.seed, log=log)
