@@ -219,6 +219,7 @@ class RateResult:
     p99_by_second_ms: list = field(default_factory=list)
     counters: dict = field(default_factory=dict)
     exit_codes: dict = field(default_factory=dict)
+    rss_mb: dict = field(default_factory=dict)  # process -> {"start", "end", "max"}: resident memory, MB
     sustained: bool = False
     why_not: str = ""
     log_dir: str = ""
@@ -232,6 +233,48 @@ def _cpu_s(pid: int) -> float:
         return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
         return math.nan
+
+
+def rss_mb(pid: int) -> float:
+    """Resident set size of a process, MB (Linux /proc; nan elsewhere)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return math.nan
+
+
+class RssSampler:
+    """Samples the resident memory of some processes once a second in a thread (start, end, max)."""
+
+    def __init__(self, pids: dict[str, int], every_s: float = 1.0):
+        import threading
+
+        self.pids, self.every_s = pids, every_s
+        self.start = {n: rss_mb(p) for n, p in pids.items()}
+        self.max = dict(self.start)
+        self.series: dict[str, list[float]] = {n: [v] for n, v in self.start.items()}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every_s):
+            for n, p in self.pids.items():
+                v = rss_mb(p)
+                self.series[n].append(v)
+                if v > self.max[n]:
+                    self.max[n] = v
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._thread.join(5)
+        end = {n: rss_mb(p) for n, p in self.pids.items()}
+        return {n: {"start": round(self.start[n], 1), "end": round(end[n], 1),
+                    "max": round(max(self.max[n], end[n]), 1)} for n in self.pids}
 
 
 def _thread_cpu_s(pid: int) -> dict[str, float]:
@@ -321,6 +364,7 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
             pids = {**{n: p.pid for n, p in procs.procs.items()}, "publisher": publisher.pid}
             cpu0 = {n: _cpu_s(p) for n, p in pids.items()}
             threads0 = {n: _thread_cpu_s(p) for n, p in pids.items() if n != "publisher"}
+            rss = RssSampler({n: p.pid for n, p in procs.procs.items()})
             t_go = time.monotonic()
             bench_cpu0 = time.process_time()
             go_run.set()
@@ -338,6 +382,7 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
                 if len(raw) != last_n:
                     last_n, last_change = len(raw), time.monotonic()
             wall = time.monotonic() - t_go
+            res.rss_mb = rss.stop()
             cpu = {n: _cpu_s(p) for n, p in pids.items() if n != "publisher"}
             threads1 = {n: _thread_cpu_s(p) for n, p in pids.items() if n != "publisher"}
             res.cpu_threads_us_per_scan = {

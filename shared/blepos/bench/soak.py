@@ -1,0 +1,108 @@
+"""`blepos bench soak`: one sustained load for a long time, watching loss, latency and memory.
+
+The same live system as `blepos bench pipeline` (router + ingest + classifier
++ localizer as real processes, a publisher process playing ``--targets``
+phones, a pose subscriber here), at one offered rate for ``--seconds``.
+Reported: achieved throughput, scan-to-pose latency p50/p99/max, messages lost
+at every stage (scans without pose, obs and los lost between services, queue
+overflows, rejections), and the resident memory of every process at the start
+of the run (after the warm-up has created every target's filter) and at its
+end. The soak passes when nothing is lost and no process's memory grew by more
+than ``--max-growth-pct`` (default 10 %).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+
+TARGET_RATE = 2000.0
+TARGET_TARGETS = 1000
+MAX_GROWTH_PCT = 10.0
+
+
+def growth_pct(start: float, end: float) -> float:
+    return 100.0 * (end - start) / start if start > 0 else float("nan")
+
+
+def verdict(res, max_growth_pct: float) -> tuple[bool, list[str]]:
+    """(passed, reasons it did not): the pipeline's sustained test plus flat memory."""
+    why = [res.why_not] if res.why_not else []
+    for name, m in res.rss_mb.items():
+        g = growth_pct(m["start"], m["end"])
+        if not g <= max_growth_pct:
+            why.append(f"{name} memory grew {g:.1f} % ({m['start']:.1f} -> {m['end']:.1f} MB)")
+    return not why, why
+
+
+def format_report(res, args, passed: bool, why: list[str]) -> str:
+    lines = [
+        f"blepos bench soak: {args.seconds:g} s at {args.rate:,.0f} scans/s offered, {args.targets} targets, "
+        f"{args.variant}; load average at start {res.load_1min:.2f}",
+        "",
+        "| measure | value |",
+        "|---|---|",
+        f"| scans published | {res.scans:,} |",
+        f"| throughput achieved | {res.achieved_rate:,.0f} scans/s |",
+        f"| poses matched | {res.poses:,} |",
+        f"| scans without pose | {res.lost} |",
+        f"| obs lost ingest->classifier | {res.obs_lost} |",
+        f"| los lost classifier->localizer | {res.los_lost} |",
+        f"| queue overflows | {res.overflow} |",
+        f"| rejected | {res.rejected} |",
+        f"| latency p50 / p99 / max | {res.p50_ms:.1f} / {res.p99_ms:.1f} / {res.max_ms:.1f} ms |",
+        f"| drain after last publish | {res.drain_s:.2f} s |",
+        "",
+        "| process | RSS start MB | RSS end MB | max MB | growth |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, m in res.rss_mb.items():
+        lines.append(f"| {name} | {m['start']:.1f} | {m['end']:.1f} | {m['max']:.1f} | "
+                     f"{growth_pct(m['start'], m['end']):+.1f} % |")
+    lines += ["", ("PASSED" if passed else "FAILED: " + "; ".join(why))]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="blepos bench soak", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seconds", type=float, default=60.0, help="run length, s")
+    p.add_argument("--rate", type=float, default=TARGET_RATE, help="offered scans/s")
+    p.add_argument("--targets", type=int, default=TARGET_TARGETS, help="phones (targets), scanning round robin")
+    p.add_argument("--variant", default="PFG-C", help="localizer filter variant")
+    p.add_argument("--max-growth-pct", type=float, default=MAX_GROWTH_PCT,
+                   help="largest allowed growth of any process's resident memory, %%")
+    p.add_argument("--max-drain-s", type=float, default=1.0)
+    p.add_argument("--drain-timeout-s", type=float, default=10.0)
+    p.add_argument("--reorder-s", type=float, default=0.0)
+    p.add_argument("--warm-rate", type=float, default=1000.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, help="write the result to this file")
+    args = p.parse_args(argv)
+    args.stages = False
+
+    from blepos.demo import bundled
+    from blepos.site import save_site
+
+    from .pipeline import bench_site, run_rate
+
+    def say(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    log_root = Path(tempfile.mkdtemp(prefix="blepos-bench-soak-"))
+    site_path = log_root / "site.json"
+    save_site(bench_site(), site_path)
+    say(f"[soak] {args.targets} targets at {args.rate:g}/s for {args.seconds:g} s; logs in {log_root}; "
+        f"load average {os.getloadavg()[0]:.2f}")
+    res = run_rate(args.rate, args, site_path, bundled("model"), log_root, say)
+    passed, why = verdict(res, args.max_growth_pct)
+    print(format_report(res, args, passed, why))
+    if args.json:
+        args.json.write_text(json.dumps({"passed": passed, "why_not": why, "args": vars(args) | {"json": str(args.json)},
+                                         "result": asdict(res)}, indent=2, default=str) + "\n")
+    return 0 if passed else 1
