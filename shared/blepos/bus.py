@@ -130,6 +130,21 @@ class Handler(Protocol):
     def counters(self) -> dict[str, Any]: ...
 
 
+class Input(Protocol):
+    """An input from outside Zenoh (e.g. an MQTT subscription) that feeds a service's queue.
+
+    ``start(submit)`` begins delivering :class:`Incoming` items through ``submit``
+    (which never blocks and returns False when the queue was full) and returns
+    once the input is ready or gave up waiting; ``stop()`` ends delivery. Both
+    run on the runtime's thread: ``start`` before the liveliness token is
+    declared, ``stop`` before the final drain, so nothing it accepted is lost.
+    """
+
+    def start(self, submit: Callable[[Incoming], bool]) -> None: ...
+
+    def stop(self) -> None: ...
+
+
 @dataclass
 class Rejections:
     """Counts rejected input by reason and builds the ErrorReport for each one."""
@@ -174,6 +189,7 @@ class ServiceRuntime:
         queryables: dict[str, Callable[[], Message | None]] | None = None,
         announce: list[Callable[[], Message]] | None = None,
         initial_queries: list[str] | None = None,
+        inputs: list[Input] | None = None,
         tick_interval_s: float = 0.1,
         batch_max: int = 512,
         linger_s: float = 0.0,
@@ -186,6 +202,7 @@ class ServiceRuntime:
         self.queryables = queryables or {}
         self.announce = announce or []
         self.initial_queries = initial_queries or []
+        self.inputs = inputs or []
         self.tick_interval_s = tick_interval_s
         self.batch_max = batch_max
         # a handler with a large fixed cost per call (the localizer's filter update) asks for more
@@ -215,6 +232,19 @@ class ServiceRuntime:
         except queue.Full:
             self.overflow += 1
 
+    def submit(self, item: Incoming) -> bool:
+        """Queue an input that did not come through Zenoh (see :class:`Input`); never blocks.
+
+        Counted as received, or as overflow (returns False) when the queue is full.
+        """
+        try:
+            self._queue.put_nowait(item)
+            self.received += 1
+            return True
+        except queue.Full:
+            self.overflow += 1
+            return False
+
     def counters(self) -> dict[str, Any]:
         return {
             "service": self.service,
@@ -236,6 +266,15 @@ class ServiceRuntime:
             # may publish right away
             subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscriptions]
             qbls = [session.declare_queryable(k, self._make_reply(fn)) for k, fn in self.queryables.items()]
+            started: list[Input] = []
+            try:
+                for inp in self.inputs:
+                    inp.start(self.submit)
+                    started.append(inp)
+            except BaseException:
+                for inp in started:
+                    inp.stop()
+                raise
             token = session.liveliness().declare_token(alive_key)
             # state that was published before we started (e.g. the classifier's model info):
             # ask the queryables once; replies enter the same queue as samples
@@ -252,6 +291,8 @@ class ServiceRuntime:
             try:
                 self._loop(pub)
             finally:
+                for inp in started:
+                    inp.stop()
                 for s in subs + qbls:
                     s.undeclare()
                 # flush what is still queued so no accepted sample is lost on shutdown

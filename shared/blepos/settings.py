@@ -18,9 +18,14 @@ from pydantic_settings import BaseSettings, CliApp, SettingsConfigDict
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
-def _default_instance_id() -> str:
+def host_label() -> str:
+    """This host's name as it starts a default instance id (key-chunk safe, at most 40 characters)."""
     host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname())[:40]
-    return f"{host or 'host'}-{os.getpid()}"
+    return host or "host"
+
+
+def _default_instance_id() -> str:
+    return f"{host_label()}-{os.getpid()}"
 
 
 class BusSettings(BaseSettings):
