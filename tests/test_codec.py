@@ -168,6 +168,17 @@ error_reports = st.builds(
     count_rejected_total=st.integers(0, 2**40),
 )
 
+service_stats = st.builds(
+    S.ServiceStats,
+    service=ids,
+    instance_id=ids,
+    t_s=t_s,
+    uptime_s=st.floats(0, 1e7),
+    counters=st.dictionaries(st.text(max_size=20), st.integers(0, 2**40) | st.floats(0, 1e9) | st.text(max_size=20)
+                             | st.dictionaries(st.text(max_size=10), st.integers(0, 2**40), max_size=4),
+                             max_size=10),
+)
+
 ALL_MESSAGES = {
     "ScanReport": scan_reports,
     "Observations": observations,
@@ -176,6 +187,7 @@ ALL_MESSAGES = {
     "ClassifierModelInfo": classifier_infos(),
     "CalibBatch": calib_batches,
     "ErrorReport": error_reports,
+    "ServiceStats": service_stats,
 }
 
 

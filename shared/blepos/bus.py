@@ -31,7 +31,7 @@ import zenoh
 
 from . import codec
 from .keys import Keys
-from .schemas import ErrorReport, Message
+from .schemas import ErrorReport, Message, ServiceStats
 from .settings import BusSettings
 
 log = logging.getLogger("blepos")
@@ -209,6 +209,7 @@ class ServiceRuntime:
         self.linger_s = float(getattr(handler, "linger_s", linger_s))
         self._queue: queue.Queue[Incoming] = queue.Queue(maxsize=settings.queue_capacity)
         self._stop = threading.Event()
+        self._t_start = time.time()
         self.received = 0
         self.overflow = 0
         self.published = 0
@@ -256,6 +257,13 @@ class ServiceRuntime:
             **self.handler.counters(),
         }
 
+    def stats(self) -> ServiceStats:
+        """The counters as a message (the reply of ``stats/{service}/{instance}``)."""
+        now = time.time()
+        return ServiceStats(service=self.service, instance_id=self.settings.instance_id, t_s=now,
+                            uptime_s=max(0.0, now - self._t_start),
+                            counters={k: v for k, v in self.counters().items() if k != "service"})
+
     # ------------------------------------------------------------------- run
     def run(self) -> int:
         self.install_signal_handlers()
@@ -265,7 +273,8 @@ class ServiceRuntime:
             # subscribe first, then announce: whoever waits for the liveliness token
             # may publish right away
             subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscriptions]
-            qbls = [session.declare_queryable(k, self._make_reply(fn)) for k, fn in self.queryables.items()]
+            queryables = {**self.queryables, self.keys.stats(self.service, self.settings.instance_id): self.stats}
+            qbls = [session.declare_queryable(k, self._make_reply(fn)) for k, fn in queryables.items()]
             started: list[Input] = []
             try:
                 for inp in self.inputs:

@@ -14,6 +14,7 @@ key                                    builder             payload
 ``{p}/{site}/errors/{service}``        ``Keys.errors``     ErrorReport
 ``{p}/{site}/alive/{service}/{id}``    ``Keys.alive``      liveliness token
 ``{p}/{site}/health/{anchor}``         ``Keys.health``     (reserved)
+``{p}/{site}/stats/{service}/{id}``    ``Keys.stats``      ServiceStats (queryable)
 =====================================  ==================  ====================
 
 Ids that go into a key (site, source, target, anchor, service, instance) must be
@@ -60,6 +61,7 @@ KINDS: dict[str, int] = {
     "errors": 1,
     "alive": 2,
     "health": 1,
+    "stats": 2,
 }
 
 
@@ -197,6 +199,9 @@ class Keys:
 
     def health(self, anchor: str = "*") -> str:
         return self.key("health", anchor)
+
+    def stats(self, service: str = "*", id: str = "*") -> str:  # noqa: A002 - as alive()
+        return self.key("stats", service, id)
 
     def scan_all(self) -> str:
         return self.all("scan")

@@ -36,6 +36,7 @@ __all__ = [
     "ClassifierModelInfo",
     "DistanceGrid",
     "ErrorReport",
+    "ServiceStats",
     "GpHyperparameters",
     "KeyChunk",
     "LosObservations",
@@ -472,3 +473,26 @@ class ErrorReport(Message):
 
     def key_id(self) -> tuple[str, ...]:
         return (self.service,)
+
+
+CounterValue = int | float | str | bool | None | dict[str, int | float | str | None]
+
+
+class ServiceStats(Message):
+    """A service's counters, the reply of its ``stats/{service}/{instance}`` queryable.
+
+    Same numbers as the service logs every ``--stats-interval-s`` and on stop:
+    the runtime's (received, queue_overflow, published, ...) and the handler's
+    (ingest: scans/readings received, accepted, rejected by reason, ...).
+    """
+
+    key_kind: ClassVar[str] = "stats"
+
+    service: KeyChunk
+    instance_id: KeyChunk
+    t_s: TimeS
+    uptime_s: float = Field(ge=0.0)
+    counters: dict[str, CounterValue] = Field(default_factory=dict, max_length=256)
+
+    def key_id(self) -> tuple[str, ...]:
+        return (self.service, self.instance_id)
