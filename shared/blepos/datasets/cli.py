@@ -11,6 +11,11 @@ IMPORTERS: dict[str, tuple[str, str, str]] = {
         "main",
         "BLE RSS in a furnished flat, 6 gateways, robot tag (Kolakowski 2021, CC BY 4.0): DIR --out OUT",
     ),
+    "espresense": (
+        "blepos.datasets.espresense",
+        "main",
+        "an ESPresense-companion config.yaml (floors, rooms, nodes) as a gateway site: CONFIG --out site.json",
+    ),
 }
 
 
