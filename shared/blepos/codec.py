@@ -32,7 +32,7 @@ from typing import Any, Literal, NamedTuple, TypeVar
 import msgpack
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
-from .schemas import ScanReading, ScanReport
+from .schemas import MAX_READINGS, ScanReading, ScanReport
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
@@ -240,6 +240,10 @@ def decode_scan_partial(
         raise DecodeError("schema", f"<root>: a scan must be a map/object (got {type(obj).__name__})")
     raw = obj.get("readings", ())
     rejected: list[RejectedReading] = []
+    if isinstance(raw, tuple) and len(raw) > MAX_READINGS:
+        # before validating 10^5 readings one by one only to refuse the scan
+        raise DecodeError("too_large", f"readings: {len(raw)} readings in one scan, at most {MAX_READINGS}; "
+                                       "split the batch into several scans")
     if isinstance(raw, tuple):
         good = []
         reading = _adapter(ScanReading)
