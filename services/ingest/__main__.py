@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 
-from blepos.services.common import run_service
+from blepos.services.common import ConfigError, run_service
 
 from .handler import SERVICE, IngestHandler, IngestSettings
 
@@ -19,7 +19,25 @@ def _build(settings: IngestSettings, site, keys):
     log.info("ingest configured", extra={"event": "config", "site": keys.site, "mode": site.mode,
                                          "window_s": handler.window_s, "reorder_s": settings.reorder_s,
                                          "anchors": len(site.anchors)})
-    return handler, [keys.scan_all()], {}
+    return handler, [keys.scan_all()], {"inputs": _mqtt_inputs(settings, site)}
+
+
+def _mqtt_inputs(settings: IngestSettings, site) -> list:
+    """The ESPresense MQTT input when --mqtt-url is given (gateway-mode sites only)."""
+    if settings.mqtt_url is None:
+        return []
+    if site.mode != "gateway":
+        raise ConfigError(f"--mqtt-url reads ESPresense gateways: the site {site.site_id!r} must be in "
+                          f"gateway mode, it is in {site.mode!r} mode")
+    try:
+        from .mqtt import MqttInput
+    except ImportError as exc:
+        raise ConfigError(f"--mqtt-url needs paho-mqtt: pip install 'blepos[mqtt]' ({exc})") from exc
+    inp = MqttInput(settings.mqtt_url, settings.mqtt_base_topic,
+                    settings.mqtt_client_id or f"blepos-ingest-{settings.instance_id}")
+    log.info("ESPresense MQTT input", extra={"event": "config", "broker": f"{inp.broker.host}:{inp.broker.port}",
+                                             "topic": inp.topic})
+    return [inp]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,6 +21,11 @@ Pipeline for each received scan (ARCHITECTURE.md, "ingest"):
 6. **flush**: with no accepted scan for ``idle_flush_s`` of wall time, or on
    ``tick(inf)`` (shutdown), everything pending is released and emitted.
 
+ESPresense gateways over MQTT (``--mqtt-url``, :mod:`.mqtt`) enter the same
+queue: each message is turned into a one-reading gateway scan first
+(:mod:`.espresense`; arrival time as ``t_s``) and then takes the steps above;
+a message that cannot be turned into a scan is rejected like a bad scan.
+
 Nothing valid is lost and nothing bad is silent: every rejection is an
 :class:`~blepos.schemas.ErrorReport` on ``errors/ingest`` plus a counter, and
 
@@ -54,6 +59,8 @@ from blepos.pathloss import PathLossModel
 from blepos.schemas import MAX_READINGS, ObsReading, Observations, ScanReport
 from blepos.settings import BusSettings
 from blepos.site import Site
+
+from . import espresense
 
 __all__ = [
     "GATEWAY_WINDOW_S",
@@ -112,6 +119,14 @@ class IngestSettings(BusSettings):
     targets: list[str] | None = Field(
         None, description="gateway mode: the tag ids to accept (null: any valid id); repeatable"
     )
+    mqtt_url: str | None = Field(
+        None, description="also read ESPresense gateways from this MQTT broker, mqtt://[user:pass@]host[:port] "
+        "or mqtts://... (needs the 'mqtt' extra and a gateway-mode site); null: Zenoh scans only",
+    )
+    mqtt_base_topic: str = Field(
+        espresense.DEFAULT_BASE, description="ESPresense topic base: messages on {base}/{device_id}/{node_id}"
+    )
+    mqtt_client_id: str | None = Field(None, description="MQTT client id (default: blepos-ingest-{instance_id})")
 
     @model_validator(mode="after")
     def _targets_are_ids(self) -> IngestSettings:
@@ -225,6 +240,8 @@ class IngestHandler:
         self.late = 0
         self.seq_resets = 0
         self.sources_evicted = 0
+        self.mqtt_messages = 0
+        self._mqtt_seq: dict[str, int] = {}  # per node (anchors only): ESPresense sends no seq
         self._pending_heap = 0
         self._pending_windows = 0
 
@@ -257,6 +274,7 @@ class IngestHandler:
             "late": self.late,
             "seq_resets": self.seq_resets,
             "sources_evicted": self.sources_evicted,
+            "mqtt_messages": self.mqtt_messages,
             "rejected_by_reason": dict(self.rejections.by_reason),
             "pending": self._pending_heap + self._pending_windows,
             "pending_scans": len(self._heap),
@@ -285,10 +303,16 @@ class IngestHandler:
         self.scans_received += 1
         key = getattr(inc, "key", "")
         key = key if isinstance(key, str) else repr(key)
+        from_mqtt = getattr(inc, "encoding", None) == espresense.ENCODING
+        if from_mqtt:
+            key = f"mqtt:{key}"  # where a rejected MQTT message came from
         n_counted = 0  # readings of this scan already added to readings_received
         try:
             try:
-                scan, bad = decode_scan_partial(inc.payload, inc.encoding)
+                if from_mqtt:
+                    scan, bad, key = self._from_espresense(inc)
+                else:
+                    scan, bad = decode_scan_partial(inc.payload, inc.encoding)
             except DecodeError as exc:
                 self.scans_rejected += 1
                 return [self._reject(exc.reason_code, exc.detail, key)]
@@ -307,6 +331,23 @@ class IngestHandler:
             self.scans_rejected += 1
             self.readings_rejected += n_counted
             return [self._reject("internal", f"{type(exc).__name__}: {exc}", key)]
+
+    def _from_espresense(self, inc: Incoming) -> tuple[ScanReport, tuple[RejectedReading, ...], str]:
+        """An MQTT message of an ESPresense node -> (scan, no bad readings, its scan key).
+
+        ``inc.key`` is the MQTT topic; t_s is the arrival time (ESPresense sends none); seq counts per
+        node. Raises DecodeError with the reason, reported under the key ``mqtt:{topic}``.
+        """
+        self.mqtt_messages += 1
+        try:
+            r = espresense.parse_message(inc.key, inc.payload, self.settings.mqtt_base_topic)
+        except espresense.EspresenseError as exc:
+            raise DecodeError(exc.reason_code, f"ESPresense message: {exc.detail}") from exc
+        seq = self._mqtt_seq.get(r.node_id, 0)
+        if r.node_id in self.anchors:  # bounded: unknown nodes are rejected, their counter never kept
+            self._mqtt_seq[r.node_id] = seq + 1
+        scan = espresense.to_scan(r, t_s=max(float(inc.t_recv_s), 0.0), seq=seq)
+        return scan, (), self.keys.scan(r.node_id)
 
     def _scan_problem(self, scan: ScanReport, key: str, now_s: float) -> tuple[str, str] | None:
         """Why the whole scan is rejected, or None. Registers (source, seq) only for scans that pass."""

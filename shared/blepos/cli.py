@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "ingest": ("blepos.services.ingest.__main__", "main", "service: scans in, per-target obs out (validate, de-duplicate, re-order, median, range)"),
     "classifier": ("blepos.services.classifier.__main__", "main", "service: obs in, los out (per-reading LOS curves from the GP model)"),
     "localizer": ("blepos.services.localizer.__main__", "main", "service: los/obs in, poses out (one particle filter per target)"),
+    "dashboard": ("blepos.services.dashboard.__main__", "main", "service: live map in the browser, http://127.0.0.1:8080/ (extra 'dashboard')"),
     "train": ("blepos.training", "main", "fit path loss + train the GP LOS classifier: `blepos train --data F --site S --out M`"),
     "eval": ("blepos.pipeline", "main", "score a recording offline: `blepos eval REC --model M --variant PFG-C --seeds 5`"),
     "replay": ("blepos.replay", "replay_main", "publish a recording's scans: `blepos replay REC [--speed X] [--loop]`"),

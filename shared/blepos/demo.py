@@ -42,12 +42,30 @@ from .schemas import ErrorReport, LosObservations, Observations, PoseEstimate
 from .site import load_site
 
 SERVICES = ("ingest", "classifier", "localizer")
+DASHBOARD_PORT = 8080
 
 
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def dashboard_available() -> bool:
+    """Whether the 'dashboard' extra (starlette, uvicorn) is installed."""
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("starlette", "uvicorn"))
+
+
+def port_or_free(port: int) -> int:
+    """``port`` if it can be bound on 127.0.0.1 now, else a free one."""
+    try:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", port))
+        return port
+    except OSError:
+        return free_port()
 
 
 class Processes:
@@ -129,8 +147,10 @@ class Collector:
 
 def run_demo(speed: float = 10.0, loop: bool = False, variant: str = "PFG-C", recording: Path | None = None,
              site_path: Path | None = None, model_path: Path | None = None, quiet: bool = False,
-             out=sys.stdout) -> dict:
-    """Run router + ingest + classifier + localizer, replay a recording, return the summary."""
+             out=sys.stdout, dashboard: bool = True, dashboard_port: int = DASHBOARD_PORT,
+             open_browser: bool = False) -> dict:
+    """Run router + ingest + classifier + localizer (+ the dashboard when its extra is installed),
+    replay a recording, return the summary."""
     rec_path = recording or bundled("robot")
     site_path = site_path or bundled("site")
     model_path = model_path or bundled("model")
@@ -148,6 +168,15 @@ def run_demo(speed: float = 10.0, loop: bool = False, variant: str = "PFG-C", re
     procs.start("ingest", ["ingest", *common])
     procs.start("classifier", ["classifier", *common, "--model", str(model_path)])
     procs.start("localizer", ["localizer", *common, "--variant", variant])
+    services = SERVICES
+    url = None
+    if dashboard and dashboard_available():
+        port = port_or_free(dashboard_port)
+        url = f"http://127.0.0.1:{port}/"
+        procs.start("dashboard", ["dashboard", *common, "--http-port", str(port)])
+        services = (*SERVICES, "dashboard")
+    elif dashboard:
+        say("live map: not available; pip install -e '.[dashboard]' (or 'blepos[dashboard]') and run the demo again")
     col = Collector()
     published: list[tuple[float, float]] = []  # (t_s, wall) per scan
     try:
@@ -158,7 +187,13 @@ def run_demo(speed: float = 10.0, loop: bool = False, variant: str = "PFG-C", re
                 session.declare_subscriber(keys.los_all(), col.on_los),
                 session.declare_subscriber(keys.errors_all(), col.on_error),
             ]
-            wait_alive(session, keys, SERVICES, procs)
+            wait_alive(session, keys, services, procs)
+            if url is not None:
+                say(f"live map: {url}")
+                if open_browser:
+                    import webbrowser
+
+                    webbrowser.open(url)
             say(f"services alive; replaying {len(rec.scans)} scans of {rec_path.name} at {speed:g}x "
                 f"({rec.scans[-1].t_s - rec.scans[0].t_s:.0f} s of data)")
             stop = threading.Event()
@@ -261,9 +296,14 @@ def main(argv=None) -> int:
     p.add_argument("--recording", type=Path, help="another recording (with --site and --model)")
     p.add_argument("--site", type=Path)
     p.add_argument("--model", type=Path)
+    p.add_argument("--dashboard-port", type=int, default=DASHBOARD_PORT,
+                   help="port of the live map page (default %(default)s; a free one if taken)")
+    p.add_argument("--no-dashboard", action="store_true", help="do not start the live map page")
+    p.add_argument("--open", action="store_true", help="open the live map page in a browser")
     args = p.parse_args(argv)
     # SIGTERM stops the services as Ctrl-C does (run_demo's finally) instead of orphaning them
     signal.signal(signal.SIGTERM, _interrupt)
-    s = run_demo(args.speed, args.loop, args.variant, args.recording, args.site, args.model)
+    s = run_demo(args.speed, args.loop, args.variant, args.recording, args.site, args.model,
+                 dashboard=not args.no_dashboard, dashboard_port=args.dashboard_port, open_browser=args.open)
     ok = s["lost"] == 0 and all(v == 0 for v in s["exit_codes"].values())
     return 0 if ok else 1

@@ -1,0 +1,219 @@
+// blepos live map: plain JavaScript, no build step. Draws the site (api/site) in an SVG whose
+// user units are metres (y up), and follows poses, health and the model over Server-Sent
+// Events (api/stream). The state it draws is kept in window.bleposDashboard (read by tests).
+"use strict";
+
+const SVG_NS = "http://www.w3.org/2000/svg";
+const STALE_S = 10;  // a target without a pose for this long is drawn faded
+
+const S = (window.bleposDashboard = {
+  site: null, targets: {}, health: null, model: null, events: 0, connected: false, lastRender: 0,
+});
+
+function el(name, attrs, parent) {
+  const e = document.createElementNS(SVG_NS, name);
+  for (const [k, v] of Object.entries(attrs || {})) e.setAttribute(k, v);
+  if (parent) parent.appendChild(e);
+  return e;
+}
+
+function label(text, x, y, parent) {
+  // the world group flips y; flip text back so it reads upright
+  const t = el("text", { class: "label", transform: `translate(${x},${y}) scale(1,-1)` }, parent);
+  t.textContent = text;
+  return t;
+}
+
+function colour(id) {
+  let h = 0;
+  for (const c of id) h = (h * 31 + c.charCodeAt(0)) >>> 0;
+  return `hsl(${h % 360}, 70%, 42%)`;
+}
+
+function anchorXY(id) {
+  const a = S.site && S.site.anchors.find((x) => x.id === id);
+  return a ? [a.x_m, a.y_m] : null;
+}
+
+function drawSite(site) {
+  S.site = site;
+  document.getElementById("site-name").textContent = `${site.name || site.site_id} (${site.mode} mode)`;
+  const b = site.bounds;
+  const pad = 0.05 * Math.max(b.xmax_m - b.xmin_m, b.ymax_m - b.ymin_m) + 0.5;
+  // world y is flipped: the visible box spans y in [-ymax, -ymin]
+  document.getElementById("map").setAttribute("viewBox",
+    [b.xmin_m - pad, -b.ymax_m - pad, b.xmax_m - b.xmin_m + 2 * pad, b.ymax_m - b.ymin_m + 2 * pad].join(" "));
+  const gb = document.getElementById("layer-bounds");
+  gb.replaceChildren();
+  el("rect", { class: "bounds", x: b.xmin_m, y: b.ymin_m, width: b.xmax_m - b.xmin_m, height: b.ymax_m - b.ymin_m }, gb);
+  const gw = document.getElementById("layer-walls");
+  gw.replaceChildren();
+  for (const w of site.walls) {
+    const line = el("line", { class: "wall", x1: w.x1_m, y1: w.y1_m, x2: w.x2_m, y2: w.y2_m }, gw);
+    el("title", {}, line).textContent = `${w.kind || "wall"}: ${w.attenuation_db} dB`;
+  }
+  const ga = document.getElementById("layer-anchors");
+  ga.replaceChildren();
+  for (const a of site.anchors) {
+    const g = el("g", { class: "anchor", "data-anchor": a.id }, ga);
+    el("circle", { class: "ring", cx: a.x_m, cy: a.y_m, r: 0.3 }, g);
+    el("circle", { class: "core", cx: a.x_m, cy: a.y_m, r: 0.12 }, g);
+    el("title", {}, g).textContent = `${a.id} (${a.role}) at ${a.x_m}, ${a.y_m}, ${a.z_m} m`;
+    label(a.id, a.x_m + 0.18, a.y_m + 0.18, g);
+  }
+}
+
+function targetGroup(id) {
+  const layer = document.getElementById("layer-targets");
+  let g = layer.querySelector(`g.target[data-target="${CSS.escape(id)}"]`);
+  if (!g) {
+    const c = colour(id);
+    g = el("g", { class: "target", "data-target": id }, layer);
+    el("polyline", { class: "trail", stroke: c }, g);
+    el("ellipse", { class: "ellipse", fill: c, stroke: c }, g);
+    el("circle", { class: "marker", r: 0.15, fill: c }, g);
+    label(id, 0, 0, g).classList.add("target-label");
+  }
+  return g;
+}
+
+function render() {
+  const now = Date.now() / 1000;
+  const links = document.getElementById("layer-links");
+  links.replaceChildren();
+  const nlosAnchors = new Set();
+  for (const [id, t] of Object.entries(S.targets)) {
+    const g = targetGroup(id);
+    const age = t.age_s + (now - t.seen_s);
+    g.classList.toggle("stale", age > STALE_S);
+    g.querySelector(".trail").setAttribute("points", t.trail.map((p) => p.join(",")).join(" "));
+    const e = t.ellipse;
+    const ell = g.querySelector(".ellipse");
+    ell.setAttribute("rx", e.a_m);
+    ell.setAttribute("ry", e.b_m);
+    ell.setAttribute("transform", `translate(${t.x_m},${t.y_m}) rotate(${(e.angle_rad * 180) / Math.PI})`);
+    const m = g.querySelector(".marker");
+    m.setAttribute("cx", t.x_m);
+    m.setAttribute("cy", t.y_m);
+    m.setAttribute("data-x-m", String(t.x_m));
+    m.setAttribute("data-y-m", String(t.y_m));
+    m.setAttribute("data-t-s", String(t.t_s));
+    g.setAttribute("data-nlos", t.anchors_nlos.join(","));
+    g.querySelector(".target-label").setAttribute("transform", `translate(${t.x_m + 0.2},${t.y_m - 0.45}) scale(1,-1)`);
+    if (age <= STALE_S) {
+      const nlos = new Set(t.anchors_nlos);
+      for (const a of t.anchors_used) {
+        const xy = anchorXY(a);
+        if (!xy) continue;
+        el("line", { class: `link ${nlos.has(a) ? "nlos" : "los"}`, x1: t.x_m, y1: t.y_m, x2: xy[0], y2: xy[1] }, links);
+      }
+      for (const a of t.anchors_nlos) nlosAnchors.add(a);
+    }
+  }
+  for (const g of document.querySelectorAll("#layer-anchors g.anchor")) {
+    g.classList.toggle("nlos", nlosAnchors.has(g.dataset.anchor));
+  }
+  renderTables(now);
+  S.lastRender = now;
+}
+
+function cell(tr, text, cls) {
+  const td = document.createElement("td");
+  td.textContent = text;
+  if (cls) td.className = cls;
+  tr.appendChild(td);
+}
+
+function renderTables(now) {
+  const tb = document.querySelector("#targets tbody");
+  tb.replaceChildren();
+  for (const id of Object.keys(S.targets).sort()) {
+    const t = S.targets[id];
+    const tr = document.createElement("tr");
+    tr.dataset.target = id;
+    cell(tr, id);
+    cell(tr, `${t.x_m.toFixed(2)}, ${t.y_m.toFixed(2)}`);
+    cell(tr, t.ellipse.a_m.toFixed(2));
+    cell(tr, t.n_eff.toFixed(0));
+    cell(tr, t.anchors_nlos.join(", ") || "-", "nlos");
+    cell(tr, t.classifier_version);
+    cell(tr, `${(t.age_s + (now - t.seen_s)).toFixed(1)} s`);
+    tb.appendChild(tr);
+  }
+  const h = S.health;
+  const sb = document.querySelector("#services tbody");
+  sb.replaceChildren();
+  if (!h) return;
+  for (const s of h.services) {
+    const tr = document.createElement("tr");
+    tr.dataset.service = s.service;
+    tr.className = s.alive ? "up" : "down";
+    cell(tr, s.service);
+    cell(tr, s.alive ? "alive" : "down", "state");
+    cell(tr, String(s.instances.length));
+    cell(tr, s.errors ? `${s.errors.count_rejected_total} (last: ${s.errors.last_reason})` : "0");
+    sb.appendChild(tr);
+  }
+  document.getElementById("counts").textContent =
+    `${h.targets} targets; poses received ${h.counts.poses}; events ${S.events}` +
+    (h.bus_connected ? "" : "; bus: no router");
+}
+
+function onPoses(data) {
+  const seen = Date.now() / 1000;
+  for (const t of data.targets) S.targets[t.target_id] = Object.assign(t, { seen_s: seen });
+  for (const id of data.removed) {
+    delete S.targets[id];
+    const g = document.querySelector(`#layer-targets g.target[data-target="${CSS.escape(id)}"]`);
+    if (g) g.remove();
+  }
+}
+
+function onModel(m) {
+  S.model = m;
+  const span = document.getElementById("model");
+  if (m && m.model_version) {
+    span.textContent = `model ${m.model_version}: p_los ${m.p_los.toFixed(2)}` +
+      (m.auc != null ? `, AUC ${m.auc.toFixed(3)}` : "") + `, ${m.n_train} training points`;
+    span.className = "status ok";
+  }
+}
+
+function setConnected(ok) {
+  S.connected = ok;
+  const c = document.getElementById("conn");
+  c.textContent = ok ? "live" : "reconnecting";
+  c.className = `status ${ok ? "ok" : "bad"}`;
+}
+
+function connect() {
+  const es = new EventSource("api/stream");
+  es.onopen = () => setConnected(true);
+  es.onerror = () => setConnected(false);  // EventSource retries by itself
+  const handle = (fn) => (ev) => {
+    S.events += 1;
+    fn(JSON.parse(ev.data));
+  };
+  es.addEventListener("poses", handle(onPoses));
+  es.addEventListener("health", handle((h) => { S.health = h; }));
+  es.addEventListener("model", handle(onModel));
+  S.source = es;
+}
+
+async function start() {
+  const r = await fetch("api/site");
+  if (!r.ok) throw new Error(`api/site: HTTP ${r.status}`);
+  drawSite(await r.json());
+  connect();
+  // redraw at most ~10 times a second, whatever the event rate
+  const loop = () => {
+    if (S.site) render();
+    setTimeout(() => requestAnimationFrame(loop), 100);
+  };
+  loop();
+}
+
+start().catch((err) => {
+  console.error("blepos dashboard:", err);
+  document.getElementById("conn").textContent = `error: ${err.message}`;
+});
