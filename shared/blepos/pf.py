@@ -35,7 +35,9 @@ __all__ = [
     "FilterConfig",
     "FilterRun",
     "LosSpec",
+    "MotionHook",
     "ParticleFilter",
+    "PredictFn",
     "StepInfo",
     "VARIANTS",
     "correct",
@@ -441,6 +443,11 @@ def log_likelihood(
     return ll.sum(axis=-1)
 
 
+# Optional motion parts of sir_step: a hook (X_prev, X_pred) -> (X, lw_add (T, N))
+# applied after the prediction, and a replacement prediction (X, dt_s, rng) -> X.
+MotionHook = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+PredictFn = Callable[[np.ndarray, ArrayLike, np.random.Generator], np.ndarray]
+
 # A classifier input: None, probabilities broadcastable to (T, N, K), or a
 # function of the predicted particles' distances (T, N, K) -> (T, N, K).
 LosSpec = Union[None, np.ndarray, Callable[[np.ndarray], np.ndarray]]
@@ -632,12 +639,24 @@ def sir_step(
     loglik_fn: Callable[[np.ndarray], np.ndarray],
     cfg: FilterConfig,
     rng: np.random.Generator,
+    *,
+    motion_hook: MotionHook | None = None,
+    predict_fn: PredictFn | None = None,
 ) -> tuple[np.ndarray, np.ndarray, StepInfo]:
     """One SIR step with any measurement model: :func:`predict`, then :func:`correct`.
 
     loglik_fn maps the *predicted* particles (T, N, 4) to log-likelihoods (T, N).
+    Optional, both None by default (the paper's filter):
+    predict_fn(X, dt_s, rng) -> X replaces :func:`predict` (another motion
+    model); motion_hook(X_prev, X_pred) -> (X, lw_add) runs after the
+    prediction and may correct the predicted particles and add log-weights
+    (T, N), e.g. :class:`blepos.walls.WallConstraint` for moves through walls.
     """
-    return correct(predict(X, dt_s, cfg, rng), lw, loglik_fn, cfg, rng)
+    X_pred = predict(X, dt_s, cfg, rng) if predict_fn is None else predict_fn(X, dt_s, rng)
+    if motion_hook is not None:
+        X_pred, lw_add = motion_hook(X, X_pred)
+        lw = np.asarray(lw, dtype=float) + lw_add
+    return correct(X_pred, lw, loglik_fn, cfg, rng)
 
 
 def step(
@@ -650,6 +669,8 @@ def step(
     cfg: FilterConfig,
     rng: np.random.Generator,
     p_los_particles: LosSpec = None,
+    *,
+    motion_hook: MotionHook | None = None,
 ) -> tuple[np.ndarray, np.ndarray, StepInfo]:
     """One step of PFG / PFL / PFG-C / PFL-C (Sec. V) for T targets.
 
@@ -660,10 +681,11 @@ def step(
     normalise; estimate; resample if n_eff < n_threshold.
 
     X: (T, N, 4); lw: (T, N); dt_s: scalar or (T,) >= 0; anchors_xyz: (K, 3) or
-    (T, K, 3); z_m, mask: (T, K). Returns (X, lw, StepInfo).
+    (T, K, 3); z_m, mask: (T, K); motion_hook: see :func:`sir_step`.
+    Returns (X, lw, StepInfo).
     """
     loglik_fn = make_range_loglik(anchors_xyz, z_m, mask, cfg, p_los_particles)
-    return sir_step(X, lw, dt_s, loglik_fn, cfg, rng)
+    return sir_step(X, lw, dt_s, loglik_fn, cfg, rng, motion_hook=motion_hook)
 
 
 # ---------------------------------------------------------------------------
