@@ -11,7 +11,8 @@ Routes (all GET):
 ``/api/poses/{id}``    one target (404 if unknown)
 ``/api/model``         the classifier model's metadata without the surface (404 before one is seen)
 ``/api/health``        services alive (liveliness tokens), their rejection totals, counters
-``/api/stream``        Server-Sent Events: ``poses`` (changed targets), ``health``, ``model``
+``/api/stream``        Server-Sent Events: ``poses`` (changed targets), ``health`` (on change and
+                       every second), ``model`` (on change)
 ``/healthz``           200 while the Zenoh session reaches a router (503 otherwise)
 =====================  =============================================================
 """
@@ -37,6 +38,7 @@ from .state import DashboardState
 __all__ = ["build_app", "static_dir"]
 
 KEEPALIVE_S = 15.0
+HEALTH_EVERY_S = 1.0
 
 
 def static_dir() -> Path:
@@ -92,7 +94,7 @@ def build_app(state: DashboardState, site_json: dict, *, connected: Callable[[],
     async def stream(request: Request) -> Response:
         async def events():
             last_pose, last_health, last_model = 0, -1, 0
-            last_sent = time.monotonic()
+            last_sent = last_health_sent = time.monotonic()
             yield "retry: 2000\n\n"
             while not stopping.is_set():
                 chunks = []
@@ -101,9 +103,10 @@ def build_app(state: DashboardState, site_json: dict, *, connected: Callable[[],
                     chunks.append(_sse("poses", snap))
                 last_pose = snap["version"]
                 hv = state.health_version()
-                if hv != last_health:
+                if hv != last_health or time.monotonic() - last_health_sent >= HEALTH_EVERY_S:
+                    # on every change, and now and then for the counters and up times
                     chunks.append(_sse("health", {**state.health(time.time()), "bus_connected": connected()}))
-                    last_health = hv
+                    last_health, last_health_sent = hv, time.monotonic()
                 mv = state.model_version_counter()
                 if mv != last_model:
                     chunks.append(_sse("model", state.model() or {}))

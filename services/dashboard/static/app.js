@@ -155,7 +155,7 @@ function renderTables(now) {
     sb.appendChild(tr);
   }
   document.getElementById("counts").textContent =
-    `${h.targets} targets; poses received ${h.counts.poses}; events ${S.events}` +
+    `${h.targets} target(s); poses received ${h.counts.poses}; events ${S.events}` +
     (h.bus_connected ? "" : "; bus: no router");
 }
 

@@ -1,0 +1,297 @@
+"""The dashboard: its pure state (ellipse, latest-wins inbox, trails, health), and the live map in
+real headless Chromium (Debian's) against the real pipeline.
+
+The browser test runs `blepos router` + ingest + classifier + localizer (zenoh_helpers.Pipeline, the
+demo's commands) and `blepos dashboard`, replays the first 100 s of the bundled Kolakowski robot
+track, and reads what the page draws from its SVG. References: the poses the test's own Zenoh
+subscriber recorded (every marker position the page shows must be one of them, the last one must
+be the last pose), numpy's eigendecomposition for the ellipse, the site file for /api/site. A
+screenshot is kept in test-artifacts/dashboard.png (git-ignored).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from tool_helpers import require_tool
+from zenoh_helpers import BusRecorder, Pipeline, client_config, free_port, service_output, start_cli, stop_service
+from zenoh_helpers import router, wait_alive, wait_for, wait_settled  # noqa: F401 - router: fixture
+
+from blepos import codec
+from blepos.demo import bundled
+from blepos.keys import Keys
+from blepos.model import LosModel
+from blepos.recording import read_recording
+from blepos.replay import replay
+from blepos.schemas import PoseEstimate
+from blepos.services.dashboard.state import DashboardState, Inbox, RawSample, apply_samples, ellipse_2sigma, site_json
+from blepos.site import load_site
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+def _pose(target="tag", t_s=1.0, x=1.0, y=2.0, cov=((0.5, 0.1), (0.1, 0.2)), nlos=()):
+    return PoseEstimate(target_id=target, t_s=t_s, x_m=x, y_m=y, cov_xy_m2=cov, n_eff=50.0,
+                        anchors_used=("a1", "a2", "a3"), anchors_nlos=tuple(nlos), classifier_version="v1",
+                        variant="PFG-C")
+
+
+@pytest.fixture(scope="module")
+def site():
+    return load_site(bundled("site"))
+
+
+# --------------------------------------------------------------------------- pure parts
+
+
+def test_ellipse_matches_numpy_eigh(rng):
+    for _ in range(200):
+        a = rng.normal(size=(2, 2)) * rng.uniform(0.01, 10)
+        cov = a @ a.T
+        ax, bx, angle = ellipse_2sigma(cov.tolist())
+        lam, vec = np.linalg.eigh(cov)
+        assert math.isclose(ax, 2 * math.sqrt(lam[1]), rel_tol=1e-9, abs_tol=1e-12)
+        assert math.isclose(bx, 2 * math.sqrt(max(lam[0], 0)), rel_tol=1e-7, abs_tol=1e-7)
+        if lam[1] - lam[0] > 1e-9 * lam[1]:
+            assert abs(abs(np.dot(vec[:, 1], (math.cos(angle), math.sin(angle)))) - 1) < 1e-9
+    assert ellipse_2sigma(((4.0, 0.0), (0.0, 1.0))) == (4.0, 2.0, 0.0)
+    assert ellipse_2sigma(((0.0, 0.0), (0.0, 0.0))) == (0.0, 0.0, 0.0)
+
+
+def test_inbox_latest_wins_per_key():
+    box = Inbox()
+    for i in range(3):
+        box.put(RawSample("pose", "k/pose/a", bytes([i]), "", float(i)))
+    box.put(RawSample("pose", "k/pose/b", b"b", "", 9.0))
+    box.put(RawSample("model", "k/pose/a", b"m", "", 9.0))  # another kind: its own slot
+    got = box.take(0.0)
+    assert [(s.kind, s.key, s.payload) for s in got] == [("pose", "k/pose/a", b"\x02"), ("pose", "k/pose/b", b"b"),
+                                                         ("model", "k/pose/a", b"m")]
+    assert (box.put_count, box.replaced) == (5, 2) and box.take(0.0) == []
+
+
+def test_state_trail_versions_and_late_poses(site):
+    keys = Keys(site.site_id)
+    st = DashboardState(site, keys, trail_points=5)
+    for i in range(8):
+        st.apply_pose(_pose(t_s=10.0 + i, x=float(i)), t_recv_s=100.0 + i)
+    st.apply_pose(_pose(t_s=5.0, x=-1.0), t_recv_s=200.0)  # an older epoch arriving late is not drawn
+    snap = st.poses(0, now_s=110.0)
+    (t,) = snap["targets"]
+    assert t["x_m"] == 7.0 and t["trail"] == [[float(i), 2.0] for i in range(3, 8)]
+    assert math.isclose(t["age_s"], 3.0) and t["ellipse"]["sigma"] == 2.0
+    v = snap["version"]
+    assert st.poses(v)["targets"] == []
+    st.apply_pose(_pose(target="other"), t_recv_s=120.0)
+    assert [x["target_id"] for x in st.poses(v)["targets"]] == ["other"]
+    assert st.forget_idle(now_s=107.0 + 300.5) == ["tag"]
+    assert st.poses(v)["removed"] == ["tag"]
+
+
+def test_state_health_from_tokens_and_reports(site):
+    keys = Keys(site.site_id)
+    st = DashboardState(site, keys)
+    st.apply_alive(keys.alive("ingest", "h-1"), True, 10.0)
+    st.apply_alive(keys.alive("localizer", "h-2"), True, 10.0)
+    st.apply_alive(keys.alive("localizer", "h-2"), False, 12.0)
+    st.apply_alive("other/site/alive/x/y", True, 10.0)  # not this site: ignored
+    h = {s["service"]: s for s in st.health(20.0)["services"]}
+    assert set(h) == {"ingest", "classifier", "localizer"}
+    assert h["ingest"]["alive"] and h["ingest"]["instances"] == ["h-1"] and h["ingest"]["up_s"] == 10.0
+    assert not h["localizer"]["alive"] and h["localizer"]["down_since_s"] == 12.0
+    assert not h["classifier"]["alive"] and h["classifier"]["down_since_s"] is None
+
+
+def test_apply_samples_rejects_with_a_reason(site):
+    keys = Keys(site.site_id)
+    st = DashboardState(site, keys)
+    good = _pose()
+    samples = [
+        RawSample("pose", keys.pose("tag"), codec.encode(good), codec.ENCODING_MSGPACK, 1.0),
+        RawSample("pose", keys.pose("x"), b"\xc1 not msgpack", codec.ENCODING_MSGPACK, 1.0),
+        RawSample("pose", keys.pose("x"), msgpack.packb({"target_id": "x"}), codec.ENCODING_MSGPACK, 1.0),
+        RawSample("pose", keys.pose("elsewhere"), codec.encode(good), codec.ENCODING_MSGPACK, 1.0),
+    ]
+    failed = apply_samples(st, samples)
+    assert [e.reason_code for _, e in failed] == ["malformed", "schema", "schema"]
+    assert st.rejected_by_reason == {"malformed": 1, "schema": 2}
+    assert [t["target_id"] for t in st.poses()["targets"]] == ["tag"]
+
+
+# --------------------------------------------------------------------------- in Chromium
+
+_MARKER_JS = """() => {
+  const m = document.querySelector('#layer-targets g.target[data-target="tag"] .marker');
+  if (!m || !m.hasAttribute('data-x-m')) return null;
+  return [Number(m.dataset.xM), Number(m.dataset.yM), Number(m.dataset.tS)];
+}"""
+
+_FINAL_JS = """() => {
+  const g = document.querySelector('#layer-targets g.target[data-target="tag"]');
+  const rows = {};
+  for (const tr of document.querySelectorAll('#services tbody tr'))
+    rows[tr.dataset.service] = tr.querySelector('td.state').textContent;
+  return {
+    nlos: g.dataset.nlos,
+    nlosAnchors: [...document.querySelectorAll('#layer-anchors g.anchor.nlos')].map(a => a.dataset.anchor).sort(),
+    rx: Number(g.querySelector('.ellipse').getAttribute('rx')),
+    ry: Number(g.querySelector('.ellipse').getAttribute('ry')),
+    trail: g.querySelector('.trail').getAttribute('points').trim().split(' ').map(p => p.split(',').map(Number)),
+    links: document.querySelectorAll('#layer-links line').length,
+    nlosLinks: document.querySelectorAll('#layer-links line.nlos').length,
+    model: document.getElementById('model').textContent,
+    conn: document.getElementById('conn').textContent,
+    walls: document.querySelectorAll('#layer-walls line').length,
+    anchors: [...document.querySelectorAll('#layer-anchors g.anchor')].map(a => a.dataset.anchor).sort(),
+    services: rows,
+    counts: document.getElementById('counts').textContent,
+  };
+}"""
+
+
+def _get_json(url: str):
+    with urllib.request.urlopen(url, timeout=10) as r:
+        return json.loads(r.read())
+
+
+@pytest.mark.integration
+def test_live_map_in_chromium(site, tmp_path):
+    require_tool("chromium", CHROMIUM)
+    from playwright.sync_api import sync_playwright
+
+    rec = read_recording(bundled("robot"))
+    t0 = rec.scans[0].t_s
+    part = dataclasses.replace(rec, scans=[s for s in rec.scans if s.t_s - t0 <= 100.0])
+    model = LosModel.load(bundled("model"))
+    port = free_port()
+    url = f"http://127.0.0.1:{port}/"
+    console: list[tuple[str, str]] = []
+    seen: list[tuple[float, float, float]] = []
+    dash = None
+    with Pipeline(bundled("site"), bundled("model")) as pipe:
+        try:
+            dash = start_cli(["dashboard", "--site", str(bundled("site")), "--connect", pipe.endpoint,
+                              "--http-port", str(port), "--log-format", "text", "--stats-interval-s", "0"],
+                             name="dashboard")
+            with zenoh.open(client_config(pipe.endpoint)) as session, sync_playwright() as pw:
+                bus = BusRecorder(session, pipe.keys)
+                pipe.wait_alive(session)
+                wait_alive(session, pipe.keys, "dashboard", proc=dash)
+                ctx = pw.chromium.launch_persistent_context(
+                    str(tmp_path / "chromium-profile"), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
+                    viewport={"width": 1400, "height": 820})
+                try:
+                    page = ctx.new_page()
+                    page.on("console", lambda m: console.append((m.type, m.text)))
+                    page.on("pageerror", lambda e: console.append(("pageerror", str(e))))
+                    page.goto(url)
+                    page.wait_for_function("() => window.bleposDashboard.site !== null && window.bleposDashboard.connected",
+                                           timeout=30_000)
+                    done = threading.Event()
+                    n_sent: list[int] = []
+                    th = threading.Thread(target=lambda: (n_sent.append(replay(session, pipe.keys, part, speed=20)),
+                                                          done.set()), daemon=True)
+                    th.start()
+                    while not done.is_set():
+                        p = page.evaluate(_MARKER_JS)
+                        if p is not None and (not seen or p != seen[-1]):
+                            seen.append(tuple(p))
+                        time.sleep(0.1)
+                    th.join(30)
+                    assert n_sent == [len(part.scans)]
+                    settled, counts = wait_settled(bus.counts, lambda c: c[2] >= c[0] > 0, quiet_s=1.5, timeout=60,
+                                                   check=pipe.check)
+                    assert settled, f"pipeline did not settle: {counts}\n{pipe.logs()}"
+                    poses = sorted(bus.poses(), key=lambda p: p.t_s)
+                    last = poses[-1]
+                    # the page catches up with the last pose
+                    assert wait_for(lambda: (page.evaluate(_MARKER_JS) or [0, 0, -1])[2] == last.t_s, timeout=20), \
+                        f"page shows {page.evaluate(_MARKER_JS)}, last pose t_s {last.t_s}"
+                    seen.append(tuple(page.evaluate(_MARKER_JS)))
+                    final = page.evaluate(_FINAL_JS)
+                    api_poses = _get_json(url + "api/poses")
+                    api_site = _get_json(url + "api/site")
+                    health = _get_json(url + "api/health")
+                    ARTIFACTS.mkdir(exist_ok=True)
+                    shot = ARTIFACTS / "dashboard.png"
+                    page.screenshot(path=str(shot))
+                    print(f"\nscreenshot: {shot}")
+
+                    # a service that dies shows as down (its liveliness token goes with its session)
+                    pipe.kill("classifier")
+                    assert wait_for(lambda: page.evaluate(_FINAL_JS)["services"].get("classifier") == "down",
+                                    timeout=30), page.evaluate(_FINAL_JS)["services"]
+                finally:
+                    ctx.close()
+                bus.close()
+        finally:
+            if dash is not None:
+                rc = stop_service(dash)
+    assert rc == 0, service_output(dash)[-3000:]
+
+    # no console errors or uncaught exceptions on the page
+    assert [m for m in console if m[0] in ("error", "pageerror")] == [], console
+    # the marker moved, and every position it showed is a pose the localizer published
+    by_t = {p.t_s: p for p in poses}
+    assert len(seen) >= 5, seen
+    for x, y, t in seen:
+        assert t in by_t, (x, y, t)
+        assert math.isclose(x, by_t[t].x_m, abs_tol=1e-9) and math.isclose(y, by_t[t].y_m, abs_tol=1e-9)
+    xy = np.array([(x, y) for x, y, _ in seen])
+    assert np.ptp(xy, axis=0).max() > 0.5, xy  # the robot drives metres in these 100 s
+    # the final drawing is the last pose: NLOS anchors highlighted, ellipse, trail, links
+    assert final["nlos"] == ",".join(last.anchors_nlos)
+    assert final["nlosAnchors"] == sorted(last.anchors_nlos)
+    assert final["links"] == len(last.anchors_used) and final["nlosLinks"] == len(last.anchors_nlos)
+    lam = np.linalg.eigvalsh(np.asarray(last.cov_xy_m2))
+    assert math.isclose(final["rx"], 2 * math.sqrt(lam[1]), rel_tol=1e-9)
+    assert math.isclose(final["ry"], 2 * math.sqrt(max(lam[0], 0.0)), rel_tol=1e-6, abs_tol=1e-9)
+    assert 2 <= len(final["trail"]) <= 40 and final["trail"][-1] == [last.x_m, last.y_m]
+    assert model.version in final["model"] and final["conn"] == "live"
+    assert final["counts"].startswith("1 target(s); poses received "), final["counts"]
+    assert int(final["counts"].split("poses received ")[1].split(";")[0]) > 0, final["counts"]
+    assert final["walls"] == len(site.walls) and final["anchors"] == sorted(site.anchor_ids())
+    assert final["services"] == {"classifier": "alive", "dashboard": "alive", "ingest": "alive", "localizer": "alive"}
+    # the JSON API says the same
+    (t_api,) = api_poses["targets"]
+    assert (t_api["t_s"], t_api["x_m"], t_api["y_m"]) == (last.t_s, last.x_m, last.y_m)
+    assert api_site == site_json(site, Keys(site.site_id))
+    assert {s["service"]: s["alive"] for s in health["services"]} == {
+        "classifier": True, "dashboard": True, "ingest": True, "localizer": True}
+    assert health["bus_connected"] and health["rejected_by_reason"] == {}
+    print(f"{len(poses)} poses published, {len(seen)} distinct marker positions read from the page; "
+          f"last pose ({last.x_m:.2f}, {last.y_m:.2f}) m, NLOS {list(last.anchors_nlos)}")
+    shutil.copy(shot, tmp_path / "dashboard.png")
+
+
+@pytest.mark.integration
+def test_dashboard_refuses_a_taken_port(router):  # noqa: F811 - fixture
+    """A port already in use is a clear error (exit 2), not a hang."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = start_cli(["dashboard", "--site", str(bundled("site")), "--connect", router,
+                          "--http-port", str(port), "--log-format", "text"], name="dashboard")
+        try:
+            rc = proc.wait(60)
+        finally:
+            stop_service(proc)
+    assert rc == 2, service_output(proc)
+    assert f"cannot serve on http://127.0.0.1:{port}/" in service_output(proc)
