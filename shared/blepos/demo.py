@@ -55,7 +55,10 @@ def dashboard_available() -> bool:
     """Whether the 'dashboard' extra (starlette, uvicorn) is installed."""
     import importlib.util
 
-    return all(importlib.util.find_spec(m) is not None for m in ("starlette", "uvicorn"))
+    try:
+        return all(importlib.util.find_spec(m) is not None for m in ("starlette", "uvicorn"))
+    except (ImportError, ValueError):  # a module blocked in sys.modules
+        return False
 
 
 def port_or_free(port: int) -> int:
