@@ -1,0 +1,1154 @@
+"""`blepos experiment kolakowski`: the paper's filters, their site-aware options and two baselines on real data.
+
+Data: M. Kolakowski, "BLE RSS dataset for fingerprinting radio map
+calibration", Zenodo, doi:10.5281/zenodo.5457591, CC BY 4.0 (a furnished flat,
+six anchors, a tag at 1.3 m on a LiDAR robot; see
+:mod:`blepos.datasets.kolakowski`). Everything is computed from the raw
+folder: the calibration set (4,104 robot positions in 4 sessions) trains, the
+robot test track (719 rows, 352 s) is only scored.
+
+Pipeline (one function each, called in this order by :func:`run_experiment`):
+
+1. :func:`load_flat`: anchors, walls (layout.csv), both tracks; geometric
+   LOS labels (a link is NLOS when the anchor-tag segment crosses a wall).
+2. :func:`fit_models`: path loss on all calibration readings (global and per
+   anchor, robust soft-L1), the LOS-only fit for reference, and a per-anchor
+   multi-wall model (path loss plus an attenuation per wall face crossed).
+3. :func:`train_classifier`: the GPC on calibration (RSSI, true distance,
+   geometric label), ROC/AUC on a spatially held-out 30 % (whole 1.5 m blocks).
+4. :func:`motion_noise_q` (from the calibration trajectories) and
+   :func:`tune_temperature` (leave-one-session-out on the calibration set):
+   the only tuned numbers, none from the test track.
+5. Baselines (:func:`multilaterate`, :func:`nearest_anchor`) and the filters
+   (:func:`run_filter`) on the robot track, ``n_runs`` independent runs each.
+6. :func:`write_report`: table.md, results.json, PNG figures.
+
+Variant names: the paper's PFG, PFG-C, PFL, PFL-C (Table I, global path loss,
+eqs. 3-4 unchanged), with options appended, each reported on its own:
+
+- ``+per-anchor``: ranges from per-anchor path-loss fits;
+- ``+walls``: wall-aware particles (:class:`blepos.walls.WallConstraint`:
+  a predicted move through a wall is undone) and an initial cloud inside the
+  flat's outline;
+- ``+tuned``: dt-scaled white-noise-acceleration motion with q from the
+  calibration trajectories, 1,000 particles, likelihood spreads from the
+  path-loss fit, and the log-likelihood tempered by 1/T (T chosen on the
+  calibration sessions) because consecutive readings are strongly correlated;
+- ``+wall-loss`` (new measurement model, not the paper's): the expected RSSI
+  at each particle includes the fitted attenuation of the walls between it
+  and the anchor (log-normal range error = Gaussian in dB);
+- ``+radio-map`` (new, fingerprinting-like): the wall-loss mean plus a
+  kernel-smoothed map of the calibration residuals;
+- ``PFL-M`` (new): per reading, a mixture of the LOS log-normal model and an
+  NLOS model in which walls only make RSSI weaker (exponentially distributed
+  extra loss), weighted by the classifier's p(LOS | RSSI, particle distance).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.special import log_ndtr
+
+from .. import pf
+from ..datasets import kolakowski as kol
+from ..metrics import mean_se, percentiles, roc_auc, roc_curve
+from ..model import LosModel, train_los_model
+from ..pathloss import PathLossFit, fit_pathloss, fit_per_anchor
+from ..site import Site
+from ..training import spatial_holdout
+from ..walls import WallConstraint, WallCountMap, inside_outline
+
+__all__ = [
+    "DEFAULT_TEMPERATURE",
+    "Flat",
+    "Models",
+    "RadioMap",
+    "Track",
+    "VARIANTS",
+    "Variant",
+    "WallLossModel",
+    "default_data_dir",
+    "fit_models",
+    "fit_radio_map",
+    "fit_wall_loss",
+    "load_flat",
+    "main",
+    "motion_noise_q",
+    "multilaterate",
+    "nearest_anchor",
+    "parse_variant",
+    "run_experiment",
+    "run_filter",
+    "score",
+    "train_classifier",
+    "tune_temperature",
+]
+
+DEFAULT_DATA_REL = Path("..") / "shared" / "datasets" / "kolakowski_ble_calib2021"
+D0_M = 1.78  # Table I reference distance, kept for every fit
+BOUNDS_SIGMA_M = 0.5  # the localizer's soft floor constraint (blepos.tracker), for every filter
+TEMPERATURE_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+# Chosen by tune_temperature (leave-one-session-out on the calibration set); used with --no-tune.
+DEFAULT_TEMPERATURE = 16.0
+TUNED_PARTICLES = 1000
+MOTION_LAG_S = 1.0  # velocity structure function lag for the motion noise q
+RADIO_MAP_BANDWIDTHS_M = (0.1, 0.15, 0.25, 0.5, 1.0)
+RADIO_MAP_STEP_M = 0.05
+CV_BLOCK_M = 1.0
+
+
+# --------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True)
+class Track:
+    """Rows of one *_df.csv: t_s (M,) s, xy_m (M, 2) true tag position, rssi_dbm (M, K) (NaN = not heard),
+    session (M,) int (the data set's recording sessions; 0 for the test track)."""
+
+    t_s: np.ndarray
+    xy_m: np.ndarray
+    rssi_dbm: np.ndarray
+    session: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+    def rows(self, idx) -> "Track":
+        return Track(self.t_s[idx], self.xy_m[idx], self.rssi_dbm[idx], self.session[idx])
+
+
+@dataclass(frozen=True)
+class Flat:
+    """The flat: site, anchors (K, 3) m, walls (W, 4) m, bounds, tag height, both tracks."""
+
+    site: Site
+    anchors_xyz: np.ndarray
+    walls: np.ndarray
+    bounds_xy: tuple[float, float, float, float]
+    height_m: float
+    calib: Track
+    robot: Track
+
+    def distances(self, xy_m: np.ndarray) -> np.ndarray:
+        """3-D anchor-tag distances (M, K), m, for tag positions (M, 2) at the tag height."""
+        A = self.anchors_xyz
+        d2 = ((xy_m[:, None, :] - A[None, :, :2]) ** 2).sum(-1) + (A[:, 2] - self.height_m) ** 2
+        return np.sqrt(d2)
+
+    def crossed(self, xy_m: np.ndarray) -> np.ndarray:
+        """Wall faces crossed by each anchor-tag link (M, K), int (0 = LOS)."""
+        return kol.geometric_labels(self.walls, xy_m, self.anchors_xyz)
+
+
+def default_data_dir(cwd: Path | None = None) -> Path | None:
+    """../shared/datasets/kolakowski_ble_calib2021 relative to cwd (the repo), or None when absent."""
+    p = (Path.cwd() if cwd is None else Path(cwd)) / DEFAULT_DATA_REL
+    return p if (p / kol.ANCHORS_CSV).is_file() else None
+
+
+def load_flat(data_dir: str | Path) -> Flat:
+    """Read the raw data set folder. Raises kol.DatasetError naming any missing file."""
+    data_dir = Path(data_dir)
+    missing = kol.missing_files(data_dir)
+    if missing:
+        raise kol.DatasetError(f"{data_dir} does not look like the Kolakowski data set: missing {missing}")
+    site = kol.build_site(data_dir)
+    b = site.bounds
+    calib_csv = data_dir / kol.CALIBRATION_CSV
+    t, xy, rssi = kol.load_track(calib_csv)
+    starts = kol._session_starts(calib_csv)
+    session = np.searchsorted(starts, np.arange(len(t)), side="right") - 1
+    calib = Track(t, xy, rssi, session.astype(int))
+    t, xy, rssi = kol.load_track(data_dir / kol.ROBOT_CSV)
+    robot = Track(t, xy, rssi, np.zeros(len(t), int))
+    return Flat(site, site.anchor_positions(), site.walls_array(), (b.xmin_m, b.xmax_m, b.ymin_m, b.ymax_m),
+                float(site.receiver_height_m), calib, robot)
+
+
+# --------------------------------------------------------------------------- measurement models
+
+
+@dataclass(frozen=True)
+class WallLossModel:
+    """Per-anchor multi-wall path loss: rssi = a_k - 10 gamma_k log10(d / d0) - wall_db_k n_k + e, e ~ N(0, sigma_k^2).
+
+    n_k: wall faces crossed by the link (the layout draws an interior wall as
+    two faces). a_dbm, gamma, wall_db, sigma_db: (K,); wall_db is per face,
+    dB, >= 0; nlos_extra_db: (K,) mean extra loss of the NLOS calibration
+    links (wall_db times their mean face count), the NLOS scale of PFL-M.
+    """
+
+    a_dbm: np.ndarray
+    gamma: np.ndarray
+    wall_db: np.ndarray
+    sigma_db: np.ndarray
+    nlos_extra_db: np.ndarray
+    d0_m: float = D0_M
+
+    def los_mean_dbm(self, distance_m: np.ndarray) -> np.ndarray:
+        """Mean RSSI without walls at distances (..., K), dBm."""
+        return self.a_dbm - 10.0 * self.gamma * np.log10(np.maximum(distance_m, 1e-3) / self.d0_m)
+
+    def mean_dbm(self, distance_m: np.ndarray, crossed: np.ndarray) -> np.ndarray:
+        """Mean RSSI at distances (..., K) through ``crossed`` (..., K) wall faces, dBm."""
+        return self.los_mean_dbm(distance_m) - self.wall_db * crossed
+
+    def to_dict(self) -> dict:
+        return {"a_dbm": self.a_dbm.tolist(), "gamma": self.gamma.tolist(), "wall_db_per_face": self.wall_db.tolist(),
+                "sigma_db": self.sigma_db.tolist(), "nlos_extra_db": self.nlos_extra_db.tolist(), "d0_m": self.d0_m}
+
+
+def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndarray,
+                  d0_m: float = D0_M) -> WallLossModel:
+    """Least-squares fit of :class:`WallLossModel` per anchor on the heard readings.
+
+    rssi_dbm, distance_m, crossed: (M, K); NaN RSSI = not heard. The model is
+    linear in (a, gamma, wall_db): one lstsq per anchor; wall_db is clipped at
+    0 (a wall cannot amplify) and the others refitted then.
+    """
+    K = rssi_dbm.shape[1]
+    out = {k: np.empty(K) for k in ("a", "g", "w", "s", "x")}
+    for k in range(K):
+        ok = np.isfinite(rssi_dbm[:, k])
+        if ok.sum() < 4:
+            raise ValueError(f"anchor {k}: {int(ok.sum())} readings, need >= 4 for the wall-loss fit")
+        y, n = rssi_dbm[ok, k], crossed[ok, k].astype(float)
+        u = -10.0 * np.log10(distance_m[ok, k] / d0_m)
+        X = np.column_stack([np.ones_like(u), u, -n])
+        th, *_ = np.linalg.lstsq(X, y, rcond=None)
+        if th[2] < 0.0:
+            th = np.r_[np.linalg.lstsq(X[:, :2], y, rcond=None)[0], 0.0]
+        r = y - X @ th
+        out["a"][k], out["g"][k], out["w"][k] = th
+        out["s"][k] = math.sqrt(float(np.sum(r**2)) / max(len(r) - 3, 1))
+        out["x"][k] = th[2] * (n[n > 0].mean() if np.any(n > 0) else 0.0)
+    return WallLossModel(out["a"], out["g"], out["w"], out["s"], out["x"], float(d0_m))
+
+
+@dataclass(frozen=True)
+class RadioMap:
+    """Mean RSSI = wall-loss model + a smoothed residual map: residual_dbm (nx, ny, K) on a grid.
+
+    origin_xy: centre of cell (0, 0), m; step_m; sigma_db: (K,) spread of the
+    held-out residuals (spatial-block CV); bandwidth_m: kernel width chosen by
+    that CV.
+    """
+
+    origin_xy: np.ndarray
+    step_m: float
+    residual_dbm: np.ndarray
+    sigma_db: np.ndarray
+    bandwidth_m: float
+    cv_rmse_db: dict
+
+    def residual_at(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+        """Residual map at points (...) by nearest cell, clamped: (..., K) dB."""
+        nx, ny = self.residual_dbm.shape[:2]
+        i = np.clip(np.rint((x_m - self.origin_xy[0]) / self.step_m), 0, nx - 1).astype(np.intp)
+        j = np.clip(np.rint((y_m - self.origin_xy[1]) / self.step_m), 0, ny - 1).astype(np.intp)
+        return self.residual_dbm[i, j]
+
+
+def _grid(bounds_xy, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cell centres of a raster over the bounds: gx (nx,), gy (ny,), m."""
+    xmin, xmax, ymin, ymax = bounds_xy
+    return np.arange(xmin, xmax + 0.5 * step_m, step_m), np.arange(ymin, ymax + 0.5 * step_m, step_m)
+
+
+def _cells(xy_m: np.ndarray, gx: np.ndarray, gy: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    i = np.clip(np.rint((xy_m[:, 0] - gx[0]) / step_m), 0, len(gx) - 1).astype(np.intp)
+    j = np.clip(np.rint((xy_m[:, 1] - gy[0]) / step_m), 0, len(gy) - 1).astype(np.intp)
+    return i, j
+
+
+def _kernel_smooth_grid(xy_m: np.ndarray, r: np.ndarray, gx: np.ndarray, gy: np.ndarray, step_m: float,
+                        bandwidth_m: float, shrink: float = 1.0) -> np.ndarray:
+    """Nadaraya-Watson residual map shrunk towards 0: sum_i w_i r_i / (sum_i w_i + shrink), (nx, ny).
+
+    Gaussian kernel w_i = exp(-|x - x_i|^2 / (2 bandwidth^2)); the points are
+    binned to the nearest cell first (an error of at most step/2 in position)
+    and the sums are Gaussian-filtered on the raster. ``shrink`` acts as that
+    many pseudo-readings of residual 0 at the cell, so far from every
+    calibration point the map falls back to 0 (the wall-loss model).
+    """
+    from scipy.ndimage import gaussian_filter
+
+    i, j = _cells(xy_m, gx, gy, step_m)
+    S = np.zeros((len(gx), len(gy)))
+    C = np.zeros_like(S)
+    np.add.at(S, (i, j), r)
+    np.add.at(C, (i, j), 1.0)
+    sig = bandwidth_m / step_m
+    # gaussian_filter normalises its kernel to sum 1: the raw kernel sum is that times 2 pi sig^2
+    Sf = gaussian_filter(S, sig, mode="constant", truncate=4.0)
+    Cf = gaussian_filter(C, sig, mode="constant", truncate=4.0)
+    return Sf / (Cf + shrink / (2.0 * math.pi * sig**2))
+
+
+def fit_radio_map(flat: Flat, wall_loss: WallLossModel, *, bandwidths_m=RADIO_MAP_BANDWIDTHS_M,
+                  step_m: float = RADIO_MAP_STEP_M, block_m: float = CV_BLOCK_M, n_folds: int = 5,
+                  seed: int = 0) -> RadioMap:
+    """Residual radio map from the calibration set; bandwidth and sigma by spatial-block cross-validation.
+
+    Residuals r = rssi - wall-loss mean at the calibration points; folds are
+    whole block_m x block_m squares (neighbouring rows 2 cm apart would leak
+    otherwise). The bandwidth minimises the held-out RMS residual error pooled
+    over anchors; sigma_db per anchor is that held-out RMS at the chosen width.
+    """
+    c = flat.calib
+    mu = wall_loss.mean_dbm(flat.distances(c.xy_m), flat.crossed(c.xy_m))
+    R = c.rssi_dbm - mu
+    gx, gy = _grid(flat.bounds_xy, step_m)
+    ci, cj = _cells(c.xy_m, gx, gy, step_m)
+    blocks = np.floor(c.xy_m / block_m).astype(np.int64)
+    _, inv = np.unique(blocks, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    fold = (np.random.default_rng(seed).permutation(inv.max() + 1) % n_folds)[inv]
+    K = R.shape[1]
+    cv: dict[float, np.ndarray] = {}
+    for bw in bandwidths_m:
+        sq = np.zeros(K)
+        cnt = np.zeros(K)
+        for f in range(n_folds):
+            for k in range(K):
+                tr = (fold != f) & np.isfinite(R[:, k])
+                te = (fold == f) & np.isfinite(R[:, k])
+                grid = _kernel_smooth_grid(c.xy_m[tr], R[tr, k], gx, gy, step_m, bw)
+                sq[k] += np.sum((R[te, k] - grid[ci[te], cj[te]]) ** 2)
+                cnt[k] += te.sum()
+        cv[bw] = np.sqrt(sq / np.maximum(cnt, 1))
+    best = min(cv, key=lambda b: float(np.sqrt(np.mean(cv[b] ** 2))))
+    res = np.stack([_kernel_smooth_grid(c.xy_m[np.isfinite(R[:, k])], R[np.isfinite(R[:, k]), k], gx, gy,
+                                        step_m, best) for k in range(K)], -1)
+    return RadioMap(np.array([gx[0], gy[0]]), float(step_m), res, cv[best], float(best),
+                    {f"{b:g}": [round(float(v), 3) for v in cv[b]] for b in cv})
+
+
+@dataclass
+class Models:
+    """Everything fitted on the calibration set (see :func:`fit_models`, :func:`train_classifier`)."""
+
+    flat: Flat
+    pl_global: PathLossFit  # all calibration readings
+    pl_global_los: PathLossFit  # LOS readings only (reference: what the paper's LOS fit gives here)
+    pl_anchor: list[PathLossFit]  # per anchor, all readings
+    wall_loss: WallLossModel
+    count_map: WallCountMap
+    sigma_n_m: float  # robust spread of range - true distance (global fit), for the tuned Gaussian likelihood
+    motion_q: float  # m^2/s^3
+    temperature: float = DEFAULT_TEMPERATURE
+    los_model: LosModel | None = None
+    radio_map: RadioMap | None = None
+    info: dict = field(default_factory=dict)
+
+    def ranges(self, rssi_dbm: np.ndarray, per_anchor: bool) -> np.ndarray:
+        """Path-loss inverse of rssi (M, K) -> ranges (M, K), m (NaN stays NaN)."""
+        if per_anchor:
+            return np.stack([f.model.range_m(rssi_dbm[:, k]) for k, f in enumerate(self.pl_anchor)], axis=1)
+        return self.pl_global.model.range_m(rssi_dbm)
+
+    def sigma_ln(self, per_anchor: bool) -> np.ndarray:
+        """Log-normal shape of the range error implied by the fit: sigma_db ln(10) / (10 gamma), (K,)."""
+        fits = self.pl_anchor if per_anchor else [self.pl_global] * len(self.pl_anchor)
+        return np.array([f.sigma_db * math.log(10.0) / (10.0 * f.model.gamma) for f in fits])
+
+
+def _pl_dict(f: PathLossFit) -> dict:
+    return {"a_dbm": round(f.model.a_dbm, 3), "gamma": round(f.model.gamma, 4), "sigma_db": round(f.sigma_db, 3),
+            "a_dbm_se": round(f.a_dbm_se, 3), "gamma_se": round(f.gamma_se, 4), "n": f.n, "d0_m": f.model.d0_m}
+
+
+def fit_models(flat: Flat, calib: Track | None = None) -> Models:
+    """Path loss (global, global LOS-only, per anchor; robust soft-L1 on RSSI vs true 3-D distance), the
+    wall-loss model and the motion noise, all from ``calib`` (default: the whole calibration set)."""
+    c = flat.calib if calib is None else calib
+    d = flat.distances(c.xy_m)
+    n = flat.crossed(c.xy_m)
+    heard = np.isfinite(c.rssi_dbm)
+    ids = np.broadcast_to(np.arange(d.shape[1]), d.shape)
+    glob = fit_pathloss(c.rssi_dbm[heard], d[heard], d0_m=D0_M, loss="soft_l1")
+    los = heard & (n == 0)
+    glob_los = fit_pathloss(c.rssi_dbm[los], d[los], d0_m=D0_M, loss="soft_l1")
+    per = fit_per_anchor(ids[heard], c.rssi_dbm[heard], d[heard], d0_m=D0_M, loss="soft_l1", fallback=glob)
+    wl = fit_wall_loss(c.rssi_dbm, d, n)
+    z = glob.model.range_m(c.rssi_dbm[heard])
+    err = z - d[heard]
+    sigma_n = float(1.482602218505602 * np.median(np.abs(err - np.median(err))))
+    cmap = WallCountMap.build(flat.anchors_xyz, flat.walls, flat.bounds_xy, step_m=0.05)
+    return Models(flat, glob, glob_los, [per[k] for k in range(d.shape[1])], wl, cmap, sigma_n, motion_noise_q(c))
+
+
+def motion_noise_q(track: Track, lag_s: float = MOTION_LAG_S) -> float:
+    """Spectral density q (m^2/s^3) of the white-noise-acceleration model from true trajectories.
+
+    For that model the velocity is a Wiener process of intensity q. The
+    velocities used are position differences over tau = ``lag_s`` (longer than
+    the SLAM jitter of consecutive rows), i.e. means of v over adjacent
+    windows of length tau, and the difference of two such means has variance
+    (2/3) q tau per axis (integrate the Wiener kernel), so
+    q = 1.5 mean(dv^2) / tau, pooled over both axes and all sessions. Windows
+    that contain a time gap are skipped.
+    """
+    sum_sq, count = 0.0, 0
+    for s in np.unique(track.session):
+        idx = np.flatnonzero(track.session == s)
+        t, xy = track.t_s[idx], track.xy_m[idx]
+        if len(t) < 4:
+            continue
+        dt = float(np.median(np.diff(t)))
+        L = max(1, int(round(lag_s / dt)))
+        if len(t) < 2 * L + 1:
+            continue
+        v = (xy[L:] - xy[:-L]) / (t[L:] - t[:-L])[:, None]
+        dv = v[L:] - v[:-L]
+        ok = np.abs((t[2 * L:] - t[:-2 * L]) - 2 * L * dt) < 0.1 * dt  # no gap inside the window
+        sum_sq += 1.5 * float((dv[ok] ** 2).sum()) / (L * dt)
+        count += 2 * int(ok.sum())
+    if count == 0:
+        raise ValueError("no trajectory segment long enough to estimate the motion noise")
+    return sum_sq / count
+
+
+def make_dwna_predict(q_m2ps3: float) -> pf.PredictFn:
+    """Constant velocity with white-noise acceleration of density q: Q(dt) per axis = q [[dt^3/3, dt^2/2],
+    [dt^2/2, dt]] (Bar-Shalom et al. 2001, Sec. 6.2.2), so the noise grows with the real time step."""
+
+    def predict_fn(X: np.ndarray, dt_s, rng: np.random.Generator) -> np.ndarray:
+        dt = float(np.max(dt_s))
+        F = pf.cv_transition(dt)
+        q = q_m2ps3
+        c11, c12, c22 = q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt
+        # Cholesky of the 2x2 block, applied to (x, vx) and (y, vy)
+        l11 = math.sqrt(c11) if c11 > 0 else 0.0
+        l21 = c12 / l11 if l11 > 0 else 0.0
+        l22 = math.sqrt(max(c22 - l21**2, 0.0))
+        e = rng.standard_normal(X.shape)
+        out = X @ F.T
+        out[..., 0] += l11 * e[..., 0]
+        out[..., 1] += l21 * e[..., 0] + l22 * e[..., 1]
+        out[..., 2] += l11 * e[..., 2]
+        out[..., 3] += l21 * e[..., 2] + l22 * e[..., 3]
+        return out
+
+    return predict_fn
+
+
+# --------------------------------------------------------------------------- classifier
+
+
+def train_classifier(flat: Flat, models: Models, *, seed: int = 0, max_train: int = 1000,
+                     holdout: float = 0.3) -> tuple[LosModel, dict]:
+    """GPC on calibration readings [rssi_dbm, true 3-D distance] -> geometric label (+1 LOS).
+
+    ROC/AUC and p_los (max Youden J) on a held-out ``holdout`` share of whole
+    1.5 m blocks of the floor (:func:`blepos.training.spatial_holdout`). Also
+    reports the AUC on the robot track's readings (geometric labels), for
+    information only. Returns (model, info with the ROC curve).
+    """
+    c = flat.calib
+    d = flat.distances(c.xy_m)
+    n = flat.crossed(c.xy_m)
+    heard = np.isfinite(c.rssi_dbm)
+    rows, cols = np.nonzero(heard)
+    X = np.column_stack([c.rssi_dbm[rows, cols], d[rows, cols]])
+    y = np.where(n[rows, cols] == 0, 1.0, -1.0)
+    rng = np.random.default_rng(seed)
+    val = spatial_holdout(c.xy_m[rows], rng, holdout)
+    t0 = time.perf_counter()
+    model = train_los_model(X[~val], y[~val], models.pl_global.model, X_val=X[val], y_val=y[val],
+                            max_train=max_train, rng=rng, anchor_pathloss=None)
+    fit_s = time.perf_counter() - t0
+    score_val = model.los_probability(X[val, 0], X[val, 1])
+    fpr, tpr, _ = roc_curve(y[val], score_val)
+    r = flat.robot
+    dr, nr = flat.distances(r.xy_m), flat.crossed(r.xy_m)
+    hr = np.isfinite(r.rssi_dbm)
+    yr = np.where(nr[hr] == 0, 1.0, -1.0)
+    auc_robot = roc_auc(yr, model.los_probability(r.rssi_dbm[hr], dr[hr]))
+    info = {
+        "n_readings": int(len(y)), "los_share": round(float(np.mean(y > 0)), 4),
+        "n_train_pool": int((~val).sum()), "n_held_out": int(val.sum()), "n_train": model.summary["n_train"],
+        "auc_held_out": round(float(model.summary["auc"]), 4), "auc_robot_track": round(float(auc_robot), 4),
+        "p_los": round(float(model.p_los), 4), "hyperparameters": model.classifier.hyperparameters,
+        "ep_converged": bool(model.classifier.converged), "fit_s": round(fit_s, 2),
+        "roc_fpr": fpr.tolist(), "roc_tpr": tpr.tolist(),
+    }
+    return model, info
+
+
+# --------------------------------------------------------------------------- baselines
+
+
+def multilaterate(z_m: np.ndarray, anchors_xyz: np.ndarray, height_m: float,
+                  bounds_xy: tuple[float, float, float, float], x0_xy=None, max_nfev: int = 100) -> np.ndarray:
+    """Weighted least-squares multilateration per epoch, as ESPresense-companion does it.
+
+    z_m: (M, K) ranges from the path-loss inverse (NaN = no reading). Epoch m
+    minimises sum_k ((|x - a_k| - z_k) / z_k)^2 over x = (x, y) at the tag
+    height, inside the floor bounds (scipy least_squares, trust region
+    reflective), started from the previous fix (the first from x0_xy, default
+    the anchors' centroid): weights 1 / z_k fall with distance. An epoch with
+    fewer than 3 readings keeps the previous fix. Returns (M, 2), m.
+    """
+    A = np.asarray(anchors_xyz, float)
+    dz2 = (A[:, 2] - height_m) ** 2
+    lo = np.array([bounds_xy[0], bounds_xy[2]])
+    hi = np.array([bounds_xy[1], bounds_xy[3]])
+    x = np.clip(np.asarray(A[:, :2].mean(0) if x0_xy is None else x0_xy, float), lo, hi)
+    out = np.empty((z_m.shape[0], 2))
+    for m, z in enumerate(np.asarray(z_m, float)):
+        ok = np.isfinite(z) & (z > 0)
+        if ok.sum() >= 3:
+            a, zz, h2 = A[ok, :2], z[ok], dz2[ok]
+
+            def res(p, a=a, zz=zz, h2=h2):
+                return (np.sqrt(((p - a) ** 2).sum(1) + h2) - zz) / zz
+
+            x = least_squares(res, np.clip(x, lo + 1e-9, hi - 1e-9), bounds=(lo, hi), method="trf",
+                              max_nfev=max_nfev).x
+        out[m] = x
+    return out
+
+
+def nearest_anchor(rssi_dbm: np.ndarray, anchors_xyz: np.ndarray) -> np.ndarray:
+    """Position of the anchor with the strongest RSSI per epoch: (M, K) -> (M, 2), m (a silent epoch keeps
+    the previous one; before the first reading, the anchors' centroid)."""
+    A = np.asarray(anchors_xyz, float)
+    out = np.empty((rssi_dbm.shape[0], 2))
+    last = A[:, :2].mean(0)
+    for m, r in enumerate(rssi_dbm):
+        if np.any(np.isfinite(r)):
+            last = A[int(np.nanargmax(r)), :2]
+        out[m] = last
+    return out
+
+
+# --------------------------------------------------------------------------- filters
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One filter: base (PFG, PFG-C, PFL, PFL-C, PFL-M), measurement ("range", "wall-loss", "radio-map")
+    and options (see the module docstring)."""
+
+    base: str
+    measurement: str = "range"
+    per_anchor: bool = False
+    walls: bool = False
+    tuned: bool = False
+
+    def __post_init__(self) -> None:
+        if self.base not in ("PFG", "PFG-C", "PFL", "PFL-C", "PFL-M"):
+            raise ValueError(f"unknown base filter {self.base!r}")
+        if self.measurement not in ("range", "wall-loss", "radio-map"):
+            raise ValueError(f"unknown measurement model {self.measurement!r}")
+        if self.measurement != "range" and self.base != "PFL":
+            raise ValueError("wall-loss / radio-map are log-normal (dB-domain) models: use them with PFL")
+
+    @property
+    def classifier(self) -> bool:
+        return self.base in ("PFG-C", "PFL-C", "PFL-M")
+
+    @property
+    def name(self) -> str:
+        parts = [self.base]
+        if self.per_anchor:
+            parts.append("per-anchor")
+        if self.measurement != "range":
+            parts.append(self.measurement)
+        if self.walls:
+            parts.append("walls")
+        if self.tuned:
+            parts.append("tuned")
+        return "+".join(parts)
+
+
+def parse_variant(name: str) -> Variant:
+    """'PFL+wall-loss+walls+tuned' -> Variant. Raises ValueError for an unknown part."""
+    base, *opts = name.strip().split("+")
+    kw: dict = {}
+    for o in opts:
+        if o == "per-anchor":
+            kw["per_anchor"] = True
+        elif o in ("wall-loss", "radio-map"):
+            kw["measurement"] = o
+        elif o in ("walls", "tuned"):
+            kw[o] = True
+        else:
+            raise ValueError(f"unknown option {o!r} in {name!r} (per-anchor, walls, tuned, wall-loss, radio-map)")
+    return Variant(base.upper(), **kw)
+
+
+def _default_variants() -> list[Variant]:
+    out = [Variant(b) for b in ("PFG", "PFG-C", "PFL", "PFL-C")]
+    for opt in ("per_anchor", "walls", "tuned"):
+        out += [Variant(b, **{opt: True}) for b in ("PFG", "PFG-C", "PFL", "PFL-C")]
+    out += [Variant(b, per_anchor=True, walls=True, tuned=True) for b in ("PFG", "PFG-C", "PFL", "PFL-C")]
+    out += [Variant("PFL", "wall-loss"), Variant("PFL", "wall-loss", tuned=True),
+            Variant("PFL", "wall-loss", walls=True, tuned=True),
+            Variant("PFL-M", walls=True, tuned=True),
+            Variant("PFL", "radio-map", walls=True, tuned=True)]
+    return out
+
+
+VARIANTS: tuple[Variant, ...] = tuple(_default_variants())
+BASELINES = ("multilateration", "multilateration+per-anchor", "nearest-anchor")
+
+
+def _bounds_loglik(X: np.ndarray, bounds_xy) -> np.ndarray:
+    """The localizer's soft floor constraint (blepos.tracker): -0.5 (d_out / 0.5 m)^2. X (T, N, 4) -> (T, N)."""
+    xmin, xmax, ymin, ymax = bounds_xy
+    dx = np.maximum(xmin - X[..., 0], 0.0) + np.maximum(X[..., 0] - xmax, 0.0)
+    dy = np.maximum(ymin - X[..., 2], 0.0) + np.maximum(X[..., 2] - ymax, 0.0)
+    return -0.5 * (dx * dx + dy * dy) / BOUNDS_SIGMA_M**2
+
+
+def _init_particles(T: int, N: int, flat: Flat, inside: bool, rng: np.random.Generator):
+    """Uniform over the floor bounds, or (inside=True) over the flat's outline by rejection."""
+    if not inside:
+        return pf.init_uniform(T, N, flat.bounds_xy, rng)
+    X = np.empty((T, N, 4))
+    for t in range(T):
+        got = np.empty((0, 4))
+        while len(got) < N:
+            c, _ = pf.init_uniform(1, 2 * N, flat.bounds_xy, rng)
+            got = np.vstack([got, c[0][inside_outline(c[0][:, [0, 2]], flat.walls)]])
+        X[t] = got[:N]
+    return X, np.full((T, N), -math.log(N))
+
+
+def _config(v: Variant, models: Models, n_particles: int | None) -> pf.FilterConfig:
+    base = "PFL" if v.base == "PFL-M" else v.base
+    kw: dict = {"receiver_height_m": models.flat.height_m}
+    if v.tuned:
+        kw["n_particles"] = n_particles or TUNED_PARTICLES
+        kw["n_threshold"] = 0.2 * kw["n_particles"]  # Table I ratio n_thr / n_p = 20 / 100
+        kw["sigma_n_m"] = models.sigma_n_m
+        kw["sigma_ln"] = float(np.median(models.sigma_ln(v.per_anchor)))
+    if v.classifier and models.los_model is not None:
+        kw["p_los"] = float(models.los_model.p_los)
+    return pf.make_config(base, **kw)
+
+
+def _measurement(v: Variant, models: Models, cfg: pf.FilterConfig, rssi: np.ndarray):
+    """Epoch m's log-likelihood X (T, N, 4) -> (T, N), as a factory m -> function (before tempering)."""
+    flat = models.flat
+    A = flat.anchors_xyz
+    h = flat.height_m
+    if v.classifier and models.los_model is None:
+        raise ValueError(f"{v.name} needs the classifier (train_classifier)")
+    lm = models.los_model
+    if v.measurement == "range" and v.base != "PFL-M" and not (v.base == "PFL" and v.tuned):
+        z_all = models.ranges(rssi, v.per_anchor)
+
+        def factory(m):
+            mask = np.isfinite(z_all[m])[None]
+            z = np.where(mask, z_all[m][None], 1.0)
+            los = None
+            if v.classifier:
+                r = np.where(mask, rssi[m][None], -100.0)[:, None, :]
+
+                def los(dist, r=r):
+                    return lm.los_probability(r, dist)
+            def loglik(X, z=z, mask=mask, los=los):
+                T = X.shape[0]
+                return pf.make_range_loglik(A, np.broadcast_to(z, (T, z.shape[1])),
+                                            np.broadcast_to(mask, (T, z.shape[1])), cfg, los)(X)
+            return loglik
+        return factory
+
+    wl = models.wall_loss
+    if v.base == "PFL" and v.measurement == "range":  # tuned PFL: per-anchor spread, dB domain (same density)
+        fits = models.pl_anchor if v.per_anchor else [models.pl_global] * A.shape[0]
+        a = np.array([f.model.a_dbm for f in fits])
+        g = np.array([f.model.gamma for f in fits])
+        s = np.array([f.sigma_db for f in fits])
+
+        def mean_fn(X, d):
+            return a - 10.0 * g * np.log10(np.maximum(d, 1e-3) / D0_M)
+    elif v.measurement == "wall-loss":
+        s = wl.sigma_db
+
+        def mean_fn(X, d):
+            return wl.mean_dbm(d, models.count_map.lookup(X[..., 0], X[..., 2]))
+    elif v.measurement == "radio-map":
+        rm = models.radio_map
+        if rm is None:
+            raise ValueError(f"{v.name} needs the radio map (fit_radio_map)")
+        s = rm.sigma_db
+
+        def mean_fn(X, d):
+            return wl.mean_dbm(d, models.count_map.lookup(X[..., 0], X[..., 2])) + rm.residual_at(X[..., 0], X[..., 2])
+    else:  # PFL-M
+        return _mixture_factory(models, rssi)
+
+    def factory(m):
+        r = rssi[m]
+        ok = np.isfinite(r)
+
+        def loglik(X):
+            u = (r[ok] - mean_fn(X, pf.particle_distances(X, A, h))[..., ok]) / s[ok]
+            return -0.5 * np.sum(u * u, axis=-1)
+        return loglik
+    return factory
+
+
+def _mixture_factory(models: Models, rssi: np.ndarray):
+    """PFL-M: log[p_c N(r; mu_LOS(d), s^2) + (1 - p_c) EMG(r; mu_LOS(d), s, lam)] summed over readings.
+
+    EMG: r = mu_LOS - L + e with e ~ N(0, s^2), L ~ Exp(mean lam) (walls and
+    bodies only weaken the signal), density
+    f(r) = (1/lam) exp((r - mu)/lam + s^2/(2 lam^2)) Phi((mu - r)/s - s/lam).
+    mu_LOS, s from the wall-loss fit without its wall term, lam = the mean
+    extra loss of NLOS calibration links; p_c = classifier p(LOS | r, d(x)).
+    """
+    flat, wl, lm = models.flat, models.wall_loss, models.los_model
+    A, h = flat.anchors_xyz, flat.height_m
+    s = wl.sigma_db
+    lam = np.maximum(wl.nlos_extra_db, 1.0)
+    log_norm = -np.log(s) - 0.5 * math.log(2.0 * math.pi)
+
+    def factory(m):
+        r = rssi[m]
+        ok = np.isfinite(r)
+
+        def loglik(X):
+            d = pf.particle_distances(X, A, h)[..., ok]
+            mu = wl.los_mean_dbm(d)
+            sk, lk = s[ok], lam[ok]
+            u = (r[ok] - mu) / sk
+            l_los = -0.5 * u * u + log_norm[ok]
+            l_nlos = -np.log(lk) + (r[ok] - mu) / lk + sk**2 / (2 * lk**2) + log_ndtr((mu - r[ok]) / sk - sk / lk)
+            p = np.clip(lm.los_probability(np.broadcast_to(r[ok], d.shape), d), 1e-6, 1 - 1e-6)
+            return np.sum(np.logaddexp(np.log(p) + l_los, np.log1p(-p) + l_nlos), axis=-1)
+        return loglik
+    return factory
+
+
+def run_filter(v: Variant, models: Models, track: Track, n_runs: int, seed: int = 0,
+               n_particles: int | None = None, temperature: float | None = None) -> np.ndarray:
+    """``n_runs`` independent runs of one variant over a track (batched as n_runs targets): (R, M, 2) m.
+
+    Estimates are the weighted particle means after each update (before
+    resampling). The first epoch updates the initial cloud without prediction.
+    """
+    flat = models.flat
+    rng = np.random.default_rng(seed)
+    cfg = _config(v, models, n_particles)
+    temp = (models.temperature if temperature is None else temperature) if v.tuned else 1.0
+    factory = _measurement(v, models, cfg, track.rssi_dbm)
+    predict_fn = make_dwna_predict(models.motion_q) if v.tuned else None
+    hook = WallConstraint(flat.walls) if v.walls else None
+    X, lw = _init_particles(n_runs, cfg.n_particles, flat, v.walls, rng)
+    est = np.empty((n_runs, len(track), 2))
+    t_prev = None
+    for m in range(len(track)):
+        ll_m = factory(m)
+
+        def loglik(P, ll_m=ll_m):
+            return ll_m(P) / temp + _bounds_loglik(P, flat.bounds_xy)
+        if t_prev is None:
+            X, lw, info = pf.correct(X, lw, loglik, cfg, rng)
+        else:
+            dt = max(float(track.t_s[m] - t_prev), 0.0)
+            X, lw, info = pf.sir_step(X, lw, dt, loglik, cfg, rng, motion_hook=hook, predict_fn=predict_fn)
+        t_prev = float(track.t_s[m])
+        est[:, m] = info.mean[:, [0, 2]]
+    return est
+
+
+# --------------------------------------------------------------------------- scores
+
+
+def score(est: np.ndarray, truth_xy: np.ndarray) -> dict:
+    """est (R, M, 2) or (M, 2) vs truth (M, 2): RMSE per run -> mean, s.e.; median and p90 of all errors."""
+    est = np.asarray(est, float)
+    if est.ndim == 2:
+        est = est[None]
+    e = np.sqrt(((est - truth_xy[None]) ** 2).sum(-1))  # (R, M)
+    rm = np.sqrt((e**2).mean(axis=1))
+    m, se = mean_se(rm) if len(rm) > 1 else (float(rm[0]), 0.0)
+    pc = percentiles(e.ravel(), (50, 90))
+    return {"rmse_m_mean": round(m, 4), "rmse_m_se": round(se, 4), "median_m": round(pc[50], 4),
+            "p90_m": round(pc[90], 4), "n_runs": int(e.shape[0]), "n_epochs": int(e.shape[1])}
+
+
+def tune_temperature(flat: Flat, *, grid=TEMPERATURE_GRID, n_runs: int = 4, n_particles: int = 500,
+                     variant: str = "PFL+wall-loss+walls+tuned", seed: int = 0, log=print) -> dict:
+    """Likelihood temperature by leave-one-session-out on the calibration set.
+
+    For each calibration session s: all models are refitted on the other
+    sessions and ``variant`` tracks session s (its own ground truth). The
+    temperature with the lowest mean RMSE over sessions wins. The test track
+    is not used.
+    """
+    out: dict[str, list[float]] = {}
+    folds = []
+    for s in np.unique(flat.calib.session):
+        train = flat.calib.rows(flat.calib.session != s)
+        folds.append((fit_models(flat, train), flat.calib.rows(flat.calib.session == s)))
+    v = parse_variant(variant)
+    for T in grid:
+        rm = [score(run_filter(v, mdl, tr, n_runs, seed, n_particles, T), tr.xy_m)["rmse_m_mean"]
+              for mdl, tr in folds]
+        out[f"{T:g}"] = [round(float(x), 4) for x in rm]
+        log(f"  temperature {T:g}: LOSO RMSE per session {out[f'{T:g}']} -> mean {np.mean(rm):.3f} m")
+    best = min(out, key=lambda k: np.mean(out[k]))
+    return {"variant": variant, "n_runs": n_runs, "n_particles": n_particles,
+            "rmse_m_per_session": out, "chosen": float(best)}
+
+
+def classifier_diagnostics(models: Models, track: Track, n_random: int = 2000, seed: int = 0) -> dict:
+    """Why PFG-C can lose to PFG: eq. 4 versus the Gaussian's peak, evaluated at the true positions.
+
+    Per reading at the truth: the share rejected (p(c | z, x) <= p_los); the
+    share whose accepted weight p_c N(z; d, sigma_n) is below p_rand (so the
+    reading favours positions where it would be rejected); the peak of
+    N(.; d, sigma_n) against p_rand. Per epoch: the share of random floor
+    positions that get a higher log-likelihood than the truth (0 = the truth
+    wins), for PFG and PFG-C with Table I parameters.
+    """
+    flat, lm = models.flat, models.los_model
+    rng = np.random.default_rng(seed)
+    d_true = flat.distances(track.xy_m)
+    z = models.ranges(track.rssi_dbm, per_anchor=False)
+    out: dict = {}
+    for name in ("PFG-C", "PFL-C"):
+        cfg = pf.make_config(name, receiver_height_m=flat.height_m, p_los=float(lm.p_los))
+        pc = lm.los_probability(track.rssi_dbm, d_true)
+        if cfg.likelihood == "gaussian":
+            dens = np.exp(-0.5 * ((z - d_true) / cfg.sigma_n_m) ** 2) / (cfg.sigma_n_m * math.sqrt(2 * math.pi))
+            peak = 1.0 / (cfg.sigma_n_m * math.sqrt(2 * math.pi))
+        else:
+            dens = np.exp(-0.5 * ((np.log(z) - np.log(d_true)) / cfg.sigma_ln) ** 2) / (
+                z * cfg.sigma_ln * math.sqrt(2 * math.pi))
+            peak = float("nan")
+        ok = np.isfinite(z)
+        out[name] = {
+            "p_rand": round(cfg.p_rand_value, 4), "p_los": round(cfg.p_los, 4),
+            "share_rejected_at_truth": round(float(np.mean((pc <= cfg.p_los)[ok])), 4),
+            "share_accepted_weight_below_p_rand_at_truth": round(float(np.mean((pc * dens < cfg.p_rand_value)[ok])), 4),
+        }
+        if cfg.likelihood == "gaussian":
+            out[name]["gaussian_peak_density"] = round(peak, 4)
+    # rank of the truth among random positions, PFG vs PFG-C
+    P = rng.uniform([flat.bounds_xy[0], flat.bounds_xy[2]], [flat.bounds_xy[1], flat.bounds_xy[3]], (n_random, 2))
+    for name in ("PFG", "PFG-C", "PFL", "PFL-C"):
+        v = Variant(name)
+        cfg = _config(v, models, None)
+        fac = _measurement(v, models, cfg, track.rssi_dbm)
+        worse = []
+        for m in range(0, len(track), 3):
+            Xq = np.zeros((1, n_random + 1, 4))
+            Xq[0, :n_random, 0], Xq[0, :n_random, 2] = P[:, 0], P[:, 1]
+            Xq[0, -1, 0], Xq[0, -1, 2] = track.xy_m[m]
+            ll = fac(m)(Xq)[0]
+            worse.append(np.mean(ll[:-1] > ll[-1]))
+        out.setdefault("share_of_random_positions_beating_truth", {})[name] = round(float(np.mean(worse)), 4)
+    return out
+
+
+# --------------------------------------------------------------------------- experiment
+
+
+def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | None = None,
+                   variants: list[Variant] | None = None, tune: bool = True, seed: int = 0,
+                   n_particles: int | None = None, log=print) -> dict:
+    """The whole experiment; returns the results dict (see :func:`write_report`) with estimates in ``_est``."""
+    t_start = time.perf_counter()
+    flat = load_flat(data_dir)
+    robot = flat.robot if n_epochs is None else flat.robot.rows(slice(0, n_epochs))
+    variants = list(VARIANTS) if variants is None else variants
+    log(f"data: {len(flat.calib)} calibration rows in {len(np.unique(flat.calib.session))} sessions, "
+        f"robot track {len(robot)} rows ({robot.t_s[-1] - robot.t_s[0]:.0f} s)")
+    models = fit_models(flat)
+    c = flat.calib
+    crossed_c = flat.crossed(c.xy_m)
+    heard_c = np.isfinite(c.rssi_dbm)
+    res: dict = {"dataset": {"attribution": kol.ATTRIBUTION, "doi": kol.DOI, "license": "CC BY 4.0"}}
+    res["geometry"] = {
+        "los_share_calibration": [round(float(x), 4) for x in kol.los_share_per_anchor(crossed_c, heard_c)],
+        "los_share_robot": [round(float(x), 4) for x in kol.los_share_per_anchor(flat.crossed(robot.xy_m))],
+    }
+    res["pathloss"] = {"global_all_readings": _pl_dict(models.pl_global),
+                       "global_los_readings": _pl_dict(models.pl_global_los),
+                       "per_anchor_all_readings": {a: _pl_dict(f) for a, f in zip(kol.ANCHOR_IDS, models.pl_anchor)},
+                       "wall_loss": models.wall_loss.to_dict(), "sigma_n_m_tuned": round(models.sigma_n_m, 3)}
+    log(f"path loss (all readings, soft-L1): a = {models.pl_global.model.a_dbm:.2f} dBm, "
+        f"gamma = {models.pl_global.model.gamma:.3f}, sigma = {models.pl_global.sigma_db:.2f} dB; "
+        f"LOS readings only: gamma = {models.pl_global_los.model.gamma:.3f}")
+    need_c = any(v.classifier for v in variants)
+    if need_c:
+        models.los_model, cinfo = train_classifier(flat, models, seed=seed)
+        res["classifier"] = cinfo
+        log(f"GPC: {cinfo['n_train']} training points, AUC {cinfo['auc_held_out']:.3f} on {cinfo['n_held_out']} "
+            f"spatially held-out readings (robot track: {cinfo['auc_robot_track']:.3f}), p_los {cinfo['p_los']:.3f}")
+    if any(v.measurement == "radio-map" for v in variants):
+        models.radio_map = fit_radio_map(flat, models.wall_loss)
+        log(f"radio map: bandwidth {models.radio_map.bandwidth_m} m (spatial-block CV), "
+            f"sigma {np.round(models.radio_map.sigma_db, 2).tolist()} dB")
+        res["radio_map"] = {"bandwidth_m": models.radio_map.bandwidth_m,
+                            "cv_rmse_db_per_bandwidth": models.radio_map.cv_rmse_db,
+                            "sigma_db": [round(float(x), 3) for x in models.radio_map.sigma_db]}
+    res["motion"] = {"q_m2ps3": round(models.motion_q, 5), "lag_s": MOTION_LAG_S,
+                     "source": "velocity structure function of the calibration trajectories"}
+    if tune and any(v.tuned for v in variants):
+        log("tuning the likelihood temperature (leave-one-session-out on the calibration set):")
+        tinfo = tune_temperature(flat, log=log)
+        models.temperature = tinfo["chosen"]
+        res["tuning"] = tinfo
+    else:
+        res["tuning"] = {"chosen": models.temperature, "source": "DEFAULT_TEMPERATURE (--no-tune)"}
+    log(f"temperature {models.temperature:g}, motion q {models.motion_q:.4f} m^2/s^3")
+    if need_c:
+        res["classifier_diagnostics"] = classifier_diagnostics(models, robot)
+
+    methods: dict[str, dict] = {}
+    est_all: dict[str, np.ndarray] = {}
+    A = flat.anchors_xyz
+    for name in BASELINES:
+        t0 = time.perf_counter()
+        if name == "nearest-anchor":
+            est = nearest_anchor(robot.rssi_dbm, A)
+        else:
+            est = multilaterate(models.ranges(robot.rssi_dbm, name.endswith("per-anchor")), A, flat.height_m,
+                                flat.bounds_xy)
+        methods[name] = {**score(est, robot.xy_m), "time_s": round(time.perf_counter() - t0, 2)}
+        est_all[name] = est[None]
+        log(f"{name:34s} RMSE {methods[name]['rmse_m_mean']:.3f} m (deterministic)")
+    for v in variants:
+        t0 = time.perf_counter()
+        est = run_filter(v, models, robot, n_runs, seed, n_particles)
+        methods[v.name] = {**score(est, robot.xy_m), "time_s": round(time.perf_counter() - t0, 2)}
+        est_all[v.name] = est
+        s = methods[v.name]
+        log(f"{v.name:34s} RMSE {s['rmse_m_mean']:.3f} +/- {s['rmse_m_se']:.3f} m, median {s['median_m']:.2f}, "
+            f"p90 {s['p90_m']:.2f} ({s['time_s']:.1f} s)")
+    filt = [v.name for v in variants]
+    best = min(filt, key=lambda k: methods[k]["rmse_m_mean"]) if filt else None
+    ml = min(("multilateration", "multilateration+per-anchor"), key=lambda k: methods[k]["rmse_m_mean"])
+    if best is not None:
+        b, mlr = methods[best]["rmse_m_mean"], methods[ml]["rmse_m_mean"]
+        res["target"] = {"best_variant": best, "best_rmse_m": b, "multilateration_baseline": ml,
+                         "multilateration_rmse_m": mlr, "reduction_pct": round(100 * (1 - b / mlr), 1),
+                         "met": bool(b <= 1.5 and b <= 0.7 * mlr),
+                         "rule": "best RMSE <= 1.5 m and >= 30% below the better multilateration"}
+    res["methods"] = methods
+    res["settings"] = {"n_runs": n_runs, "n_epochs": len(robot), "seed": seed,
+                       "temperature": models.temperature, "tuned_particles": n_particles or TUNED_PARTICLES}
+    res["run_time_s"] = round(time.perf_counter() - t_start, 1)
+    res["_est"] = est_all
+    res["_flat"] = flat
+    res["_robot"] = robot
+    return res
+
+
+# --------------------------------------------------------------------------- report
+
+DESCRIPTIONS = {
+    "multilateration": "weighted LS per epoch (ESPresense-style), global path loss",
+    "multilateration+per-anchor": "the same with per-anchor path loss",
+    "nearest-anchor": "position of the strongest anchor",
+}
+
+
+def _describe(name: str) -> str:
+    if name in DESCRIPTIONS:
+        return DESCRIPTIONS[name]
+    v = parse_variant(name)
+    paper = v.base != "PFL-M" and v.measurement == "range" and not (v.per_anchor or v.walls or v.tuned)
+    return "paper, Table I" if paper else ""
+
+
+def table_markdown(res: dict) -> str:
+    """The results as Markdown: a methods table plus the fitted numbers behind it."""
+    lines = ["# Kolakowski flat: robot test track", "",
+             f"Data: {res['dataset']['attribution']}", "",
+             f"Command: `{res.get('command', 'blepos experiment kolakowski')}`; run time {res['run_time_s']} s; "
+             f"{res['settings']['n_runs']} independent runs per filter over {res['settings']['n_epochs']} epochs.", "",
+             "| method | RMSE mean ± s.e. (m) | median (m) | p90 (m) | note |",
+             "|---|---|---|---|---|"]
+    for name, s in res["methods"].items():
+        se = f" ± {s['rmse_m_se']:.3f}" if s["n_runs"] > 1 else ""
+        lines.append(f"| {name} | {s['rmse_m_mean']:.3f}{se} | {s['median_m']:.2f} | {s['p90_m']:.2f} | "
+                     f"{_describe(name)} |")
+    t = res.get("target")
+    if t:
+        lines += ["", f"Target (best <= 1.5 m and >= 30 % below multilateration): best {t['best_variant']} "
+                      f"{t['best_rmse_m']:.3f} m vs {t['multilateration_baseline']} {t['multilateration_rmse_m']:.3f} m "
+                      f"({t['reduction_pct']:.1f} % lower): **{'met' if t['met'] else 'not met'}**."]
+    pl = res["pathloss"]
+    g, gl = pl["global_all_readings"], pl["global_los_readings"]
+    lines += ["", "Path loss (d0 = 1.78 m, robust soft-L1): all readings a = "
+              f"{g['a_dbm']:.2f} dBm, gamma = {g['gamma']:.3f}, sigma = {g['sigma_db']:.2f} dB; LOS readings only "
+              f"gamma = {gl['gamma']:.3f} (too flat to range with). Wall loss per face: "
+              f"{', '.join(f'{x:.1f}' for x in pl['wall_loss']['wall_db_per_face'])} dB (a1..a6)."]
+    if "classifier" in res:
+        c = res["classifier"]
+        lines += [f"GPC: AUC {c['auc_held_out']:.3f} on {c['n_held_out']} spatially held-out calibration readings "
+                  f"(robot track {c['auc_robot_track']:.3f}); p_los = {c['p_los']:.3f}."]
+    tu = res["tuning"]
+    lines += [f"Tuned filters: motion q = {res['motion']['q_m2ps3']:.4f} m²/s³ (calibration trajectories), "
+              f"likelihood temperature {tu['chosen']:g} (leave-one-session-out on the calibration set)."]
+    return "\n".join(lines) + "\n"
+
+
+def _json_ready(res: dict) -> dict:
+    return {k: v for k, v in res.items() if not k.startswith("_")}
+
+
+def write_report(res: dict, out_dir: str | Path, plots: bool = True, log=print) -> list[Path]:
+    """DIR/table.md, DIR/results.json and (with matplotlib) cdf.png, trajectory.png, roc.png."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / "table.md", out / "results.json"]
+    written[0].write_text(table_markdown(res))
+    written[1].write_text(json.dumps(_json_ready(res), indent=1) + "\n")
+    if plots:
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+        except ImportError:
+            log("matplotlib not installed (pip install 'blepos[plots]'): no figures")
+            return written
+        written += _plots(res, out)
+    return written
+
+
+def _best_of(res: dict, keep) -> str | None:
+    """The filter variant with the lowest mean RMSE among those ``keep(name)`` accepts."""
+    names = [n for n, s in res["methods"].items() if n not in BASELINES and keep(n)]
+    return min(names, key=lambda n: res["methods"][n]["rmse_m_mean"]) if names else None
+
+
+def _plot_methods(res: dict) -> list[str]:
+    m = res["methods"]
+    best = res.get("target", {}).get("best_variant")
+    names = ["multilateration", "nearest-anchor", "PFG", "PFG-C", "PFL", "PFL-C",
+             _best_of(res, lambda n: "radio-map" not in n), best]
+    return [n for n in dict.fromkeys(names) if n in m and n in res["_est"]]
+
+
+def _plots(res: dict, out: Path) -> list[Path]:
+    import matplotlib.pyplot as plt
+
+    flat, robot, est = res["_flat"], res["_robot"], res["_est"]
+    files = []
+    names = _plot_methods(res)
+    fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=100)
+    for n in names:
+        e = np.sort(np.sqrt(((est[n] - robot.xy_m[None]) ** 2).sum(-1)).ravel())
+        ax.plot(e, np.arange(1, e.size + 1) / e.size, label=f"{n} ({res['methods'][n]['rmse_m_mean']:.2f} m)",
+                lw=2.0 if n == res.get("target", {}).get("best_variant") else 1.2)
+    ax.set_xlabel("position error (m)")
+    ax.set_ylabel("CDF over epochs and runs")
+    ax.set_xlim(0, 6)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title("Kolakowski flat, robot test track (legend: RMSE)", fontsize=9)
+    fig.tight_layout()
+    files.append(out / "cdf.png")
+    fig.savefig(files[-1])
+    plt.close(fig)
+
+    best = res.get("target", {}).get("best_variant")
+    physical = _best_of(res, lambda n: "radio-map" not in n)
+    show = [n for n in dict.fromkeys(["multilateration", physical, best]) if n in est]
+    fig, axes = plt.subplots(1, len(show), figsize=(3.6 * len(show), 3.6), dpi=100, sharey=True, squeeze=False)
+    A = flat.anchors_xyz
+    for ax, n in zip(axes[0], show):
+        for w in flat.walls:
+            ax.plot([w[0], w[2]], [w[1], w[3]], color="0.35", lw=1.0)
+        ax.scatter(A[:, 0], A[:, 1], marker="^", s=30, color="k", zorder=5)
+        for k, a in enumerate(A):
+            ax.annotate(kol.ANCHOR_IDS[k], (a[0], a[1]), xytext=(3, 3), textcoords="offset points", fontsize=7)
+        ax.plot(robot.xy_m[:, 0], robot.xy_m[:, 1], color="k", lw=1.6, label="truth (LiDAR SLAM)")
+        e = est[n][0]
+        if n.startswith("multilateration"):
+            ax.plot(e[:, 0], e[:, 1], ".", color="tab:orange", ms=2.0, alpha=0.7, label="estimate")
+        else:
+            ax.plot(e[:, 0], e[:, 1], color="tab:blue", lw=0.9, alpha=0.9, label="estimate (run 0)")
+        ax.set_title(f"{n}\nRMSE {res['methods'][n]['rmse_m_mean']:.2f} m", fontsize=8)
+        ax.set_aspect("equal")
+        ax.set_xlim(flat.bounds_xy[0], flat.bounds_xy[1])
+        ax.set_ylim(flat.bounds_xy[2], flat.bounds_xy[3])
+        ax.set_xlabel("x (m)", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0][0].set_ylabel("y (m)", fontsize=8)
+    axes[0][0].legend(fontsize=6, loc="lower right")
+    fig.tight_layout()
+    files.append(out / "trajectory.png")
+    fig.savefig(files[-1])
+    plt.close(fig)
+
+    if "classifier" in res:
+        c = res["classifier"]
+        fig, ax = plt.subplots(figsize=(4.0, 4.0), dpi=100)
+        ax.plot(c["roc_fpr"], c["roc_tpr"], label=f"AUC {c['auc_held_out']:.3f}")
+        ax.plot([0, 1], [0, 1], color="0.6", ls="--", lw=0.8)
+        ax.set_xlabel("false positive rate")
+        ax.set_ylabel("true positive rate")
+        ax.set_title("GPC, spatially held-out 30 %", fontsize=9)
+        ax.legend(loc="lower right")
+        fig.tight_layout()
+        files.append(out / "roc.png")
+        fig.savefig(files[-1])
+        plt.close(fig)
+    return files
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="blepos experiment kolakowski",
+        description="The Kolakowski 2021 flat (real BLE data, CC BY 4.0): fit path loss and the GP classifier on "
+                    "the calibration set, then run the four filters, their site-aware options, weighted "
+                    "least-squares multilateration and nearest-anchor on the robot test track. Writes "
+                    "table.md, results.json and PNG figures.",
+    )
+    p.add_argument("--data", type=Path, default=None,
+                   help=f"the raw data set folder (default: {DEFAULT_DATA_REL} when present)")
+    p.add_argument("--out", type=Path, default=Path("reports/kolakowski"), help="report folder")
+    p.add_argument("--seeds", type=int, default=20, help="independent runs per filter")
+    p.add_argument("--epochs", type=int, default=None, help="score only the first N rows of the robot track")
+    p.add_argument("--variants", default=None,
+                   help="comma-separated filter variants (default: all), e.g. PFL,PFL+wall-loss+walls+tuned")
+    p.add_argument("--particles", type=int, default=None, help=f"particles of the tuned filters ({TUNED_PARTICLES})")
+    p.add_argument("--no-tune", action="store_true",
+                   help=f"skip the leave-one-session-out temperature search, use {DEFAULT_TEMPERATURE:g}")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    data = args.data if args.data is not None else default_data_dir()
+    if data is None:
+        print(f"blepos experiment kolakowski: error: no data set at {Path.cwd() / DEFAULT_DATA_REL}; download "
+              "doi:10.5281/zenodo.5457591 (github.com/marckolak/ble-rss-fingerprints-calib2021) and pass --data DIR",
+              file=sys.stderr)
+        return 2
+    if args.seeds < 1 or (args.epochs is not None and args.epochs < 2):
+        print("blepos experiment kolakowski: error: --seeds must be >= 1 and --epochs >= 2", file=sys.stderr)
+        return 2
+    try:
+        variants = None if args.variants is None else [parse_variant(v) for v in args.variants.split(",") if v]
+        res = run_experiment(data, n_runs=args.seeds, n_epochs=args.epochs, variants=variants,
+                             tune=not args.no_tune, seed=args.seed, n_particles=args.particles)
+    except (kol.DatasetError, ValueError, OSError) as exc:
+        print(f"blepos experiment kolakowski: error: {exc}", file=sys.stderr)
+        return 2
+    res["command"] = "blepos experiment kolakowski " + " ".join(argv if argv is not None else sys.argv[1:])
+    files = write_report(res, args.out, plots=not args.no_plots)
+    print(table_markdown(_json_ready(res)))
+    print("wrote " + ", ".join(str(f) for f in files))
+    return 0
