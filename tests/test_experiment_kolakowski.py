@@ -235,12 +235,12 @@ def test_cli_without_data_is_a_clear_error(tmp_path, capsys, monkeypatch):
 
 
 @needs_data
-def test_short_real_track_best_variant_beats_multilateration(tmp_path):
+def test_short_real_track_best_variant_beats_multilateration(tmp_path, seed):
     """First 360 rows (120 s) of the robot track, 2 runs, the stored temperature: the best site-aware filter
     beats weighted least-squares multilateration (global and per-anchor path loss) run on the same rows."""
     variants = "PFL+wall-loss+walls+tuned,PFL+radio-map+walls+tuned"
     argv = ["--data", str(DATA_DIR), "--out", str(tmp_path), "--seeds", "2", "--epochs", "360", "--no-tune",
-            "--particles", "500", "--variants", variants, "--no-plots"]
+            "--particles", "500", "--variants", variants, "--no-plots", "--seed", str(seed)]
     assert exk.main(argv) == 0
     res = json.loads((tmp_path / "results.json").read_text())
     m = res["methods"]
@@ -254,3 +254,34 @@ def test_short_real_track_best_variant_beats_multilateration(tmp_path):
     assert "CC BY 4.0" in res["dataset"]["attribution"]
     table = (tmp_path / "table.md").read_text()
     assert "| multilateration |" in table and "zenodo.5457591" in table
+
+
+@needs_data
+def test_classifier_on_the_flat_and_the_classifier_variants_run(seed):
+    """The GPC (300 training points here, 1,000 in the experiment) separates the geometric labels of
+    spatially held-out calibration readings (the full experiment measures AUC 0.896); the classifier
+    variants and the eq. 4 diagnostics run on a short piece of the robot track."""
+    flat = exk.load_flat(DATA_DIR)
+    models = exk.fit_models(flat)
+    models.los_model, info = exk.train_classifier(flat, models, seed=seed, max_train=300)
+    assert info["auc_held_out"] > 0.8
+    assert 0.0 < info["p_los"] < 1.0 and info["n_held_out"] > 0.2 * info["n_readings"]
+    assert len(info["roc_fpr"]) <= 201 and info["roc_fpr"][0] == 0.0 and info["roc_tpr"][-1] == 1.0
+    track = flat.robot.rows(slice(0, 60))
+    for name in ("PFG-C", "PFL-C+walls", "PFL-M+walls+tuned"):
+        est = exk.run_filter(exk.parse_variant(name), models, track, 2, seed, n_particles=200)
+        assert est.shape == (2, 60, 2) and np.all(np.isfinite(est))
+    diag = exk.classifier_diagnostics(models, track, n_random=200)
+    assert diag["PFG-C"]["p_rand"] == 0.1 and 0.0 <= diag["PFG-C"]["share_rejected_at_truth"] <= 1.0
+    assert set(diag["share_of_random_positions_beating_truth"]) == {"PFG", "PFG-C", "PFL", "PFL-C"}
+
+
+@needs_data
+def test_report_figures(tmp_path):
+    pytest.importorskip("matplotlib")
+    argv = ["--data", str(DATA_DIR), "--out", str(tmp_path), "--seeds", "1", "--epochs", "30", "--no-tune",
+            "--particles", "100", "--variants", "PFL,PFL+wall-loss+walls+tuned"]
+    assert exk.main(argv) == 0
+    for name in ("cdf.png", "trajectory.png"):
+        data = (tmp_path / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) < 300_000

@@ -480,9 +480,15 @@ def train_classifier(flat: Flat, models: Models, *, seed: int = 0, max_train: in
         "auc_held_out": round(float(model.summary["auc"]), 4), "auc_robot_track": round(float(auc_robot), 4),
         "p_los": round(float(model.p_los), 4), "hyperparameters": model.classifier.hyperparameters,
         "ep_converged": bool(model.classifier.converged), "fit_s": round(fit_s, 2),
-        "roc_fpr": fpr.tolist(), "roc_tpr": tpr.tolist(),
+        # the ROC curve thinned to <= 201 points for the report (the AUC uses all of it)
+        "roc_fpr": fpr[_thin(len(fpr))].round(5).tolist(), "roc_tpr": tpr[_thin(len(tpr))].round(5).tolist(),
     }
     return model, info
+
+
+def _thin(n: int, k: int = 201) -> np.ndarray:
+    """Indices of at most k evenly spaced points of n, first and last included."""
+    return np.unique(np.linspace(0, n - 1, min(n, k)).round().astype(int))
 
 
 # --------------------------------------------------------------------------- baselines
@@ -965,8 +971,13 @@ def _describe(name: str) -> str:
     if name in DESCRIPTIONS:
         return DESCRIPTIONS[name]
     v = parse_variant(name)
-    paper = v.base != "PFL-M" and v.measurement == "range" and not (v.per_anchor or v.walls or v.tuned)
-    return "paper, Table I" if paper else ""
+    if v.base == "PFL-M":
+        return "new: LOS/NLOS mixture weighted by the classifier"
+    if v.measurement == "wall-loss":
+        return "new: wall attenuation in the expected RSSI"
+    if v.measurement == "radio-map":
+        return "new: radio map of the calibration set (fingerprinting-like)"
+    return "paper, Table I" if not (v.per_anchor or v.walls or v.tuned) else ""
 
 
 def table_markdown(res: dict) -> str:
