@@ -1009,7 +1009,19 @@ def table_markdown(res: dict) -> str:
                   f"(robot track {c['auc_robot_track']:.3f}); p_los = {c['p_los']:.3f}."]
     tu = res["tuning"]
     lines += [f"Tuned filters: motion q = {res['motion']['q_m2ps3']:.4f} m²/s³ (calibration trajectories), "
-              f"likelihood temperature {tu['chosen']:g} (leave-one-session-out on the calibration set)."]
+              f"likelihood temperature {tu['chosen']:g} ("
+              + ("leave-one-session-out on the calibration set: mean RMSE "
+                 + ", ".join(f"T={k} {np.mean(v):.3f} m" for k, v in tu["rmse_m_per_session"].items())
+                 if "rmse_m_per_session" in tu else "stored default, --no-tune") + ")."]
+    dg = res.get("classifier_diagnostics")
+    if dg:
+        g, b = dg["PFG-C"], dg["share_of_random_positions_beating_truth"]
+        lines += [f"Why -C loses here (eq. 4 at the true positions of the track): {100 * g['share_rejected_at_truth']:.0f} % "
+                  f"of readings are rejected (p(c|z,x) <= p_los); for {100 * g['share_accepted_weight_below_p_rand_at_truth']:.0f} % "
+                  f"the accepted weight p_c N(z; d, 3 m) is below p_rand = {g['p_rand']:g} (the Gaussian's peak is "
+                  f"{g['gaussian_peak_density']:.3f}; PFL-C's p_rand {dg['PFL-C']['p_rand']:.3f}), so particles where a "
+                  f"reading looks NLOS outscore the truth. Random floor positions beating the truth: "
+                  + ", ".join(f"{k} {100 * v:.0f} %" for k, v in b.items()) + "."]
     return "\n".join(lines) + "\n"
 
 
