@@ -205,6 +205,8 @@ def test_variant_names_round_trip():
         exk.parse_variant("PFG+magic")
     with pytest.raises(ValueError):
         exk.parse_variant("PFG+wall-loss")
+    with pytest.raises(ValueError, match="per-anchor fits already"):
+        exk.parse_variant("PFL-M+per-anchor")
     names = [v.name for v in exk.VARIANTS]
     for required in ("PFG", "PFG-C", "PFL", "PFL-C", "PFG+per-anchor", "PFG-C+walls"):
         assert required in names

@@ -559,6 +559,8 @@ class Variant:
             raise ValueError(f"unknown measurement model {self.measurement!r}")
         if self.measurement != "range" and self.base != "PFL":
             raise ValueError("wall-loss / radio-map are log-normal (dB-domain) models: use them with PFL")
+        if self.per_anchor and (self.measurement != "range" or self.base == "PFL-M"):
+            raise ValueError("wall-loss, radio-map and PFL-M are per-anchor fits already: drop +per-anchor")
 
     @property
     def classifier(self) -> bool:
@@ -665,6 +667,7 @@ def _measurement(v: Variant, models: Models, cfg: pf.FilterConfig, rssi: np.ndar
 
                 def los(dist, r=r):
                     return lm.los_probability(r, dist)
+
             def loglik(X, z=z, mask=mask, los=los):
                 T = X.shape[0]
                 return pf.make_range_loglik(A, np.broadcast_to(z, (T, z.shape[1])),
@@ -693,7 +696,8 @@ def _measurement(v: Variant, models: Models, cfg: pf.FilterConfig, rssi: np.ndar
         s = rm.sigma_db
 
         def mean_fn(X, d):
-            return wl.mean_dbm(d, models.count_map.lookup(X[..., 0], X[..., 2])) + rm.residual_at(X[..., 0], X[..., 2])
+            walls_db = wl.mean_dbm(d, models.count_map.lookup(X[..., 0], X[..., 2]))
+            return walls_db + rm.residual_at(X[..., 0], X[..., 2])
     else:  # PFL-M
         return _mixture_factory(models, rssi)
 
@@ -995,8 +999,9 @@ def table_markdown(res: dict) -> str:
     t = res.get("target")
     if t:
         lines += ["", f"Target (best <= 1.5 m and >= 30 % below multilateration): best {t['best_variant']} "
-                      f"{t['best_rmse_m']:.3f} m vs {t['multilateration_baseline']} {t['multilateration_rmse_m']:.3f} m "
-                      f"({t['reduction_pct']:.1f} % lower): **{'met' if t['met'] else 'not met'}**."]
+                      f"{t['best_rmse_m']:.3f} m vs {t['multilateration_baseline']} "
+                      f"{t['multilateration_rmse_m']:.3f} m ({t['reduction_pct']:.1f} % lower): "
+                      f"**{'met' if t['met'] else 'not met'}**."]
     pl = res["pathloss"]
     g, gl = pl["global_all_readings"], pl["global_los_readings"]
     lines += ["", "Path loss (d0 = 1.78 m, robust soft-L1): all readings a = "
@@ -1016,11 +1021,13 @@ def table_markdown(res: dict) -> str:
     dg = res.get("classifier_diagnostics")
     if dg:
         g, b = dg["PFG-C"], dg["share_of_random_positions_beating_truth"]
-        lines += [f"Why -C loses here (eq. 4 at the true positions of the track): {100 * g['share_rejected_at_truth']:.0f} % "
-                  f"of readings are rejected (p(c|z,x) <= p_los); for {100 * g['share_accepted_weight_below_p_rand_at_truth']:.0f} % "
-                  f"the accepted weight p_c N(z; d, 3 m) is below p_rand = {g['p_rand']:g} (the Gaussian's peak is "
-                  f"{g['gaussian_peak_density']:.3f}; PFL-C's p_rand {dg['PFL-C']['p_rand']:.3f}), so particles where a "
-                  f"reading looks NLOS outscore the truth. Random floor positions beating the truth: "
+        rejected = 100 * g["share_rejected_at_truth"]
+        below = 100 * g["share_accepted_weight_below_p_rand_at_truth"]
+        lines += [f"Why -C loses here (eq. 4 at the true positions of the track): {rejected:.0f} % of readings are "
+                  f"rejected (p(c|z,x) <= p_los); for {below:.0f} % the accepted weight p_c N(z; d, 3 m) is below "
+                  f"p_rand = {g['p_rand']:g} (the Gaussian's peak is {g['gaussian_peak_density']:.3f}; PFL-C's "
+                  f"p_rand {dg['PFL-C']['p_rand']:.3f}), so particles where a reading looks NLOS outscore the "
+                  "truth. Random floor positions beating the truth: "
                   + ", ".join(f"{k} {100 * v:.0f} %" for k, v in b.items()) + "."]
     return "\n".join(lines) + "\n"
 
