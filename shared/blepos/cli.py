@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "sim": ("blepos.sim.scenario", "main", "simulate the ICRA 2018 office set-up: `blepos sim --out DIR [--seed S]`"),
     "import": ("blepos.datasets.cli", "main", "convert a public data set: `blepos import kolakowski DIR --out OUT`"),
     "experiment": ("blepos.experiments", "main", "reproduce a study: `blepos experiment paper|kolakowski [--out DIR]`"),
+    "credentials": ("blepos.security", "main", "access control: a password per role, the router's ACL config: "
+                    "`blepos credentials --out DIR`"),
     "bench": ("blepos.bench", "main", "benchmarks: `blepos bench core` (and more, see --help)"),
 }
 
