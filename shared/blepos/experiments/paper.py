@@ -107,6 +107,7 @@ class ExperimentConfig:
     max_train: int = 1000  # the paper: about 1,000 GPC training points
     n_beacons: int = 20
     pathloss: str = "fit"
+    surface: str = "training"  # "training": the training domain, clamped outside; "wide": 0-30 m (ablation)
     jobs: int = 2
     figures: bool = True
 
@@ -121,6 +122,8 @@ class ExperimentConfig:
             raise ValueError(f"max_train must be >= 10, got {self.max_train}")
         if self.pathloss not in ("fit", "table1"):
             raise ValueError(f"pathloss must be 'fit' or 'table1', got {self.pathloss!r}")
+        if self.surface not in ("training", "wide"):
+            raise ValueError(f"surface must be 'training' or 'wide', got {self.surface!r}")
 
 
 # --------------------------------------------------------------------------- calibration -> classifier
@@ -204,15 +207,21 @@ class Classifier:
 
 
 def train_classifier(rounds: dict[str, CalibRound], pathloss: PathLossModel, *, max_train: int,
-                     rng: np.random.Generator, progress=None) -> Classifier:
-    """GPC on :func:`training_set` (EP, marginal-likelihood hyperparameters), surface on the training domain,
-    ROC (a) and (b) from surface lookups, p_los = Youden point of (a)."""
+                     rng: np.random.Generator, surface: str = "training", progress=None) -> Classifier:
+    """GPC on :func:`training_set` (EP, marginal-likelihood hyperparameters), ROC (a) and (b) from surface
+    lookups, p_los = Youden point of (a).
+
+    surface: "training" samples the decision surface on :func:`training_domain`
+    (clamped outside); "wide" on blepos' default grid (-110..-30 dBm, 0-30 m),
+    where beyond the calibration distances the GP extrapolates (the ablation
+    that shows why the first is needed).
+    """
     X, y = training_set(rounds)
     sets = roc_sets(rounds)
     Xa, ya = sets["round1_nlos_round2_los"]
     t0 = time.perf_counter()
     model = train_los_model(X, y, pathloss, X_val=Xa, y_val=ya, threshold="youden", max_train=max_train, rng=rng,
-                            surface_kw=training_domain(X), progress=progress)
+                            surface_kw=training_domain(X) if surface == "training" else None, progress=progress)
     train_s = time.perf_counter() - t0
     roc = {}
     for name, (Xr, yr) in sets.items():
@@ -449,7 +458,8 @@ def run_experiment(cfg: ExperimentConfig, *, log=print, progress_stream=None) ->
     n_avail = len(training_set(rounds)[1])
     log(f"training the GP classifier on {min(n_avail, cfg.max_train)} of {n_avail} per-scan medians "
         f"(Round I NLOS + Round II LOS) ...")
-    clf = train_classifier(rounds, pathloss, max_train=cfg.max_train, rng=np.random.default_rng(train_ss))
+    clf = train_classifier(rounds, pathloss, max_train=cfg.max_train, rng=np.random.default_rng(train_ss),
+                           surface=cfg.surface)
     s = clf.model.summary
     log(f"GPC: hyperparameters {json.dumps(s['hyperparameters'])}, EP converged {s['ep_converged']}, "
         f"{clf.train_s:.1f} s")
@@ -521,6 +531,7 @@ def results_dict(res: dict[str, Any], command: str, figures: list[str], figures_
                      "table1": PathLossModel().to_dict()},
         "classifier": {"n_train": s["n_train"], "n_available": s["n_available"],
                        "hyperparameters": s["hyperparameters"], "ep_converged": s["ep_converged"],
+                       "optimizer": s["optimizer"],
                        "train_s": clf.train_s,
                        "surface_rssi_dbm": [clf.model.surface.rssi_grid.start, clf.model.surface.rssi_grid.stop],
                        "surface_distance_m": [clf.model.surface.distance_grid.start,
@@ -552,7 +563,8 @@ def write_figures(res: dict[str, Any], out: Path) -> list[str]:
     tracks = runs[0]["tracks"]
     plots.floor_plan(out / FIGURES["fig2"], res["shared"]["site"], tracks["truth"],
                      {v: tracks[v] for v in VARIANTS},
-                     title="Fig. 2: the office, true (black) and estimated trajectories, run 1")
+                     title="Fig. 2: the office, true (black) and estimated trajectories of run 1 "
+                           "(view clipped 3 m beyond the floor)")
     names.append(FIGURES["fig2"])
     dgrid = np.linspace(0.5, 10.5, 100)
     groups = {k.replace("_", " "): (r.distance_m, r.rssi_dbm) for k, r in rounds.items()}
@@ -573,7 +585,7 @@ def write_figures(res: dict[str, Any], out: Path) -> list[str]:
                     xmax_m=float(np.percentile(np.concatenate([r["errors"]["PFL"] for r in runs]), 95)))
     names.append(FIGURES["fig5"])
     plots.box_plot(out / FIGURES["fig6"], {v: np.concatenate([r["errors"][v] for r in runs]) for v in VARIANTS},
-                   title=f"Fig. 6: position error over all epochs of {len(runs)} runs", log_y=True)
+                   title=f"Fig. 6: error over all epochs of {len(runs)} runs (whiskers 5-95 %)", log_y=True)
     names.append(FIGURES["fig6"])
     return names
 
@@ -601,9 +613,12 @@ def _report_markdown(res: dict[str, Any], results: dict[str, Any]) -> str:
         f"sigma = {fit['sigma_db']:.2f} dB (d0 = {fit['d0_m']} m; Table I: -64.53 dBm, 1.72). "
         f"Ranges use the {'fit' if cfg.pathloss == 'fit' else 'Table I model'}.",
         f"- GPC: {results['classifier']['n_train']} training points, hyperparameters "
-        f"{json.dumps(results['classifier']['hyperparameters'])}; decision surface over the training domain "
+        f"{json.dumps(results['classifier']['hyperparameters'])}; decision surface over "
+        f"{'the training domain' if cfg.surface == 'training' else 'a wide grid'} "
         f"(RSSI {results['classifier']['surface_rssi_dbm']} dBm, distance "
-        f"{results['classifier']['surface_distance_m']} m), clamped outside.",
+        f"{results['classifier']['surface_distance_m']} m), clamped outside"
+        + (" (--surface wide: beyond the calibration distances the GP extrapolates)." if cfg.surface == "wide"
+           else "."),
         f"- Each run: {sc['beacons']} beacons, a {sc['route_length_m']:g} m route at 0.2 m/s, "
         f"{sc['scans_per_run_mean']:.0f} scans ({sc['readings_per_scan_mean']:.1f} readings per scan, "
         f"{100 * sc['los_share_mean']:.0f} % of them LOS), failures: {', '.join(sc['failures']) or 'none'}; a new "
@@ -661,11 +676,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-train", type=int, default=1000, help="GPC training points at most (default 1000)")
     ap.add_argument("--pathloss", choices=["fit", "table1"], default="fit",
                     help="ranges from the calibration fit (default) or Table I")
+    ap.add_argument("--surface", choices=["training", "wide"], default="training",
+                    help="decision surface over the calibration data's domain, clamped outside (default), or "
+                         "over 0-30 m with the GP extrapolating beyond the calibration distances (ablation)")
     ap.add_argument("--no-figures", action="store_true", help="write the tables only")
     args = ap.parse_args(argv)
     try:
         cfg = ExperimentConfig(runs=args.runs, seed=args.seed, length_m=args.length, max_train=args.max_train,
-                               pathloss=args.pathloss, jobs=args.jobs, figures=not args.no_figures)
+                               pathloss=args.pathloss, surface=args.surface, jobs=args.jobs,
+                               figures=not args.no_figures)
     except ValueError as exc:
         print(f"blepos experiment paper: {exc}", file=sys.stderr)
         return 2
