@@ -99,6 +99,12 @@ class Publisher:
         self._cache.clear()
 
 
+LIVELINESS_PUT = "blepos/liveliness-put"
+"""``Incoming.encoding`` of a liveliness token that appeared (see ``ServiceRuntime(liveliness=...)``)."""
+LIVELINESS_DELETE = "blepos/liveliness-delete"
+"""``Incoming.encoding`` of a liveliness token that went away."""
+
+
 @dataclass(frozen=True)
 class Incoming:
     """A received sample, copied out of the Zenoh callback."""
@@ -176,6 +182,11 @@ class ServiceRuntime:
     filter update per batch); ``blepos bench pipeline`` measured that a linger
     in ingest and classifier adds latency without raising the maximum rate.
     queryables: key expression -> function returning the message to reply.
+    liveliness: key expressions of liveliness tokens to watch (history
+    included): each token that appears or goes away reaches ``handle`` as an
+    :class:`Incoming` with an empty payload and the encoding
+    :data:`LIVELINESS_PUT` or :data:`LIVELINESS_DELETE` (the localizers share
+    their targets this way).
     """
 
     def __init__(
@@ -190,6 +201,7 @@ class ServiceRuntime:
         announce: list[Callable[[], Message]] | None = None,
         initial_queries: list[str] | None = None,
         inputs: list[Input] | None = None,
+        liveliness: list[str] | None = None,
         tick_interval_s: float = 0.1,
         batch_max: int = 512,
         linger_s: float = 0.0,
@@ -202,6 +214,7 @@ class ServiceRuntime:
         self.queryables = queryables or {}
         self.announce = announce or []
         self.initial_queries = initial_queries or []
+        self.liveliness = liveliness or []
         self.inputs = inputs or []
         self.tick_interval_s = tick_interval_s
         self.batch_max = batch_max
@@ -246,6 +259,13 @@ class ServiceRuntime:
             self.overflow += 1
             return False
 
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        kind = LIVELINESS_DELETE if sample.kind == zenoh.SampleKind.DELETE else LIVELINESS_PUT
+        try:
+            self._queue.put_nowait(Incoming(str(sample.key_expr), b"", kind, time.time()))
+        except queue.Full:
+            self.overflow += 1
+
     def counters(self) -> dict[str, Any]:
         return {
             "service": self.service,
@@ -275,6 +295,8 @@ class ServiceRuntime:
             subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscriptions]
             queryables = {**self.queryables, self.keys.stats(self.service, self.settings.instance_id): self.stats}
             qbls = [session.declare_queryable(k, self._make_reply(fn)) for k, fn in queryables.items()]
+            subs += [session.liveliness().declare_subscriber(k, self._on_alive, history=True)
+                     for k in self.liveliness]
             started: list[Input] = []
             try:
                 for inp in self.inputs:
