@@ -246,3 +246,49 @@ def test_tracker_all_los_classified_equals_plain(site, seed):
         np.testing.assert_allclose(c.mean, p.mean, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(c.cov_xy, p.cov_xy, rtol=1e-12, atol=1e-12)
         assert c.n_eff == pytest.approx(p.n_eff, rel=1e-12)
+
+
+# --------------------------------------------------------------------------- scale-out
+
+
+def test_rendezvous_owner_is_stable_balanced_and_moves_only_the_lost_targets():
+    from blepos.services.localizer.handler import rendezvous_owner
+
+    targets = [f"t{i}" for i in range(2000)]
+    three = {t: rendezvous_owner(t, ["a", "b", "c"]) for t in targets}
+    assert three == {t: rendezvous_owner(t, ["c", "a", "b"]) for t in targets}  # order does not matter
+    share = np.array([sum(o == x for o in three.values()) for x in "abc"]) / len(targets)
+    # binomial(2000, 1/3): sd 1.05 %; 6 sd either way
+    assert np.all(np.abs(share - 1 / 3) < 0.065), share
+    two = {t: rendezvous_owner(t, ["a", "b"]) for t in targets}
+    # c left: only c's targets moved, each to a or b; nobody else's changed hands
+    assert all(two[t] == three[t] for t in targets if three[t] != "c")
+
+
+def test_membership_changes_hand_targets_over(site):
+    from blepos.bus import LIVELINESS_DELETE, LIVELINESS_PUT
+    from blepos.services.localizer.handler import rendezvous_owner
+
+    h = _handler(site, 0, instance_id="me", fallback_timeout_s=0.01)
+    targets = [f"p{i}" for i in range(40)]
+
+    def feed(t_s, now):
+        batch = [Incoming(KEYS.obs(t), codec.encode(_obs(site, t, t_s)), codec.ENCODING_MSGPACK, now)
+                 for t in targets]
+        out = h.handle(batch, now)
+        return [o for o in out + h.tick(now + 0.05) if isinstance(o.message, PoseEstimate)]
+
+    feed(1.0, 100.0)
+    assert len(h.targets) == 40  # alone: owns everything
+    h.handle([Incoming(KEYS.alive("localizer", "other"), b"", LIVELINESS_PUT, 101.0)], 101.0)
+    mine = {t for t in targets if rendezvous_owner(t, ["me", "other"]) == "me"}
+    assert 0 < len(mine) < 40
+    assert set(h.targets) == mine and h.counters()["handed_over"] == 40 - len(mine)
+    poses = feed(2.0, 102.0)
+    assert {o.message.target_id for o in poses} == mine
+    assert h.counters()["not_owned"] == 40 - len(mine)
+    # the other instance died: its targets come back (filters start afresh at their next input)
+    h.handle([Incoming(KEYS.alive("localizer", "other"), b"", LIVELINESS_DELETE, 103.0)], 103.0)
+    poses = feed(3.0, 104.0)
+    assert {o.message.target_id for o in poses} == set(targets)
+    assert h.counters()["instances"] == 1

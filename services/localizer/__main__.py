@@ -17,7 +17,9 @@ def _build(settings: LocalizerSettings, site, keys):
                                             "n_particles": settings.n_particles, "anchors": len(site.anchors)})
     # the model info (its p_los) is published when the classifier starts; ask for it in case we start later
     return handler, [keys.los_all(), keys.obs_all(), keys.model_classifier()], {
-        "tick_interval_s": 0.05, "initial_queries": [keys.model_classifier()]}
+        "tick_interval_s": 0.05, "initial_queries": [keys.model_classifier()],
+        # the other localizer instances: targets are shared among the live ones
+        "liveliness": [keys.alive(SERVICE, "*")]}
 
 
 def main(argv: list[str] | None = None) -> int:

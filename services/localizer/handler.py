@@ -4,6 +4,16 @@ One particle filter per target (:class:`blepos.tracker.Tracker`), created at
 the target's first epoch and evicted after ``idle_timeout_s`` without input.
 Targets that arrive in the same batch are filtered together.
 
+Scale-out: several localizer instances share the targets of a site, on Zenoh
+itself. Each instance holds its liveliness token ``alive/localizer/{id}`` and
+watches the others'; a target belongs to the live instance with the highest
+rendezvous score ``hash(instance id, target id)`` (highest-random-weight
+hashing), so every instance computes the same owner without talking to the
+others, and when an instance joins or leaves only the targets it gains or
+loses move. Inputs of targets owned by another instance are skipped (counted
+``not_owned``); a target handed over is re-initialised by its new owner (global
+localisation, as at a first start), its old owner drops its filter.
+
 Fallback: the localizer hears both los/** and obs/**. Each obs waits up to
 ``fallback_timeout_s`` (wall clock) for its los twin (same target and t_s).
 If the twin comes, the los is used and the obs dropped; if not, the obs is
@@ -15,6 +25,7 @@ arrives switches it back. An epoch is never filtered twice.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 from collections import deque
 from dataclasses import dataclass
@@ -24,7 +35,7 @@ import numpy as np
 from pydantic import Field
 
 from blepos import codec
-from blepos.bus import Incoming, Outgoing, Rejections
+from blepos.bus import LIVELINESS_DELETE, LIVELINESS_PUT, Incoming, Outgoing, Rejections
 from blepos.keys import KeyParseError, Keys
 from blepos.pf import VARIANTS, make_config
 from blepos.schemas import UNCLASSIFIED, ClassifierModelInfo, LosObservations, Observations, PoseEstimate
@@ -67,6 +78,15 @@ class LocalizerSettings(BusSettings):
     )
 
 
+def rendezvous_owner(target_id: str, instances) -> str:
+    """The instance that owns ``target_id``: highest ``blake2b(instance, target)`` score (ties: the id)."""
+    def score(inst: str) -> tuple[int, str]:
+        h = hashlib.blake2b(f"{inst}\x00{target_id}".encode(), digest_size=8).digest()
+        return int.from_bytes(h, "big"), inst
+
+    return max(instances, key=score)
+
+
 @dataclass
 class _Target:
     fallback: bool = False
@@ -101,9 +121,13 @@ class LocalizerHandler:
         self.targets: dict[str, _Target] = {}
         self.model_p_los: dict[str, float] = {}
         self.rejections = Rejections(SERVICE, keys)
+        self.instance_id = self.settings.instance_id
+        self.members: set[str] = {self.instance_id}  # live localizer instances, this one included
+        self._owner: dict[str, bool] = {}  # target -> owned by this instance (cache, cleared on changes)
         self.n = {"los_received": 0, "obs_received": 0, "poses_published": 0, "poses_unclassified": 0,
                   "obs_superseded": 0, "duplicates_skipped": 0, "fallback_switches": 0,
-                  "classified_switches": 0, "evicted": 0, "model_infos": 0}
+                  "classified_switches": 0, "evicted": 0, "model_infos": 0, "not_owned": 0,
+                  "handed_over": 0, "membership_changes": 0}
 
     # --------------------------------------------------------------- inputs
     def _target(self, target_id: str, now_s: float) -> _Target:
@@ -132,10 +156,46 @@ class LocalizerHandler:
         st.recent_t.append(msg.t_s)
         return Epoch(msg.target_id, msg.t_s, np.asarray(idx, int), np.asarray(z, float), curves, grid)
 
+    # ------------------------------------------------------------ ownership
+    def owns(self, target_id: str) -> bool:
+        """Whether this instance tracks ``target_id`` among the live instances it knows."""
+        o = self._owner.get(target_id)
+        if o is None:
+            o = self._owner[target_id] = (len(self.members) == 1
+                                          or rendezvous_owner(target_id, self.members) == self.instance_id)
+            if len(self._owner) > 4 * self.settings.max_targets:
+                self._owner.clear()
+        return o
+
+    def _on_membership(self, key: str, encoding: str, now_s: float) -> list[Outgoing]:
+        try:
+            kind, (service, inst) = self.keys.parse(key)
+        except (KeyParseError, ValueError) as exc:
+            return [self.rejections.reject("schema", f"liveliness: {exc}", key, now_s)]
+        if kind != "alive" or service != SERVICE or inst == self.instance_id:
+            return []
+        before = set(self.members)
+        if encoding == LIVELINESS_PUT:
+            self.members.add(inst)
+        else:
+            self.members.discard(inst)
+        if self.members != before:
+            self.n["membership_changes"] += 1
+            self._owner.clear()
+            lost = [t for t in self.targets if not self.owns(t)]
+            for t in lost:
+                self._evict(t, handed_over=True)
+            log.info("localizer instances changed", extra={
+                "event": "membership", "instances": sorted(self.members), "handed_over": len(lost)})
+        return []
+
     def handle(self, batch: list[Incoming], now_s: float) -> list[Outgoing]:
         out: list[Outgoing] = []
         ready: list[tuple[Epoch, Any, float]] = []  # (epoch, source message, t_recv)
         for item in batch:
+            if item.encoding in (LIVELINESS_PUT, LIVELINESS_DELETE):
+                out += self._on_membership(item.key, item.encoding, now_s)
+                continue
             try:
                 kind = self.keys.parse(item.key).kind
             except KeyParseError as exc:
@@ -145,10 +205,16 @@ class LocalizerHandler:
                 if kind == "los":
                     self.n["los_received"] += 1
                     msg = codec.decode(LosObservations, item.payload, item.encoding)
+                    if not self.owns(msg.target_id):
+                        self.n["not_owned"] += 1
+                        continue
                     ready += self._on_los(msg, item.t_recv_s, now_s)
                 elif kind == "obs":
                     self.n["obs_received"] += 1
                     msg = codec.decode(Observations, item.payload, item.encoding)
+                    if not self.owns(msg.target_id):
+                        self.n["not_owned"] += 1
+                        continue
                     ready += self._on_obs(msg, item.t_recv_s, now_s)
                 elif kind == "model":
                     info = codec.decode(ClassifierModelInfo, item.payload, item.encoding)
@@ -267,10 +333,11 @@ class LocalizerHandler:
         ]:
             self._evict(tid)
 
-    def _evict(self, tid: str) -> None:
+    def _evict(self, tid: str, handed_over: bool = False) -> None:
         self.targets.pop(tid, None)
-        self.tracker.evict(tid)
-        self.n["evicted"] += 1
+        if tid in self.tracker:
+            self.tracker.evict(tid)
+        self.n["handed_over" if handed_over else "evicted"] += 1
 
     def tick(self, now_s: float) -> list[Outgoing]:
         out = self._filter(self._expire_pending(now_s), now_s if np.isfinite(now_s) else 0.0)
@@ -281,5 +348,6 @@ class LocalizerHandler:
         return out
 
     def counters(self) -> dict[str, Any]:
-        return {**self.n, "targets": len(self.targets), "rejected": self.rejections.total,
+        return {**self.n, "targets": len(self.targets), "instances": len(self.members),
+                "rejected": self.rejections.total,
                 "rejected_by_reason": dict(self.rejections.by_reason), "variant": self.variant}
