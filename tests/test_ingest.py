@@ -348,6 +348,15 @@ def test_future_check_can_be_disabled_and_past_is_accepted():
     assert errs == [] and len(obs) == 2
 
 
+def test_past_check_when_enabled_rejects_stale_clocks():
+    h = make(receiver_site(), max_past_s=86400.0)
+    obs, errs = run(h, [scan_msg(h, "p", 0, 12.0, [("b1", -60)]),  # a clock that restarted at 1970
+                        scan_msg(h, "p", 1, NOW - 3600.0, [("b1", -60), ("b2", -61)])])
+    assert [e.reason_code for e in errs] == ["out_of_range"] and "max_past_s" in errs[0].detail
+    assert len(obs) == 1 and h.counters()["readings_rejected"] == 1
+    assert_balanced(h, obs)
+
+
 def test_gateway_unknown_gateway_and_allowlist():
     site = gateway_site()
     h = make(site, targets=["tag1", "tag2"])

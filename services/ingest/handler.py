@@ -116,6 +116,12 @@ class IngestSettings(BusSettings):
         description="reject scans whose t_s is more than this ahead of the wall clock, s (null: off); "
         "past timestamps are always accepted, so replays work",
     )
+    max_past_s: float | None = Field(
+        None, gt=0.0,
+        description="reject scans whose t_s is more than this behind the wall clock, s (null, the default: "
+        "off, so recordings replay with their own times; set it for live sources, e.g. 86400 to catch a "
+        "gateway whose clock restarted at 1970)",
+    )
     targets: list[str] | None = Field(
         None, description="gateway mode: the tag ids to accept (null: any valid id); repeatable"
     )
@@ -371,6 +377,9 @@ class IngestHandler:
         if s.max_future_s is not None and math.isfinite(now_s) and scan.t_s > now_s + s.max_future_s:
             return "out_of_range", (f"t_s {scan.t_s} is {scan.t_s - now_s:.3f} s ahead of the wall clock "
                                     f"(limit max_future_s={s.max_future_s}); check the source's clock")
+        if s.max_past_s is not None and math.isfinite(now_s) and scan.t_s < now_s - s.max_past_s:
+            return "out_of_range", (f"t_s {scan.t_s} is {now_s - scan.t_s:.3f} s behind the wall clock "
+                                    f"(limit max_past_s={s.max_past_s}); check the source's clock")
         if self.mode == "gateway" and scan.source_id not in self.anchors:
             return "unknown_anchor", (f"gateway {scan.source_id!r} is not an anchor of site {self.site.site_id!r}; "
                                       f"{len(scan.readings)} reading(s) rejected with it")
