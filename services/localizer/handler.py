@@ -197,15 +197,20 @@ class LocalizerHandler:
                 out += self._on_membership(item.key, item.encoding, now_s)
                 continue
             try:
-                kind = self.keys.parse(item.key).kind
+                kind, rest = self.keys.parse(item.key)
             except KeyParseError as exc:
                 out.append(self.rejections.reject("schema", str(exc), item.key, now_s))
+                continue
+            if kind in ("los", "obs") and not self.owns(rest[0]):
+                # another instance's target (known from the key: not even decoded)
+                self.n["los_received" if kind == "los" else "obs_received"] += 1
+                self.n["not_owned"] += 1
                 continue
             try:
                 if kind == "los":
                     self.n["los_received"] += 1
                     msg = codec.decode(LosObservations, item.payload, item.encoding)
-                    if not self.owns(msg.target_id):
+                    if not self.owns(msg.target_id):  # a message whose key and target disagree
                         self.n["not_owned"] += 1
                         continue
                     ready += self._on_los(msg, item.t_recv_s, now_s)
