@@ -235,8 +235,10 @@ def rssi_vs_distance(path, groups: Mapping[str, tuple[np.ndarray, np.ndarray]],
             d, r = d[keep], r[keep]
         ax.scatter(d, r + rng.uniform(-jitter_db, jitter_db, r.shape), s=3, alpha=0.35, label=name,
                    rasterized=True)
-    for name, (d, r) in (curves or {}).items():
-        ax.plot(d, r, lw=2.0, label=name)
+    styles = [("black", "-"), ("black", "--"), ("dimgray", ":"), ("dimgray", "-.")]
+    for k, (name, (d, r)) in enumerate((curves or {}).items()):
+        colour, ls = styles[k % len(styles)]
+        ax.plot(d, r, lw=2.0, color=colour, ls=ls, label=name)
     ax.set_xlabel("distance (m)")
     ax.set_ylabel("RSSI (dBm)")
     ax.grid(alpha=0.3)
