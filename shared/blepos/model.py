@@ -17,12 +17,15 @@ from typing import Any
 
 import numpy as np
 
+from .gpc import FORMAT as DENSE_FORMAT
 from .gpc import GPClassifier
+from .sparse_gpc import FORMAT as SPARSE_FORMAT
+from .sparse_gpc import SparseGPClassifier
 from .metrics import choose_threshold, roc_auc, roc_curve
 from .pathloss import PathLossModel
 from .surface import DecisionSurface, Grid, interp_regular
 
-__all__ = ["LosModel", "train_los_model"]
+__all__ = ["LosModel", "load_classifier_with_extras", "train_los_model"]
 
 
 @dataclass
@@ -35,7 +38,7 @@ class LosModel:
     (paper eqs. 3-4); summary: training facts (n_train, auc, ...).
     """
 
-    classifier: GPClassifier
+    classifier: GPClassifier | SparseGPClassifier
     surface: DecisionSurface
     pathloss: PathLossModel = field(default_factory=PathLossModel)
     p_los: float = 0.4  # Table I
@@ -85,7 +88,7 @@ class LosModel:
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"model file {path} not found (write one with `blepos train`)")
-        clf, meta, arrays = GPClassifier.load_with_extras(path)
+        clf, meta, arrays = load_classifier_with_extras(path)
         if meta.get("kind") != "blepos-los-model":
             raise ValueError(f"{path}: a GPC file without the LOS-model parts (surface, path loss)")
         model = cls(
@@ -100,6 +103,17 @@ class LosModel:
         if model.version != meta.get("version"):
             raise ValueError(f"{path}: content does not match its recorded version {meta.get('version')}")
         return model
+
+
+def load_classifier_with_extras(path):
+    """(classifier, extra metadata, extra arrays) of a dense or sparse GPC file, by its format."""
+    with np.load(path, allow_pickle=False) as z:
+        fmt = json.loads(str(z["metadata_json"])).get("format") if "metadata_json" in z.files else None
+    if fmt == SPARSE_FORMAT:
+        return SparseGPClassifier.load_with_extras(path)
+    if fmt == DENSE_FORMAT:
+        return GPClassifier.load_with_extras(path)
+    raise ValueError(f"{path}: not a blepos GPC model (format={fmt!r})")
 
 
 def train_los_model(
@@ -118,22 +132,31 @@ def train_los_model(
     anchor_pathloss: dict[str, PathLossModel] | None = None,
     progress=None,
     created_t_s: float = 0.0,
+    sparse: bool = False,
+    n_inducing: int = 200,
 ) -> LosModel:
     """Train the GPC on (rssi_dbm, distance_m) -> y in {-1, +1}, choose p_los from the ROC.
 
-    Training uses at most ``max_train`` points (uniform subsample with ``rng``;
-    the paper used about 1,000). The ROC and p_los come from (X_val, y_val)
-    when given, else from the training points (stated in the summary).
+    Dense (default): at most ``max_train`` points (uniform subsample with
+    ``rng``; the paper used about 1,000). ``sparse=True``: the FITC-EP
+    classifier (:mod:`blepos.sparse_gpc`) with ``n_inducing`` inducing inputs
+    on every point. The ROC and p_los come from (X_val, y_val) when given,
+    else from the training points (stated in the summary).
     """
     X = np.asarray(X, float)
     y = np.asarray(y, float)
     n_all = len(y)
-    if n_all > max_train:
+    if n_all > max_train and not sparse:
         idx = rng.choice(n_all, max_train, replace=False)
         Xt, yt = X[idx], y[idx]
     else:
         Xt, yt = X, y
-    clf = GPClassifier(random_state=int(rng.integers(2**31)), **(gpc_kw or {})).fit(Xt, yt, progress=progress)
+    seed = int(rng.integers(2**31))
+    if sparse:
+        clf = SparseGPClassifier(random_state=seed, n_inducing=n_inducing, **(gpc_kw or {})).fit(
+            Xt, yt, progress=progress)
+    else:
+        clf = GPClassifier(random_state=seed, **(gpc_kw or {})).fit(Xt, yt, progress=progress)
     surface = DecisionSurface.from_classifier(clf, **(surface_kw or {}))
     on_val = X_val is not None and y_val is not None and len(y_val) > 0
     Xr, yr = (np.asarray(X_val, float), np.asarray(y_val, float)) if on_val else (Xt, yt)
@@ -145,6 +168,7 @@ def train_los_model(
     summary = {
         "n_available": int(n_all),
         "n_train": int(len(yt)),
+        "classifier": "sparse-fitc-ep" if sparse else "dense-ep",
         "los_fraction_train": float(np.mean(yt > 0)),
         "auc": float(auc),
         "auc_on": "validation" if on_val else "training",

@@ -159,7 +159,8 @@ def fit_site_pathloss(data: LabelledReadings, d0_m: float = 1.78, loss: str = "s
 
 def train_from_readings(data: LabelledReadings, *, seed: int = 0, max_train: int = 1000,
                         holdout: float = 0.3, threshold: str = "youden", per_anchor: bool = True,
-                        progress=None, log=print, created_t_s: float | None = None) -> LosModel:
+                        progress=None, log=print, created_t_s: float | None = None,
+                        sparse: bool = False, n_inducing: int = 200) -> LosModel:
     rng = np.random.default_rng(seed)
     val = spatial_holdout(data.xy_m, rng, holdout) if holdout > 0 else np.zeros(len(data), bool)
     train, valid = data.subset(~val), data.subset(val)
@@ -174,9 +175,10 @@ def train_from_readings(data: LabelledReadings, *, seed: int = 0, max_train: int
         y_val=valid.y if len(valid) else None, threshold=threshold, max_train=max_train, rng=rng,
         anchor_pathloss={a: f.model for a, f in per.items() if not f.is_fallback} if per_anchor else None,
         progress=progress, created_t_s=time.time() if created_t_s is None else created_t_s,
+        sparse=sparse, n_inducing=n_inducing,
     )
     s = model.summary
-    log(f"GPC: {s['n_train']} training points, hyperparameters {s['hyperparameters']}, "
+    log(f"GPC ({s['classifier']}): {s['n_train']} training points, hyperparameters {s['hyperparameters']}, "
         f"EP converged: {s['ep_converged']}")
     log(f"ROC on {s['n_roc']} {s['auc_on']} readings: AUC = {s['auc']:.3f}; "
         f"p_los (max Youden J) = {model.p_los:.3f}")
@@ -234,6 +236,9 @@ def main(argv=None) -> int:
     p.add_argument("--site-out", type=Path,
                    help="also write the site with the fitted path loss (global + per anchor), for ingest")
     p.add_argument("--global-pathloss", action="store_true", help="do not fit per-anchor path loss")
+    p.add_argument("--sparse", action="store_true",
+                   help="train the sparse FITC-EP classifier on every training reading (--max-train ignored)")
+    p.add_argument("--inducing", type=int, default=200, help="inducing inputs of the sparse classifier")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     try:
@@ -245,6 +250,7 @@ def main(argv=None) -> int:
     prog = _Progress()
     model = train_from_readings(data, seed=args.seed, max_train=args.max_train, holdout=args.holdout,
                                 threshold=args.threshold, progress=prog, per_anchor=not args.global_pathloss,
+                                sparse=args.sparse, n_inducing=args.inducing,
                                 log=lambda s: (prog.done() if prog.tty else None, print(s)))
     prog.done()
     args.out.parent.mkdir(parents=True, exist_ok=True)

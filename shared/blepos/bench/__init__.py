@@ -9,6 +9,8 @@ BENCHES = {
     "core": ("blepos.bench.core", "GPC training vs GPy/scikit-learn, surface lookup vs kd-tree, PF throughput"),
     "pipeline": ("blepos.bench.pipeline", "router + 3 services + publisher: max sustained zero-loss scan rate, "
                  "scan-to-pose latency"),
+    "gpc-sparse": ("blepos.bench.gpc_sparse", "sparse FITC-EP vs dense EP classifier on 1,000 and 30,000 "
+                   "points: time and AUC"),
     "fuzz": ("blepos.bench.fuzz", "random and mutated input against the real ingest process: nothing valid lost, "
              "every rejection counted"),
     "soak": ("blepos.bench.soak", "one rate for a long time (default 2,000 scans/s, 1,000 targets, 60 s): "
