@@ -21,7 +21,9 @@ def _build(settings: ClassifierSettings, site, keys):
                                              "model_version": handler.model_version,
                                              "p_los": model.p_los, "wire_grid_n": handler.grid.n})
     # the model's info is answered on query; `blepos tail` and dashboards ask for it
-    return handler, [keys.obs_all()], {"queryables": {keys.model_classifier(): handler.info},
+    # calib/**: labelled readings for online retraining (--retrain-min-new 0 turns retraining off)
+    subs = [keys.obs_all()] + ([keys.calib_all()] if settings.retrain_min_new > 0 else [])
+    return handler, subs, {"queryables": {keys.model_classifier(): handler.info},
                                        "announce": [handler.info]}
 
 
