@@ -10,6 +10,7 @@ import json
 
 import numpy as np
 import pytest
+from zenoh_helpers import router  # noqa: F401 - pytest fixture
 
 from blepos import codec
 from blepos.bus import Incoming
@@ -227,3 +228,72 @@ def test_bad_calib_is_rejected_with_a_reason(site, model, tmp_path):
     b = CalibBatch(target_id="r", t_s=0.0, readings=(CalibReading(anchor_id="zz", rssi_dbm=-70.0, x_m=1.0, y_m=1.0),))
     out = h.handle([_item(keys, b)], 1.0)
     assert out[0].message.reason_code == "unknown_anchor" and h.counters()["rejected"] == 2
+
+
+# ------------------------------------------------------------------ real process, real router
+
+
+@pytest.mark.integration
+def test_classifier_process_retrains_from_calib_stream(router, site, readings, model, tmp_path):  # noqa: F811
+    """The classifier service on a real router: calib batches in, a new model version out on
+    model/classifier, and los messages switching from the old version to the new one."""
+    import threading
+    import time
+
+    import zenoh
+    from zenoh_helpers import client_config, service_output, start_service, stop_service, wait_alive, wait_for
+
+    from blepos.site import save_site
+
+    keys = Keys(site.site_id)
+    site_path, model_path, models_dir = tmp_path / "site.json", tmp_path / "m.npz", tmp_path / "models"
+    save_site(site, site_path)
+    model.save(model_path)
+    v0 = model.version
+    proc = start_service(["blepos.services.classifier", "--site", str(site_path), "--model", str(model_path),
+                          "--connect", router, "--log-format", "text", "--stats-interval-s", "0",
+                          "--retrain-min-new", "3000", "--n-inducing", "60", "--models-dir", str(models_dir)])
+    lock = threading.Lock()
+    infos, los = [], []
+
+    def keep(store, cls):
+        def cb(sample):
+            with lock:
+                store.append(codec.decode(cls, sample.payload.to_bytes(), str(sample.encoding)))
+        return cb
+
+    try:
+        with zenoh.open(client_config(router)) as session:
+            subs = [session.declare_subscriber(keys.model_classifier(), keep(infos, ClassifierModelInfo)),
+                    session.declare_subscriber(keys.los_all(), keep(los, LosObservations))]
+            wait_alive(session, keys, "classifier", proc=proc)
+            t = [0.0]
+
+            def put_obs():
+                t[0] += 1.0
+                session.put(keys.obs("phone"), codec.encode(_obs(t[0])), encoding=codec.ENCODING_MSGPACK)
+
+            assert wait_for(lambda: (put_obs(), bool(los))[1], 30.0, interval=0.2), service_output(proc)
+            for b in _batches(readings):
+                session.put(keys.calib(b.target_id), codec.encode(b), encoding=codec.ENCODING_MSGPACK)
+                put_obs()
+
+            def switched():
+                put_obs()
+                with lock:
+                    return any(i.model_version != v0 for i in infos) and los[-1].model_version != v0
+
+            assert wait_for(switched, 120.0, interval=0.2), service_output(proc)
+            for s in subs:
+                s.undeclare()
+    finally:
+        code = stop_service(proc)
+    assert code == 0, service_output(proc)
+    with lock:
+        v1 = next(i.model_version for i in infos if i.model_version != v0)
+        versions = [m.model_version for m in los]
+    # in arrival order: the old version, then the new one, never back
+    first_new = versions.index(v1)
+    assert set(versions[:first_new]) == {v0} and set(versions[first_new:]) == {v1}
+    assert (models_dir / f"{v1}.npz").exists() and (models_dir / f"{v1}.json").exists()
+    assert LosModel.load(models_dir / f"{v1}.npz").version == v1
