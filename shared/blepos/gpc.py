@@ -58,6 +58,19 @@ _LOW_RANK_MAX_FRAC = 0.3
 _LOG_2PI = np.log(2.0 * np.pi)
 
 
+def write_model_npz(path, meta: dict, own: dict, extra_metadata: dict | None, arrays: dict | None) -> Path:
+    """One model file: ``own`` arrays, ``extra_*`` arrays and the JSON metadata (no pickle)."""
+    if extra_metadata:
+        meta = {**meta, "extra": extra_metadata}
+    payload = {**own, "metadata_json": np.array(json.dumps(meta, default=float))}
+    for k, v in (arrays or {}).items():
+        payload[f"extra_{k}"] = np.asarray(v)
+    path = Path(path)
+    with open(path, "wb") as fh:
+        np.savez_compressed(fh, **payload)
+    return path
+
+
 def _blas_limit(n_threads: int | None):
     """Limit BLAS threads inside a block (threadpoolctl); None leaves them as they are."""
     if n_threads is None:
@@ -833,20 +846,8 @@ class GPClassifier:
     def save(self, path, extra_metadata: dict | None = None, arrays: dict | None = None) -> Path:
         """Write an .npz with the training data, EP sites and JSON metadata (no pickle)."""
         self._require_fit()
-        meta = self.metadata()
-        if extra_metadata:
-            meta["extra"] = extra_metadata
-        payload = {
-            "X": self.X_, "y": self.y_,
-            "tau_tilde": self.ep_.tau_tilde, "nu_tilde": self.ep_.nu_tilde,
-            "metadata_json": np.array(json.dumps(meta)),
-        }
-        for k, v in (arrays or {}).items():
-            payload[f"extra_{k}"] = np.asarray(v)
-        path = Path(path)
-        with open(path, "wb") as fh:
-            np.savez_compressed(fh, **payload)
-        return path
+        return write_model_npz(path, self.metadata(), {"X": self.X_, "y": self.y_, "tau_tilde": self.ep_.tau_tilde,
+                                                        "nu_tilde": self.ep_.nu_tilde}, extra_metadata, arrays)
 
     @classmethod
     def load(cls, path) -> "GPClassifier":

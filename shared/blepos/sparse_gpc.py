@@ -41,6 +41,7 @@ from .gpc import (
     _cholesky_lower,
     ep_posterior_low_rank,
     se_ard_kernel,
+    write_model_npz,
 )
 
 __all__ = ["SparseGPClassifier", "select_inducing"]
@@ -273,17 +274,8 @@ class SparseGPClassifier:
 
     def save(self, path, extra_metadata: dict | None = None, arrays: dict | None = None) -> Path:
         self._require_fit()
-        meta = self.metadata()
-        if extra_metadata:
-            meta["extra"] = extra_metadata
-        payload = {"Z": self.Z_, "w": self._pred["w"], "P": self._pred["P"],
-                   "metadata_json": np.array(json.dumps(meta, default=float))}
-        for k, v in (arrays or {}).items():
-            payload[f"extra_{k}"] = np.asarray(v)
-        path = Path(path)
-        with open(path, "wb") as fh:
-            np.savez_compressed(fh, **payload)
-        return path
+        return write_model_npz(path, self.metadata(), {"Z": self.Z_, "w": self._pred["w"], "P": self._pred["P"]},
+                               extra_metadata, arrays)
 
     @classmethod
     def load_with_extras(cls, path):
