@@ -179,7 +179,24 @@ service_stats = st.builds(
                              max_size=10),
 )
 
+opt_small = st.none() | small
+beacon_health = st.builds(
+    S.BeaconHealth,
+    anchor_id=ids,
+    t_s=t_s,
+    status=st.sampled_from(S.HEALTH_STATUSES),
+    reasons=st.lists(st.text(max_size=50), max_size=3).map(tuple),
+    readings=st.integers(0, 2**40),
+    last_seen_t_s=st.none() | t_s,
+    unheard_expected_s=st.floats(0, 1e7),
+    los_rate=st.none() | prob,
+    los_rate_baseline=st.none() | prob,
+    residual_db=opt_small,
+    residual_baseline_db=opt_small,
+)
+
 ALL_MESSAGES = {
+    "BeaconHealth": beacon_health,
     "ScanReport": scan_reports,
     "Observations": observations,
     "LosObservations": los_observations(),

@@ -13,7 +13,7 @@ key                                    builder             payload
 ``{p}/{site}/calib/{target}``          ``Keys.calib``      CalibBatch
 ``{p}/{site}/errors/{service}``        ``Keys.errors``     ErrorReport
 ``{p}/{site}/alive/{service}/{id}``    ``Keys.alive``      liveliness token
-``{p}/{site}/health/{anchor}``         ``Keys.health``     (reserved)
+``{p}/{site}/health/{anchor}``         ``Keys.health``     BeaconHealth
 ``{p}/{site}/stats/{service}/{id}``    ``Keys.stats``      ServiceStats (queryable)
 =====================================  ==================  ====================
 

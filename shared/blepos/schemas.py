@@ -26,11 +26,13 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from .keys import KeyChunk, Keys
 
 __all__ = [
+    "HEALTH_STATUSES",
     "MAX_READINGS",
     "REASON_CODES",
     "RSSI_MAX_DBM",
     "RSSI_MIN_DBM",
     "UNCLASSIFIED",
+    "BeaconHealth",
     "CalibBatch",
     "CalibReading",
     "ClassifierModelInfo",
@@ -433,6 +435,34 @@ class CalibBatch(Message):
 
     def key_id(self) -> tuple[str, ...]:
         return (self.target_id,)
+
+
+# --------------------------------------------------------------------------- health
+
+HEALTH_STATUSES = ("ok", "degraded", "silent", "drifting", "unknown")
+
+
+class BeaconHealth(Message):
+    """One anchor's health as the localizer sees it, on ``health/{anchor}`` (blepos.health)."""
+
+    key_kind: ClassVar[str] = "health"
+
+    anchor_id: KeyChunk
+    t_s: TimeS = Field(description="time of the newest epoch behind these numbers, s")
+    status: Literal["ok", "degraded", "silent", "drifting", "unknown"] = Field(
+        description="silent: unheard where it should be heard; drifting: residual below its baseline; "
+        "degraded: judged NLOS far more often than its baseline; unknown: never heard nor expected")
+    reasons: tuple[Annotated[str, Field(max_length=200)], ...] = Field(default=(), max_length=8)
+    readings: int = Field(ge=0, description="readings seen from this anchor")
+    last_seen_t_s: TimeS | None = None
+    unheard_expected_s: float = Field(ge=0.0, description="unheard while the pose said it should be heard, s")
+    los_rate: Probability | None = Field(default=None, description="share judged LOS (EWMA)")
+    los_rate_baseline: Probability | None = None
+    residual_db: float | None = Field(default=None, description="RSSI minus the predicted RSSI at the pose (EWMA), dB")
+    residual_baseline_db: float | None = None
+
+    def key_id(self) -> tuple[str, ...]:
+        return (self.anchor_id,)
 
 
 # --------------------------------------------------------------------------- errors
