@@ -40,7 +40,7 @@ def site() -> Site:
 
 def _handler(site, seed, **kw) -> LocalizerHandler:
     settings = LocalizerSettings(**{"variant": "PFG-C", "n_particles": 200, "fallback_timeout_s": 0.5,
-                                    "idle_timeout_s": 10.0, **kw})
+                                    "idle_timeout_s": 10.0, "health_interval_s": 0.0, **kw})
     return LocalizerHandler(site, KEYS, settings, rng=np.random.default_rng(seed))
 
 

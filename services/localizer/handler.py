@@ -38,7 +38,8 @@ from blepos import codec
 from blepos.bus import LIVELINESS_DELETE, LIVELINESS_PUT, Incoming, Outgoing, Rejections
 from blepos.keys import KeyParseError, Keys
 from blepos.pf import VARIANTS, make_config
-from blepos.schemas import UNCLASSIFIED, ClassifierModelInfo, LosObservations, Observations, PoseEstimate
+from blepos.health import BeaconHealthTracker
+from blepos.schemas import UNCLASSIFIED, BeaconHealth, ClassifierModelInfo, LosObservations, Observations, PoseEstimate
 from blepos.settings import BusSettings
 from blepos.site import Site
 from blepos.surface import Grid
@@ -70,6 +71,8 @@ class LocalizerSettings(BusSettings):
     idle_timeout_s: float = Field(60.0, gt=0.0, description="evict a target's filter after this long without input, s")
     max_targets: int = Field(100_000, ge=1, description="filters kept; the least recently updated are evicted")
     seed: int | None = Field(None, description="random seed (default: fresh entropy)")
+    health_interval_s: float = Field(
+        5.0, ge=0.0, description="publish each anchor's BeaconHealth on health/{anchor} every N s (0: never)")
     batch_linger_s: float = Field(
         0.003, ge=0.0,
         description="wall clock: woken from idle by one input, wait this long for more before filtering, s; "
@@ -119,6 +122,8 @@ class LocalizerHandler:
         self.tracker = Tracker(self.cfg, site.anchor_positions(), (b.xmin_m, b.xmax_m, b.ymin_m, b.ymax_m),
                                rng if rng is not None else np.random.default_rng(self.settings.seed))
         self.targets: dict[str, _Target] = {}
+        self.health = BeaconHealthTracker.for_site(site)
+        self._next_health_s: float | None = None
         self.model_p_los: dict[str, float] = {}
         self.rejections = Rejections(SERVICE, keys)
         self.instance_id = self.settings.instance_id
@@ -303,7 +308,9 @@ class LocalizerHandler:
                     self.tracker.cfg = dataclasses.replace(self.tracker.cfg, p_los=p)
             results = self.tracker.update([e for e, _, _ in this])
             for (e, msg, t_recv), res in zip(this, results):
-                out.append(self._pose(res, msg, e, now_s, t_recv))
+                o = self._pose(res, msg, e, now_s, t_recv)
+                out.append(o)
+                self._update_health(o.message, msg)
         self._evict_over_capacity()
         return out
 
@@ -327,6 +334,24 @@ class LocalizerHandler:
             self.n["poses_unclassified"] += 1
         return Outgoing(pose.key_expr(self.keys), pose)
 
+    def _update_health(self, pose: PoseEstimate, msg) -> None:
+        sd = float(np.sqrt(max(pose.cov_xy_m2[0][0] + pose.cov_xy_m2[1][1], 0.0) / 2.0))
+        nlos = set(pose.anchors_nlos) if pose.classifier_version != UNCLASSIFIED else None
+        self.health.update(pose.target_id, pose.t_s, pose.x_m, pose.y_m, sd,
+                           {r.anchor_id: r.rssi_dbm for r in msg.readings if r.anchor_id in self.anchor_index}, nlos)
+
+    def health_messages(self) -> list[Outgoing]:
+        """Every anchor's BeaconHealth now (what :meth:`tick` publishes every ``health_interval_s``)."""
+        out = []
+        for a, r in self.health.report().items():
+            msg = BeaconHealth(anchor_id=a, t_s=max(self.health.t_s, 0.0), status=r["status"],
+                               reasons=tuple(x[:200] for x in r["reasons"][:8]), readings=r["readings"],
+                               last_seen_t_s=r["last_seen_t_s"], unheard_expected_s=r["unheard_expected_s"],
+                               los_rate=r["los_rate"], los_rate_baseline=r["los_rate_baseline"],
+                               residual_db=r["residual_db"], residual_baseline_db=r["residual_baseline_db"])
+            out.append(Outgoing(msg.key_expr(self.keys), msg))
+        return out
+
     def cfg_plain_name(self) -> str:
         return self.variant.removesuffix("-C")
 
@@ -346,6 +371,10 @@ class LocalizerHandler:
 
     def tick(self, now_s: float) -> list[Outgoing]:
         out = self._filter(self._expire_pending(now_s), now_s if np.isfinite(now_s) else 0.0)
+        if self.settings.health_interval_s > 0 and np.isfinite(now_s) and self.health.epochs:
+            if self._next_health_s is None or now_s >= self._next_health_s:
+                out += self.health_messages()
+                self._next_health_s = now_s + self.settings.health_interval_s
         if np.isfinite(now_s):
             for tid in [t for t, st in self.targets.items()
                         if now_s - st.last_input_wall > self.settings.idle_timeout_s and not st.pending_obs]:
