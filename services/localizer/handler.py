@@ -71,6 +71,9 @@ class LocalizerSettings(BusSettings):
     idle_timeout_s: float = Field(60.0, gt=0.0, description="evict a target's filter after this long without input, s")
     max_targets: int = Field(100_000, ge=1, description="filters kept; the least recently updated are evicted")
     seed: int | None = Field(None, description="random seed (default: fresh entropy)")
+    health_max_epochs_per_s: int = Field(
+        100, ge=1, description="epochs per second of data time that feed the beacon-health numbers "
+        "(the rest are filtered as usual, just not counted for health)")
     health_interval_s: float = Field(
         5.0, ge=0.0, description="publish each anchor's BeaconHealth on health/{anchor} every N s (0: never)")
     batch_linger_s: float = Field(
@@ -124,6 +127,7 @@ class LocalizerHandler:
         self.targets: dict[str, _Target] = {}
         self.health = BeaconHealthTracker.for_site(site)
         self._next_health_s: float | None = None
+        self._health_sec, self._health_n = None, 0
         self.model_p_los: dict[str, float] = {}
         self.rejections = Rejections(SERVICE, keys)
         self.instance_id = self.settings.instance_id
@@ -132,7 +136,7 @@ class LocalizerHandler:
         self.n = {"los_received": 0, "obs_received": 0, "poses_published": 0, "poses_unclassified": 0,
                   "obs_superseded": 0, "duplicates_skipped": 0, "fallback_switches": 0,
                   "classified_switches": 0, "evicted": 0, "model_infos": 0, "not_owned": 0,
-                  "handed_over": 0, "membership_changes": 0}
+                  "handed_over": 0, "membership_changes": 0, "health_epochs_skipped": 0}
 
     # --------------------------------------------------------------- inputs
     def _target(self, target_id: str, now_s: float) -> _Target:
@@ -335,6 +339,16 @@ class LocalizerHandler:
         return Outgoing(pose.key_expr(self.keys), pose)
 
     def _update_health(self, pose: PoseEstimate, msg) -> None:
+        # at most health_max_epochs_per_s epochs per second of data time feed the health numbers: a
+        # few hundred readings a second per site are plenty for 30 s averages, and at 2,000 scans/s
+        # over 1,000 targets the tracker would otherwise cost ~25 % of the localizer's CPU
+        sec = int(pose.t_s)
+        if sec != self._health_sec:
+            self._health_sec, self._health_n = sec, 0
+        if self._health_n >= self.settings.health_max_epochs_per_s:
+            self.n["health_epochs_skipped"] += 1
+            return
+        self._health_n += 1
         sd = float(np.sqrt(max(pose.cov_xy_m2[0][0] + pose.cov_xy_m2[1][1], 0.0) / 2.0))
         nlos = set(pose.anchors_nlos) if pose.classifier_version != UNCLASSIFIED else None
         self.health.update(pose.target_id, pose.t_s, pose.x_m, pose.y_m, sd,
