@@ -25,6 +25,7 @@ passed schema validation can always be put into a key.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Annotated, NamedTuple
 
@@ -65,6 +66,12 @@ KINDS: dict[str, int] = {
 }
 
 
+# every printable ASCII character but space and _FORBIDDEN; first character not '@'
+_VALID_CHUNK = re.compile(
+    "(?!@)[" + "".join(re.escape(chr(c)) for c in range(0x21, 0x7F) if chr(c) not in _FORBIDDEN)
+    + "]{1,%d}" % MAX_CHUNK_LEN)
+
+
 def chunk_problem(s: object) -> str | None:
     """Why ``s`` is not a valid single key chunk, or None when it is.
 
@@ -75,6 +82,10 @@ def chunk_problem(s: object) -> str | None:
     """
     if not isinstance(s, str):
         return f"must be a string, got {type(s).__name__}"
+    # fast path (every id of every message passes here): one compiled match, the loop below only
+    # runs to name the problem of an invalid id
+    if _VALID_CHUNK.fullmatch(s) is not None:
+        return None
     if not s:
         return "must not be empty"
     if len(s) > MAX_CHUNK_LEN:
