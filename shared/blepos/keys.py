@@ -25,6 +25,7 @@ passed schema validation can always be put into a key.
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 from typing import Annotated, NamedTuple
@@ -135,6 +136,17 @@ def _arg(s: str) -> str:
     return check_chunk(s)
 
 
+@functools.lru_cache(maxsize=65536)
+def _build_key(base: str, kind: str, chunks: tuple[str, ...]) -> str:
+    """``{base}/{kind}/{chunks...}``, checked; cached (a service builds the same keys again and
+    again, one per message; an invalid id raises and is not cached)."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown key kind {kind!r}; known: {sorted(KINDS)}")
+    if len(chunks) != KINDS[kind]:
+        raise ValueError(f"kind {kind!r} takes {KINDS[kind]} chunk(s), got {len(chunks)}")
+    return "/".join((base, kind, *(_arg(c) for c in chunks)))
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions for one site under one prefix.
@@ -164,11 +176,7 @@ class Keys:
 
     def key(self, kind: str, *chunks: str) -> str:
         """Generic builder: ``{prefix}/{site}/{kind}/{chunks...}``."""
-        if kind not in KINDS:
-            raise ValueError(f"unknown key kind {kind!r}; known: {sorted(KINDS)}")
-        if len(chunks) != KINDS[kind]:
-            raise ValueError(f"kind {kind!r} takes {KINDS[kind]} chunk(s), got {len(chunks)}")
-        return "/".join((self.base, kind, *(_arg(c) for c in chunks)))
+        return _build_key(self.base, kind, chunks)
 
     def all(self, kind: str) -> str:
         """``{prefix}/{site}/{kind}/**``: everything of one kind."""
