@@ -394,7 +394,7 @@ def test_empty_scan_is_accepted():
 def test_settings_defaults_and_validation():
     s = IngestSettings()
     assert (s.window_s, s.reorder_s, s.idle_flush_s, s.dedup_window, s.max_sources, s.max_future_s, s.targets) == (
-        None, 0.1, 0.5, 4096, 100_000, 300.0, None)
+        None, 0.1, 0.5, 64, 100_000, 300.0, None)
     with pytest.raises(ValueError):
         IngestSettings(targets=["a/b"])
     with pytest.raises(ValueError):

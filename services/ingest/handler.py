@@ -107,7 +107,9 @@ class IngestSettings(BusSettings):
     idle_flush_s: float = Field(
         0.5, gt=0.0, description="wall clock: flush everything pending when no scan was accepted for this long, s"
     )
-    dedup_window: int = Field(4096, ge=1, description="sequence numbers remembered per source for de-duplication")
+    dedup_window: int = Field(
+        64, ge=1, description="sequence numbers remembered per source for de-duplication (a copy comes within "
+        "a few scans: 64 is 9 s at 7 Hz; at 100,000 sources 4,096 each would be ~40 GB)")
     max_sources: int = Field(
         100_000, ge=1, description="sources (and targets) kept in memory; the least recently seen are evicted"
     )
