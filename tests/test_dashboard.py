@@ -116,6 +116,20 @@ def test_state_health_from_tokens_and_reports(site):
     assert not h["classifier"]["alive"] and h["classifier"]["down_since_s"] is None
 
 
+def test_state_keeps_the_newest_beacon_health(site):
+    from blepos.schemas import BeaconHealth
+
+    keys = Keys(site.site_id)
+    st = DashboardState(site, keys)
+    a = site.anchor_ids()[0]
+    samples = [RawSample("health", keys.health(a), codec.encode(BeaconHealth(
+        anchor_id=a, t_s=t, status=status, readings=n, unheard_expected_s=0.0)), codec.ENCODING_MSGPACK, 1.0)
+        for t, status, n in ((10.0, "ok", 5), (20.0, "drifting", 9), (15.0, "ok", 7))]
+    assert apply_samples(st, samples) == []
+    b = st.health(30.0)["beacons"]
+    assert list(b) == [a] and b[a]["status"] == "drifting" and b[a]["readings"] == 9  # the late t=15 lost
+
+
 def test_apply_samples_rejects_with_a_reason(site):
     keys = Keys(site.site_id)
     st = DashboardState(site, keys)
@@ -157,6 +171,8 @@ _FINAL_JS = """() => {
     conn: document.getElementById('conn').textContent,
     walls: document.querySelectorAll('#layer-walls line').length,
     anchors: [...document.querySelectorAll('#layer-anchors g.anchor')].map(a => a.dataset.anchor).sort(),
+    beaconHealth: Object.fromEntries([...document.querySelectorAll('#layer-anchors g.anchor')]
+      .map(a => [a.dataset.anchor, a.dataset.health || null])),
     services: rows,
     counts: document.getElementById('counts').textContent,
   };
@@ -226,6 +242,16 @@ def test_live_map_in_chromium(site, tmp_path):
                     api_poses = _get_json(url + "api/poses")
                     api_site = _get_json(url + "api/site")
                     health = _get_json(url + "api/health")
+                    # beacon health (the localizer's health/{anchor}): the map shows each anchor's status
+                    assert wait_for(lambda: len(_get_json(url + "api/health")["beacons"]) == len(site.anchors),
+                                    timeout=30), _get_json(url + "api/health")["beacons"]
+
+                    def beacon_status_shown() -> bool:
+                        want = {a: b["status"] for a, b in _get_json(url + "api/health")["beacons"].items()}
+                        return page.evaluate(_FINAL_JS)["beaconHealth"] == want
+
+                    assert wait_for(beacon_status_shown, timeout=20), (
+                        page.evaluate(_FINAL_JS)["beaconHealth"], _get_json(url + "api/health")["beacons"])
                     ARTIFACTS.mkdir(exist_ok=True)
                     shot = ARTIFACTS / "dashboard.png"
                     page.screenshot(path=str(shot))

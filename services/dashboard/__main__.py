@@ -122,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         subs = [session.declare_subscriber(keys.pose_all(), _on_data(inbox, "pose")),
                 session.declare_subscriber(keys.model_classifier(), _on_data(inbox, "model")),
                 session.declare_subscriber(keys.errors_all(), _on_data(inbox, "errors")),
+                session.declare_subscriber(keys.health_all(), _on_data(inbox, "health")),
                 session.liveliness().declare_subscriber(keys.alive_all(), _on_alive(inbox), history=True)]
         feeder = threading.Thread(target=_feed, args=(session, keys, state, inbox, stop), name="feed", daemon=True)
         feeder.start()

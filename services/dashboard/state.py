@@ -21,7 +21,7 @@ from typing import Any
 
 from blepos import codec
 from blepos.keys import KeyParseError, Keys
-from blepos.schemas import ClassifierModelInfo, ErrorReport, PoseEstimate
+from blepos.schemas import BeaconHealth, ClassifierModelInfo, ErrorReport, PoseEstimate
 from blepos.site import Site
 
 __all__ = ["DashboardState", "Inbox", "RawSample", "apply_samples", "ellipse_2sigma", "site_json"]
@@ -126,8 +126,10 @@ class DashboardState:
         self._alive: dict[str, dict[str, float]] = {}  # service -> instance -> since (wall)
         self._last_seen: dict[str, float] = {}  # service -> wall time its last token went away
         self._errors: dict[str, dict] = {}  # service -> latest report summary
+        self._beacons: dict[str, dict] = {}  # anchor -> latest BeaconHealth (localizer)
         self._health_version = 0
-        self.counts = {"poses": 0, "models": 0, "alive_events": 0, "error_reports": 0, "rejected": 0}
+        self.counts = {"poses": 0, "models": 0, "alive_events": 0, "error_reports": 0, "rejected": 0,
+                       "beacon_health": 0}
         self.rejected_by_reason: dict[str, int] = {}
 
     # ------------------------------------------------------------ updates
@@ -182,6 +184,16 @@ class DashboardState:
             self.counts["error_reports"] += 1
             self._errors[rep.service] = {"count_rejected_total": rep.count_rejected_total,
                                          "last_reason": rep.reason_code, "last_detail": rep.detail, "t_s": rep.t_s}
+            self._health_version = self._bump()
+
+    def apply_beacon(self, h: BeaconHealth) -> None:
+        """The localizer's health report of one anchor (the newest wins)."""
+        with self._lock:
+            self.counts["beacon_health"] += 1
+            old = self._beacons.get(h.anchor_id)
+            if old is not None and h.t_s < old["t_s"]:
+                return
+            self._beacons[h.anchor_id] = h.model_dump(mode="json")
             self._health_version = self._bump()
 
     def reject(self, reason: str) -> None:
@@ -253,10 +265,11 @@ class DashboardState:
                     "errors": self._errors.get(name),
                 })
             return {"site_id": self.keys.site, "services": services, "targets": len(self._targets),
+                    "beacons": {a: dict(b) for a, b in sorted(self._beacons.items())},
                     "counts": dict(self.counts), "rejected_by_reason": dict(self.rejected_by_reason)}
 
 
-_DECODERS = {"pose": PoseEstimate, "model": ClassifierModelInfo, "errors": ErrorReport}
+_DECODERS = {"pose": PoseEstimate, "model": ClassifierModelInfo, "errors": ErrorReport, "health": BeaconHealth}
 
 
 def apply_samples(state: DashboardState, samples: list[RawSample]) -> list[tuple[RawSample, codec.DecodeError]]:
@@ -282,6 +295,8 @@ def apply_samples(state: DashboardState, samples: list[RawSample]) -> list[tuple
             state.apply_pose(msg, s.t_recv_s)
         elif isinstance(msg, ClassifierModelInfo):
             state.apply_model(msg)
+        elif isinstance(msg, BeaconHealth):
+            state.apply_beacon(msg)
         else:
             state.apply_error(msg)
     return failed

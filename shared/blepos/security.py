@@ -12,8 +12,8 @@ ingest      subscribe ``scan/**``; put ``obs/**``, ``errors/ingest``
 classifier  subscribe ``obs/**``, ``calib/**``; put ``los/**``,
             ``model/**``, ``errors/classifier``; answer ``model/**``
 localizer   subscribe ``los/**``, ``obs/**``, ``model/**``; put
-            ``pose/**``, ``errors/localizer``; ask ``model/**``
-dashboard   subscribe ``pose/**``, ``model/**``, ``errors/**``; read the
+            ``pose/**``, ``health/**``, ``errors/localizer``; ask ``model/**``
+dashboard   subscribe ``pose/**``, ``model/**``, ``errors/**``, ``health/**``; read the
             liveliness tokens and the services' ``stats``
 ops         subscribe and ask everything, publish nothing (`blepos tail`)
 ==========  =============================================================
@@ -88,10 +88,10 @@ def _role_rules(role: str, prefix: str) -> list[dict]:
         return [*subscribe("obs/**", "calib/**"), *publish("los/**", "model/**", "errors/classifier"),
                 *answer("model/**"), *alive("classifier")]
     if role == "localizer":
-        return [*subscribe("los/**", "obs/**", "model/**"), *publish("pose/**", "errors/localizer"),
+        return [*subscribe("los/**", "obs/**", "model/**"), *publish("pose/**", "health/**", "errors/localizer"),
                 *ask("model/**"), *alive("localizer"), *watch_alive("alive/localizer/*")]
     if role == "dashboard":
-        return [*subscribe("pose/**", "model/**", "errors/**"), *ask("model/**", "stats/**"),
+        return [*subscribe("pose/**", "model/**", "errors/**", "health/**"), *ask("model/**", "stats/**"),
                 *watch_alive("alive/**"), *alive("dashboard")]
     if role == "ops":
         return [*subscribe("**"), *ask("**"), *watch_alive("alive/**")]

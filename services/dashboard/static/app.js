@@ -110,8 +110,21 @@ function render() {
       for (const a of t.anchors_nlos) nlosAnchors.add(a);
     }
   }
+  const beacons = (S.health && S.health.beacons) || {};
   for (const g of document.querySelectorAll("#layer-anchors g.anchor")) {
     g.classList.toggle("nlos", nlosAnchors.has(g.dataset.anchor));
+    // beacon health from the localizer (health/{anchor}): ok, degraded, drifting, silent, unknown
+    const b = beacons[g.dataset.anchor];
+    const status = b ? b.status : "none";
+    if (g.dataset.health !== status) {
+      g.dataset.health = status;
+      for (const c of [...g.classList]) if (c.startsWith("health-")) g.classList.remove(c);
+      g.classList.add(`health-${status}`);
+      let t = g.querySelector("title");
+      if (!t) t = el("title", {}, g);
+      t.textContent = b ? `${g.dataset.anchor}: ${b.status}${b.reasons.length ? " (" + b.reasons.join("; ") + ")" : ""}`
+        : g.dataset.anchor;
+    }
   }
   renderTables(now);
   S.lastRender = now;
