@@ -89,6 +89,9 @@ services:
       <<: *healthcheck
       test: ["CMD", "python", "-m", "blepos.services.healthcheck", "classifier"]
 
+  # Scale out: `docker compose up -d --scale localizer=3`. The replicas share the targets by
+  # rendezvous hashing over their liveliness tokens (each replica's instance id is its own hostname
+  # and pid) and take over a dead replica's targets (docs/scaling.md). Or set `deploy.replicas`.
   localizer:
     <<: *blepos
     command: ["blepos", "localizer"]
