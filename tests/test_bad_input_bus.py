@@ -25,7 +25,8 @@ from collections import Counter
 import msgpack
 import pytest
 import zenoh
-from zenoh_helpers import BusRecorder, client_config, router, service_output, start_cli, stop_service, wait_alive, wait_for  # noqa: F401
+from zenoh_helpers import (  # noqa: F401 - router is a fixture
+    BusRecorder, client_config, router, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching)
 
 from blepos import codec
 from blepos.bench.pipeline import bench_site
@@ -120,6 +121,11 @@ def test_mixed_stream_of_bad_and_valid_scans(router, tmp_path):  # noqa: F811 - 
         with zenoh.open(client_config(router)) as session:
             bus = BusRecorder(session, keys)
             wait_alive(session, keys, "ingest", proc=proc)
+            # its token can reach us before its subscription does; a client drops puts that match no
+            # subscriber it knows of, so wait until one matches a scan key
+            probe = session.declare_publisher(keys.scan("t1"))
+            wait_matching(probe)
+            probe.undeclare()
             for key, payload, _ in samples:
                 session.put(key, payload)
             n_scans = len(samples)

@@ -12,7 +12,7 @@ import time
 
 import pytest
 import zenoh
-from zenoh_helpers import client_config, free_port, service_output, start_cli, stop_service, wait_alive, wait_for
+from zenoh_helpers import client_config, free_port, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching
 
 from blepos import codec
 from blepos.bench.pipeline import bench_site
@@ -39,7 +39,9 @@ def test_two_meshed_routers_carry_a_site_across(tmp_path):
         with zenoh.open(client_config(ep_a)) as session:
             wait_alive(session, keys, "ingest", proc=procs["ingest"])  # its token crossed the mesh
             session.declare_subscriber(keys.obs_all(), lambda s: got.append(s.payload.to_bytes()))
-            time.sleep(0.5)
+            probe = session.declare_publisher(keys.scan("phone1"))
+            wait_matching(probe)  # ingest's subscription has crossed the mesh to this session
+            probe.undeclare()
             ids = site.anchor_ids()
             for k in range(10):
                 scan = ScanReport(source_id="phone1", kind="receiver", t_s=time.time(), seq=k + 1,

@@ -20,7 +20,8 @@ from collections import Counter
 import numpy as np
 import pytest
 import zenoh
-from zenoh_helpers import client_config, free_port, service_output, start_cli, start_router, stop_service, wait_for
+from zenoh_helpers import (
+    client_config, free_port, service_output, start_cli, start_router, stop_service, wait_for, wait_matching)
 
 from blepos import codec
 from blepos.bench.pipeline import Phones, bench_site
@@ -79,6 +80,9 @@ def test_two_localizers_share_targets_and_hand_over(tmp_path):
             assert wait_for(lambda: check() or (instances("loc-a") == 2 and instances("loc-b") == 2), 60), \
                 {n: service_output(p)[-1500:] for n, p in procs.items()}
             assert wait_for(lambda: _stats(session, keys, "ingest", "*") is not None, 30)
+            probe = session.declare_publisher(keys.scan(names[0]))
+            wait_matching(probe)  # this session knows ingest's subscription (unmatched puts are dropped)
+            probe.undeclare()
 
             def run_rounds(t_rel0: float) -> set:
                 epochs = set()

@@ -19,7 +19,7 @@ import time
 
 import pytest
 import zenoh
-from zenoh_helpers import free_port, service_output, start_cli, start_router, stop_service, wait_alive, wait_for
+from zenoh_helpers import free_port, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching
 
 from blepos import codec
 from blepos.bus import zenoh_config
@@ -108,7 +108,11 @@ def test_acl_lets_the_pipeline_work_and_blocks_the_rest(tmp_path):
                                 readings=(ScanReading(id="intruder", rssi_dbm=-60.0),))
             dash.put(sneaky.key_expr(keys), codec.encode(sneaky))
 
-            # allowed: the gateway's scans go through the whole pipeline to the dashboard
+            # allowed: the gateway's scans go through the whole pipeline to the dashboard (first wait
+            # until the gateway's session knows ingest's subscription: a client drops unmatched puts)
+            probe = gw.declare_publisher(keys.scan(rec.scans[0].source_id))
+            wait_matching(probe)
+            probe.undeclare()
             assert replay(gw, keys, rec, speed=0) == len(rec.scans)
             assert wait_for(lambda: len(dash_poses) >= 50, 60), \
                 str((len(seen_obs), len(dash_poses), _all_stats(ops, keys).get("ingest")))
