@@ -15,11 +15,13 @@ filter interpolates it at each particle's distance (:func:`interp_curves`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-__all__ = ["DecisionSurface", "Grid", "interp_curves", "interp_regular"]
+__all__ = ["DecisionSurface", "Grid", "interp_curves", "interp_regular", "training_domain"]
 
 # Defaults cover BLE: receivers report down to about -105 dBm; indoor links are < 30 m.
 DEFAULT_RSSI_RANGE_DBM = (-110.0, -30.0)
@@ -95,6 +97,25 @@ def interp_curves(curves: np.ndarray, grid: Grid, distance_m: np.ndarray) -> np.
     v1 *= u
     v1 += v0
     return v1
+
+
+def training_domain(X: np.ndarray, rssi_step_db: float = DEFAULT_RSSI_STEP_DB,
+                    distance_step_m: float = DEFAULT_DISTANCE_STEP_M) -> dict[str, Any]:
+    """Decision-surface grid covering the training inputs X (n, 2) [rssi_dbm, distance_m], rounded out to the steps.
+
+    Returns keyword arguments of :meth:`DecisionSurface.from_classifier`.
+    Lookups outside are clamped to the edge (the nearest stored point, as the
+    paper's kd-tree answers), not extrapolated by the GP.
+    """
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    r0 = math.floor(lo[0] / rssi_step_db) * rssi_step_db
+    r1 = math.ceil(hi[0] / rssi_step_db) * rssi_step_db
+    d0 = max(0.0, math.floor(lo[1] / distance_step_m) * distance_step_m)
+    d1 = math.ceil(hi[1] / distance_step_m) * distance_step_m
+    r1 = max(r1, r0 + rssi_step_db)
+    d1 = max(d1, d0 + distance_step_m)
+    return {"rssi_range_dbm": (r0, r1), "distance_range_m": (d0, d1), "rssi_step_db": rssi_step_db,
+            "distance_step_m": distance_step_m}
 
 
 class DecisionSurface:

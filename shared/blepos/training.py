@@ -24,6 +24,7 @@ from .pathloss import PathLossModel, fit_per_anchor, fit_pathloss
 from .recording import read_recording
 from .schemas import PathLossParams
 from .site import Site, load_site, save_site
+from .surface import training_domain
 
 
 @dataclass
@@ -160,7 +161,18 @@ def fit_site_pathloss(data: LabelledReadings, d0_m: float = 1.78, loss: str = "s
 def train_from_readings(data: LabelledReadings, *, seed: int = 0, max_train: int = 1000,
                         holdout: float = 0.3, threshold: str = "youden", per_anchor: bool = True,
                         progress=None, log=print, created_t_s: float | None = None,
-                        sparse: bool = False, n_inducing: int = 200) -> LosModel:
+                        sparse: bool = False, n_inducing: int = 200,
+                        surface_domain: str = "training") -> LosModel:
+    """Path loss + GPC from labelled readings, ROC on a spatial hold-out.
+
+    surface_domain: "training" samples the decision surface over the training
+    readings' RSSI and distance range only, clamped outside (what the paper's
+    kd-tree of classifier outputs does; the GP left to extrapolate beyond the
+    calibration distances accepts far, weak readings: docs/paper_experiment.md);
+    "full" samples the default 0-30 m x -110..-30 dBm box.
+    """
+    if surface_domain not in ("training", "full"):
+        raise ValueError(f"surface_domain must be 'training' or 'full', got {surface_domain!r}")
     rng = np.random.default_rng(seed)
     val = spatial_holdout(data.xy_m, rng, holdout) if holdout > 0 else np.zeros(len(data), bool)
     train, valid = data.subset(~val), data.subset(val)
@@ -176,7 +188,9 @@ def train_from_readings(data: LabelledReadings, *, seed: int = 0, max_train: int
         anchor_pathloss={a: f.model for a, f in per.items() if not f.is_fallback} if per_anchor else None,
         progress=progress, created_t_s=time.time() if created_t_s is None else created_t_s,
         sparse=sparse, n_inducing=n_inducing,
+        surface_kw=training_domain(train.X) if surface_domain == "training" else None,
     )
+    model.summary["surface_domain"] = surface_domain
     s = model.summary
     log(f"GPC ({s['classifier']}): {s['n_train']} training points, hyperparameters {s['hyperparameters']}, "
         f"EP converged: {s['ep_converged']}")
@@ -239,6 +253,9 @@ def main(argv=None) -> int:
     p.add_argument("--sparse", action="store_true",
                    help="train the sparse FITC-EP classifier on every training reading (--max-train ignored)")
     p.add_argument("--inducing", type=int, default=200, help="inducing inputs of the sparse classifier")
+    p.add_argument("--surface-domain", choices=["training", "full"], default="training",
+                   help="sample the decision surface over the training readings only, clamped outside "
+                        "(default), or over the full 0-30 m box (the GP then extrapolates)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     try:
@@ -251,6 +268,7 @@ def main(argv=None) -> int:
     model = train_from_readings(data, seed=args.seed, max_train=args.max_train, holdout=args.holdout,
                                 threshold=args.threshold, progress=prog, per_anchor=not args.global_pathloss,
                                 sparse=args.sparse, n_inducing=args.inducing,
+                                surface_domain=args.surface_domain,
                                 log=lambda s: (prog.done() if prog.tty else None, print(s)))
     prog.done()
     args.out.parent.mkdir(parents=True, exist_ok=True)

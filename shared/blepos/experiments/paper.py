@@ -59,7 +59,7 @@ from ..metrics import mean_se, percentiles, roc_auc, roc_curve
 from ..model import LosModel, train_los_model
 from ..pathloss import PathLossFit, PathLossModel, fit_pathloss
 from ..schemas import ScanReport
-from ..surface import DecisionSurface, interp_curves
+from ..surface import DecisionSurface, interp_curves, training_domain
 from ..sim import DEFAULT_FAILURES, CalibRound, RadioModel, calibration_rounds, office_site, robot_trajectory
 from ..sim import simulate_scans
 
@@ -175,24 +175,6 @@ def fit_calibration_pathloss(rounds: dict[str, CalibRound], d0_m: float = 1.78) 
     los = [r for r in rounds.values() if np.all(r.los)]
     return fit_pathloss(np.concatenate([r.rssi_dbm for r in los]), np.concatenate([r.distance_m for r in los]),
                         d0_m=d0_m)
-
-
-def training_domain(X: np.ndarray, rssi_step_db: float = 0.5, distance_step_m: float = 0.1) -> dict[str, Any]:
-    """Decision-surface grid covering the training inputs X (n, 2) [rssi_dbm, distance_m], rounded out to the steps.
-
-    Returns keyword arguments of :meth:`DecisionSurface.from_classifier`.
-    Lookups outside are clamped to the edge (the nearest stored point, as the
-    paper's kd-tree answers), not extrapolated by the GP.
-    """
-    lo, hi = X.min(axis=0), X.max(axis=0)
-    r0 = math.floor(lo[0] / rssi_step_db) * rssi_step_db
-    r1 = math.ceil(hi[0] / rssi_step_db) * rssi_step_db
-    d0 = max(0.0, math.floor(lo[1] / distance_step_m) * distance_step_m)
-    d1 = math.ceil(hi[1] / distance_step_m) * distance_step_m
-    r1 = max(r1, r0 + rssi_step_db)
-    d1 = max(d1, d0 + distance_step_m)
-    return {"rssi_range_dbm": (r0, r1), "distance_range_m": (d0, d1), "rssi_step_db": rssi_step_db,
-            "distance_step_m": distance_step_m}
 
 
 @dataclass
