@@ -29,6 +29,7 @@ from .metrics import roc_auc
 from .model import LosModel, train_los_model
 from .schemas import CalibBatch
 from .site import Site
+from .surface import training_domain
 from .training import LabelledReadings, fit_site_pathloss, link_geometry
 
 __all__ = ["CalibBuffer", "RetrainConfig", "RetrainResult", "accept", "holdout_auc", "retrain"]
@@ -201,7 +202,8 @@ def retrain(data: dict[str, np.ndarray], current: LosModel, cfg: RetrainConfig, 
         cand = train_los_model(Xt, yt, glob.model, X_val=Xv, y_val=yv, max_train=max(len(yt), 1), rng=rng,
                                sparse=sparse, n_inducing=cfg.n_inducing,
                                gpc_kw=None if sparse else (cfg.gpc_kw or None),
-                               anchor_pathloss=current.anchor_pathloss, created_t_s=created_t_s)
+                               anchor_pathloss=current.anchor_pathloss, created_t_s=created_t_s,
+                               surface_kw=training_domain(Xt))  # clamped outside the data, as `blepos train`
     except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
         return RetrainResult(False, "train_failed", detail=f"{type(exc).__name__}: {exc}", **base)
     auc_cand = holdout_auc(cand, Xv, yv)
