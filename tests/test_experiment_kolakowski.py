@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,17 +20,10 @@ import pytest
 from blepos import geometry, pf
 from blepos.experiments import kolakowski as exk
 from blepos.walls import WallConstraint, WallCountMap, WallIndex, apply_walls, crossing_any, inside_outline
+from data_helpers import KOLAKOWSKI_DIR, needs_kolakowski
 
-DATA_DIR = Path(
-    os.environ.get(
-        "BLEPOS_KOLAKOWSKI_DIR",
-        Path(__file__).resolve().parents[2] / "shared" / "datasets" / "kolakowski_ble_calib2021",
-    )
-)
-needs_data = pytest.mark.skipif(
-    not (DATA_DIR / "anchors.csv").is_file() and not os.environ.get("CI"),
-    reason=f"the raw Kolakowski data set is not at {DATA_DIR} (set BLEPOS_KOLAKOWSKI_DIR)",
-)
+DATA_DIR = KOLAKOWSKI_DIR
+needs_data = needs_kolakowski
 
 # a unit room [0, 4] x [0, 3] with an interior wall x = 2 from y = 0 to 2 (a doorway above y = 2)
 ROOM = np.array([

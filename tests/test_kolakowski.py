@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,19 +18,10 @@ from blepos.datasets import cli as datasets_cli
 from blepos.datasets import kolakowski as kol
 from blepos.recording import read_recording
 from blepos.site import Site, load_site
+from data_helpers import KOLAKOWSKI_DIR, needs_kolakowski
 
-DATA_DIR = Path(
-    os.environ.get(
-        "BLEPOS_KOLAKOWSKI_DIR",
-        Path(__file__).resolve().parents[2] / "shared" / "datasets" / "kolakowski_ble_calib2021",
-    )
-)
-# A checkout without ../shared (a user's clone) skips the tests on the raw files; in CI
-# (CI=true, where shared/ is always beside the clone) they run, so a missing data set fails.
-needs_data = pytest.mark.skipif(
-    not (DATA_DIR / "anchors.csv").is_file() and not os.environ.get("CI"),
-    reason=f"the raw Kolakowski data set is not at {DATA_DIR} (set BLEPOS_KOLAKOWSKI_DIR)",
-)
+DATA_DIR = KOLAKOWSKI_DIR
+needs_data = needs_kolakowski
 
 TRACKS = {"calibration": kol.CALIBRATION_CSV, "robot": kol.ROBOT_CSV, "walk": kol.WALK_CSV}
 ROWS = {"calibration": 4104, "robot": 719, "walk": 876}
