@@ -223,42 +223,56 @@ class LowRankKernel:
         return int(self.G.shape[1])
 
 
-def low_rank_kernel(
-    X: np.ndarray, lengthscales, signal_std: float, *, jitter: float = 1e-8,
-    tol: float = 1e-8, max_rank: int | None = None,
-) -> LowRankKernel | None:
-    """Pivoted Cholesky of the SE-ARD K(X, X) (greedy largest-residual pivots).
+def pivoted_cholesky(X: np.ndarray, lengthscales, signal_std: float, tol: float, max_rank: int):
+    """Greedy pivoted Cholesky of the SE-ARD K(X, X), largest residual variance first.
 
-    Stops when every residual variance is <= tol * sf^2; returns None when that
-    needs more than ``max_rank`` pivots (the caller then uses the dense K).
-    Cost O(n m^2) and only m kernel columns; K itself is never formed.
+    Stops when every residual variance is <= tol * sf^2 or after ``max_rank``
+    pivots. Returns (Gt (m, n) with K ~= Gt^T Gt, pivot indices (m,), residual
+    variances (n,), converged: whether the tolerance was reached). Cost O(n m^2)
+    and m kernel columns; K itself is never formed.
     """
     X = np.asarray(X, dtype=float)
     n = X.shape[0]
-    max_rank = n if max_rank is None else min(int(max_rank), n)
+    max_rank = min(int(max_rank), n)
     Xs = X / np.asarray(lengthscales, dtype=float)
     sf2 = float(signal_std) ** 2
     resid = np.full(n, sf2)
     Gt = np.empty((max_rank, n))
+    piv = np.empty(max_rank, dtype=int)
     thr = tol * sf2
     m = 0
     while True:
         p = int(np.argmax(resid))
         if resid[p] <= thr:
-            break
+            return Gt[:m], piv[:m], resid, True
         if m == max_rank:
-            return None
+            return Gt[:m], piv[:m], resid, False
         col = np.exp(-0.5 * ((Xs - Xs[p]) ** 2).sum(1))
         col *= sf2
         if m:
             col -= Gt[:m, p] @ Gt[:m]
         col /= np.sqrt(resid[p])
-        Gt[m] = col
+        Gt[m], piv[m] = col, p
         resid -= col * col
         resid[p] = 0.0
         np.maximum(resid, 0.0, out=resid)
         m += 1
-    return LowRankKernel(np.ascontiguousarray(Gt[:m].T), resid + jitter * sf2)
+
+
+def low_rank_kernel(
+    X: np.ndarray, lengthscales, signal_std: float, *, jitter: float = 1e-8,
+    tol: float = 1e-8, max_rank: int | None = None,
+) -> LowRankKernel | None:
+    """K(X, X) as G G^T + diag(lam) by :func:`pivoted_cholesky` to ``tol``.
+
+    Returns None when that needs more than ``max_rank`` pivots (the caller then
+    uses the dense K).
+    """
+    n = np.asarray(X).shape[0]
+    Gt, _, resid, ok = pivoted_cholesky(X, lengthscales, signal_std, tol, n if max_rank is None else max_rank)
+    if not ok:
+        return None
+    return LowRankKernel(np.ascontiguousarray(Gt.T), resid + jitter * float(signal_std) ** 2)
 
 
 @dataclass

@@ -40,6 +40,7 @@ from .gpc import (
     _blas_limit,
     _cholesky_lower,
     ep_posterior_low_rank,
+    pivoted_cholesky,
     se_ard_kernel,
     write_model_npz,
 )
@@ -51,27 +52,9 @@ FORMAT_VERSION = 1
 
 
 def select_inducing(X: np.ndarray, lengthscales, signal_std: float, m: int) -> np.ndarray:
-    """Indices of ``m`` inducing inputs among X by pivoted Cholesky (largest residual first)."""
-    X = np.asarray(X, dtype=float)
-    n = X.shape[0]
-    m = min(int(m), n)
-    Xs = X / np.asarray(lengthscales, dtype=float)
-    resid = np.full(n, float(signal_std) ** 2)
-    Gt = np.empty((m, n))
-    piv = np.empty(m, dtype=int)
-    for k in range(m):
-        p = int(np.argmax(resid))
-        if resid[p] <= 1e-12 * signal_std**2:
-            return piv[:k]
-        col = signal_std**2 * np.exp(-0.5 * ((Xs - Xs[p]) ** 2).sum(1))
-        if k:
-            col -= Gt[:k, p] @ Gt[:k]
-        col /= np.sqrt(resid[p])
-        Gt[k], piv[k] = col, p
-        resid -= col * col
-        resid[p] = 0.0
-        np.maximum(resid, 0.0, out=resid)
-    return piv
+    """Indices of at most ``m`` inducing inputs among X by pivoted Cholesky (largest residual first;
+    fewer when every residual variance is below 1e-12 sf^2 already)."""
+    return pivoted_cholesky(X, lengthscales, signal_std, 1e-12, m)[1]
 
 
 class _Fitc:
