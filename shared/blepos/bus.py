@@ -239,12 +239,7 @@ class ServiceRuntime:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # never block here: copy out and hand over
-        item = Incoming(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time())
-        try:
-            self._queue.put_nowait(item)
-            self.received += 1
-        except queue.Full:
-            self.overflow += 1
+        self.submit(Incoming(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time()))
 
     def submit(self, item: Incoming) -> bool:
         """Queue an input that did not come through Zenoh (see :class:`Input`); never blocks.
@@ -261,10 +256,7 @@ class ServiceRuntime:
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         kind = LIVELINESS_DELETE if sample.kind == zenoh.SampleKind.DELETE else LIVELINESS_PUT
-        try:
-            self._queue.put_nowait(Incoming(str(sample.key_expr), b"", kind, time.time()))
-        except queue.Full:
-            self.overflow += 1
+        self.submit(Incoming(str(sample.key_expr), b"", kind, time.time()))
 
     def counters(self) -> dict[str, Any]:
         return {
@@ -338,12 +330,7 @@ class ServiceRuntime:
             for reply in session.get(key, timeout=timeout_s):
                 if reply.ok is not None:
                     s = reply.ok
-                    item = Incoming(str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time())
-                    try:
-                        self._queue.put_nowait(item)
-                        self.received += 1
-                    except queue.Full:
-                        self.overflow += 1
+                    self.submit(Incoming(str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time()))
         except Exception:  # noqa: BLE001 - nobody answering is normal at start
             log.info("initial query got no answer", extra={"event": "query", "key": key})
 
