@@ -193,6 +193,9 @@ beacon_health = st.builds(
     los_rate_baseline=st.none() | prob,
     residual_db=opt_small,
     residual_baseline_db=opt_small,
+    revisit_residual_db=opt_small,
+    revisit_los_change=st.none() | st.floats(-1.0, 1.0),
+    revisit_cells=st.integers(0, 2**20),
 )
 
 ALL_MESSAGES = {

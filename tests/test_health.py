@@ -1,12 +1,19 @@
 """Beacon health (issue 8, part 3) on the simulator's failing beacons, through the real localizer handler.
 
-blepos.sim's default scenario (seed 0) has b17 dead all along and b12 losing
-0.05 dB/s from t = 60 s (14.5 dB by the end, 350 s). Measured with the
-defaults of blepos.health.HealthConfig: b17 silent (unheard for 22 s where the
-pose says it should be heard), b12 drifting (residual 8 dB below its
-baseline); of the 18 healthy beacons 13 ok, none silent, 1 degraded and 4
-drifting (false alarms: their residuals at LOS positions swing 6-11 dB as the
-robot passes people and shadowing, see the report in the commit).
+blepos.sim's default scenario has b17 dead all along and b12 losing 0.05 dB/s
+from t = 60 s (by at most 40 dB). Here the robot patrols its 70 m route three
+times (there, back, there: 1,050 s), so every place is revisited. Measured on
+seeds 0-2 (probe in the commit that added the revisit test), with the defaults
+of blepos.health.HealthConfig:
+
+- b17 silent on every seed;
+- b12's revisit residual (same places, 120 s or more later) reaches -26.5 to
+  -30.7 dB before it falls silent;
+- the 18 healthy beacons' revisit residuals stay within -8.0..+13.7 dB, so
+  with drift_db = 10 none is ever flagged drifting. The old criterion (the
+  residual's EWMA against the anchor's first 150 residuals, 5 dB) flagged 4
+  of 18 on one pass: along a route, shadowing moves a healthy beacon's
+  residual by as much as a weak battery does.
 """
 
 from __future__ import annotations
@@ -42,26 +49,63 @@ def test_silence_counts_only_where_expected():
     assert tr.report()["a"]["unheard_expected_s"] == 0.0 and tr.epochs_ignored == 1
 
 
-def test_drift_below_baseline_is_flagged():
-    tr = BeaconHealthTracker(["a"], [[0, 0, 1]], [(-60, 2, 1)], 1.0, HealthConfig(baseline_n=50, tau_s=10.0))
-    rng = np.random.default_rng(0)
-    pred = float(tr.predicted_rssi_dbm(3.0, 0.0)[0][0])
-    for k in range(400):
-        drop = -0.05 * max(0.0, k - 100)  # 0.05 dB per epoch (1 s) after 100 s: 15 dB at the end
-        tr.update("t", float(k), 3.0, 0.0, 0.5, {"a": pred + drop + rng.normal(0, 2)}, set())
-        if k == 150:
-            assert tr.report()["a"]["status"] == "ok"  # 2.5 dB below: within drift_db
-    r = tr.report()["a"]
-    assert r["status"] == "drifting" and r["residual_db"] - r["residual_baseline_db"] < -10.0
+def _loop_walk(tr, offsets_db, drop_db, n_laps=8, dwell=12, noise_db=2.0, seed=0):
+    """Walk a loop of places (one epoch per second, ``dwell`` epochs at each); the beacon's reading at
+    place k is the site's prediction + offsets_db[k] (static shadowing) + drop_db(t) + noise. Returns
+    the report after each lap."""
+    rng = np.random.default_rng(seed)
+    places = [(1.0 + 2.5 * k, 0.5) for k in range(len(offsets_db))]  # each in its own 2 m cell
+    t, reports = 0.0, []
+    for _ in range(n_laps):
+        for (x, y), off in zip(places, offsets_db):
+            pred = float(tr.predicted_rssi_dbm(x, y)[0][0])
+            for _ in range(dwell):
+                tr.update("t", t, x, y, 0.5, {"a": pred + off + drop_db(t) + rng.normal(0, noise_db)}, set())
+                t += 1.0
+        reports.append(tr.report()["a"])
+    return reports
 
 
-@pytest.fixture(scope="module")
-def health():
-    sc = make_scenario(0)
+def test_static_shadowing_is_not_drift():
+    # +-10 dB from place to place (shadowing is a property of the place): a healthy beacon stays ok, and
+    # its revisit residual is near 0 although its residual swings by 20 dB along the loop
+    offsets = [10.0, -10.0, 4.0, -6.0, 8.0, -9.0]
+    tr = BeaconHealthTracker(["a"], [[0, 0, 1]], [(-50, 2, 1)], 1.0)
+    reps = _loop_walk(tr, offsets, lambda t: 0.0)
+    assert all(r["status"] == "ok" for r in reps)
+    judged = [r for r in reps if r["revisit_residual_db"] is not None]
+    assert len(judged) >= 4 and all(abs(r["revisit_residual_db"]) < 1.5 for r in judged)
+    assert judged[-1]["revisit_cells"] == len(offsets)
+
+
+def test_drift_at_revisited_places_is_flagged():
+    # the same loop, the beacon losing 0.05 dB/s from t = 100 s: at the end (576 s) 23.8 dB weaker; the
+    # window's comparisons (the last 200 s) are then 13.8-23.8 dB weaker than the places' first readings
+    offsets = [10.0, -10.0, 4.0, -6.0, 8.0, -9.0]
+    tr = BeaconHealthTracker(["a"], [[0, 0, 1]], [(-50, 2, 1)], 1.0)
+    reps = _loop_walk(tr, offsets, lambda t: -0.05 * max(0.0, t - 100.0))
+    assert reps[1]["status"] == "ok"  # 144 s: not judged yet (no place revisited 120 s later)
+    r = reps[-1]
+    assert r["status"] == "drifting" and -24.0 < r["revisit_residual_db"] < -13.5, r
+    assert "weaker than before" in r["reasons"][0]
+
+
+def test_too_few_places_give_no_verdict():
+    # revisits of 3 places (min_cells 4): no verdict however large the drop
+    tr = BeaconHealthTracker(["a"], [[0, 0, 1]], [(-50, 2, 1)], 1.0)
+    reps = _loop_walk(tr, [0.0, 0.0, 0.0], lambda t: -0.1 * t, n_laps=20)
+    assert all(r["revisit_residual_db"] is None and r["status"] == "ok" for r in reps)
+
+
+@pytest.fixture(scope="module", params=[0, 1])
+def health(request):
+    sc = make_scenario(request.param, laps=3)
     site, keys = sc.site, Keys(sc.site.site_id)
     X = np.concatenate([np.column_stack([r.rssi_dbm, r.distance_m]) for r in sc.calibration.values()])
     y = np.concatenate([np.where(r.los, 1.0, -1.0) for r in sc.calibration.values()])
     idx = np.random.default_rng(0).choice(len(y), 400, replace=False)
+    # the surface over the training readings (the default): sampled out to 30 m, the GP's extrapolation
+    # accepted far, weak readings and the filter got lost (5-21 m median error on these runs)
     model = train_los_model(X[idx], y[idx], PathLossModel(), max_train=400, rng=np.random.default_rng(1),
                             gpc_kw={"n_restarts": 0})
     ing = IngestHandler(site, keys, IngestSettings(max_future_s=None))
@@ -86,14 +130,20 @@ def test_failing_beacons_of_the_simulator(health):
     last = {o.message.anchor_id: o.message for o in published}
     assert set(last) == set(sc.site.anchor_ids())
     assert all(o.key == keys.health(o.message.anchor_id) for o in published)
-    # every 5 s of the run (350 s): about 70 rounds of 20 anchors
-    assert 60 * 20 <= len(published) <= 72 * 20
-    status = {a: m.status for a, m in last.items()}
-    assert status["b17"] == "silent" and last["b17"].readings == 0
-    assert status["b12"] == "drifting"
-    healthy = {a: s for a, s in status.items() if a not in ("b12", "b17")}
-    assert "silent" not in healthy.values()
-    assert sum(s == "ok" for s in healthy.values()) >= 12, healthy
-    # b12 was ok before its drift had built up (baseline from its first readings)
-    b12 = [o.message for o in published if o.message.anchor_id == "b12"]
-    assert next(m for m in b12 if m.t_s >= 60.0).status == "ok"
+    # every 5 s of the run (1,050 s): about 210 rounds of 20 anchors
+    assert 200 * 20 <= len(published) <= 212 * 20
+    by_anchor = {a: [o.message for o in published if o.message.anchor_id == a] for a in last}
+    assert last["b17"].status == "silent" and last["b17"].readings == 0
+    # b12: ok until its drift has built up, then drifting (by at least drift_db at the places revisited),
+    # and silent at the end, when 40 dB down it is no longer heard where it should be
+    b12 = by_anchor["b12"]
+    first = next(k for k, m in enumerate(b12) if m.status == "drifting")
+    assert all(m.status == "ok" for m in b12[:first] if m.t_s >= 60.0)
+    assert b12[first].revisit_residual_db < -10.0 and b12[first].revisit_cells >= 4
+    assert last["b12"].status in ("drifting", "silent")
+    # no healthy beacon is ever flagged drifting or silent, in any of the ~210 reports
+    for a, msgs in by_anchor.items():
+        if a not in ("b12", "b17"):
+            assert not {m.status for m in msgs} & {"drifting", "silent"}, (a, [m.reasons for m in msgs])
+    healthy_last = {a: m.status for a, m in last.items() if a not in ("b12", "b17")}
+    assert sum(s == "ok" for s in healthy_last.values()) >= 16, healthy_last

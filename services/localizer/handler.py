@@ -362,7 +362,9 @@ class LocalizerHandler:
                                reasons=tuple(x[:200] for x in r["reasons"][:8]), readings=r["readings"],
                                last_seen_t_s=r["last_seen_t_s"], unheard_expected_s=r["unheard_expected_s"],
                                los_rate=r["los_rate"], los_rate_baseline=r["los_rate_baseline"],
-                               residual_db=r["residual_db"], residual_baseline_db=r["residual_baseline_db"])
+                               residual_db=r["residual_db"], residual_baseline_db=r["residual_baseline_db"],
+                               revisit_residual_db=r["revisit_residual_db"],
+                               revisit_los_change=r["revisit_los_change"], revisit_cells=r["revisit_cells"])
             out.append(Outgoing(msg.key_expr(self.keys), msg))
         return out
 
@@ -379,6 +381,7 @@ class LocalizerHandler:
 
     def _evict(self, tid: str, handed_over: bool = False) -> None:
         self.targets.pop(tid, None)
+        self.health.forget(tid)
         if tid in self.tracker:
             self.tracker.evict(tid)
         self.n["handed_over" if handed_over else "evicted"] += 1

@@ -7,18 +7,30 @@ Per anchor, from each filtered epoch (the pose estimate and the readings it used
   over its first ``baseline_n`` readings (its own baseline);
 - **residual**: measured RSSI minus the RSSI the site predicts at the pose
   estimate (path loss at the distance to the anchor, minus the attenuation of
-  the site's walls on the way), dB; an EWMA over ``tau_s`` against the
-  mean of its first ``baseline_n`` residuals. A weak battery lowers every
-  reading, so the residual's EWMA falls below its baseline: *drifting* when
-  by more than ``drift_db``;
+  the site's walls on the way), dB; reported as an EWMA over ``tau_s`` and
+  the mean of its first ``baseline_n`` residuals;
+- **revisit residual** (like with like): the pose's place, on a grid of
+  ``cell_m`` squares, keeps the mean of the anchor's first
+  ``cell_baseline_n`` residuals there. A reading in a place whose baseline is
+  at least ``revisit_after_s`` old is compared with it; the median of those
+  differences over the last ``compare_window_s``, once they come from at least
+  ``min_cells`` places, is the revisit residual. A weak battery lowers every
+  reading everywhere: *drifting* when the revisit residual is below
+  ``-drift_db``. Comparing like with like matters: shadowing is a property
+  of the place, so along a route a healthy beacon's residual swings by
+  ±10 dB (its EWMA against its first readings raised false alarms on 4 of
+  the simulator's 18 healthy beacons), while at the same place it stays
+  within a few dB (tests/test_health.py);
 - **silence**: time the anchor went unheard while the pose says it should be
   heard (path-loss RSSI at the pose above ``audible_dbm``): *silent* after
   ``silent_after_s`` of that. An anchor never heard and never expected is
   *unknown*;
 - **rejection rate**: the share of readings judged NLOS among those the
   site's walls say are LOS at the pose (so that walking behind a wall does
-  not count), EWMA against its baseline: *degraded* when higher by more than
-  ``reject_rise``.
+  not count), reported as an EWMA and its first ``baseline_n``; compared like
+  with like as the residual (each place's first LOS share against the
+  recent ones there): *degraded* when the NLOS share at revisited places
+  rose by more than ``reject_rise``.
 
 Without the walls in the prediction, the residual and the NLOS share of a
 healthy beacon swing by 10 dB and 0.8 as the target walks behind walls
@@ -27,12 +39,16 @@ track the beacon, not the place.
 
 Only epochs whose pose standard deviation is below ``max_pose_sd_m`` count
 (a filter still converging says little about a beacon). Status precedence:
-silent > drifting > degraded > ok. Pure: times are the epochs' t_s.
+silent > drifting > degraded > ok. A site walked once never revisits a place,
+so drift and degradation need a route that comes back (a patrol, a day of
+people walking the same corridors); until then they stay ok. Memory: at most
+``max_cells`` places per anchor. Pure: times are the epochs' t_s.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from collections.abc import Callable
 from typing import Any, Literal
@@ -50,9 +66,16 @@ class HealthConfig:
     """Thresholds of the health status (dB, s, shares)."""
 
     tau_s: float = 30.0  # EWMA time constant, s
-    baseline_n: int = 150  # readings in an anchor's baseline
-    drift_db: float = 5.0  # residual EWMA this far below baseline: drifting
-    reject_rise: float = 0.35  # NLOS share EWMA this far above baseline: degraded
+    baseline_n: int = 150  # readings in an anchor's overall baseline (reported, not judged)
+    drift_db: float = 10.0  # revisit residual this far below zero: drifting
+    reject_rise: float = 0.35  # NLOS share at revisited places this much higher: degraded
+    cell_m: float = 2.0  # side of a place, m
+    cell_baseline_n: int = 10  # readings in a place's baseline
+    revisit_after_s: float = 120.0  # a place's baseline must be this old to be compared with
+    compare_window_s: float = 200.0  # revisit differences kept, s
+    min_cells: int = 4  # places the differences must come from before any verdict
+    min_comparisons: int = 20  # and at least this many differences
+    max_cells: int = 4096  # places kept per anchor
     silent_after_s: float = 10.0  # expected but unheard this long: silent
     audible_dbm: float = -80.0  # path-loss RSSI at the pose above this: the anchor should be heard
     max_pose_sd_m: float = 2.0  # epochs with a less certain pose are ignored
@@ -60,6 +83,21 @@ class HealthConfig:
     def __post_init__(self) -> None:
         if self.tau_s <= 0 or self.baseline_n < 1 or self.silent_after_s <= 0 or self.max_pose_sd_m <= 0:
             raise ValueError("need tau_s > 0, baseline_n >= 1, silent_after_s > 0, max_pose_sd_m > 0")
+        if (self.cell_m <= 0 or self.cell_baseline_n < 1 or self.compare_window_s <= 0 or self.min_cells < 1
+                or self.max_cells < 1):
+            raise ValueError("need cell_m > 0, cell_baseline_n >= 1, compare_window_s > 0, min_cells >= 1, "
+                             "max_cells >= 1")
+
+
+@dataclass
+class _Place:
+    """One anchor's baseline at one place: its first residuals and LOS judgements there."""
+
+    res_sum: float = 0.0
+    res_n: int = 0
+    los_sum: float = 0.0
+    los_n: int = 0
+    t_last_s: float = 0.0  # time of the newest baseline reading
 
 
 @dataclass
@@ -82,6 +120,12 @@ class AnchorHealth:
     _los_n: int = 0
     _t_res: float | None = None
     _t_los: float | None = None
+    places: dict = field(default_factory=dict)  # (i, j) cell -> _Place
+    # same-place differences, newest last: (t_s, residual - place's, LOS - place's share or nan, cell)
+    revisits: deque = field(default_factory=lambda: deque(maxlen=20_000))
+    revisit_residual_db: float | None = None
+    revisit_los_change: float | None = None
+    revisit_cells: int = 0
     status: Status = "unknown"
     reasons: list[str] = field(default_factory=list)
 
@@ -157,6 +201,7 @@ class BeaconHealthTracker:
             return
         self.epochs += 1
         pred, walls = self.predicted_rssi_dbm(x_m, y_m)
+        cell = (math.floor(x_m / cfg.cell_m), math.floor(y_m / cfg.cell_m))
         for i in np.nonzero(pred >= cfg.audible_dbm)[0]:
             st = self.anchors[self.ids[i]]
             st.expected_ever = True
@@ -176,8 +221,9 @@ class BeaconHealthTracker:
                 st.residual_baseline_db = st._res_sum / st._res_n
             st.residual_ewma_db = _ewma(st.residual_ewma_db, res, t_s - (st._t_res or t_s), cfg.tau_s)
             st._t_res = t_s
+            los = math.nan if nlos is None else (0.0 if a in nlos else 1.0)
+            self._revisit(st, cell, t_s, res, los)
             if nlos is not None:
-                los = 0.0 if a in nlos else 1.0
                 st.classified += 1
                 if st._los_n < cfg.baseline_n:
                     st._los_sum += los
@@ -185,6 +231,46 @@ class BeaconHealthTracker:
                     st.los_rate_baseline = st._los_sum / st._los_n
                 st.los_rate_ewma = _ewma(st.los_rate_ewma, los, t_s - (st._t_los or t_s), cfg.tau_s)
                 st._t_los = t_s
+
+    def forget(self, target_id: str) -> None:
+        """Drop what is kept per target (its previous epoch time): call when the target is gone."""
+        self._t_prev.pop(target_id, None)
+
+    def _revisit(self, st: AnchorHealth, cell: tuple[int, int], t_s: float, res: float, los: float) -> None:
+        """Build the place's baseline, or compare with it once it is old enough."""
+        cfg = self.cfg
+        pl = st.places.get(cell)
+        if pl is None:
+            if len(st.places) >= cfg.max_cells:
+                return
+            pl = st.places[cell] = _Place()
+        if pl.res_n < cfg.cell_baseline_n:
+            pl.res_sum += res
+            pl.res_n += 1
+            if not math.isnan(los):
+                pl.los_sum += los
+                pl.los_n += 1
+            pl.t_last_s = t_s
+            return
+        if t_s - pl.t_last_s < cfg.revisit_after_s:
+            return  # the same visit (or too soon after it): not a revisit
+        d_los = los - pl.los_sum / pl.los_n if pl.los_n and not math.isnan(los) else math.nan
+        st.revisits.append((t_s, res - pl.res_sum / pl.res_n, d_los, cell))
+        while st.revisits and st.revisits[0][0] < t_s - cfg.compare_window_s:
+            st.revisits.popleft()
+
+    def _revisit_numbers(self, st: AnchorHealth) -> None:
+        """The revisit residual and LOS change (None until enough places were revisited)."""
+        cfg = self.cfg
+        while st.revisits and st.revisits[0][0] < self.t_s - cfg.compare_window_s:
+            st.revisits.popleft()
+        st.revisit_cells = len({r[3] for r in st.revisits})
+        st.revisit_residual_db = st.revisit_los_change = None
+        if st.revisit_cells >= cfg.min_cells and len(st.revisits) >= cfg.min_comparisons:
+            st.revisit_residual_db = float(np.median([r[1] for r in st.revisits]))
+            d_los = [r[2] for r in st.revisits if not math.isnan(r[2])]
+            if len(d_los) >= cfg.min_comparisons:
+                st.revisit_los_change = float(np.mean(d_los))
 
     def _status(self, st: AnchorHealth) -> tuple[Status, list[str]]:
         cfg = self.cfg
@@ -195,14 +281,14 @@ class BeaconHealthTracker:
         if st.readings == 0:
             return ("unknown", ["never heard, never expected"]) if not st.expected_ever else ("ok", reasons)
         status: Status = "ok"
-        full = st._res_n >= cfg.baseline_n
-        if full and st.residual_ewma_db is not None and (
-                st.residual_ewma_db - st.residual_baseline_db < -cfg.drift_db):
-            reasons.append(f"residual {st.residual_ewma_db:.1f} dB vs baseline {st.residual_baseline_db:.1f} dB")
+        self._revisit_numbers(st)
+        if st.revisit_residual_db is not None and st.revisit_residual_db < -cfg.drift_db:
+            reasons.append(f"{-st.revisit_residual_db:.1f} dB weaker than before at {st.revisit_cells} places "
+                           f"revisited in the last {cfg.compare_window_s:.0f} s")
             status = "drifting"
-        if st._los_n >= cfg.baseline_n and st.los_rate_ewma is not None and (
-                st.los_rate_baseline - st.los_rate_ewma > cfg.reject_rise):
-            reasons.append(f"NLOS share {1 - st.los_rate_ewma:.2f} vs baseline {1 - st.los_rate_baseline:.2f}")
+        if st.revisit_los_change is not None and -st.revisit_los_change > cfg.reject_rise:
+            reasons.append(f"judged NLOS {-st.revisit_los_change:.2f} more often than before at "
+                           f"{st.revisit_cells} places revisited")
             if status == "ok":
                 status = "degraded"
         return status, reasons
@@ -219,5 +305,7 @@ class BeaconHealthTracker:
                 "unheard_expected_s": st.unheard_expected_s,
                 "los_rate": st.los_rate_ewma, "los_rate_baseline": st.los_rate_baseline,
                 "residual_db": st.residual_ewma_db, "residual_baseline_db": st.residual_baseline_db,
+                "revisit_residual_db": st.revisit_residual_db, "revisit_los_change": st.revisit_los_change,
+                "revisit_cells": st.revisit_cells,
             }
         return out

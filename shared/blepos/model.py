@@ -23,7 +23,7 @@ from .sparse_gpc import FORMAT as SPARSE_FORMAT
 from .sparse_gpc import SparseGPClassifier
 from .metrics import choose_threshold, roc_auc, roc_curve
 from .pathloss import PathLossModel
-from .surface import DecisionSurface, Grid, interp_regular
+from .surface import DecisionSurface, Grid, interp_regular, training_domain
 
 __all__ = ["LosModel", "load_classifier_with_extras", "train_los_model"]
 
@@ -128,6 +128,7 @@ def train_los_model(
     max_train: int = 1000,
     rng: np.random.Generator,
     surface_kw: dict | None = None,
+    surface_domain: str = "training",
     gpc_kw: dict | None = None,
     anchor_pathloss: dict[str, PathLossModel] | None = None,
     progress=None,
@@ -142,7 +143,17 @@ def train_los_model(
     classifier (:mod:`blepos.sparse_gpc`) with ``n_inducing`` inducing inputs
     on every point. The ROC and p_los come from (X_val, y_val) when given,
     else from the training points (stated in the summary).
+
+    The decision surface: ``surface_kw`` (keyword arguments of
+    :meth:`DecisionSurface.from_classifier`) when given; else
+    ``surface_domain="training"`` samples it over the training readings
+    (:func:`blepos.surface.training_domain`, clamped outside: beyond its data
+    the GP extrapolates to p(LOS) near 0.5-0.8, which accepts far, weak
+    readings; docs/paper_experiment.md) and ``"full"`` over blepos' default
+    grid (-110..-30 dBm, 0-30 m).
     """
+    if surface_domain not in ("training", "full"):
+        raise ValueError(f"surface_domain must be 'training' or 'full', got {surface_domain!r}")
     X = np.asarray(X, float)
     y = np.asarray(y, float)
     n_all = len(y)
@@ -157,7 +168,9 @@ def train_los_model(
             Xt, yt, progress=progress)
     else:
         clf = GPClassifier(random_state=seed, **(gpc_kw or {})).fit(Xt, yt, progress=progress)
-    surface = DecisionSurface.from_classifier(clf, **(surface_kw or {}))
+    if surface_kw is None:
+        surface_kw = training_domain(X) if surface_domain == "training" else {}
+    surface = DecisionSurface.from_classifier(clf, **surface_kw)
     on_val = X_val is not None and y_val is not None and len(y_val) > 0
     Xr, yr = (np.asarray(X_val, float), np.asarray(y_val, float)) if on_val else (Xt, yt)
     score = surface.lookup(Xr[:, 0], Xr[:, 1])

@@ -450,8 +450,9 @@ class BeaconHealth(Message):
     anchor_id: KeyChunk
     t_s: TimeS = Field(description="time of the newest epoch behind these numbers, s")
     status: Literal["ok", "degraded", "silent", "drifting", "unknown"] = Field(
-        description="silent: unheard where it should be heard; drifting: residual below its baseline; "
-        "degraded: judged NLOS far more often than its baseline; unknown: never heard nor expected")
+        description="silent: unheard where it should be heard; drifting: weaker than before at the places "
+        "revisited; degraded: judged NLOS far more often than before at the places revisited; unknown: never "
+        "heard nor expected")
     reasons: tuple[Annotated[str, Field(max_length=200)], ...] = Field(default=(), max_length=8)
     readings: int = Field(ge=0, description="readings seen from this anchor")
     last_seen_t_s: TimeS | None = None
@@ -460,6 +461,12 @@ class BeaconHealth(Message):
     los_rate_baseline: Probability | None = None
     residual_db: float | None = Field(default=None, description="RSSI minus the predicted RSSI at the pose (EWMA), dB")
     residual_baseline_db: float | None = None
+    revisit_residual_db: float | None = Field(
+        default=None, description="median of (residual - the place's first residuals) at the places revisited "
+        "lately, dB; None until enough places were revisited")
+    revisit_los_change: float | None = Field(
+        default=None, ge=-1.0, le=1.0, description="change of the LOS share at the places revisited lately")
+    revisit_cells: int = Field(default=0, ge=0, description="places behind the revisit numbers")
 
     def key_id(self) -> tuple[str, ...]:
         return (self.anchor_id,)

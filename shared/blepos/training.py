@@ -188,7 +188,7 @@ def train_from_readings(data: LabelledReadings, *, seed: int = 0, max_train: int
         anchor_pathloss={a: f.model for a, f in per.items() if not f.is_fallback} if per_anchor else None,
         progress=progress, created_t_s=time.time() if created_t_s is None else created_t_s,
         sparse=sparse, n_inducing=n_inducing,
-        surface_kw=training_domain(train.X) if surface_domain == "training" else None,
+        surface_kw=training_domain(train.X) if surface_domain == "training" else {},
     )
     model.summary["surface_domain"] = surface_domain
     s = model.summary

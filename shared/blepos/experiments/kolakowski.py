@@ -465,7 +465,10 @@ def train_classifier(flat: Flat, models: Models, *, seed: int = 0, max_train: in
     val = spatial_holdout(c.xy_m[rows], rng, holdout)
     t0 = time.perf_counter()
     model = train_los_model(X[~val], y[~val], models.pl_global.model, X_val=X[val], y_val=y[val],
-                            max_train=max_train, rng=rng, anchor_pathloss=None)
+                            max_train=max_train, rng=rng, anchor_pathloss=None,
+                            # the published results (docs/results/kolakowski) were made on the full grid;
+                            # the training domain (the library's default) is not measured on the flat yet
+                            surface_domain="full")
     fit_s = time.perf_counter() - t0
     score_val = model.los_probability(X[val, 0], X[val, 1])
     fpr, tpr, _ = roc_curve(y[val], score_val)

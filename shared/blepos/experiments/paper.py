@@ -203,7 +203,7 @@ def train_classifier(rounds: dict[str, CalibRound], pathloss: PathLossModel, *, 
     Xa, ya = sets["round1_nlos_round2_los"]
     t0 = time.perf_counter()
     model = train_los_model(X, y, pathloss, X_val=Xa, y_val=ya, threshold="youden", max_train=max_train, rng=rng,
-                            surface_kw=training_domain(X) if surface == "training" else None, progress=progress)
+                            surface_kw=training_domain(X) if surface == "training" else {}, progress=progress)
     train_s = time.perf_counter() - t0
     roc = {}
     for name, (Xr, yr) in sets.items():

@@ -25,7 +25,7 @@ from .propagation import (
     simulate_scans,
 )
 from .scenario import DEFAULT_FAILURES, Scenario, make_scenario, write_scenario
-from .trajectories import clearance_m, path_length_m, random_walk, random_walks, roadmap, robot_trajectory
+from .trajectories import clearance_m, path_length_m, patrol, random_walk, random_walks, roadmap, robot_trajectory
 
 __all__ = [
     "DEFAULT_FAILURES",
@@ -51,6 +51,7 @@ __all__ = [
     "rician_fading_db",
     "rician_log_mean_db",
     "roadmap",
+    "patrol",
     "robot_trajectory",
     "shadowing_field",
     "simulate_links",

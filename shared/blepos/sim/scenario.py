@@ -32,7 +32,7 @@ from ..site import Site, save_site
 from .calibration import ROUNDS, CalibRound, calibration_rounds
 from .office import office_site
 from .propagation import Failure, RadioModel, ReadingTruth, simulate_scans
-from .trajectories import path_length_m, robot_trajectory
+from .trajectories import path_length_m, patrol, robot_trajectory
 
 __all__ = ["DEFAULT_FAILURES", "Scenario", "main", "make_scenario", "write_scenario"]
 
@@ -92,6 +92,7 @@ def make_scenario(
     radio: RadioModel | None = None,
     route_seed: int | None = None,
     target_id: str = TARGET_ID,
+    laps: int = 1,
 ) -> Scenario:
     """Simulate the experiment for ``seed`` (no I/O).
 
@@ -99,6 +100,8 @@ def make_scenario(
       naming beacons absent from the site, with fewer beacons, are dropped).
     route_seed: None keeps the default route (the same for every seed, like
       the paper's one route); an int draws another.
+    laps: walk the route this many times, turning back at each end (a patrol,
+      :func:`blepos.sim.trajectories.patrol`): 1 is the paper's single pass.
     Independent streams from ``SeedSequence(seed)``: scans, calibration.
     """
     site = office_site(n_beacons=n_beacons)
@@ -107,12 +110,14 @@ def make_scenario(
         radio = RadioModel(failures=tuple(f for f in DEFAULT_FAILURES if f.beacon_id in ids))
     route_rng = None if route_seed is None else np.random.default_rng(route_seed)
     t_s, xy = robot_trajectory(site, route_rng, speed_mps=speed_mps, length_m=length_m, rate_hz=10.0)
+    if laps != 1:
+        t_s, xy = patrol(t_s, xy, laps)
     scan_ss, calib_ss = np.random.SeedSequence(seed).spawn(2)
     scans, truth = simulate_scans(site, t_s, xy, radio, np.random.default_rng(scan_ss), target_id=target_id)
     calib = calibration_rounds(np.random.default_rng(calib_ss), radio)
     return Scenario(seed=seed, site=site, radio=radio, traj_t_s=t_s, traj_xy=xy, scans=scans, truth=truth,
                     calibration=calib, target_id=target_id,
-                    meta={"route_seed": route_seed, "length_m": length_m, "speed_mps": speed_mps})
+                    meta={"route_seed": route_seed, "length_m": length_m, "speed_mps": speed_mps, "laps": laps})
 
 
 def _header_meta(sc: Scenario) -> dict[str, Any]:
@@ -181,10 +186,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--beacons", type=int, default=20, help="number of beacons, 1..24 (default 20)")
     ap.add_argument("--length", type=float, default=70.0, help="route length, m (default 70)")
     ap.add_argument("--route-seed", type=int, default=None, help="draw another route (default: the fixed one)")
+    ap.add_argument("--laps", type=int, default=1,
+                    help="walk the route this many times, turning back at each end (default 1)")
     args = ap.parse_args(argv)
     try:
         paths = write_scenario(args.out, args.seed, n_beacons=args.beacons, length_m=args.length,
-                               route_seed=args.route_seed)
+                               route_seed=args.route_seed, laps=args.laps)
     except ValueError as exc:
         print(f"blepos sim: {exc}", file=sys.stderr)
         return 2

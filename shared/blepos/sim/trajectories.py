@@ -29,6 +29,7 @@ __all__ = [
     "Roadmap",
     "clearance_m",
     "path_length_m",
+    "patrol",
     "random_walk",
     "random_walks",
     "roadmap",
@@ -345,6 +346,23 @@ def robot_trajectory(
     xy = _resample(D, length_m, n)
     t_s = np.linspace(0.0, duration, n + 1)
     return t_s, xy
+
+
+def patrol(t_s, xy, laps: int) -> tuple[np.ndarray, np.ndarray]:
+    """A route walked ``laps`` times, turning back at each end (there, back, there, ...).
+
+    t_s (n+1,), xy (n+1, 2) as :func:`robot_trajectory` returns them (constant
+    time step); the result keeps the step: (laps n + 1,) and (laps n + 1, 2).
+    A patrol revisits every place of the route, at other times and from the
+    other direction, which is what like-with-like beacon health needs.
+    """
+    t = np.asarray(t_s, float)
+    P = np.asarray(xy, float)
+    if laps < 1 or len(t) < 2:
+        raise ValueError(f"need laps >= 1 and at least 2 points, got laps={laps}, {len(t)} points")
+    parts = [P] + [(P[::-1] if k % 2 else P)[1:] for k in range(1, laps)]
+    out = np.concatenate(parts)
+    return t[0] + np.arange(len(out)) * (t[1] - t[0]), out
 
 
 # --------------------------------------------------------------------------- random walks
