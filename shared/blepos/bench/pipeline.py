@@ -219,7 +219,8 @@ class RateResult:
     p99_by_second_ms: list = field(default_factory=list)
     counters: dict = field(default_factory=dict)
     exit_codes: dict = field(default_factory=dict)
-    rss_mb: dict = field(default_factory=dict)  # process -> {"start", "end", "max"}: resident memory, MB
+    # process -> {"start", "end", "max", "series" (every second)}: resident memory, MB
+    rss_mb: dict = field(default_factory=dict)
     sustained: bool = False
     why_not: str = ""
     log_dir: str = ""
@@ -274,7 +275,8 @@ class RssSampler:
         self._thread.join(5)
         end = {n: rss_mb(p) for n, p in self.pids.items()}
         return {n: {"start": round(self.start[n], 1), "end": round(end[n], 1),
-                    "max": round(max(self.max[n], end[n]), 1)} for n in self.pids}
+                    "max": round(max(self.max[n], end[n]), 1),
+                    "series": [round(v, 1) for v in self.series[n] + [end[n]]]} for n in self.pids}
 
 
 def _thread_cpu_s(pid: int) -> dict[str, float]:

@@ -64,6 +64,10 @@ def format_report(res, args, passed: bool, why: list[str]) -> str:
     for name, m in res.rss_mb.items():
         lines.append(f"| {name} | {m['start']:.1f} | {m['end']:.1f} | {m['max']:.1f} | "
                      f"{growth_pct(m['start'], m['end']):+.1f} % |")
+    every = max(1, int(round(args.seconds / 6)))
+    lines += ["", f"Resident memory every {every} s, MB:", ""]
+    for name, m in res.rss_mb.items():
+        lines.append(f"- {name}: " + " ".join(f"{v:.0f}" for v in m.get("series", [])[::every]))
     lines += ["", ("PASSED" if passed else "FAILED: " + "; ".join(why))]
     return "\n".join(lines)
 
