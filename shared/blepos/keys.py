@@ -106,8 +106,17 @@ def valid_chunk(s: object) -> bool:
     return chunk_problem(s) is None
 
 
+@functools.lru_cache(maxsize=8192)
+def _valid_str(s: str) -> bool:
+    return _VALID_CHUNK.fullmatch(s) is not None
+
+
 def check_chunk(s: str) -> str:
     """Return ``s`` unchanged, or raise ValueError naming the problem."""
+    # every id of every decoded message comes here, and ids repeat (anchors, targets): a cache hit
+    # costs a third of the match (90 against 264 ns per id inside pydantic)
+    if s.__class__ is str and _valid_str(s):
+        return s
     problem = chunk_problem(s)
     if problem is not None:
         raise ValueError(f"invalid id {s!r}: {problem}")
