@@ -46,7 +46,8 @@ def test_curves_are_the_surface_slices(model, site):
     # the site diagonal (10 m, plus 1 m height and 2 m margin) bounds the grid
     assert grid[0] == 0.0 and 12.0 <= grid[-1] <= 12.5
     for k, r in enumerate(obs.readings):
-        np.testing.assert_allclose(los.curves_array()[k], model.los_probability(r.rssi_dbm, grid), atol=1e-12)
+        np.testing.assert_allclose(los.curves_array()[k], model.los_probability(r.rssi_dbm, grid),
+                                   rtol=0, atol=0.5 / 65535 + 1e-12)  # uint16 on the wire
     assert los.observations() == obs
 
 

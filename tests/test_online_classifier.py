@@ -157,7 +157,8 @@ def test_handler_retrains_in_background_and_switches(site, readings, model, tmp_
     los = h.handle([_item(keys, _obs(3.0))], 5.0)[0].message
     assert isinstance(los, LosObservations) and los.model_version == v1
     # its curves are the new model's
-    np.testing.assert_allclose(los.curves_array(), np.clip(h.model.curves(np.array([-62.0, -85.0]), h.grid), 0, 1))
+    np.testing.assert_allclose(los.curves_array(), np.clip(h.model.curves(np.array([-62.0, -85.0]), h.grid), 0, 1),
+                               rtol=0, atol=0.5 / 65535 + 1e-12)  # uint16 on the wire
     # on disk: both models with metadata, the new one loads back with its version and summary
     d = tmp_path / "models"
     meta = json.loads((d / f"{v1}.json").read_text())

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from blepos import codec
 from blepos import schemas as S
 from blepos.keys import Keys
 
@@ -116,12 +117,33 @@ def test_los_observations_shapes():
     assert m.observations() == obs()
     with pytest.raises(ValidationError, match="2 curves for 3 readings"):
         S.LosObservations(**{**m.model_dump(), "readings": obs(3).readings})
-    with pytest.raises(ValidationError, match="distance_grid.n is 11"):
+    with pytest.raises(ValidationError, match="all of one length"):
         S.LosObservations(**{**m.model_dump(), "los_curves": ((0.5,) * 10, (0.5,) * 11)})
-    with pytest.raises(ValidationError):
+    with pytest.raises(ValidationError, match="not whole curves of distance_grid.n = 11"):
+        S.LosObservations(**{**m.model_dump(), "los_curves": ((0.5,) * 10, (0.5,) * 10)})
+    with pytest.raises(ValidationError, match=r"in \[0, 1\]"):
         los(curves=np.full((2, GRID.n), 1.2))
+    with pytest.raises(ValidationError, match="not base64"):
+        S.LosObservations(**{**m.model_dump(), "los_curves": "not base64!"})
     empty = los(curves=np.zeros((0, GRID.n)), readings=0)
     assert empty.curves_array().shape == (0, GRID.n)
+
+
+def test_los_curves_travel_as_uint16():
+    # p quantised to q / 65535: at most half a step (7.6e-6) off, exact at 0, 1 and multiples of 1/65535
+    rng = np.random.default_rng(0)
+    p = rng.random((2, GRID.n))
+    p[0, :3] = (0.0, 1.0, 123 / 65535)
+    m = los(curves=p)
+    assert len(m.los_curves) == 2 * 2 * GRID.n
+    back = m.curves_array()
+    assert np.abs(back - p).max() <= 0.5 / 65535 + 1e-15
+    assert tuple(back[0, :3]) == (0.0, 1.0, 123 / 65535)
+    # the same message from lists of numbers (JSON input), and through JSON (base64) and msgpack
+    same = S.LosObservations(**{**m.model_dump(), "los_curves": back.tolist()})
+    assert same == m
+    assert codec.decode(S.LosObservations, codec.encode(m, codec.ENCODING_JSON), codec.ENCODING_JSON) == m
+    assert codec.decode(S.LosObservations, codec.encode(m)) == m
 
 
 def test_pose_covariance_checks():

@@ -34,6 +34,7 @@ from blepos.schemas import (
     Observations,
     PathLossParams,
     RssiGrid,
+    quantise_curves,
 )
 from blepos.settings import BusSettings
 from blepos.site import Site
@@ -286,8 +287,8 @@ class ClassifierHandler:
         return self._job is None or not self._job.is_alive()
 
     # ------------------------------------------------------------ annotation
-    def _curves(self, rssi_dbm: list[float], model: LosModel, cache: dict) -> list[tuple[float, ...]]:
-        """The wire-grid LOS curve at each RSSI, clipped to [0, 1], as the tuples the message holds.
+    def _curves(self, rssi_dbm: list[float], model: LosModel, cache: dict) -> list[bytes]:
+        """The wire-grid LOS curve at each RSSI, clipped to [0, 1], quantised as the message holds it.
 
         A curve depends on the RSSI alone and receivers report whole (or, as
         medians, half) dBm, so a few hundred curves serve every reading: cached
@@ -300,7 +301,7 @@ class ClassifierHandler:
                 raise ValueError(f"the model gave non-finite LOS probabilities at RSSI {missing}")
             if len(cache) + len(missing) > CURVE_CACHE_MAX:
                 cache.clear()
-            cache.update(zip(missing, map(tuple, curves.tolist())))
+            cache.update(zip(missing, (quantise_curves(c) for c in curves)))
         return [cache[r] for r in rssi_dbm]
 
     def annotate(self, obs: Observations, state: tuple | None = None) -> LosObservations:
@@ -311,7 +312,7 @@ class ClassifierHandler:
         # [0, 1] on the wire grid, the version is the model's): skip re-checking ~1,000 numbers
         return LosObservations.model_construct(
             target_id=obs.target_id, t_s=obs.t_s, readings=obs.readings, source_ids=obs.source_ids,
-            los_curves=tuple(curves), distance_grid=self.wire, model_version=version)
+            los_curves=b"".join(curves), distance_grid=self.wire, model_version=version)
 
     def _annotate_or_rollback(self, obs: Observations, key: str, now_s: float) -> list[Outgoing]:
         state = self._current

@@ -158,9 +158,10 @@ def tail_main(argv=None) -> int:
                     msg = codec.decode(tp, s.payload.to_bytes(), str(s.encoding))
                     d = msg.model_dump(mode="json")
                     if args.brief:
-                        for k in ("los_curves", "surface"):
-                            if k in d:
-                                d[k] = f"<{len(d[k])} rows>"
+                        if "los_curves" in d:
+                            d["los_curves"] = f"<{len(msg.readings)} curves of {msg.distance_grid.n}>"
+                        if "surface" in d:
+                            d["surface"] = f"<{len(d['surface'])} rows>"
                     emit({"key": str(s.key_expr), "msg": d})
                 except codec.DecodeError as exc:
                     emit({"key": str(s.key_expr), "error": exc.reason_code, "detail": exc.detail})

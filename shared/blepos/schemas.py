@@ -26,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from .keys import KeyChunk, Keys
 
 __all__ = [
+    "CURVE_LEVELS",
     "HEALTH_STATUSES",
     "MAX_READINGS",
     "REASON_CODES",
@@ -50,6 +51,7 @@ __all__ = [
     "RssiGrid",
     "ScanReading",
     "ScanReport",
+    "quantise_curves",
 ]
 
 RSSI_MIN_DBM = -127.0
@@ -214,23 +216,41 @@ class RssiGrid(_Frozen):
         return np.linspace(self.start_dbm, self.stop_dbm, self.n)
 
 
+CURVE_LEVELS = 65535
+"""LOS curves travel as p(LOS) quantised to uint16: q = round(p * 65535), at most 7.6e-6 off."""
+
+
+def quantise_curves(curves: Any) -> bytes:
+    """p(LOS) values (any shape, each in [0, 1]) -> little-endian uint16 bytes, row-major."""
+    arr = np.asarray(curves, dtype=float)
+    if arr.size and not (np.isfinite(arr).all() and arr.min() >= 0.0 and arr.max() <= 1.0):
+        raise ValueError("LOS curve values must be finite and in [0, 1]")
+    return np.rint(arr * CURVE_LEVELS).astype("<u2").tobytes()
+
+
 class LosObservations(Message):
     """Observations annotated by the classifier, on ``los/{target}``.
 
-    ``los_curves[k][j]`` is p(LOS | rssi_dbm of reading k, distance_grid[j]):
-    the slice of the decision surface at that reading's RSSI, which the
-    localizer interpolates at each particle's distance to anchor k.
+    ``los_curves`` holds, for every reading k and distance_grid point j,
+    p(LOS | rssi_dbm of reading k, distance_grid[j]): the slice of the decision
+    surface at that reading's RSSI, which the localizer interpolates at each
+    particle's distance to anchor k. On the wire it is K x n little-endian
+    uint16 (p * 65535, row-major; URL-safe base64 in JSON): 2 bytes a value against 9
+    for msgpack floats, and read with one ``frombuffer`` (``curves_array``).
+    Input may also give it as K lists of n numbers in [0, 1].
     """
 
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, ser_json_bytes="base64")
     key_kind: ClassVar[str] = "los"
 
     target_id: KeyChunk
     t_s: TimeS
     readings: tuple[ObsReading, ...] = Field(default=(), max_length=MAX_READINGS)
     source_ids: tuple[KeyChunk, ...] = Field(default=(), max_length=MAX_READINGS)
-    los_curves: tuple[tuple[Probability, ...], ...] = Field(
-        default=(), max_length=MAX_READINGS, description="one curve per reading, on distance_grid, in [0, 1]"
-    )
+    los_curves: bytes = Field(
+        default=b"", max_length=2 * MAX_READINGS * MAX_GRID_N,
+        description="one curve per reading on distance_grid: uint16 p * 65535, K x n row-major little-endian "
+        "(base64 in JSON; K lists of n numbers in [0, 1] accepted)")
     distance_grid: DistanceGrid
     model_version: Version
 
@@ -239,15 +259,46 @@ class LosObservations(Message):
     def _one_per_anchor(cls, v: tuple[ObsReading, ...]) -> tuple[ObsReading, ...]:
         return _unique_anchors(v)
 
+    @field_validator("los_curves", mode="before")
+    @classmethod
+    def _curves_in(cls, v: Any) -> Any:
+        if isinstance(v, str):  # JSON: base64, the URL-safe alphabet pydantic writes, or the standard one
+            import base64
+            import binascii
+
+            try:
+                return base64.b64decode(v.replace("-", "+").replace("_", "/"), validate=True)
+            except (binascii.Error, ValueError) as exc:
+                raise ValueError(f"los_curves: not base64 ({exc})") from None
+        if isinstance(v, np.ndarray):
+            if v.ndim != 2:
+                raise ValueError(f"los_curves as an array: (readings, distance_grid.n), got shape {v.shape}")
+            v = v.tolist() if v.size == 0 else v
+            if isinstance(v, np.ndarray):
+                try:
+                    return quantise_curves(v)
+                except (TypeError, ValueError) as exc:
+                    raise ValueError(f"los_curves: {exc}") from None
+        if isinstance(v, (list, tuple)):
+            rows = [len(r) if isinstance(r, (list, tuple)) else -1 for r in v]
+            if any(n < 0 for n in rows) or len(set(rows)) > 1:
+                raise ValueError("los_curves as lists: one list of numbers per reading, all of one length")
+            if len(v) > MAX_READINGS or (rows and rows[0] > MAX_GRID_N):
+                raise ValueError(f"los_curves: at most {MAX_READINGS} curves of {MAX_GRID_N} values")
+            try:
+                return quantise_curves(v)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"los_curves: {exc}") from None
+        return v
+
     @model_validator(mode="after")
     def _shapes(self) -> LosObservations:
-        if len(self.los_curves) != len(self.readings):
-            raise ValueError(
-                f"los_curves has {len(self.los_curves)} curves for {len(self.readings)} readings"
-            )
-        for k, curve in enumerate(self.los_curves):
-            if len(curve) != self.distance_grid.n:
-                raise ValueError(f"los_curves.{k} has {len(curve)} values, distance_grid.n is {self.distance_grid.n}")
+        n, k = self.distance_grid.n, len(self.readings)
+        if len(self.los_curves) != 2 * k * n:
+            if len(self.los_curves) % (2 * n):
+                raise ValueError(f"los_curves has {len(self.los_curves)} bytes: not whole curves of "
+                                 f"distance_grid.n = {n} uint16 values")
+            raise ValueError(f"los_curves holds {len(self.los_curves) // (2 * n)} curves for {k} readings")
         return self
 
     def key_id(self) -> tuple[str, ...]:
@@ -263,13 +314,12 @@ class LosObservations(Message):
     ) -> LosObservations:
         """Annotate ``obs`` with ``los_curves``: array-like (K, n) in [0, 1]."""
         arr = np.asarray(los_curves, dtype=float).reshape(len(obs.readings), distance_grid.n)
-        curves = tuple(tuple(row) for row in arr.tolist())
         return cls(
             target_id=obs.target_id,
             t_s=obs.t_s,
             readings=obs.readings,
             source_ids=obs.source_ids,
-            los_curves=curves,
+            los_curves=arr,
             distance_grid=distance_grid,
             model_version=model_version,
         )
@@ -279,8 +329,9 @@ class LosObservations(Message):
         return Observations(target_id=self.target_id, t_s=self.t_s, readings=self.readings, source_ids=self.source_ids)
 
     def curves_array(self) -> np.ndarray:
-        """LOS curves as an array: (K, n)."""
-        return np.asarray(self.los_curves, dtype=float).reshape(len(self.readings), self.distance_grid.n)
+        """LOS curves as an array of p(LOS): (K, n)."""
+        q = np.frombuffer(self.los_curves, dtype="<u2").reshape(len(self.readings), self.distance_grid.n)
+        return q * (1.0 / CURVE_LEVELS)
 
 
 # --------------------------------------------------------------------------- pose
