@@ -167,18 +167,21 @@ class Tracker:
 
         range_ll = pf.make_range_loglik(anchors, z, mask, cfg, los_fn)
         X, lw, info = pf.sir_step(X, lw, dt, lambda P: range_ll(P) + self._bounds_loglik(P), cfg, self.rng)
+        if classified:
+            # the readings judged NLOS at each target's estimate: p(LOS) at the mean's distances, all
+            # targets in one lookup (T, 1, K)
+            m = info.mean
+            d = np.sqrt((anchors[..., 0] - m[:, 0:1]) ** 2 + (anchors[..., 1] - m[:, 2:3]) ** 2
+                        + (anchors[..., 2] - cfg.receiver_height_m) ** 2)
+            p_mean = interp_curves(curves, epochs[0].grid, d[:, None, :])[:, 0]
         out = []
+        no_nlos = np.zeros(0, int)
         for t, e in enumerate(epochs):
             prev = self.states.get(e.target_id)
             self.states[e.target_id] = _State(X[t], lw[t], max(e.t_s, prev.t_s) if prev else e.t_s)
-            nlos = np.zeros(0, int)
+            nlos = no_nlos
             if classified:
-                k = len(e.anchor_idx)
-                m = info.mean[t]
-                d = np.sqrt((anchors[t, :k, 0] - m[0]) ** 2 + (anchors[t, :k, 1] - m[2]) ** 2
-                            + (anchors[t, :k, 2] - cfg.receiver_height_m) ** 2)
-                p = interp_curves(curves[t : t + 1, :k], epochs[0].grid, d[None, None, :])[0, 0]
-                nlos = np.asarray(e.anchor_idx)[p <= cfg.p_los]
+                nlos = np.asarray(e.anchor_idx)[p_mean[t, : len(e.anchor_idx)] <= cfg.p_los]
             out.append(TrackResult(e.target_id, e.t_s, info.mean[t], info.cov_xy[t], float(info.n_eff[t]),
                                    nlos, classified))
         return out
