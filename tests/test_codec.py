@@ -19,6 +19,7 @@ from blepos.codec import (
     decode_scan_partial,
     detect_format,
     encode,
+    peek_t_s,
 )
 
 CHUNK_ALPHABET = "".join(chr(c) for c in range(0x21, 0x7F) if chr(c) not in "/*$?#")
@@ -439,3 +440,15 @@ def test_floats_survive_exactly():
     for enc in (ENCODING_MSGPACK, ENCODING_JSON):
         back = decode(S.PoseEstimate, encode(pose, enc), enc)
         assert (back.x_m, back.y_m, back.z_m, back.vx_mps) == (pose.x_m, pose.y_m, pose.z_m, pose.vx_mps)
+
+
+def test_peek_t_s_reads_only_a_valid_time():
+    ok = msgpack.packb({"target_id": "t1", "t_s": 12.5, "readings": "not even valid"})
+    assert peek_t_s(ok, ENCODING_MSGPACK) == 12.5
+    assert peek_t_s(msgpack.packb({"t_s": 7}), None) == 7.0
+    # anything it cannot read cheaply and surely is left to decode()
+    for bad in (msgpack.packb({"t_s": -1.0}), msgpack.packb({"t_s": math.nan}), msgpack.packb({"t_s": math.inf}),
+                msgpack.packb({"t_s": "12"}), msgpack.packb({"t_s": True}), msgpack.packb([1, 2]),
+                msgpack.packb({"x": 1}), b"\xc1 not msgpack", b'{"t_s": 1.0}'):
+        assert peek_t_s(bad, None) is None, bad
+    assert peek_t_s(ok, ENCODING_MSGPACK, max_bytes=10) is None

@@ -511,3 +511,17 @@ def test_never_raises_on_mutated_scans(rng):
         msgs.append(Incoming(h.keys.scan("p"), bytes(b), MSGPACK, NOW))
     obs, errs = run(h, msgs)
     assert_balanced(h, obs)
+
+
+@given(st.lists(st.floats(-127.0, 20.0), min_size=1, max_size=12), st.floats(0.3, 6.0), st.floats(-90.0, -30.0))
+def test_ranges_equal_the_path_loss_inverse(rssi, gamma, a_dbm):
+    # the handler's plain-float ranges against PathLossModel.range_m (numpy), clipped to [0.05, 1000] m
+    import numpy as np
+
+    from blepos.pathloss import PathLossModel
+
+    site = receiver_site(pathloss=PathLossParams(a_dbm=a_dbm, gamma=gamma, d0_m=1.78, sigma_db=3.0))
+    h = make(site)
+    anchors = ["b1"] * len(rssi)
+    want = np.clip(PathLossModel(a_dbm=a_dbm, gamma=gamma, d0_m=1.78, sigma_db=3.0).range_m(rssi), 0.05, 1000.0)
+    assert h._ranges(anchors, rssi) == pytest.approx(want.tolist(), rel=1e-12)

@@ -180,6 +180,42 @@ def test_tick_inf_flushes_pending_obs(site, seed):
     assert all(not st.pending_obs for st in h.targets.values()) and h.tick(math.inf) == []
 
 
+def test_an_obs_twin_is_decoded_only_if_it_is_used(site, seed):
+    # While the classifier keeps up an obs is only read for its t_s (codec.peek_t_s); an invalid one is
+    # rejected when it would be used (its los never came), never lost silently, never used.
+    h = _handler(site, seed, fallback_timeout_s=0.5)
+    assert len(_poses(h.handle([_in(_los(site, "t1", 1.0), 10.0)], 10.0))) == 1
+
+    def raw(t_s, rssi=-70.0, target="t1"):
+        d = _obs(site, target, t_s).model_dump()
+        d["readings"][0]["rssi_dbm"] = rssi
+        return Incoming(KEYS.obs("t1"), msgpack.packb(d), codec.ENCODING_MSGPACK, 10.0)
+
+    # invalid (RSSI 99 dBm), but its los twin comes: superseded, never decoded, no error here
+    assert h.handle([raw(2.0, rssi=99.0)], 10.0) == []
+    assert len(_poses(h.handle([_in(_los(site, "t1", 2.0), 10.1)], 10.1))) == 1
+    assert h.counters()["obs_superseded"] == 1 and h.counters()["rejected"] == 0
+    # invalid and no los: rejected at the fallback timeout, with the decoder's reason
+    assert h.handle([raw(3.0, rssi=99.0)], 10.2) == []
+    out = h.tick(10.8)
+    errs = [o.message for o in out if isinstance(o.message, ErrorReport)]
+    assert _poses(out) == [] and len(errs) == 1
+    assert errs[0].reason_code == "schema" and "rssi_dbm" in errs[0].detail and errs[0].key == KEYS.obs("t1")
+    # an obs on t1's key naming another target: rejected when used (the key is what access control
+    # allows), filtered for neither; in fallback (decoded at once) the same
+    assert len(_poses(h.handle([_in(_los(site, "t1", 3.5), 10.9)], 10.9))) == 1  # classified again
+    assert h.handle([raw(4.0, target="t2")], 11.0) == []
+    errs = [o.message for o in h.tick(math.inf) if isinstance(o.message, ErrorReport)]
+    assert len(errs) == 1 and "target_id 't2' does not match the key's last chunk 't1'" in errs[0].detail
+    out = h.handle([raw(4.5, target="t2")], 11.5)
+    assert [o.message.reason_code for o in out] == ["schema"] and "t2" not in h.targets
+    # a valid one in fallback is still used at once, and the books balance
+    (p,) = _poses(h.handle([raw(5.0)], 12.0))
+    assert (p.t_s, p.classifier_version) == (5.0, UNCLASSIFIED)
+    c = h.counters()
+    assert (c["obs_received"], c["obs_superseded"], c["rejected"], c["poses_unclassified"]) == (5, 1, 3, 1)
+
+
 # --------------------------------------------------------------------------- bad input
 
 

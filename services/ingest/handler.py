@@ -509,18 +509,15 @@ class IngestHandler:
         return self._emit(target, w)
 
     def _ranges(self, anchors: list[str], rssi_dbm: list[float]) -> list[float]:
-        """Path-loss ranges, m, clipped to [RANGE_MIN_M, RANGE_MAX_M]: one array call per distinct model
-        (anchors usually share the site's), not numpy on scalars per anchor."""
-        out = [0.0] * len(anchors)
-        groups: dict[int, tuple[PathLossModel, list[int]]] = {}
-        for i, a in enumerate(anchors):
+        """Path-loss ranges, m, clipped to [RANGE_MIN_M, RANGE_MAX_M]: PathLossModel.range_m,
+        z = d0 10 ** ((a - rssi) / (10 gamma)), in plain floats (numpy on the 6-10 readings of a
+        scan cost ~20 us of setup, the arithmetic well under 1)."""
+        out = []
+        for a, r in zip(anchors, rssi_dbm):
             m = self.models[a]
-            groups.setdefault(id(m), (m, []))[1].append(i)
-        for model, idx in groups.values():
-            with np.errstate(over="ignore"):
-                r = np.clip(model.range_m(np.array([rssi_dbm[i] for i in idx])), RANGE_MIN_M, RANGE_MAX_M)
-            for i, v in zip(idx, r.tolist()):
-                out[i] = v
+            e = (m.a_dbm - r) / (10.0 * m.gamma)
+            z = m.d0_m * 10.0 ** e if e < 300.0 else math.inf  # 10 ** 300 m is past any clip anyway
+            out.append(min(max(z, RANGE_MIN_M), RANGE_MAX_M))
         return out
 
     def _emit(self, target: str, w: _Window) -> list[Outgoing]:

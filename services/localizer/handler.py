@@ -93,6 +93,17 @@ def rendezvous_owner(target_id: str, instances) -> str:
     return max(instances, key=score)
 
 
+@dataclass(frozen=True)
+class _RawObs:
+    """An obs twin kept undecoded (only its t_s read): decoded if it is ever used."""
+
+    target_id: str
+    t_s: float
+    payload: bytes
+    encoding: str
+    key: str
+
+
 @dataclass
 class _Target:
     fallback: bool = False
@@ -130,6 +141,8 @@ class LocalizerHandler:
         self._health_sec, self._health_n = None, 0
         self.model_p_los: dict[str, float] = {}
         self.rejections = Rejections(SERVICE, keys)
+        self._late_rejections: list[Outgoing] = []  # raw obs found invalid when used (see _used)
+        self._now_s = 0.0
         self.instance_id = self.settings.instance_id
         self.members: set[str] = {self.instance_id}  # live localizer instances, this one included
         self._owner: dict[str, bool] = {}  # target -> owned by this instance (cache, cleared on changes)
@@ -200,6 +213,7 @@ class LocalizerHandler:
 
     def handle(self, batch: list[Incoming], now_s: float) -> list[Outgoing]:
         out: list[Outgoing] = []
+        self._now_s = now_s
         ready: list[tuple[Epoch, Any, float]] = []  # (epoch, source message, t_recv)
         for item in batch:
             if item.encoding in (LIVELINESS_PUT, LIVELINESS_DELETE):
@@ -219,15 +233,17 @@ class LocalizerHandler:
                 if kind == "los":
                     self.n["los_received"] += 1
                     msg = codec.decode(LosObservations, item.payload, item.encoding)
-                    if not self.owns(msg.target_id):  # a message whose key and target disagree
-                        self.n["not_owned"] += 1
+                    if msg.target_id != rest[0]:
+                        out.append(self._mismatch(rest[0], msg.target_id, item.key, now_s))
                         continue
                     ready += self._on_los(msg, item.t_recv_s, now_s)
                 elif kind == "obs":
                     self.n["obs_received"] += 1
+                    if self._on_obs_lazily(rest[0], item, now_s):
+                        continue
                     msg = codec.decode(Observations, item.payload, item.encoding)
-                    if not self.owns(msg.target_id):
-                        self.n["not_owned"] += 1
+                    if msg.target_id != rest[0]:
+                        out.append(self._mismatch(rest[0], msg.target_id, item.key, now_s))
                         continue
                     ready += self._on_obs(msg, item.t_recv_s, now_s)
                 elif kind == "model":
@@ -240,7 +256,58 @@ class LocalizerHandler:
             except codec.DecodeError as exc:
                 out.append(self.rejections.reject(exc.reason_code, exc.detail, item.key, now_s))
         out += self._filter(ready, now_s)
+        return self._with_late_rejections(out)
+
+    def _mismatch(self, key_target: str, msg_target: str, key: str, now_s: float) -> Outgoing:
+        # as ingest does for scans: what a key may carry is what the access control allows
+        return self.rejections.reject("schema", f"target_id {msg_target!r} does not match the key's last chunk "
+                                                f"{key_target!r}: publish on {{kind}}/{{target_id}}", key, now_s)
+
+    def _with_late_rejections(self, out: list[Outgoing]) -> list[Outgoing]:
+        if self._late_rejections:
+            out += self._late_rejections
+            self._late_rejections = []
         return out
+
+    def _on_obs_lazily(self, target_id: str, item: Incoming, now_s: float) -> bool:
+        """The common case of an obs twin, by its time alone (True: handled, not decoded).
+
+        While the classifier keeps up, every obs has a los twin and is dropped unused: its los came
+        first (superseded), or it waits in ``pending_obs`` for it. Such an obs is only read for its
+        t_s; it is decoded (and rejected if invalid) only if it is ever used, on the fallback path.
+        Anything else (a target in fallback, an unknown target, a payload whose t_s cannot be read
+        cheaply) goes the full way.
+        """
+        st = self.targets.get(target_id)
+        if st is None or st.fallback:
+            return False
+        t_s = codec.peek_t_s(item.payload, item.encoding)
+        if t_s is None:
+            return False
+        st.last_input_wall = now_s
+        if t_s in st.recent_t:  # its los came first
+            self.n["obs_superseded"] += 1
+        else:
+            st.pending_obs.append((_RawObs(target_id, t_s, item.payload, item.encoding, item.key), item.t_recv_s))
+        return True
+
+    def _used(self, pending, st: _Target, ready: list) -> None:
+        """A pending obs that will be filtered unclassified: decoded now if it was kept raw."""
+        obs, tr = pending
+        if isinstance(obs, _RawObs):
+            try:
+                msg = codec.decode(Observations, obs.payload, obs.encoding)
+            except codec.DecodeError as exc:
+                self._late_rejections.append(self.rejections.reject(exc.reason_code, exc.detail, obs.key,
+                                                                    self._now_s))
+                return
+            if msg.target_id != obs.target_id:
+                self._late_rejections.append(self._mismatch(obs.target_id, msg.target_id, obs.key, self._now_s))
+                return
+            obs = msg
+        e = self._epoch(obs, st)
+        if e is not None:
+            ready.append((e, obs, tr))
 
     def _on_los(self, los: LosObservations, t_recv: float, now_s: float):
         st = self._target(los.target_id, now_s)
@@ -251,10 +318,7 @@ class LocalizerHandler:
             log.info("classifier back", extra={"event": "classified", "target": los.target_id})
         # obs older than this los never got a twin: filter them unclassified first (never lost)
         while st.pending_obs and st.pending_obs[0][0].t_s < los.t_s:
-            obs, tr = st.pending_obs.popleft()
-            e = self._epoch(obs, st)
-            if e is not None:
-                ready.append((e, obs, tr))
+            self._used(st.pending_obs.popleft(), st, ready)
         while st.pending_obs and st.pending_obs[0][0].t_s == los.t_s:
             st.pending_obs.popleft()
             self.n["obs_superseded"] += 1
@@ -278,15 +342,13 @@ class LocalizerHandler:
         ready = []
         for tid, st in self.targets.items():
             while st.pending_obs and (now_s - st.pending_obs[0][1] >= self.settings.fallback_timeout_s):
-                obs, tr = st.pending_obs.popleft()
+                pending = st.pending_obs.popleft()
                 if not st.fallback:
                     st.fallback = True
                     self.n["fallback_switches"] += 1
                     log.warning("no los for target: using obs unclassified",
                                 extra={"event": "fallback", "target": tid})
-                e = self._epoch(obs, st)
-                if e is not None:
-                    ready.append((e, obs, tr))
+                self._used(pending, st, ready)
         return ready
 
     # -------------------------------------------------------------- filtering
@@ -387,7 +449,9 @@ class LocalizerHandler:
         self.n["handed_over" if handed_over else "evicted"] += 1
 
     def tick(self, now_s: float) -> list[Outgoing]:
-        out = self._filter(self._expire_pending(now_s), now_s if np.isfinite(now_s) else 0.0)
+        self._now_s = now_s if np.isfinite(now_s) else self._now_s
+        ready = self._expire_pending(now_s)
+        out = self._with_late_rejections(self._filter(ready, now_s if np.isfinite(now_s) else 0.0))
         if self.settings.health_interval_s > 0 and np.isfinite(now_s) and self.health.epochs:
             if self._next_health_s is None or now_s >= self._next_health_s:
                 out += self.health_messages()

@@ -18,6 +18,7 @@ from __future__ import annotations
 import gc
 import json
 import logging
+import os
 import queue
 import signal
 import threading
@@ -25,6 +26,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import zenoh
@@ -311,9 +313,12 @@ class ServiceRuntime:
             gc.freeze()
             log.info("service started", extra={"event": "start", "service": self.service,
                                                 "subscriptions": self.subscriptions, "alive": alive_key})
+            prof = _profiler_from_env()
             try:
                 self._loop(pub)
             finally:
+                if prof is not None:
+                    _dump_profile(prof, self.service)
                 for inp in started:
                     inp.stop()
                 for s in subs + qbls:
@@ -395,6 +400,32 @@ class ServiceRuntime:
             if next_stats is not None and now >= next_stats:
                 log.info("counters", extra={"event": "stats", **self.counters()})
                 next_stats = now + self.settings.stats_interval_s
+
+
+PROFILE_ENV = "BLEPOS_PROFILE_DIR"
+
+
+def _profiler_from_env():
+    """A running cProfile of the worker thread when ``BLEPOS_PROFILE_DIR`` is set (diagnosis), else None."""
+    if not os.environ.get(PROFILE_ENV):
+        return None
+    import cProfile
+
+    prof = cProfile.Profile()
+    prof.enable()
+    return prof
+
+
+def _dump_profile(prof, service: str) -> None:
+    """Write the worker's profile to ``$BLEPOS_PROFILE_DIR/{service}-{pid}.prof`` (pstats format)."""
+    prof.disable()
+    out = Path(os.environ[PROFILE_ENV]) / f"{service}-{os.getpid()}.prof"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        prof.dump_stats(str(out))
+        log.info(f"profile written to {out}", extra={"event": "profile", "path": str(out)})
+    except OSError as exc:
+        log.warning(f"could not write the profile {out}: {exc}", extra={"event": "profile_error"})
 
 
 class JsonFormatter(logging.Formatter):

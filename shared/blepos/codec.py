@@ -26,6 +26,7 @@ that are not msgpack/JSON) or ``schema`` (decodes, but is not the message).
 from __future__ import annotations
 
 import json
+import math
 from functools import lru_cache
 from typing import Any, Literal, NamedTuple, TypeVar
 
@@ -217,6 +218,26 @@ def _to_tuples(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {k: _to_tuples(v) for k, v in obj.items()}
     return obj
+
+
+def peek_t_s(payload: Any, encoding: str | None = None, *, max_bytes: int = DEFAULT_MAX_BYTES) -> float | None:
+    """The ``t_s`` of a msgpack message without validating the rest (finite and >= 0), or None when
+    it cannot be read that cheaply (JSON, too large, not a map, no such number): then decode it.
+
+    For a consumer that often drops a message by its time alone (the localizer's obs twins of los it
+    already filtered); whatever it keeps it must still :func:`decode`.
+    """
+    data = payload if isinstance(payload, bytes) else None
+    if data is None or len(data) > max_bytes or detect_format(data, encoding) != "msgpack":
+        return None
+    try:
+        obj = _unpack(data)
+    except DecodeError:  # let decode() name it
+        return None
+    t = obj.get("t_s") if isinstance(obj, dict) else None
+    if type(t) not in (float, int) or not (0.0 <= t < math.inf):
+        return None
+    return float(t)
 
 
 def decode_scan_partial(
