@@ -45,7 +45,8 @@ import itertools
 import logging
 import math
 import statistics
-from collections import OrderedDict, deque
+from array import array
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -148,23 +149,37 @@ class IngestSettings(BusSettings):
 
 
 class _SeqMemory:
-    """The last ``n`` sequence numbers of one source, with the t_s each came with."""
+    """The last ``n`` sequence numbers of one source, with the t_s each came with.
 
-    __slots__ = ("order", "t_by_seq")
+    Two preallocated rings of unboxed numbers: a source costs its 16 n bytes from its first scan
+    on, so memory is flat from the first scan of every source (a deque and a dict per source grew
+    by ~7 kB each as they filled: 7 MB over 1,000 phones in `blepos bench soak`).
+    """
 
-    def __init__(self) -> None:
-        self.order: deque[int] = deque()
-        self.t_by_seq: dict[int, float] = {}
+    __slots__ = ("seqs", "ts", "next")
+
+    def __init__(self, n: int) -> None:
+        self.seqs = array("q", [-1]) * n  # seq >= 0 by the schema: -1 is an empty slot
+        self.ts = array("d", [0.0]) * n
+        self.next = 0
+
+    def _index(self, seq: int) -> int:
+        try:
+            return self.seqs.index(seq)
+        except ValueError:
+            return -1
 
     def seen(self, seq: int) -> float | None:
-        return self.t_by_seq.get(seq)
+        i = self._index(seq)
+        return None if i < 0 else self.ts[i]
 
-    def add(self, seq: int, t_s: float, n: int) -> None:
-        if seq not in self.t_by_seq:
-            self.order.append(seq)
-        self.t_by_seq[seq] = t_s
-        while len(self.order) > n:
-            self.t_by_seq.pop(self.order.popleft(), None)
+    def add(self, seq: int, t_s: float) -> None:
+        i = self._index(seq)
+        if i < 0:
+            i = self.next
+            self.seqs[i] = seq
+            self.next = (i + 1) % len(self.seqs)
+        self.ts[i] = t_s
 
 
 @dataclass
@@ -396,12 +411,12 @@ class IngestHandler:
                 # same seq with another time: the source restarted its counter, not a copy
                 self.seq_resets += 1
         else:
-            mem = self._seqs[scan.source_id] = _SeqMemory()
+            mem = self._seqs[scan.source_id] = _SeqMemory(s.dedup_window)
             while len(self._seqs) > s.max_sources:
                 self._seqs.popitem(last=False)
                 self.sources_evicted += 1
         self._seqs.move_to_end(scan.source_id)
-        mem.add(scan.seq, scan.t_s, s.dedup_window)
+        mem.add(scan.seq, scan.t_s)
         return None
 
     def _accept(self, scan: ScanReport, bad: tuple[RejectedReading, ...], key: str,

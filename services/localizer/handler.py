@@ -27,6 +27,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import logging
+import math
+from array import array
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -104,16 +106,34 @@ class _RawObs:
     key: str
 
 
+class _RecentTimes:
+    """The t_s of the last ``n`` epochs filtered, in a preallocated ring of unboxed floats: a target's
+    memory is flat from its first epoch (a deque of 64 floats grew by 1.5 kB per target)."""
+
+    __slots__ = ("ts", "next")
+
+    def __init__(self, n: int = 64) -> None:
+        self.ts = array("d", [math.nan]) * n  # nan is never equal to a t_s: an empty slot
+        self.next = 0
+
+    def __contains__(self, t_s: float) -> bool:
+        return t_s in self.ts
+
+    def append(self, t_s: float) -> None:
+        self.ts[self.next] = t_s
+        self.next = (self.next + 1) % len(self.ts)
+
+
 @dataclass
 class _Target:
     fallback: bool = False
     last_input_wall: float = 0.0
-    pending_obs: deque = None  # (Observations, t_recv_s)
-    recent_t: deque = None  # t_s of epochs already filtered
+    pending_obs: deque = None  # (Observations or _RawObs, t_recv_s)
+    recent_t: _RecentTimes = None  # t_s of epochs already filtered
 
     def __post_init__(self):
         self.pending_obs = deque()
-        self.recent_t = deque(maxlen=64)
+        self.recent_t = _RecentTimes()
 
 
 class LocalizerHandler:
