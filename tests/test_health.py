@@ -3,17 +3,16 @@
 blepos.sim's default scenario has b17 dead all along and b12 losing 0.05 dB/s
 from t = 60 s (by at most 40 dB). Here the robot patrols its 70 m route three
 times (there, back, there: 1,050 s), so every place is revisited. Measured on
-seeds 0-2 (probe in the commit that added the revisit test), with the defaults
-of blepos.health.HealthConfig:
+seeds 0-2 with the defaults of blepos.health.HealthConfig (docs/health.md has
+the table):
 
 - b17 silent on every seed;
-- b12's revisit residual (same places, 120 s or more later) reaches -26.5 to
-  -30.7 dB before it falls silent;
-- the 18 healthy beacons' revisit residuals stay within -8.0..+13.7 dB, so
-  with drift_db = 10 none is ever flagged drifting. The old criterion (the
-  residual's EWMA against the anchor's first 150 residuals, 5 dB) flagged 4
-  of 18 on one pass: along a route, shadowing moves a healthy beacon's
-  residual by as much as a weak battery does.
+- b12 first flagged at 485-633 s (silent or drifting), first drifting at
+  557-639 s with a revisit residual of -16.1 to -23.2 dB;
+- the 18 healthy beacons' revisit residuals stay within -4.4..+10.5 dB, so
+  with drift_db = 10 none is ever flagged drifting, and none is degraded.
+  With 2 m places instead of 4 m, one healthy beacon on seed 0 reached
+  -10.2 dB (pose errors of 2-5 m put a later lap in another place).
 """
 
 from __future__ import annotations
@@ -54,7 +53,7 @@ def _loop_walk(tr, offsets_db, drop_db, n_laps=8, dwell=12, noise_db=2.0, seed=0
     place k is the site's prediction + offsets_db[k] (static shadowing) + drop_db(t) + noise. Returns
     the report after each lap."""
     rng = np.random.default_rng(seed)
-    places = [(1.0 + 2.5 * k, 0.5) for k in range(len(offsets_db))]  # each in its own 2 m cell
+    places = [(1.0 + 4.5 * k, 0.5) for k in range(len(offsets_db))]  # each in its own 4 m cell
     t, reports = 0.0, []
     for _ in range(n_laps):
         for (x, y), off in zip(places, offsets_db):
@@ -97,7 +96,7 @@ def test_too_few_places_give_no_verdict():
     assert all(r["revisit_residual_db"] is None and r["status"] == "ok" for r in reps)
 
 
-@pytest.fixture(scope="module", params=[0, 1])
+@pytest.fixture(scope="module", params=[0, 1, 2])
 def health(request):
     sc = make_scenario(request.param, laps=3)
     site, keys = sc.site, Keys(sc.site.site_id)
@@ -134,12 +133,15 @@ def test_failing_beacons_of_the_simulator(health):
     assert 200 * 20 <= len(published) <= 212 * 20
     by_anchor = {a: [o.message for o in published if o.message.anchor_id == a] for a in last}
     assert last["b17"].status == "silent" and last["b17"].readings == 0
-    # b12: ok until its drift has built up, then drifting (by at least drift_db at the places revisited),
-    # and silent at the end, when 40 dB down it is no longer heard where it should be
+    # b12 (0.05 dB/s weaker from 60 s): ok until flagged, and not flagged before its drop reached
+    # drift_db (10 dB, at 260 s); then drifting (by at least drift_db at 4 or more places revisited) or
+    # silent (no longer heard where it should be); one of the two at the end
     b12 = by_anchor["b12"]
-    first = next(k for k, m in enumerate(b12) if m.status == "drifting")
+    first = next(k for k, m in enumerate(b12) if m.status in ("drifting", "silent"))
+    assert b12[first].t_s >= 60.0 + 10.0 / 0.05
     assert all(m.status == "ok" for m in b12[:first] if m.t_s >= 60.0)
-    assert b12[first].revisit_residual_db < -10.0 and b12[first].revisit_cells >= 4
+    drifting = [m for m in b12 if m.status == "drifting"]
+    assert drifting and all(m.revisit_residual_db < -10.0 and m.revisit_cells >= 4 for m in drifting)
     assert last["b12"].status in ("drifting", "silent")
     # no healthy beacon is ever flagged drifting or silent, in any of the ~210 reports
     for a, msgs in by_anchor.items():
@@ -147,3 +149,15 @@ def test_failing_beacons_of_the_simulator(health):
             assert not {m.status for m in msgs} & {"drifting", "silent"}, (a, [m.reasons for m in msgs])
     healthy_last = {a: m.status for a, m in last.items() if a not in ("b12", "b17")}
     assert sum(s == "ok" for s in healthy_last.values()) >= 16, healthy_last
+
+
+def test_revisit_ring_keeps_the_newest_within_the_window():
+    from blepos.health import _Revisits
+
+    ring = _Revisits(capacity=5)
+    assert ring.since(0.0).shape == (0, 4)
+    for k in range(8):  # 8 entries into 5 slots: t = 3..7 remain
+        ring.append(float(k), -float(k), float("nan"), (k, -k))
+    assert sorted(ring.since(0.0)[:, 0]) == [3.0, 4.0, 5.0, 6.0, 7.0]
+    assert sorted(ring.since(5.5)[:, 1]) == [-7.0, -6.0]
+    assert len(set(ring.since(0.0)[:, 3])) == 5  # distinct places, negative indices included

@@ -20,7 +20,9 @@ Per anchor, from each filtered epoch (the pose estimate and the readings it used
   of the place, so along a route a healthy beacon's residual swings by
   ±10 dB (its EWMA against its first readings raised false alarms on 4 of
   the simulator's 18 healthy beacons), while at the same place it stays
-  within a few dB (tests/test_health.py);
+  within a few dB (tests/test_health.py). The square (4 m) must be larger
+  than the pose error, or a later lap's "same place" is another one
+  (docs/health.md);
 - **silence**: time the anchor went unheard while the pose says it should be
   heard (path-loss RSSI at the pose above ``audible_dbm``): *silent* after
   ``silent_after_s`` of that. An anchor never heard and never expected is
@@ -42,13 +44,12 @@ Only epochs whose pose standard deviation is below ``max_pose_sd_m`` count
 silent > drifting > degraded > ok. A site walked once never revisits a place,
 so drift and degradation need a route that comes back (a patrol, a day of
 people walking the same corridors); until then they stay ok. Memory: at most
-``max_cells`` places per anchor. Pure: times are the epochs' t_s.
+``max_cells`` places and 20,000 comparisons (a preallocated ring) per anchor. Pure: times are the epochs' t_s.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 from collections.abc import Callable
 from typing import Any, Literal
@@ -69,7 +70,7 @@ class HealthConfig:
     baseline_n: int = 150  # readings in an anchor's overall baseline (reported, not judged)
     drift_db: float = 10.0  # revisit residual this far below zero: drifting
     reject_rise: float = 0.35  # NLOS share at revisited places this much higher: degraded
-    cell_m: float = 2.0  # side of a place, m
+    cell_m: float = 4.0  # side of a place, m: larger than the pose error (2-5 m median in the simulator)
     cell_baseline_n: int = 10  # readings in a place's baseline
     revisit_after_s: float = 120.0  # a place's baseline must be this old to be compared with
     compare_window_s: float = 200.0  # revisit differences kept, s
@@ -100,6 +101,29 @@ class _Place:
     t_last_s: float = 0.0  # time of the newest baseline reading
 
 
+class _Revisits:
+    """Same-place differences in a preallocated ring (memory fixed from the first): per entry the
+    time, residual minus the place's, LOS minus the place's share (nan if unjudged) and the place."""
+
+    def __init__(self, capacity: int = 20_000):
+        self.capacity = capacity
+        self.data: np.ndarray | None = None  # (capacity, 4): t_s, d_res, d_los, cell code
+        self.n = 0  # entries ever written
+
+    def append(self, t_s: float, d_res: float, d_los: float, cell: tuple[int, int]) -> None:
+        if self.data is None:
+            self.data = np.full((self.capacity, 4), np.nan)
+        self.data[self.n % self.capacity] = (t_s, d_res, d_los, cell[0] * 65_536 + cell[1])
+        self.n += 1
+
+    def since(self, t0_s: float) -> np.ndarray:
+        """The entries from ``t0_s`` on, any order, as (m, 4)."""
+        if self.data is None:
+            return np.empty((0, 4))
+        kept = self.data[: min(self.n, self.capacity)]
+        return kept[kept[:, 0] >= t0_s]
+
+
 @dataclass
 class AnchorHealth:
     """Running numbers of one anchor."""
@@ -121,8 +145,7 @@ class AnchorHealth:
     _t_res: float | None = None
     _t_los: float | None = None
     places: dict = field(default_factory=dict)  # (i, j) cell -> _Place
-    # same-place differences, newest last: (t_s, residual - place's, LOS - place's share or nan, cell)
-    revisits: deque = field(default_factory=lambda: deque(maxlen=20_000))
+    revisits: _Revisits = field(default_factory=_Revisits)
     revisit_residual_db: float | None = None
     revisit_los_change: float | None = None
     revisit_cells: int = 0
@@ -255,20 +278,17 @@ class BeaconHealthTracker:
         if t_s - pl.t_last_s < cfg.revisit_after_s:
             return  # the same visit (or too soon after it): not a revisit
         d_los = los - pl.los_sum / pl.los_n if pl.los_n and not math.isnan(los) else math.nan
-        st.revisits.append((t_s, res - pl.res_sum / pl.res_n, d_los, cell))
-        while st.revisits and st.revisits[0][0] < t_s - cfg.compare_window_s:
-            st.revisits.popleft()
+        st.revisits.append(t_s, res - pl.res_sum / pl.res_n, d_los, cell)
 
     def _revisit_numbers(self, st: AnchorHealth) -> None:
         """The revisit residual and LOS change (None until enough places were revisited)."""
         cfg = self.cfg
-        while st.revisits and st.revisits[0][0] < self.t_s - cfg.compare_window_s:
-            st.revisits.popleft()
-        st.revisit_cells = len({r[3] for r in st.revisits})
+        recent = st.revisits.since(self.t_s - cfg.compare_window_s)
+        st.revisit_cells = len(np.unique(recent[:, 3]))
         st.revisit_residual_db = st.revisit_los_change = None
-        if st.revisit_cells >= cfg.min_cells and len(st.revisits) >= cfg.min_comparisons:
-            st.revisit_residual_db = float(np.median([r[1] for r in st.revisits]))
-            d_los = [r[2] for r in st.revisits if not math.isnan(r[2])]
+        if st.revisit_cells >= cfg.min_cells and len(recent) >= cfg.min_comparisons:
+            st.revisit_residual_db = float(np.median(recent[:, 1]))
+            d_los = recent[:, 2][~np.isnan(recent[:, 2])]
             if len(d_los) >= cfg.min_comparisons:
                 st.revisit_los_change = float(np.mean(d_los))
 

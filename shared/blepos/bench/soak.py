@@ -6,9 +6,15 @@ phones, a pose subscriber here), at one offered rate for ``--seconds``.
 Reported: achieved throughput, scan-to-pose latency p50/p99/max, messages lost
 at every stage (scans without pose, obs and los lost between services, queue
 overflows, rejections), and the resident memory of every process at the start
-of the run (after the warm-up has created every target's filter) and at its
-end. The soak passes when nothing is lost and no process's memory grew by more
-than ``--max-growth-pct`` (default 10 %).
+of the measured window and at its end. The soak passes when nothing is lost and
+no process's memory grew by more than ``--max-growth-pct`` (default 10 %).
+
+The run is ``--settle-s`` (default 10 s) at the full rate, then ``--seconds``
+measured. Memory is judged from the end of the settling: the first seconds at
+full rate raise every process's working set to its level at that load (bigger
+batches and their numpy temporaries, queues at their usual depth, malloc's
+arenas), which is not growth; growth after that is. The report shows the
+whole series, settling included, so both can be read.
 """
 
 from __future__ import annotations
@@ -30,6 +36,18 @@ def growth_pct(start: float, end: float) -> float:
     return 100.0 * (end - start) / start if start > 0 else float("nan")
 
 
+def rebase_memory(res, settle_s: float) -> None:
+    """Judge memory from the end of the settling: "start" becomes the RSS sampled ``settle_s`` into
+    the run (the sampler reads once a second from the start), the RSS at the start of the run is kept
+    as "at_go"."""
+    k = int(round(settle_s))
+    for m in res.rss_mb.values():
+        series = m.get("series") or []
+        m["at_go"] = m["start"]
+        if 0 < k < len(series):
+            m["start"] = series[k]
+
+
 def verdict(res, max_growth_pct: float) -> tuple[bool, list[str]]:
     """(passed, reasons it did not): the pipeline's sustained test plus flat memory."""
     why = [res.why_not] if res.why_not else []
@@ -42,12 +60,12 @@ def verdict(res, max_growth_pct: float) -> tuple[bool, list[str]]:
 
 def format_report(res, args, passed: bool, why: list[str]) -> str:
     lines = [
-        f"blepos bench soak: {args.seconds:g} s at {args.rate:,.0f} scans/s offered, {args.targets} targets, "
-        f"{args.variant}; load average at start {res.load_1min:.2f}",
+        f"blepos bench soak: {args.settle_s:g} s settling + {args.seconds:g} s measured at {args.rate:,.0f} "
+        f"scans/s offered, {args.targets} targets, {args.variant}; load average at start {res.load_1min:.2f}",
         "",
         "| measure | value |",
         "|---|---|",
-        f"| scans published | {res.scans:,} |",
+        f"| scans published (whole run, settling included, as every row below) | {res.scans:,} |",
         f"| throughput achieved | {res.achieved_rate:,.0f} scans/s |",
         f"| poses matched | {res.poses:,} |",
         f"| scans without pose | {res.lost} |",
@@ -58,14 +76,14 @@ def format_report(res, args, passed: bool, why: list[str]) -> str:
         f"| latency p50 / p99 / max | {res.p50_ms:.1f} / {res.p99_ms:.1f} / {res.max_ms:.1f} ms |",
         f"| drain after last publish | {res.drain_s:.2f} s |",
         "",
-        "| process | RSS start MB | RSS end MB | max MB | growth |",
-        "|---|---:|---:|---:|---:|",
+        "| process | RSS at go MB | RSS after settling MB | RSS end MB | max MB | growth after settling |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     for name, m in res.rss_mb.items():
-        lines.append(f"| {name} | {m['start']:.1f} | {m['end']:.1f} | {m['max']:.1f} | "
-                     f"{growth_pct(m['start'], m['end']):+.1f} % |")
-    every = max(1, int(round(args.seconds / 6)))
-    lines += ["", f"Resident memory every {every} s, MB:", ""]
+        lines.append(f"| {name} | {m.get('at_go', m['start']):.1f} | {m['start']:.1f} | {m['end']:.1f} | "
+                     f"{m['max']:.1f} | {growth_pct(m['start'], m['end']):+.1f} % |")
+    every = max(1, int(round((args.settle_s + args.seconds) / 7)))
+    lines += ["", f"Resident memory every {every} s from the go (settling included), MB:", ""]
     for name, m in res.rss_mb.items():
         lines.append(f"- {name}: " + " ".join(f"{v:.0f}" for v in m.get("series", [])[::every]))
     lines += ["", ("PASSED" if passed else "FAILED: " + "; ".join(why))]
@@ -75,7 +93,9 @@ def format_report(res, args, passed: bool, why: list[str]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="blepos bench soak", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seconds", type=float, default=60.0, help="run length, s")
+    p.add_argument("--seconds", type=float, default=60.0, help="measured run length, s")
+    p.add_argument("--settle-s", type=float, default=10.0,
+                   help="full-rate seconds before the measured run, whose end is the memory baseline")
     p.add_argument("--rate", type=float, default=TARGET_RATE, help="offered scans/s")
     p.add_argument("--targets", type=int, default=TARGET_TARGETS, help="phones (targets), scanning round robin")
     p.add_argument("--variant", default="PFG-C", help="localizer filter variant")
@@ -103,7 +123,11 @@ def main(argv: list[str] | None = None) -> int:
     save_site(bench_site(), site_path)
     say(f"[soak] {args.targets} targets at {args.rate:g}/s for {args.seconds:g} s; logs in {log_root}; "
         f"load average {os.getloadavg()[0]:.2f}")
+    measured_s = args.seconds
+    args.seconds = args.settle_s + measured_s
     res = run_rate(args.rate, args, site_path, bundled("model"), log_root, say)
+    args.seconds = measured_s
+    rebase_memory(res, args.settle_s)
     passed, why = verdict(res, args.max_growth_pct)
     print(format_report(res, args, passed, why))
     if args.json:
