@@ -48,10 +48,10 @@ def test_silence_counts_only_where_expected():
     assert tr.report()["a"]["unheard_expected_s"] == 0.0 and tr.epochs_ignored == 1
 
 
-def _loop_walk(tr, offsets_db, drop_db, n_laps=8, dwell=12, noise_db=2.0, seed=0):
+def _loop_walk(tr, offsets_db, drop_db, n_laps=8, dwell=12, noise_db=2.0, seed=0, p_nlos=lambda t: 0.0):
     """Walk a loop of places (one epoch per second, ``dwell`` epochs at each); the beacon's reading at
-    place k is the site's prediction + offsets_db[k] (static shadowing) + drop_db(t) + noise. Returns
-    the report after each lap."""
+    place k is the site's prediction + offsets_db[k] (static shadowing) + drop_db(t) + noise, judged
+    NLOS with probability p_nlos(t). Returns the report after each lap."""
     rng = np.random.default_rng(seed)
     places = [(1.0 + 4.5 * k, 0.5) for k in range(len(offsets_db))]  # each in its own 4 m cell
     t, reports = 0.0, []
@@ -59,7 +59,8 @@ def _loop_walk(tr, offsets_db, drop_db, n_laps=8, dwell=12, noise_db=2.0, seed=0
         for (x, y), off in zip(places, offsets_db):
             pred = float(tr.predicted_rssi_dbm(x, y)[0][0])
             for _ in range(dwell):
-                tr.update("t", t, x, y, 0.5, {"a": pred + off + drop_db(t) + rng.normal(0, noise_db)}, set())
+                nlos = {"a"} if rng.random() < p_nlos(t) else set()
+                tr.update("t", t, x, y, 0.5, {"a": pred + off + drop_db(t) + rng.normal(0, noise_db)}, nlos)
                 t += 1.0
         reports.append(tr.report()["a"])
     return reports
@@ -87,6 +88,21 @@ def test_drift_at_revisited_places_is_flagged():
     r = reps[-1]
     assert r["status"] == "drifting" and -24.0 < r["revisit_residual_db"] < -13.5, r
     assert "weaker than before" in r["reasons"][0]
+
+
+def test_more_rejections_at_revisited_places_is_degraded():
+    # the same loop, strength unchanged, but from t = 200 s the classifier calls 60 % of the readings
+    # NLOS (10 % before): the LOS share at the revisited places falls by 0.5 > reject_rise (0.35)
+    offsets = [10.0, -10.0, 4.0, -6.0, 8.0, -9.0]
+    tr = BeaconHealthTracker(["a"], [[0, 0, 1]], [(-50, 2, 1)], 1.0)
+    reps = _loop_walk(tr, offsets, lambda t: 0.0, p_nlos=lambda t: 0.1 if t < 200.0 else 0.6)
+    assert reps[2]["status"] == "ok"  # 216 s: the first revisits still come from before the change
+    r = reps[-1]
+    assert r["status"] == "degraded" and -0.65 < r["revisit_los_change"] < -0.35, r
+    assert abs(r["revisit_residual_db"]) < 1.5 and "NLOS" in r["reasons"][0]
+    # and the same loop with the share unchanged stays ok
+    tr = BeaconHealthTracker(["a"], [[0, 0, 1]], [(-50, 2, 1)], 1.0)
+    assert all(r["status"] == "ok" for r in _loop_walk(tr, offsets, lambda t: 0.0, p_nlos=lambda t: 0.1))
 
 
 def test_too_few_places_give_no_verdict():
