@@ -150,6 +150,29 @@ def test_obs_without_los_falls_back_unclassified_and_los_switches_back(site, see
     assert h.counters()["poses_published"] == 4 and h.counters()["obs_superseded"] == 1
 
 
+def test_many_targets_falling_back_are_counted_each_but_logged_in_summaries(site, seed, caplog):
+    # a classifier that stops for 300 targets at once: every obs used unclassified (one pose each),
+    # each switch counted, but the log gets the first switch and then one line per 10 s, not 300
+    import logging
+
+    caplog.set_level(logging.INFO, logger="blepos.localizer")
+    h = _handler(site, seed, fallback_timeout_s=0.5, switch_log_interval_s=10.0)
+    names = [f"t{i:03d}" for i in range(300)]
+    assert h.handle([_in(_obs(site, t, 1.0), 10.0 + i * 1e-3) for i, t in enumerate(names)], 10.3) == []
+    poses = _poses(h.tick(10.55))  # the first ~50 obs are 0.5 s old
+    poses += _poses(h.tick(11.0))
+    assert sorted(p.target_id for p in poses) == names and all(p.classifier_version == UNCLASSIFIED for p in poses)
+    poses = _poses(h.handle([_in(_los(site, t, 2.0), 11.5) for t in names], 11.5))  # back, all of them
+    assert len(poses) == 300 and h.counters()["fallback_switches"] == h.counters()["classified_switches"] == 300
+    h.tick(20.0)  # not yet 10 s since the first lines
+    lines = [(r.event, r.targets) for r in caplog.records if getattr(r, "event", "") in ("fallback", "classified")]
+    assert lines == [("fallback", 1), ("classified", 1)]
+    h.tick(21.6)  # the summaries of the other 299 of each
+    lines = [(r.event, r.targets) for r in caplog.records if getattr(r, "event", "") in ("fallback", "classified")]
+    assert lines == [("fallback", 1), ("classified", 1), ("fallback", 299), ("classified", 299)]
+    assert "299 targets" in caplog.records[-1].getMessage()
+
+
 def test_an_epoch_is_never_filtered_twice(site, seed):
     h = _handler(site, seed)
     # los after its obs was used unclassified: no second pose

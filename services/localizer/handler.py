@@ -70,6 +70,9 @@ class LocalizerSettings(BusSettings):
     fallback_timeout_s: float = Field(
         0.5, gt=0.0, description="wall clock: an obs whose los has not come by then is used unclassified, s"
     )
+    switch_log_interval_s: float = Field(
+        10.0, ge=0.0, description="targets switching to or from the fallback: the first logged at once, then "
+        "one line per N s with their number (counted in fallback_switches / classified_switches)")
     idle_timeout_s: float = Field(60.0, gt=0.0, description="evict a target's filter after this long without input, s")
     max_targets: int = Field(100_000, ge=1, description="filters kept; the least recently updated are evicted")
     seed: int | None = Field(None, description="random seed (default: fresh entropy)")
@@ -124,6 +127,39 @@ class _RecentTimes:
         self.next = (self.next + 1) % len(self.ts)
 
 
+class _SwitchLog:
+    """Fallback/classified switches of targets, logged without a storm: the first of each kind at
+    once, then one summary line per ``interval_s`` (an overloaded classifier can switch hundreds of
+    targets a second, and a log line for each made the overload worse)."""
+
+    TEXT = {"fallback": "no los for target: using obs unclassified", "classified": "classifier back"}
+
+    def __init__(self, interval_s: float):
+        self.interval_s = interval_s
+        self.pending = {k: [0, None] for k in self.TEXT}  # kind -> [switches not logged yet, an example]
+        self.next_s = {k: float("-inf") for k in self.TEXT}
+
+    def note(self, kind: str, target: str, now_s: float) -> None:
+        p = self.pending[kind]
+        p[0] += 1
+        p[1] = p[1] or target
+        if now_s >= self.next_s[kind]:
+            self._log(kind, now_s)
+
+    def flush(self, now_s: float) -> None:
+        for kind, (n, _) in self.pending.items():
+            if n and now_s >= self.next_s[kind]:
+                self._log(kind, now_s)
+
+    def _log(self, kind: str, now_s: float) -> None:
+        n, example = self.pending[kind]
+        self.pending[kind] = [0, None]
+        self.next_s[kind] = now_s + self.interval_s
+        text = self.TEXT[kind] + ("" if n == 1 else f" ({n} targets since the last such line)")
+        (log.warning if kind == "fallback" else log.info)(text, extra={"event": kind, "target": example,
+                                                                       "targets": n})
+
+
 @dataclass
 class _Target:
     fallback: bool = False
@@ -162,6 +198,9 @@ class LocalizerHandler:
         self.model_p_los: dict[str, float] = {}
         self.rejections = Rejections(SERVICE, keys)
         self._late_rejections: list[Outgoing] = []  # raw obs found invalid when used (see _used)
+        self._pending_order: deque = deque()  # (t_recv_s, target) of every pending obs, oldest first
+        self._next_idle_check_s = 0.0
+        self._switch_log = _SwitchLog(self.settings.switch_log_interval_s)
         self._now_s = 0.0
         self.instance_id = self.settings.instance_id
         self.members: set[str] = {self.instance_id}  # live localizer instances, this one included
@@ -309,6 +348,7 @@ class LocalizerHandler:
             self.n["obs_superseded"] += 1
         else:
             st.pending_obs.append((_RawObs(target_id, t_s, item.payload, item.encoding, item.key), item.t_recv_s))
+            self._pending_order.append((item.t_recv_s, target_id))
         return True
 
     def _used(self, pending, st: _Target, ready: list) -> None:
@@ -335,7 +375,7 @@ class LocalizerHandler:
         if st.fallback:
             st.fallback = False
             self.n["classified_switches"] += 1
-            log.info("classifier back", extra={"event": "classified", "target": los.target_id})
+            self._switch_log.note("classified", los.target_id, now_s)
         # obs older than this los never got a twin: filter them unclassified first (never lost)
         while st.pending_obs and st.pending_obs[0][0].t_s < los.t_s:
             self._used(st.pending_obs.popleft(), st, ready)
@@ -356,18 +396,25 @@ class LocalizerHandler:
             e = self._epoch(obs, st)
             return [] if e is None else [(e, obs, t_recv)]
         st.pending_obs.append((obs, t_recv))
+        self._pending_order.append((t_recv, obs.target_id))
         return []
 
     def _expire_pending(self, now_s: float):
+        """Obs whose los twin is ``fallback_timeout_s`` late are used unclassified. Visits only the
+        targets with an obs that old (``_pending_order`` holds every pending obs's arrival in order;
+        entries whose obs was superseded or used meanwhile are passed over), not all targets."""
         ready = []
-        for tid, st in self.targets.items():
-            while st.pending_obs and (now_s - st.pending_obs[0][1] >= self.settings.fallback_timeout_s):
+        timeout = self.settings.fallback_timeout_s
+        order = self._pending_order
+        while order and now_s - order[0][0] >= timeout:
+            _, tid = order.popleft()
+            st = self.targets.get(tid)
+            while st is not None and st.pending_obs and (now_s - st.pending_obs[0][1] >= timeout):
                 pending = st.pending_obs.popleft()
                 if not st.fallback:
                     st.fallback = True
                     self.n["fallback_switches"] += 1
-                    log.warning("no los for target: using obs unclassified",
-                                extra={"event": "fallback", "target": tid})
+                    self._switch_log.note("fallback", tid, now_s)
                 self._used(pending, st, ready)
         return ready
 
@@ -477,9 +524,12 @@ class LocalizerHandler:
                 out += self.health_messages()
                 self._next_health_s = now_s + self.settings.health_interval_s
         if np.isfinite(now_s):
-            for tid in [t for t, st in self.targets.items()
-                        if now_s - st.last_input_wall > self.settings.idle_timeout_s and not st.pending_obs]:
-                self._evict(tid)
+            self._switch_log.flush(now_s)
+            if now_s >= self._next_idle_check_s:  # once a second: a pass over every target
+                self._next_idle_check_s = now_s + 1.0
+                for tid in [t for t, st in self.targets.items()
+                            if now_s - st.last_input_wall > self.settings.idle_timeout_s and not st.pending_obs]:
+                    self._evict(tid)
         return out
 
     def counters(self) -> dict[str, Any]:

@@ -373,7 +373,8 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
             while not run_done.wait(1.0):
                 if not publisher.is_alive():
                     raise RuntimeError(f"publisher exited with {publisher.exitcode}")
-            pub = np.load(out_path)
+            with np.load(out_path) as z:  # read each array once: an NpzFile re-reads one at every access
+                pub = {k: z[k] for k in z.files}
             n_run = len(pub["t_s"])
             t_end_wall = float(pub["t_s"][-1])
             # drain: every pose in, or nothing new for drain_timeout_s
@@ -445,8 +446,9 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
         # per second of the run: a single stall shows up as one bad second, a backlog as a ramp
         t_scan = np.asarray(arrival) - lat / 1e3
         sec = np.floor(t_scan - float(pub["t_s"][0])).astype(int)
-        res.p99_by_second_ms = [round(float(np.percentile(lat[sec == k], 99)), 1) for k in range(sec.max() + 1)
-                                if np.any(sec == k)]
+        order = np.argsort(sec, kind="stable")
+        _, first = np.unique(sec[order], return_index=True)
+        res.p99_by_second_ms = [round(float(np.percentile(g, 99)), 1) for g in np.split(lat[order], first[1:])]
         res.median_error_m = float(np.median(err_m))
     if loc_ms:  # PoseEstimate.latency_ms: los received -> its batch starts (the filter's time is not in it)
         res.stage_ms["localizer_wait"] = {"p50": float(np.percentile(loc_ms, 50)),
