@@ -173,6 +173,28 @@ def test_many_targets_falling_back_are_counted_each_but_logged_in_summaries(site
     assert "299 targets" in caplog.records[-1].getMessage()
 
 
+def test_a_backlog_in_the_localizer_does_not_make_los_late(site, seed):
+    # obs and los arrived 1 ms apart but the localizer handles them 2 s later, in separate batches with
+    # ticks between: the los is not late (it came right behind its obs), so no fallback
+    h = _handler(site, seed, fallback_timeout_s=0.5)
+    assert h.handle([_in(_obs(site, "t1", 1.0), 10.000)], 12.0) == []
+    assert h.tick(12.0) == [] and h.tick(12.2) == []
+    (p,) = _poses(h.handle([_in(_los(site, "t1", 1.0), 10.001)], 12.3))
+    assert p.classifier_version == VERSION and h.counters()["fallback_switches"] == 0
+    # inputs keep coming (other targets) but t1's los never does: expired once inputs that arrived
+    # 0.5 s after its obs have been handled, although the wall clock is far ahead
+    h.handle([_in(_obs(site, "t1", 2.0), 10.1)], 12.4)
+    h.handle([_in(_los(site, "t2", 2.0), 10.5)], 12.5)
+    assert h.tick(12.5) == []
+    h.handle([_in(_los(site, "t2", 3.0), 10.7)], 12.6)
+    (p,) = _poses(h.tick(12.6))
+    assert (p.target_id, p.t_s, p.classifier_version) == ("t1", 2.0, UNCLASSIFIED)
+    # its los, late, is a duplicate: skipped by its t_s alone, and it switches t1 back
+    assert _poses(h.handle([_in(_los(site, "t1", 2.0), 10.8)], 12.7)) == []
+    assert h.counters()["duplicates_skipped"] == 1 and h.counters()["classified_switches"] == 1
+    assert not h.targets["t1"].fallback
+
+
 def test_an_epoch_is_never_filtered_twice(site, seed):
     h = _handler(site, seed)
     # los after its obs was used unclassified: no second pose

@@ -15,7 +15,9 @@ loses move. Inputs of targets owned by another instance are skipped (counted
 localisation, as at a first start), its old owner drops its filter.
 
 Fallback: the localizer hears both los/** and obs/**. Each obs waits up to
-``fallback_timeout_s`` (wall clock) for its los twin (same target and t_s).
+``fallback_timeout_s`` for its los twin (same target and t_s), measured on
+the arrival times of the inputs handled since (the wall clock once inputs stop
+coming), so that the localizer's own backlog never makes a los late.
 If the twin comes, the los is used and the obs dropped; if not, the obs is
 filtered with the plain likelihood, the pose is marked "unclassified" and the
 target switches to fallback (later obs are used at once). The first los that
@@ -200,6 +202,8 @@ class LocalizerHandler:
         self._late_rejections: list[Outgoing] = []  # raw obs found invalid when used (see _used)
         self._pending_order: deque = deque()  # (t_recv_s, target) of every pending obs, oldest first
         self._next_idle_check_s = 0.0
+        self._recv_clock = -math.inf  # newest t_recv_s of a los/obs handled
+        self._last_handle_s = -math.inf  # now_s of the last handle()
         self._switch_log = _SwitchLog(self.settings.switch_log_interval_s)
         self._now_s = 0.0
         self.instance_id = self.settings.instance_id
@@ -289,8 +293,12 @@ class LocalizerHandler:
                 self.n["not_owned"] += 1
                 continue
             try:
+                if kind in ("los", "obs"):
+                    self._recv_clock = max(self._recv_clock, item.t_recv_s)
                 if kind == "los":
                     self.n["los_received"] += 1
+                    if self._los_duplicate(rest[0], item, now_s):
+                        continue
                     msg = codec.decode(LosObservations, item.payload, item.encoding)
                     if msg.target_id != rest[0]:
                         out.append(self._mismatch(rest[0], msg.target_id, item.key, now_s))
@@ -315,6 +323,7 @@ class LocalizerHandler:
             except codec.DecodeError as exc:
                 out.append(self.rejections.reject(exc.reason_code, exc.detail, item.key, now_s))
         out += self._filter(ready, now_s)
+        self._last_handle_s = now_s
         return self._with_late_rejections(out)
 
     def _mismatch(self, key_target: str, msg_target: str, key: str, now_s: float) -> Outgoing:
@@ -327,6 +336,27 @@ class LocalizerHandler:
             out += self._late_rejections
             self._late_rejections = []
         return out
+
+    def _los_duplicate(self, target_id: str, item: Incoming, now_s: float) -> bool:
+        """A los whose epoch was already filtered (its obs twin was used unclassified), known by its
+        t_s alone: not decoded (True), only counted, and it switches a target in fallback back, as
+        any los does."""
+        st = self.targets.get(target_id)
+        if st is None:
+            return False
+        t_s = codec.peek_t_s(item.payload, item.encoding)
+        if t_s is None or t_s not in st.recent_t:
+            return False
+        st.last_input_wall = now_s
+        self.n["duplicates_skipped"] += 1
+        self._switch_back(st, target_id, now_s)
+        return True
+
+    def _switch_back(self, st: _Target, target_id: str, now_s: float) -> None:
+        if st.fallback:
+            st.fallback = False
+            self.n["classified_switches"] += 1
+            self._switch_log.note("classified", target_id, now_s)
 
     def _on_obs_lazily(self, target_id: str, item: Incoming, now_s: float) -> bool:
         """The common case of an obs twin, by its time alone (True: handled, not decoded).
@@ -372,10 +402,7 @@ class LocalizerHandler:
     def _on_los(self, los: LosObservations, t_recv: float, now_s: float):
         st = self._target(los.target_id, now_s)
         ready = []
-        if st.fallback:
-            st.fallback = False
-            self.n["classified_switches"] += 1
-            self._switch_log.note("classified", los.target_id, now_s)
+        self._switch_back(st, los.target_id, now_s)
         # obs older than this los never got a twin: filter them unclassified first (never lost)
         while st.pending_obs and st.pending_obs[0][0].t_s < los.t_s:
             self._used(st.pending_obs.popleft(), st, ready)
@@ -399,6 +426,17 @@ class LocalizerHandler:
         self._pending_order.append((t_recv, obs.target_id))
         return []
 
+    def _expiry_clock(self, now_s: float) -> float:
+        """The time an obs's wait for its los is measured against: the arrival time of the newest
+        input handled while inputs keep coming, the wall clock once none has been handled for
+        ``fallback_timeout_s``. A los that arrived right behind its obs is then never late because
+        the localizer itself is behind: under a backlog, a wall-clock wait expired obs whose los sat
+        in the queue, the los came as duplicates and targets flapped in and out of fallback (82,028
+        switches and 83,863 unclassified poses in one 60 s soak at 2,000 scans/s)."""
+        if now_s - self._last_handle_s >= self.settings.fallback_timeout_s:
+            return now_s
+        return min(now_s, self._recv_clock)
+
     def _expire_pending(self, now_s: float):
         """Obs whose los twin is ``fallback_timeout_s`` late are used unclassified. Visits only the
         targets with an obs that old (``_pending_order`` holds every pending obs's arrival in order;
@@ -406,10 +444,11 @@ class LocalizerHandler:
         ready = []
         timeout = self.settings.fallback_timeout_s
         order = self._pending_order
-        while order and now_s - order[0][0] >= timeout:
+        clock = self._expiry_clock(now_s)
+        while order and clock - order[0][0] >= timeout:
             _, tid = order.popleft()
             st = self.targets.get(tid)
-            while st is not None and st.pending_obs and (now_s - st.pending_obs[0][1] >= timeout):
+            while st is not None and st.pending_obs and (clock - st.pending_obs[0][1] >= timeout):
                 pending = st.pending_obs.popleft()
                 if not st.fallback:
                     st.fallback = True
