@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import msgpack
 import numpy as np
 import pytest
 from pydantic import ValidationError
@@ -144,6 +145,12 @@ def test_los_curves_travel_as_uint16():
     assert same == m
     assert codec.decode(S.LosObservations, codec.encode(m, codec.ENCODING_JSON), codec.ENCODING_JSON) == m
     assert codec.decode(S.LosObservations, codec.encode(m)) == m
+    # in msgpack the curves are one bin of 2 K n bytes (docs/protocol.md), not base64 text
+    raw = msgpack.unpackb(codec.encode(m), raw=False)
+    assert type(raw["los_curves"]) is bytes and raw["los_curves"] == m.los_curves
+    # and the base64 text that msgpack payloads carried before is still read
+    old = msgpack.packb(m.model_dump(mode="json"), use_bin_type=True)
+    assert isinstance(msgpack.unpackb(old)["los_curves"], str) and codec.decode(S.LosObservations, old) == m
 
 
 def test_pose_covariance_checks():

@@ -91,6 +91,11 @@ class LocalizerSettings(BusSettings):
     )
 
 
+# a los coming this long (wall clock) after an obs of its target was used unclassified is looked at
+# for being that obs's late twin before it is decoded (a later one is decoded and found out then)
+DUPLICATE_LOS_WINDOW_S = 10.0
+
+
 def rendezvous_owner(target_id: str, instances) -> str:
     """The instance that owns ``target_id``: highest ``blake2b(instance, target)`` score (ties: the id)."""
     def score(inst: str) -> tuple[int, str]:
@@ -166,6 +171,7 @@ class _SwitchLog:
 class _Target:
     fallback: bool = False
     last_input_wall: float = 0.0
+    unclassified_wall: float = -math.inf  # when an epoch of it was last filtered unclassified
     pending_obs: deque = None  # (Observations or _RawObs, t_recv_s)
     recent_t: _RecentTimes = None  # t_s of epochs already filtered
 
@@ -342,8 +348,8 @@ class LocalizerHandler:
         t_s alone: not decoded (True), only counted, and it switches a target in fallback back, as
         any los does."""
         st = self.targets.get(target_id)
-        if st is None:
-            return False
+        if st is None or now_s - st.unclassified_wall > DUPLICATE_LOS_WINDOW_S:
+            return False  # no obs of it used unclassified lately: a duplicate is unlikely, not worth a peek
         t_s = codec.peek_t_s(item.payload, item.encoding)
         if t_s is None or t_s not in st.recent_t:
             return False
@@ -504,6 +510,9 @@ class LocalizerHandler:
         self.n["poses_published"] += 1
         if version == UNCLASSIFIED:
             self.n["poses_unclassified"] += 1
+            st = self.targets.get(e.target_id)
+            if st is not None:
+                st.unclassified_wall = now_s
         return Outgoing(pose.key_expr(self.keys), pose)
 
     def _update_health(self, pose: PoseEstimate, msg) -> None:

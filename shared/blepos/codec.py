@@ -145,7 +145,9 @@ def encode(model: BaseModel, encoding: str = ENCODING_MSGPACK) -> bytes:
     if mime in _JSON_ENCODINGS:
         return model.model_dump_json().encode("utf-8")
     if mime in _MSGPACK_ENCODINGS:
-        return msgpack.packb(model.model_dump(mode="json"), use_bin_type=True)
+        # python mode: bytes fields (the los curves) stay bytes and travel as msgpack bin; JSON mode
+        # would have made them base64 text, a third larger and decoded once more
+        return msgpack.packb(model.model_dump(mode="python"), use_bin_type=True)
     raise ValueError(f"unknown encoding {encoding!r}; use {ENCODING_MSGPACK!r} or {ENCODING_JSON!r}")
 
 
