@@ -15,6 +15,11 @@ full rate raise every process's working set to its level at that load (bigger
 batches and their numpy temporaries, queues at their usual depth, malloc's
 arenas), which is not growth; growth after that is. The report shows the
 whole series, settling included, so both can be read.
+
+Before and after the run the three handlers also process ``--speed-scans``
+scans of the same workload in this process, without Zenoh: on a shared VM
+whose speed changes by half from one minute to the next, those figures tell
+a slow machine from a slow pipeline.
 """
 
 from __future__ import annotations
@@ -58,6 +63,10 @@ def verdict(res, max_growth_pct: float) -> tuple[bool, list[str]]:
     return not why, why
 
 
+def _costs(c: dict) -> str:
+    return ", ".join(f"{k} {v:g}" for k, v in c.items())
+
+
 def format_report(res, args, passed: bool, why: list[str]) -> str:
     lines = [
         f"blepos bench soak: {args.settle_s:g} s settling + {args.seconds:g} s measured at {args.rate:,.0f} "
@@ -75,6 +84,9 @@ def format_report(res, args, passed: bool, why: list[str]) -> str:
         f"| rejected | {res.rejected} |",
         f"| latency p50 / p99 / max | {res.p50_ms:.1f} / {res.p99_ms:.1f} / {res.max_ms:.1f} ms |",
         f"| drain after last publish | {res.drain_s:.2f} s |",
+        f"| CPU per scan, live (us) | {_costs(res.cpu_us_per_scan)} |",
+        *(f"| handlers in one process {when} the run (us per scan: machine speed) | {_costs(c)} |"
+          for when, c in res.handler_us_per_scan.items()),
         "",
         "| process | RSS at go MB | RSS after settling MB | RSS end MB | max MB | growth after settling |",
         "|---|---:|---:|---:|---:|---:|",
@@ -106,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reorder-s", type=float, default=0.0)
     p.add_argument("--warm-rate", type=float, default=1000.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--speed-scans", type=int, default=4000,
+                   help="scans through the handlers in this process before and after the run, to tell "
+                        "the machine's speed at the time (0: skip)")
     p.add_argument("--json", type=Path, help="write the result to this file")
     args = p.parse_args(argv)
     args.stages = False
@@ -113,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     from blepos.demo import bundled
     from blepos.site import save_site
 
-    from .pipeline import bench_site, run_rate
+    from .pipeline import bench_site, handler_costs, run_rate
 
     def say(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
@@ -123,10 +138,17 @@ def main(argv: list[str] | None = None) -> int:
     save_site(bench_site(), site_path)
     say(f"[soak] {args.targets} targets at {args.rate:g}/s for {args.seconds:g} s; logs in {log_root}; "
         f"load average {os.getloadavg()[0]:.2f}")
+    speed = {}
+    if args.speed_scans:
+        speed["before"] = handler_costs(args.speed_scans, seed=args.seed)
+        say(f"[soak] handlers in process now (us per scan): {speed['before']}")
     measured_s = args.seconds
     args.seconds = args.settle_s + measured_s
     res = run_rate(args.rate, args, site_path, bundled("model"), log_root, say)
     args.seconds = measured_s
+    if args.speed_scans:
+        speed["after"] = handler_costs(args.speed_scans, seed=args.seed)
+    res.handler_us_per_scan = speed
     rebase_memory(res, args.settle_s)
     passed, why = verdict(res, args.max_growth_pct)
     print(format_report(res, args, passed, why))

@@ -1,0 +1,43 @@
+"""`blepos bench soak` end to end at a rate any machine holds, and its memory verdict.
+
+The real router and services (the same commands as docker-compose), a real
+publisher process; the rate is low (200 scans/s over 20 phones) so that the
+run must pass: a loss, an overflow or an unclassified pose fails it.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from types import SimpleNamespace
+
+from blepos.bench.soak import growth_pct, rebase_memory, verdict
+
+
+def test_memory_is_judged_from_the_end_of_the_settling():
+    res = SimpleNamespace(why_not="", rss_mb={
+        "localizer": {"start": 100.0, "end": 118.0, "max": 118.0, "series": [100.0, 112.0, 115.0, 118.0]},
+        "router": {"start": 50.0, "end": 50.5, "max": 50.5, "series": [50.0, 50.2, 50.4, 50.5]}})
+    passed, why = verdict(res, 10.0)
+    assert not passed and "localizer memory grew 18.0 %" in why[0]
+    rebase_memory(res, settle_s=1.0)  # the baseline is the sample 1 s in: 112 MB
+    assert res.rss_mb["localizer"]["at_go"] == 100.0 and res.rss_mb["localizer"]["start"] == 112.0
+    assert growth_pct(112.0, 118.0) < 10.0 and verdict(res, 10.0) == (True, [])
+
+
+def test_a_short_soak_passes_and_reports_every_figure(tmp_path):
+    out = tmp_path / "soak.json"
+    p = subprocess.run([sys.executable, "-m", "blepos.cli", "bench", "soak", "--seconds", "4", "--settle-s", "2",
+                        "--rate", "200", "--targets", "20", "--warm-rate", "100", "--speed-scans", "400",
+                        "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr[-3000:]
+    for row in ("| scans published", "| poses matched | 1,200 |", "| scans without pose | 0 |",
+                "| queue overflows | 0 |", "| latency p50 / p99 / max |", "RSS after settling",
+                "handlers in one process before the run", "PASSED"):
+        assert row in p.stdout, (row, p.stdout)
+    r = json.loads(out.read_text())
+    assert r["passed"] and r["result"]["scans"] == 1200 and r["result"]["poses"] == 1200
+    assert set(r["result"]["rss_mb"]) == {"router", "ingest", "classifier", "localizer"}
+    assert all(len(m["series"]) >= 5 for m in r["result"]["rss_mb"].values())
+    assert set(r["result"]["handler_us_per_scan"]["after"]) == {"ingest", "classifier", "localizer"}
