@@ -41,3 +41,15 @@ def test_a_short_soak_passes_and_reports_every_figure(tmp_path):
     assert set(r["result"]["rss_mb"]) == {"router", "ingest", "classifier", "localizer"}
     assert all(len(m["series"]) >= 5 for m in r["result"]["rss_mb"].values())
     assert set(r["result"]["handler_us_per_scan"]["after"]) == {"ingest", "classifier", "localizer"}
+
+
+def test_the_benchmark_phones_write_what_the_codec_writes():
+    from blepos import codec
+    from blepos.bench.pipeline import scan_payload
+    from blepos.schemas import ScanReading, ScanReport
+
+    ids, rssi = ["b00", "b03", "b07"], [-61.0, -77.0, -90.0]
+    msg = ScanReport(source_id="phone0042", kind="receiver", t_s=1797499083.347, seq=12, site_id="bench",
+                     readings=tuple(ScanReading(id=a, rssi_dbm=r) for a, r in zip(ids, rssi)))
+    assert scan_payload("phone0042", 1797499083.347, 12, "bench", ids, rssi) == codec.encode(msg)
+    assert codec.decode(ScanReport, scan_payload("phone0042", 1797499083.347, 12, "bench", ids, rssi)) == msg

@@ -164,6 +164,19 @@ def handler_costs(n_scans: int = 4000, n_phones: int = 1000, rate: float = 2000.
 # --------------------------------------------------------------------------- publisher process
 
 
+def scan_payload(source_id: str, t_s: float, seq: int, site_id: str, anchor_ids: list[str],
+                 rssi_dbm: list[float]) -> bytes:
+    """A receiver scan as msgpack, byte for byte what ``codec.encode(ScanReport(...))`` writes, without
+    building the models: the phones share the machine with the system under test, and real phones
+    would not (tests/test_bench_soak.py checks the bytes)."""
+    import msgpack
+
+    return msgpack.packb({"schema_version": 1, "source_id": source_id, "kind": "receiver", "t_s": t_s, "seq": seq,
+                          "readings": [{"id": a, "rssi_dbm": float(r)} for a, r in zip(anchor_ids, rssi_dbm)],
+                          "site_id": site_id}, use_bin_type=True)
+
+
+
 def _publisher(endpoint: str, site_path: str, rate: float, seconds: float, n_phones: int, warm_rate: float,
                seed: int, out_path: str, ready, go_warm, warm_done, go_run, run_done, may_exit,
                tick_s: float = 0.001) -> None:
@@ -176,7 +189,6 @@ def _publisher(endpoint: str, site_path: str, rate: float, seconds: float, n_pho
 
     from blepos.bus import Publisher, zenoh_config
     from blepos.keys import Keys
-    from blepos.schemas import ScanReading, ScanReport
     from blepos.site import load_site
 
     site = load_site(site_path)
@@ -198,9 +210,8 @@ def _publisher(endpoint: str, site_path: str, rate: float, seconds: float, n_pho
 
         def put(i: int, b_row, r_row, kk: int) -> float:
             t_s = time.time()
-            readings = tuple(ScanReading(id=ids[b], rssi_dbm=float(r)) for b, r in zip(b_row[:kk], r_row[:kk]))
-            pub.put(scan_keys[i], ScanReport(source_id=names[i], kind="receiver", t_s=t_s, seq=int(seq[i]),
-                                             site_id=site.site_id, readings=readings))
+            pub.put(scan_keys[i], scan_payload(names[i], t_s, int(seq[i]), site.site_id,
+                                               [ids[b] for b in b_row[:kk]], r_row[:kk].tolist()))
             seq[i] += 1
             return t_s
 
