@@ -151,6 +151,8 @@ def test_mixed_stream_of_bad_and_valid_scans(router, tmp_path):  # noqa: F811 - 
     assert c["readings_received"] == c["readings_accepted"] + c["readings_rejected"]
     assert c["scans_received"] == c["scans_accepted"] + c["scans_rejected"] == len(samples)
     assert c["queue_overflow"] == 0 and c["readings_dropped_internal"] == 0
+    # the runtime's own numbers: every scan came in some handle() call, and the worker's busy share
+    assert 1 <= c["batches"] <= c["received"] and 0.0 <= c["busy_share"] <= 1.0
     # (the scan that ran backwards is in the count above: re-ordered into place, or sent late)
     # each bad input has its reason on errors/ingest, and the reports add up to the counters
     reasons = Counter(e.reason_code for e in errors)

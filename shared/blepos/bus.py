@@ -183,6 +183,8 @@ class ServiceRuntime:
     cost per call, which then sets its own ``linger_s`` (the localizer: one
     filter update per batch); ``blepos bench pipeline`` measured that a linger
     in ingest and classifier adds latency without raising the maximum rate.
+    The counters include ``batches`` (handle calls) and ``busy_share`` (the
+    share of time the worker spent in the handler lately, an EWMA over ~1 s).
     queryables: key expression -> function returning the message to reply.
     liveliness: key expressions of liveliness tokens to watch (history
     included): each token that appears or goes away reaches ``handle`` as an
@@ -222,6 +224,9 @@ class ServiceRuntime:
         self.batch_max = batch_max
         # a handler with a large fixed cost per call (the localizer's filter update) asks for more
         self.linger_s = float(getattr(handler, "linger_s", linger_s))
+        self.busy = 0.0  # share of the time in handle/tick lately (EWMA over ~1 s)
+        self.batches = 0  # handle() calls
+        self._t_loop = time.time()
         self._queue: queue.Queue[Incoming] = queue.Queue(maxsize=settings.queue_capacity)
         self._stop = threading.Event()
         self._t_start = time.time()
@@ -268,6 +273,8 @@ class ServiceRuntime:
             "queue_depth": self._queue.qsize(),
             "published": self.published,
             "publish_errors": self.publish_errors,
+            "batches": self.batches,
+            "busy_share": round(self.busy, 3),
             **self.handler.counters(),
         }
 
@@ -368,6 +375,7 @@ class ServiceRuntime:
                 except queue.Empty:
                     break
             if batch:
+                self.batches += 1
                 self._publish(pub, self.handler.handle(batch, time.time()))
             # the final flush empties the whole queue, not just one batch of it
             if not (final and batch):
@@ -375,7 +383,16 @@ class ServiceRuntime:
         if final:
             self._publish(pub, self.handler.tick(float("inf")))
 
+    def _note_busy(self, t_work_start: float, t_work_end: float, tau_s: float = 1.0) -> None:
+        """The share of time the worker spends in the handler, an EWMA over about ``tau_s``."""
+        dt = t_work_end - self._t_loop
+        if dt > 0:
+            w = min(1.0, dt / tau_s)
+            self.busy += w * ((t_work_end - t_work_start) / dt - self.busy)
+        self._t_loop = t_work_end
+
     def _loop(self, pub: Publisher) -> None:
+        self._t_loop = time.time()
         next_tick = time.time() + self.tick_interval_s
         next_stats = time.time() + self.settings.stats_interval_s if self.settings.stats_interval_s else None
         while not self._stop.is_set():
@@ -383,20 +400,23 @@ class ServiceRuntime:
             batch: list[Incoming] = []
             idle = self._queue.empty()
             try:
-                batch.append(self._queue.get(timeout=timeout))
+                first = self._queue.get(timeout=timeout)
+                batch.append(first)
                 if idle and self.linger_s > 0:
                     # woken by one sample: let the ones behind it gather into the same call
-                    time.sleep(self.linger_s)
+                    time.sleep(max(0.0, first.t_recv_s + self.linger_s - time.time()))
                 while len(batch) < self.batch_max:
                     batch.append(self._queue.get_nowait())
             except queue.Empty:
                 pass
             now = time.time()
             if batch:
+                self.batches += 1
                 self._publish(pub, self.handler.handle(batch, now))
             if now >= next_tick:
                 self._publish(pub, self.handler.tick(now))
                 next_tick = now + self.tick_interval_s
+            self._note_busy(now, time.time())
             if next_stats is not None and now >= next_stats:
                 log.info("counters", extra={"event": "stats", **self.counters()})
                 next_stats = now + self.settings.stats_interval_s
