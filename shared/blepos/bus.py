@@ -344,10 +344,16 @@ class ServiceRuntime:
                     inp.stop()
                 raise
             token = session.liveliness().declare_token(alive_key)
-            # state that was published before we started (e.g. the classifier's model info):
-            # ask the queryables once; replies enter the same queue as samples
-            for key in self.initial_queries:
-                self._query_into_queue(session, key)
+            # state that was published before we started (e.g. the classifier's model info): ask the
+            # queryables; replies enter the same queue as samples. A client that has just connected may
+            # not know the queryable yet (its get then ends with no reply): unanswered keys are asked
+            # again in the background until they are answered.
+            unanswered = [k for k in self.initial_queries if not self._query_into_queue(session, k)]
+            retry = None
+            if unanswered:
+                retry = threading.Thread(target=self._retry_queries, args=(session, unanswered),
+                                         name=f"{self.service}-queries", daemon=True)
+                retry.start()
             for fn in self.announce:
                 msg = fn()
                 self._publish(pub, [Outgoing(msg.key_expr(self.keys), msg)])
@@ -362,6 +368,8 @@ class ServiceRuntime:
             finally:
                 if prof is not None:
                     _dump_profile(prof, self.service)
+                if retry is not None:
+                    retry.join(5.0)  # it sees the stop flag within one query's timeout
                 for inp in started:
                     inp.stop()
                 for s in subs + qbls:
@@ -373,14 +381,30 @@ class ServiceRuntime:
                 log.info("service stopped", extra={"event": "stop", **self.counters()})
         return 0
 
-    def _query_into_queue(self, session: zenoh.Session, key: str, timeout_s: float = 2.0) -> None:
+    def _query_into_queue(self, session: zenoh.Session, key: str, timeout_s: float = 2.0,
+                          log_miss: bool = True) -> bool:
+        """Ask ``key``'s queryables once; their replies go into the queue. True if any answered."""
+        answered = False
         try:
             for reply in session.get(key, timeout=timeout_s):
                 if reply.ok is not None:
                     s = reply.ok
                     self.submit(Incoming(str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time()))
+                    answered = True
         except Exception:  # noqa: BLE001 - nobody answering is normal at start
-            log.info("initial query got no answer", extra={"event": "query", "key": key})
+            pass
+        if not answered and log_miss:
+            log.info("initial query got no answer (asked again in the background)",
+                     extra={"event": "query", "key": key})
+        return answered
+
+    def _retry_queries(self, session: zenoh.Session, keys: list[str], every_s: float = 0.5,
+                       give_up_s: float = 60.0) -> None:
+        """Ask the unanswered keys again until each is answered, the service stops or ``give_up_s``
+        passed (whatever it asks is also published when it changes: the query is only for a start)."""
+        t_end = time.time() + give_up_s
+        while keys and not self._stop.wait(every_s) and time.time() < t_end:
+            keys = [k for k in keys if not self._query_into_queue(session, k, timeout_s=1.0, log_miss=False)]
 
     def _make_reply(self, fn):
         def reply(query: zenoh.Query) -> None:
