@@ -89,12 +89,6 @@ class LocalizerSettings(BusSettings):
         "targets that arrive together share one filter update, whose fixed cost (about 0.6 ms) would "
         "otherwise be paid per scan (blepos bench pipeline)",
     )
-    batch_busy_linger_s: float = Field(
-        0.015, ge=0.0,
-        description="wall clock: while the worker is loaded (over 0.8 of its time filtering, until below "
-        "0.25), every batch gathers until its first input is this old, s (0: never); the filter costs "
-        "~190 us a target in updates of 10 targets and ~80 us in updates of 50",
-    )
 
 
 # a los coming this long (wall clock) after an obs of its target was used unclassified is looked at
@@ -196,7 +190,6 @@ class LocalizerHandler:
         self.site = site
         self.variant = self.settings.variant.strip().upper()
         self.linger_s = self.settings.batch_linger_s  # read by blepos.bus.ServiceRuntime
-        self.busy_linger_s = self.settings.batch_busy_linger_s
         self._default_p_los = self.settings.p_los if self.settings.p_los is not None else 0.4
         self.cfg = make_config(self.variant, n_particles=self.settings.n_particles,
                                receiver_height_m=site.receiver_height_m, d0_m=site.pathloss.d0_m,

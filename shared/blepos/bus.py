@@ -173,37 +173,6 @@ class Rejections:
         return Outgoing(rep.key_expr(self.keys), rep)
 
 
-class BatchPolicy:
-    """How long a worker lets samples gather before it calls the handler.
-
-    Woken from idle: ``linger_s``. Under load: ``busy_linger_s``, switched on
-    when the worker has spent more than ``on_above`` of its time in the
-    handler and off again below ``off_below``. The two thresholds are far
-    apart on purpose: longer batches lower the busy share (that is their
-    point), and one threshold would switch the mode back and forth. For a
-    handler whose calls have a large fixed cost (the localizer's filter update:
-    about 1.3 ms, then ~80 us a target), a saturated worker otherwise keeps
-    taking the few samples that arrived during its last call and spends most
-    of its time on fixed costs.
-    """
-
-    def __init__(self, linger_s: float = 0.0, busy_linger_s: float = 0.0, on_above: float = 0.8,
-                 off_below: float = 0.25):
-        if not 0.0 <= off_below < on_above <= 1.0:
-            raise ValueError("need 0 <= off_below < on_above <= 1")
-        self.linger_s, self.busy_linger_s = linger_s, busy_linger_s
-        self.on_above, self.off_below = on_above, off_below
-        self.loaded = False
-        self.switches = 0
-
-    def wait_s(self, busy: float, idle: bool) -> float:
-        if self.busy_linger_s > 0:
-            loaded = busy > self.on_above or (self.loaded and busy >= self.off_below)
-            self.switches += loaded != self.loaded
-            self.loaded = loaded
-        return max(self.linger_s if idle else 0.0, self.busy_linger_s if self.loaded else 0.0)
-
-
 class ServiceRuntime:
     """Runs a handler on a Zenoh session until SIGTERM/SIGINT or :meth:`stop`.
 
@@ -214,10 +183,8 @@ class ServiceRuntime:
     cost per call, which then sets its own ``linger_s`` (the localizer: one
     filter update per batch); ``blepos bench pipeline`` measured that a linger
     in ingest and classifier adds latency without raising the maximum rate.
-    A handler may also set ``busy_linger_s``: gather that long per batch while
-    the worker is loaded (:class:`BatchPolicy`). The counters include
-    ``batches`` (handle calls), ``busy_share`` (the share of time the worker
-    spent in the handler lately, an EWMA over ~1 s) and the policy's state.
+    The counters include ``batches`` (handle calls) and ``busy_share`` (the
+    share of time the worker spent in the handler lately, an EWMA over ~1 s).
     queryables: key expression -> function returning the message to reply.
     liveliness: key expressions of liveliness tokens to watch (history
     included): each token that appears or goes away reaches ``handle`` as an
@@ -257,7 +224,6 @@ class ServiceRuntime:
         self.batch_max = batch_max
         # a handler with a large fixed cost per call (the localizer's filter update) asks for more
         self.linger_s = float(getattr(handler, "linger_s", linger_s))
-        self.batching = BatchPolicy(self.linger_s, float(getattr(handler, "busy_linger_s", 0.0)))
         self.busy = 0.0  # share of the time in handle/tick lately (EWMA over ~1 s)
         self.batches = 0  # handle() calls
         self._t_loop = time.time()
@@ -309,8 +275,6 @@ class ServiceRuntime:
             "publish_errors": self.publish_errors,
             "batches": self.batches,
             "busy_share": round(self.busy, 3),
-            "batching_loaded": int(self.batching.loaded),
-            "batching_switches": self.batching.switches,
             **self.handler.counters(),
         }
 
@@ -462,11 +426,9 @@ class ServiceRuntime:
             try:
                 first = self._queue.get(timeout=timeout)
                 batch.append(first)
-                # woken by one sample, let the ones behind it gather into the same call; under load,
-                # gather for longer. Counted from the first one's arrival: a backlog waits no more.
-                wait = self.batching.wait_s(self.busy, idle)
-                if wait > 0:
-                    time.sleep(max(0.0, first.t_recv_s + wait - time.time()))
+                if idle and self.linger_s > 0:
+                    # woken by one sample: let the ones behind it gather into the same call
+                    time.sleep(max(0.0, first.t_recv_s + self.linger_s - time.time()))
                 while len(batch) < self.batch_max:
                     batch.append(self._queue.get_nowait())
             except queue.Empty:
