@@ -70,7 +70,8 @@ class LocalizerSettings(BusSettings):
         None, ge=0.0, le=1.0, description="LOS threshold; default: the model's p_los, else 0.4 (Table I)"
     )
     fallback_timeout_s: float = Field(
-        0.5, gt=0.0, description="wall clock: an obs whose los has not come by then is used unclassified, s"
+        0.5, gt=0.0, description="an obs whose los has not come within this long is used unclassified, s "
+        "(on the arrival times of the inputs handled since, the wall clock once none come)"
     )
     switch_log_interval_s: float = Field(
         10.0, ge=0.0, description="targets switching to or from the fallback: the first logged at once, then "
