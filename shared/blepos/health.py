@@ -44,7 +44,8 @@ Only epochs whose pose standard deviation is below ``max_pose_sd_m`` count
 silent > drifting > degraded > ok. A site walked once never revisits a place,
 so drift and degradation need a route that comes back (a patrol, a day of
 people walking the same corridors); until then they stay ok. Memory: at most
-``max_cells`` places and 20,000 comparisons (a preallocated ring) per anchor. Pure: times are the epochs' t_s.
+``max_cells`` places and 20,000 comparisons (a preallocated ring) per anchor.
+Pure: times are the epochs' t_s.
 """
 
 from __future__ import annotations
