@@ -126,8 +126,11 @@ def test_mixed_stream_of_bad_and_valid_scans(router, tmp_path):  # noqa: F811 - 
             probe = session.declare_publisher(keys.scan("t1"))
             wait_matching(probe)
             probe.undeclare()
+            # a put drops by default when the outgoing queue is full, and the burst holds payloads of
+            # megabytes (10^5 readings): block instead, or the test loses samples on a busy machine
+            # (7 of 25 in one CI dry run), not ingest
             for key, payload, _ in samples:
-                session.put(key, payload)
+                session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             n_scans = len(samples)
             assert wait_for(lambda: _stats(session, keys)["scans_received"] >= n_scans, 60), \
                 (_stats(session, keys), n_scans, service_output(proc))
