@@ -120,7 +120,6 @@ def handler_costs(n_scans: int = 4000, n_phones: int = 1000, rate: float = 2000.
     from blepos.demo import bundled
     from blepos.keys import Keys
     from blepos.model import LosModel
-    from blepos.schemas import ScanReading, ScanReport
     from blepos.services.classifier.handler import ClassifierHandler, ClassifierSettings
     from blepos.services.ingest.handler import IngestHandler, IngestSettings
     from blepos.services.localizer.handler import LocalizerHandler, LocalizerSettings
@@ -132,10 +131,10 @@ def handler_costs(n_scans: int = 4000, n_phones: int = 1000, rate: float = 2000.
     t_rel = np.arange(n_scans) / rate
     _, order, rssi, k = phones.scans(idx, t_rel)
     t0 = time.time()
-    scans = [Incoming(keys.scan(f"phone{i:04d}"), codec.encode(ScanReport(
-        source_id=f"phone{i:04d}", kind="receiver", t_s=t0 + t_rel[j], seq=j // n_phones, site_id=site.site_id,
-        readings=tuple(ScanReading(id=ids[b], rssi_dbm=float(r)) for b, r in zip(order[j][:k[j]], rssi[j][:k[j]])))),
-        codec.ENCODING_MSGPACK, t0 + t_rel[j]) for j, i in enumerate(idx)]
+    scans = [Incoming(keys.scan(f"phone{i:04d}"),
+                      scan_payload(f"phone{i:04d}", float(t0 + t_rel[j]), j // n_phones, site.site_id,
+                                   [ids[b] for b in order[j][:k[j]]], rssi[j][:k[j]].tolist()),
+                      codec.ENCODING_MSGPACK, t0 + t_rel[j]) for j, i in enumerate(idx)]
     stages = {"ingest": IngestHandler(site, keys, IngestSettings(max_future_s=None)),
               "classifier": ClassifierHandler(LosModel.load(bundled("model")), site, keys, ClassifierSettings()),
               "localizer": LocalizerHandler(site, keys, LocalizerSettings(seed=seed))}
@@ -174,7 +173,6 @@ def scan_payload(source_id: str, t_s: float, seq: int, site_id: str, anchor_ids:
     return msgpack.packb({"schema_version": 1, "source_id": source_id, "kind": "receiver", "t_s": t_s, "seq": seq,
                           "readings": [{"id": a, "rssi_dbm": float(r)} for a, r in zip(anchor_ids, rssi_dbm)],
                           "site_id": site_id}, use_bin_type=True)
-
 
 
 def _publisher(endpoint: str, site_path: str, rate: float, seconds: float, n_phones: int, warm_rate: float,
