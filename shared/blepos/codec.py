@@ -258,7 +258,22 @@ def decode_scan_partial(
     """
     data = _as_bytes(payload)
     _check_size(data, max_bytes)
-    obj = _to_tuples(_load(data, detect_format(data, encoding)))
+    fmt = detect_format(data, encoding)
+    scans = _adapter(ScanReport)
+    # the common case first: the whole scan is valid, one validation (18 against 28 us for 9 readings)
+    if fmt == "msgpack":
+        obj = _unpack(data)
+        try:
+            return scans.validate_python(obj, strict=True), ()
+        except ValidationError:
+            obj = _to_tuples(obj)
+    else:
+        try:
+            return scans.validate_json(data, strict=True), ()
+        except ValidationError:
+            obj = _to_tuples(_load(data, fmt))
+        except RecursionError as exc:
+            raise DecodeError("malformed", "JSON nested too deeply") from exc
     if not isinstance(obj, dict):
         raise DecodeError("schema", f"<root>: a scan must be a map/object (got {type(obj).__name__})")
     raw = obj.get("readings", ())
@@ -281,7 +296,7 @@ def decode_scan_partial(
                 rejected.append(RejectedReading(i, code, detail, rid))
         obj = {**obj, "readings": tuple(good)}
     try:
-        scan = _adapter(ScanReport).validate_python(obj, strict=True)
+        scan = scans.validate_python(obj, strict=True)
     except ValidationError as exc:
         raise DecodeError("schema", format_validation_error(exc)) from exc
     return scan, tuple(rejected)
