@@ -233,7 +233,7 @@ def test_an_obs_twin_is_decoded_only_if_it_is_used(site, seed):
 
     def raw(t_s, rssi=-70.0, target="t1"):
         d = _obs(site, target, t_s).model_dump()
-        d["readings"][0]["rssi_dbm"] = rssi
+        d["rssi_dbm"] = (rssi,) + d["rssi_dbm"][1:]
         return Incoming(KEYS.obs("t1"), msgpack.packb(d), codec.ENCODING_MSGPACK, 10.0)
 
     # invalid (RSSI 99 dBm), but its los twin comes: superseded, never decoded, no error here

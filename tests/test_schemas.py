@@ -94,8 +94,19 @@ def test_key_builders_beside_the_messages():
 
 def test_observations_one_entry_per_anchor():
     r = S.ObsReading(anchor_id="b1", rssi_dbm=-60.0, count=1, range_m=1.0)
-    with pytest.raises(ValidationError, match="duplicate anchor_id 'b1'"):
+    with pytest.raises(ValidationError, match="duplicate anchor 'b1' at anchor_ids.1"):
         S.Observations(target_id="t", t_s=0.0, readings=[r, r])
+    with pytest.raises(ValidationError, match="duplicate anchor 'b1' at anchor_ids.1"):
+        S.Observations(target_id="t", t_s=0.0, anchor_ids=("b1", "b1"), rssi_dbm=(-60.0, -61.0), counts=(1, 1),
+                       range_m=(1.0, 2.0))
+    with pytest.raises(ValidationError, match="one entry per reading: lengths 2, 2, 1, 2"):
+        S.Observations(target_id="t", t_s=0.0, anchor_ids=("b1", "b2"), rssi_dbm=(-60.0, -61.0), counts=(1,),
+                       range_m=(1.0, 2.0))
+    with pytest.raises(ValidationError, match="either as rows .* or as columns"):
+        S.Observations(target_id="t", t_s=0.0, readings=[r], anchor_ids=("b1",))
+    with pytest.raises(ValidationError, match=r"readings.1.count: Input should be greater than or equal to 1"):
+        S.Observations(target_id="t", t_s=0.0, readings=[r, {"anchor_id": "b2", "rssi_dbm": -60.0, "count": 0,
+                                                              "range_m": 1.0}])
     with pytest.raises(ValidationError):
         S.ObsReading(anchor_id="b1", rssi_dbm=-60.0, count=0, range_m=1.0)
     with pytest.raises(ValidationError):
@@ -117,7 +128,7 @@ def test_los_observations_shapes():
     assert m.curves_array().shape == (2, GRID.n)
     assert m.observations() == obs()
     with pytest.raises(ValidationError, match="2 curves for 3 readings"):
-        S.LosObservations(**{**m.model_dump(), "readings": obs(3).readings})
+        S.LosObservations(**{**m.model_dump(), **obs(3).columns()})
     with pytest.raises(ValidationError, match="all of one length"):
         S.LosObservations(**{**m.model_dump(), "los_curves": ((0.5,) * 10, (0.5,) * 11)})
     with pytest.raises(ValidationError, match="not whole curves of distance_grid.n = 11"):

@@ -307,11 +307,11 @@ class ClassifierHandler:
     def annotate(self, obs: Observations, state: tuple | None = None) -> LosObservations:
         """``obs`` with the LOS curves of one model state (default: the current one, read once)."""
         model, version, _, cache = self._current if state is None else state
-        curves = self._curves([r.rssi_dbm for r in obs.readings], model, cache)
+        curves = self._curves(obs.rssi_dbm, model, cache)
         # every field is already valid (obs was validated on decode, the curves are finite and in
         # [0, 1] on the wire grid, the version is the model's): skip re-checking ~1,000 numbers
         return LosObservations.model_construct(
-            target_id=obs.target_id, t_s=obs.t_s, readings=obs.readings, source_ids=obs.source_ids,
+            **obs.columns(),
             los_curves=b"".join(curves), distance_grid=self.wire, model_version=version)
 
     def _annotate_or_rollback(self, obs: Observations, key: str, now_s: float) -> list[Outgoing]:
@@ -332,7 +332,7 @@ class ClassifierHandler:
                 return out
         else:
             out = []
-        self.readings_annotated += len(obs.readings)
+        self.readings_annotated += len(obs.anchor_ids)
         self.los_published += 1
         return out + [Outgoing(los.key_expr(self.keys), los)]
 

@@ -57,7 +57,7 @@ from blepos.bus import Incoming, Outgoing, Rejections
 from blepos.codec import DecodeError, RejectedReading, decode_scan_partial
 from blepos.keys import KeyParseError, Keys, chunk_problem
 from blepos.pathloss import PathLossModel
-from blepos.schemas import MAX_READINGS, ObsReading, Observations, ScanReport
+from blepos.schemas import MAX_READINGS, Observations, ScanReport
 from blepos.settings import BusSettings
 from blepos.site import Site
 
@@ -540,13 +540,15 @@ class IngestHandler:
         try:
             anchors = sorted(w.rssi)
             medians = [float(statistics.median(w.rssi[a])) for a in anchors]
-            readings = [ObsReading(anchor_id=a, rssi_dbm=med, count=len(w.rssi[a]), range_m=rng)
-                        for a, med, rng in zip(anchors, medians, self._ranges(anchors, medians))]
+            counts = [len(w.rssi[a]) for a in anchors]
+            ranges = self._ranges(anchors, medians)
             out = []
-            for lo in range(0, len(readings), MAX_READINGS):
-                part = readings[lo:lo + MAX_READINGS]
-                sources = dict.fromkeys(s for r in part for s in w.sources[r.anchor_id])
-                obs = Observations(target_id=target, t_s=w.t_last, readings=tuple(part), source_ids=tuple(sources))
+            for lo in range(0, len(anchors), MAX_READINGS):
+                part = slice(lo, lo + MAX_READINGS)
+                sources = dict.fromkeys(s for a in anchors[part] for s in w.sources[a])
+                obs = Observations(target_id=target, t_s=w.t_last, anchor_ids=tuple(anchors[part]),
+                                   rssi_dbm=tuple(medians[part]), counts=tuple(counts[part]),
+                                   range_m=tuple(ranges[part]), source_ids=tuple(sources))
                 out.append(Outgoing(obs.key_expr(self.keys), obs))
         except Exception as exc:  # noqa: BLE001 - counted as dropped: a bug, not bad input
             log.exception("ingest could not build obs", extra={"event": "internal_error", "target": target})

@@ -234,11 +234,12 @@ class LocalizerHandler:
             self.n["duplicates_skipped"] += 1
             return None
         idx, z, keep = [], [], []
-        for k, r in enumerate(msg.readings):
-            a = self.anchor_index.get(r.anchor_id)
+        index = self.anchor_index
+        for k, (anchor, r) in enumerate(zip(msg.anchor_ids, msg.range_m)):
+            a = index.get(anchor)
             if a is not None:
                 idx.append(a)
-                z.append(r.range_m)
+                z.append(r)
                 keep.append(k)
         curves = grid = None
         if isinstance(msg, LosObservations):
@@ -530,7 +531,7 @@ class LocalizerHandler:
         sd = float(np.sqrt(max(pose.cov_xy_m2[0][0] + pose.cov_xy_m2[1][1], 0.0) / 2.0))
         nlos = set(pose.anchors_nlos) if pose.classifier_version != UNCLASSIFIED else None
         self.health.update(pose.target_id, pose.t_s, pose.x_m, pose.y_m, sd,
-                           {r.anchor_id: r.rssi_dbm for r in msg.readings if r.anchor_id in self.anchor_index}, nlos)
+                           {a: r for a, r in zip(msg.anchor_ids, msg.rssi_dbm) if a in self.anchor_index}, nlos)
 
     def health_messages(self) -> list[Outgoing]:
         """Every anchor's BeaconHealth now (what :meth:`tick` publishes every ``health_interval_s``)."""

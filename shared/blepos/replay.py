@@ -159,7 +159,7 @@ def tail_main(argv=None) -> int:
                     d = msg.model_dump(mode="json")
                     if args.brief:
                         if "los_curves" in d:
-                            d["los_curves"] = f"<{len(msg.readings)} curves of {msg.distance_grid.n}>"
+                            d["los_curves"] = f"<{len(msg.anchor_ids)} curves of {msg.distance_grid.n}>"
                         if "surface" in d:
                             d["surface"] = f"<{len(d['surface'])} rows>"
                     emit({"key": str(s.key_expr), "msg": d})

@@ -18,10 +18,12 @@ and readings always name the anchor.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, ValidationInfo, field_validator,
+                      model_validator)
 
 from .keys import KeyChunk, Keys
 
@@ -144,7 +146,7 @@ class ScanReport(Message):
 
 
 class ObsReading(_Frozen):
-    """One anchor's aggregate for one target over the ingest window."""
+    """One anchor's aggregate for one target over the ingest window (one row of an Observations)."""
 
     anchor_id: KeyChunk
     rssi_dbm: RssiDbm = Field(description="median RSSI over the window, dBm")
@@ -152,32 +154,103 @@ class ObsReading(_Frozen):
     range_m: float = Field(gt=0.0, description="range from the path-loss model, m")
 
 
-def _unique_anchors(readings: tuple[ObsReading, ...]) -> tuple[ObsReading, ...]:
-    seen: set[str] = set()
-    for i, r in enumerate(readings):
-        if r.anchor_id in seen:
-            raise ValueError(f"duplicate anchor_id {r.anchor_id!r} at readings.{i}: one entry per anchor")
-        seen.add(r.anchor_id)
-    return readings
+Count = Annotated[int, Field(ge=1)]
+RangeM = Annotated[float, Field(gt=0.0)]
+_COLUMNS = ("anchor_ids", "rssi_dbm", "counts", "range_m")
+_ROW_FIELDS = ("anchor_id", "rssi_dbm", "count", "range_m")
 
 
-class Observations(Message):
-    """Per-target aggregated readings, published by ingest on ``obs/{target}``."""
+class _PerAnchor(Message):
+    """A target's aggregated readings as columns, one entry per anchor (Observations, LosObservations).
 
-    key_kind: ClassVar[str] = "obs"
+    Columns, not a map per reading: the K readings of a window travel as four arrays, which msgpack
+    unpacks and pydantic checks in about a third of the time of K small maps (``blepos bench
+    handlers``), and which the classifier and the localizer use as arrays anyway. Input may still
+    give ``readings`` as a list of ``{anchor_id, rssi_dbm, count, range_m}`` (the form before
+    0.2, kept for old recordings and hand-written messages); it becomes the columns.
+    """
 
     target_id: KeyChunk
     t_s: TimeS = Field(description="end of the aggregation window, s")
-    readings: tuple[ObsReading, ...] = Field(default=(), max_length=MAX_READINGS)
+    anchor_ids: tuple[KeyChunk, ...] = Field(default=(), max_length=MAX_READINGS,
+                                             description="anchor of each reading, each at most once")
+    rssi_dbm: tuple[RssiDbm, ...] = Field(default=(), max_length=MAX_READINGS,
+                                          description="median RSSI over the window, dBm, per anchor")
+    counts: tuple[Count, ...] = Field(default=(), max_length=MAX_READINGS,
+                                      description="number of raw readings aggregated, per anchor")
+    range_m: tuple[RangeM, ...] = Field(default=(), max_length=MAX_READINGS,
+                                        description="range from the path-loss model, m, per anchor")
     source_ids: tuple[KeyChunk, ...] = Field(default=(), max_length=MAX_READINGS)
 
-    @field_validator("readings")
+    @model_validator(mode="before")
     @classmethod
-    def _one_per_anchor(cls, v: tuple[ObsReading, ...]) -> tuple[ObsReading, ...]:
-        return _unique_anchors(v)
+    def _rows_in(cls, data: Any, info: ValidationInfo) -> Any:
+        if not isinstance(data, dict):
+            return data
+        if info.mode == "json":
+            # a before-validator hands the fields on as Python input, where strict mode wants tuples
+            data = {k: tuple(v) if type(v) is list else v for k, v in data.items()}
+        if "readings" not in data:
+            return data
+        clash = [c for c in _COLUMNS if c in data]
+        if clash:
+            raise ValueError(f"give the readings either as rows (readings) or as columns ({', '.join(clash)}), "
+                             "not both")
+        rows = data["readings"]
+        if not isinstance(rows, (list, tuple)):
+            raise ValueError(f"readings: a list of readings (got {type(rows).__name__})")
+        if len(rows) > MAX_READINGS:
+            raise ValueError(f"readings: {len(rows)} readings, at most {MAX_READINGS}")
+        parsed = []
+        for i, r in enumerate(rows):
+            try:
+                parsed.append(r if isinstance(r, ObsReading) else _row_adapter().validate_python(r, strict=True))
+            except ValidationError as exc:
+                first = exc.errors()[0]
+                loc = ".".join(str(x) for x in first["loc"])
+                raise ValueError(f"readings.{i}.{loc}: {first['msg']}") from None
+        cols = {c: tuple(getattr(r, f) for r in parsed) for c, f in zip(_COLUMNS, _ROW_FIELDS)}
+        return {**{k: v for k, v in data.items() if k != "readings"}, **cols}
+
+    @model_validator(mode="after")
+    def _one_per_anchor(self) -> Any:
+        k = len(self.anchor_ids)
+        if not len(self.rssi_dbm) == len(self.counts) == len(self.range_m) == k:
+            raise ValueError(f"anchor_ids, rssi_dbm, counts and range_m must have one entry per reading: "
+                             f"lengths {k}, {len(self.rssi_dbm)}, {len(self.counts)}, {len(self.range_m)}")
+        if len(set(self.anchor_ids)) != k:
+            seen: set[str] = set()
+            for i, a in enumerate(self.anchor_ids):
+                if a in seen:
+                    raise ValueError(f"duplicate anchor {a!r} at anchor_ids.{i}: one entry per anchor")
+                seen.add(a)
+        return self
+
+    @property
+    def readings(self) -> tuple[ObsReading, ...]:
+        """The readings as rows (built on each call; the services use the columns)."""
+        return tuple(ObsReading.model_construct(anchor_id=a, rssi_dbm=r, count=c, range_m=z)
+                     for a, r, c, z in zip(self.anchor_ids, self.rssi_dbm, self.counts, self.range_m))
+
+    def columns(self) -> dict[str, tuple]:
+        """The per-anchor columns and the sources, as keyword arguments for another message."""
+        return {"target_id": self.target_id, "t_s": self.t_s, "anchor_ids": self.anchor_ids,
+                "rssi_dbm": self.rssi_dbm, "counts": self.counts, "range_m": self.range_m,
+                "source_ids": self.source_ids}
 
     def key_id(self) -> tuple[str, ...]:
         return (self.target_id,)
+
+
+@lru_cache(maxsize=1)
+def _row_adapter() -> TypeAdapter:
+    return TypeAdapter(ObsReading)
+
+
+class Observations(_PerAnchor):
+    """Per-target aggregated readings, published by ingest on ``obs/{target}``."""
+
+    key_kind: ClassVar[str] = "obs"
 
 
 class DistanceGrid(_Frozen):
@@ -228,7 +301,7 @@ def quantise_curves(curves: Any) -> bytes:
     return np.rint(arr * CURVE_LEVELS).astype("<u2").tobytes()
 
 
-class LosObservations(Message):
+class LosObservations(_PerAnchor):
     """Observations annotated by the classifier, on ``los/{target}``.
 
     ``los_curves`` holds, for every reading k and distance_grid point j,
@@ -243,21 +316,12 @@ class LosObservations(Message):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, ser_json_bytes="base64")
     key_kind: ClassVar[str] = "los"
 
-    target_id: KeyChunk
-    t_s: TimeS
-    readings: tuple[ObsReading, ...] = Field(default=(), max_length=MAX_READINGS)
-    source_ids: tuple[KeyChunk, ...] = Field(default=(), max_length=MAX_READINGS)
     los_curves: bytes = Field(
         default=b"", max_length=2 * MAX_READINGS * MAX_GRID_N,
         description="one curve per reading on distance_grid: uint16 p * 65535, K x n row-major little-endian "
         "(base64 in JSON; K lists of n numbers in [0, 1] accepted)")
     distance_grid: DistanceGrid
     model_version: Version
-
-    @field_validator("readings")
-    @classmethod
-    def _one_per_anchor(cls, v: tuple[ObsReading, ...]) -> tuple[ObsReading, ...]:
-        return _unique_anchors(v)
 
     @field_validator("los_curves", mode="before")
     @classmethod
@@ -293,16 +357,13 @@ class LosObservations(Message):
 
     @model_validator(mode="after")
     def _shapes(self) -> LosObservations:
-        n, k = self.distance_grid.n, len(self.readings)
+        n, k = self.distance_grid.n, len(self.anchor_ids)
         if len(self.los_curves) != 2 * k * n:
             if len(self.los_curves) % (2 * n):
                 raise ValueError(f"los_curves has {len(self.los_curves)} bytes: not whole curves of "
                                  f"distance_grid.n = {n} uint16 values")
             raise ValueError(f"los_curves holds {len(self.los_curves) // (2 * n)} curves for {k} readings")
         return self
-
-    def key_id(self) -> tuple[str, ...]:
-        return (self.target_id,)
 
     @classmethod
     def from_observations(
@@ -313,12 +374,9 @@ class LosObservations(Message):
         model_version: str,
     ) -> LosObservations:
         """Annotate ``obs`` with ``los_curves``: array-like (K, n) in [0, 1]."""
-        arr = np.asarray(los_curves, dtype=float).reshape(len(obs.readings), distance_grid.n)
+        arr = np.asarray(los_curves, dtype=float).reshape(len(obs.anchor_ids), distance_grid.n)
         return cls(
-            target_id=obs.target_id,
-            t_s=obs.t_s,
-            readings=obs.readings,
-            source_ids=obs.source_ids,
+            **obs.columns(),
             los_curves=arr,
             distance_grid=distance_grid,
             model_version=model_version,
@@ -326,11 +384,11 @@ class LosObservations(Message):
 
     def observations(self) -> Observations:
         """The plain Observations inside (what the fallback path would have seen)."""
-        return Observations(target_id=self.target_id, t_s=self.t_s, readings=self.readings, source_ids=self.source_ids)
+        return Observations(**self.columns())
 
     def curves_array(self) -> np.ndarray:
         """LOS curves as an array of p(LOS): (K, n)."""
-        q = np.frombuffer(self.los_curves, dtype="<u2").reshape(len(self.readings), self.distance_grid.n)
+        q = np.frombuffer(self.los_curves, dtype="<u2").reshape(len(self.anchor_ids), self.distance_grid.n)
         return q * (1.0 / CURVE_LEVELS)
 
 

@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         raise RuntimeError("ingest did not answer its stats query")
 
     def on_obs(s):
-        obs_readings[0] += sum(r.count for r in codec.decode(Observations, s.payload.to_bytes()).readings)
+        obs_readings[0] += sum(codec.decode(Observations, s.payload.to_bytes()).counts)
 
     result: dict = {}
     try:
