@@ -48,7 +48,7 @@ import statistics
 from array import array
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -202,14 +202,16 @@ class _Window:
         self.n += len(items)
 
 
-@dataclass(order=True)
-class _Pending:
-    """An accepted scan waiting in the re-order heap; items are (target, anchor, rssi_dbm)."""
+class _Pending(NamedTuple):
+    """An accepted scan waiting in the re-order heap; items are (target, anchor, rssi_dbm).
+
+    A tuple, ordered by (t_s, order): the heap compares in C, where an ordered dataclass's
+    ``__lt__`` cost ~1 us a comparison, about 9 a scan with 1,000 sources."""
 
     t_s: float
     order: int
-    source: str = field(compare=False)
-    items: tuple[tuple[str, str, float], ...] = field(compare=False)
+    source: str
+    items: tuple[tuple[str, str, float], ...]
 
 
 # --------------------------------------------------------------------------- handler
