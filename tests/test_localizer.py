@@ -373,3 +373,17 @@ def test_membership_changes_hand_targets_over(site):
     poses = feed(3.0, 104.0)
     assert {o.message.target_id for o in poses} == set(targets)
     assert h.counters()["instances"] == 1
+
+
+def test_recent_times_remembers_the_last_epochs_in_any_order():
+    # the ring answers "already filtered?" by value; a time after the newest is answered without a scan
+    from blepos.services.localizer.handler import _RecentTimes
+
+    r = _RecentTimes(4)
+    assert 1.0 not in r and math.nan not in r
+    for t in (3.0, 1.0, 2.0):
+        r.append(t)
+    assert all(t in r for t in (1.0, 2.0, 3.0)) and 2.5 not in r and 4.0 not in r and 0.5 not in r
+    r.append(5.0)
+    r.append(4.0)  # overwrites 3.0, the oldest
+    assert 3.0 not in r and all(t in r for t in (1.0, 2.0, 4.0, 5.0)) and 6.0 not in r

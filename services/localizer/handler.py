@@ -121,18 +121,21 @@ class _RecentTimes:
     """The t_s of the last ``n`` epochs filtered, in a preallocated ring of unboxed floats: a target's
     memory is flat from its first epoch (a deque of 64 floats grew by 1.5 kB per target)."""
 
-    __slots__ = ("ts", "next")
+    __slots__ = ("ts", "next", "newest")
 
     def __init__(self, n: int = 64) -> None:
         self.ts = array("d", [math.nan]) * n  # nan is never equal to a t_s: an empty slot
         self.next = 0
+        self.newest = -math.inf
 
     def __contains__(self, t_s: float) -> bool:
-        return t_s in self.ts
+        # epochs mostly come in time order: a time after the newest is not among them, without a scan
+        return t_s <= self.newest and t_s in self.ts
 
     def append(self, t_s: float) -> None:
         self.ts[self.next] = t_s
         self.next = (self.next + 1) % len(self.ts)
+        self.newest = max(self.newest, t_s)
 
 
 class _SwitchLog:
