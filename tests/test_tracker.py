@@ -34,3 +34,31 @@ def test_nlos_sets_of_targets_with_different_reading_counts():
         for r in res:
             assert 0.0 <= r.mean[0] <= 10.0 and 0.0 <= r.mean[2] <= 10.0
             assert np.all(np.linalg.eigvalsh(r.cov_xy) >= -1e-12)
+
+
+def test_the_particle_pool_keeps_each_target_apart_through_growth_and_eviction():
+    # 40 targets (the pool grows from 16 slots twice), one evicted and its slot reused by a newcomer:
+    # each target's cloud is updated only by its own epochs, a newcomer starts from the uniform prior,
+    # and a cloud that is not in an update stays exactly as it was
+    cfg = pf.make_config("PFG", n_particles=30)
+    tr = Tracker(cfg, ANCHORS, (0.0, 10.0, 0.0, 10.0), np.random.default_rng(1))
+    ids = [f"t{i}" for i in range(40)]
+    tr.update([_epoch(t, 0.0, [0, 1, 2], [1.0, 1.0, 1.0]) for t in ids])
+    assert len(tr) == 40 and tr.last_t("t7") == 0.0 and tr.last_t("nobody") is None
+    before = {t: tr.particles(t) for t in ids}
+    tr.update([_epoch("t5", 1.0, [0, 3], [1.0, 1.0])])
+    assert tr.last_t("t5") == 1.0 and tr.last_t("t6") == 0.0
+    for t in ids:
+        X, lw = tr.particles(t)
+        same = np.array_equal(X, before[t][0]) and np.array_equal(lw, before[t][1])
+        assert same == (t != "t5"), t
+    tr.evict("t9")
+    assert "t9" not in tr and len(tr) == 39
+    tr.update([_epoch("new", 2.0, [1], [1.0])])
+    X, lw = tr.particles("new")
+    assert "new" in tr and len(tr) == 40 and tr.last_t("new") == 2.0
+    # the uniform prior over the bounds plus one step of the process noise, nothing of t9's cloud
+    assert not np.array_equal(X, before["t9"][0]) and X[:, 0].min() < 2.0 and X[:, 0].max() > 8.0
+    # out-of-order epochs never move a target's time back
+    tr.update([_epoch("t5", 0.5, [0], [1.0])])
+    assert tr.last_t("t5") == 1.0

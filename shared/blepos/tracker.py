@@ -54,13 +54,6 @@ class TrackResult:
     classified: bool
 
 
-@dataclass
-class _State:
-    X: np.ndarray  # (N, 4)
-    lw: np.ndarray  # (N,)
-    t_s: float
-
-
 class Tracker:
     """Per-target SIR filters with batched updates.
 
@@ -79,7 +72,15 @@ class Tracker:
         self.bounds_xy = tuple(float(b) for b in bounds_xy)
         self.rng = rng
         self.bounds_sigma_m = bounds_sigma_m
-        self.states: dict[str, _State] = {}
+        # every target's particles live in one pool, a slot each: an update gathers its targets'
+        # clouds with one fancy index and scatters them back with another (a Python loop over the
+        # targets cost ~20 us a target at 256 targets), and memory is one block, freed slots reused
+        n = cfg.n_particles
+        self._slot: dict[str, int] = {}
+        self._free: list[int] = []
+        self._X = np.empty((0, n, 4))
+        self._lw = np.empty((0, n))
+        self._t = np.empty(0)
 
     def _bounds_loglik(self, X: np.ndarray) -> np.ndarray:
         """Soft floor constraint: -0.5 (d_out / bounds_sigma_m)^2 for a particle d_out m outside the bounds.
@@ -96,17 +97,46 @@ class Tracker:
         return -0.5 * (dx * dx + dy * dy) / self.bounds_sigma_m**2
 
     def __contains__(self, target_id: str) -> bool:
-        return target_id in self.states
+        return target_id in self._slot
 
     def __len__(self) -> int:
-        return len(self.states)
+        return len(self._slot)
 
     def evict(self, target_id: str) -> None:
-        self.states.pop(target_id, None)
+        slot = self._slot.pop(target_id, None)
+        if slot is not None:
+            self._free.append(slot)
 
     def last_t(self, target_id: str) -> float | None:
-        s = self.states.get(target_id)
-        return None if s is None else s.t_s
+        slot = self._slot.get(target_id)
+        return None if slot is None else float(self._t[slot])
+
+    def particles(self, target_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """A copy of one target's particles (N, 4) and log-weights (N,)."""
+        slot = self._slot[target_id]
+        return self._X[slot].copy(), self._lw[slot].copy()
+
+    def _slots(self, epochs: list[Epoch]) -> tuple[np.ndarray, np.ndarray]:
+        """Each epoch's pool slot, allocating (and growing the pool) for new targets: (T,), new (T,) bool."""
+        T = len(epochs)
+        slots = np.empty(T, np.intp)
+        new = np.zeros(T, bool)
+        for t, e in enumerate(epochs):
+            slot = self._slot.get(e.target_id)
+            if slot is None:
+                if not self._free:
+                    self._grow(max(16, len(self._t)))
+                slot = self._slot[e.target_id] = self._free.pop()
+                new[t] = True
+            slots[t] = slot
+        return slots, new
+
+    def _grow(self, extra: int) -> None:
+        n0 = len(self._t)
+        self._X = np.concatenate([self._X, np.zeros((extra,) + self._X.shape[1:])])
+        self._lw = np.concatenate([self._lw, np.zeros((extra,) + self._lw.shape[1:])])
+        self._t = np.concatenate([self._t, np.zeros(extra)])
+        self._free.extend(range(n0 + extra - 1, n0 - 1, -1))  # popped from the end: lowest slot first
 
     def update(self, epochs: list[Epoch]) -> list[TrackResult]:
         """Filter each epoch (at most one per target per call); results in input order."""
@@ -128,38 +158,32 @@ class Tracker:
     def _update_group(self, epochs: list[Epoch], classified: bool) -> list[TrackResult]:
         cfg = self.cfg if classified else self.plain_cfg
         T, N = len(epochs), cfg.n_particles
-        K = max(1, max(len(e.anchor_idx) for e in epochs))
+        ks = np.fromiter((len(e.anchor_idx) for e in epochs), np.intp, T)
+        K = max(1, int(ks.max()))
+        # the readings of all epochs, padded to K: valid slots in row-major order are the epochs'
+        # readings one after the other, so one boolean assignment fills each array
+        mask = np.arange(K)[None, :] < ks[:, None]
         anchors = np.zeros((T, K, 3))
         z = np.ones((T, K))
-        mask = np.zeros((T, K), bool)
-        X = np.empty((T, N, 4))
-        lw = np.empty((T, N))
-        dt = np.zeros(T)
-        new = [e.target_id not in self.states for e in epochs]
-        if any(new):
-            X0, lw0 = pf.init_uniform(sum(new), N, self.bounds_xy, self.rng)
-        j = 0
-        for t, e in enumerate(epochs):
-            k = len(e.anchor_idx)
-            anchors[t, :k] = self.anchors[e.anchor_idx]
-            z[t, :k] = e.z_m
-            mask[t, :k] = True
-            if new[t]:
-                # a new target starts from the uniform prior; dt = 0 (the
-                # prediction only adds the per-step noise Q)
-                X[t], lw[t] = X0[j], lw0[j]
-                j += 1
-            else:
-                s = self.states[e.target_id]
-                X[t], lw[t] = s.X, s.lw
-                dt[t] = max(0.0, e.t_s - s.t_s)
+        if ks.sum():
+            anchors[mask] = self.anchors[np.concatenate([e.anchor_idx for e in epochs]).astype(np.intp)]
+            z[mask] = np.concatenate([e.z_m for e in epochs])
+        slots, new = self._slots(epochs)
+        X = self._X[slots]
+        lw = self._lw[slots]
+        t_s = np.fromiter((e.t_s for e in epochs), float, T)
+        t_prev = self._t[slots]
+        # a new target starts from the uniform prior; dt = 0 (the prediction only adds the per-step noise Q)
+        dt = np.where(new, 0.0, np.maximum(0.0, t_s - t_prev))
+        if new.any():
+            X[new], lw[new] = pf.init_uniform(int(new.sum()), N, self.bounds_xy, self.rng)
         los_fn = None
         curves = None
         if classified:
             G = epochs[0].grid.n
             curves = np.zeros((T, K, G))
-            for t, e in enumerate(epochs):
-                curves[t, : len(e.anchor_idx)] = e.curves
+            if ks.sum():
+                curves[mask] = np.concatenate([e.curves for e in epochs])
             grid = epochs[0].grid
 
             def los_fn(distance_m):  # (T, N, K) -> (T, N, K)
@@ -174,11 +198,12 @@ class Tracker:
             d = np.sqrt((anchors[..., 0] - m[:, 0:1]) ** 2 + (anchors[..., 1] - m[:, 2:3]) ** 2
                         + (anchors[..., 2] - cfg.receiver_height_m) ** 2)
             p_mean = interp_curves(curves, epochs[0].grid, d[:, None, :])[:, 0]
+        self._X[slots] = X
+        self._lw[slots] = lw
+        self._t[slots] = np.where(new, t_s, np.maximum(t_s, t_prev))
         out = []
         no_nlos = np.zeros(0, int)
         for t, e in enumerate(epochs):
-            prev = self.states.get(e.target_id)
-            self.states[e.target_id] = _State(X[t], lw[t], max(e.t_s, prev.t_s) if prev else e.t_s)
             nlos = no_nlos
             if classified:
                 nlos = np.asarray(e.anchor_idx)[p_mean[t, : len(e.anchor_idx)] <= cfg.p_los]
