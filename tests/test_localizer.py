@@ -387,3 +387,42 @@ def test_recent_times_remembers_the_last_epochs_in_any_order():
     r.append(5.0)
     r.append(4.0)  # overwrites 3.0, the oldest
     assert 3.0 not in r and all(t in r for t in (1.0, 2.0, 4.0, 5.0)) and 6.0 not in r
+
+
+def test_obs_are_subscribed_only_while_the_fallback_may_need_them(site, seed):
+    # obs/** is wanted while no classifier is alive, while los stop for obs_watch_s, and for obs_hold_s
+    # after either or after an unclassified epoch; never while los flow from a live classifier
+    from blepos.bus import LIVELINESS_DELETE, LIVELINESS_PUT
+
+    h = _handler(site, seed, obs_watch_s=1.0, obs_hold_s=5.0)
+    obs_key = frozenset({KEYS.obs_all()})
+    alive = KEYS.alive("classifier", "c1")
+    h.tick(100.0)
+    assert h.wanted_subscriptions() == obs_key  # no classifier seen yet
+    h.handle([Incoming(alive, b"", LIVELINESS_PUT, 100.1)], 100.1)
+    h.handle([_in(_los(site, "t1", 1.0), 100.2)], 100.2)
+    assert h.wanted_subscriptions() == obs_key  # held for 5 s after the last need (100.0)
+    h.handle([_in(_los(site, "t1", 1.5), 105.1)], 105.1)
+    assert h.wanted_subscriptions() == frozenset()  # classifier alive, los flowing, hold over
+    h.tick(105.9)
+    assert h.wanted_subscriptions() == frozenset()  # 0.8 s without los: not yet
+    h.tick(106.2)
+    assert h.wanted_subscriptions() == obs_key  # 1.1 s without los: the classifier may be silent
+    # the obs that then come are used when their los stays away, and each unclassified epoch
+    # holds the subscription
+    h.handle([_in(_obs(site, "t1", 2.0), 106.3)], 106.3)
+    (p,) = _poses(h.tick(107.0))
+    assert p.classifier_version == UNCLASSIFIED
+    h.handle([_in(_los(site, "t1", 3.0), 111.5)], 111.5)
+    assert h.wanted_subscriptions() == obs_key  # the unclassified epoch at 107.0 holds it to 112.0
+    h.handle([_in(_los(site, "t1", 3.5), 112.1)], 112.1)
+    assert h.wanted_subscriptions() == frozenset()
+    # a classifier's liveliness token goes away: obs at once
+    h.handle([Incoming(alive, b"", LIVELINESS_DELETE, 112.2)], 112.2)
+    assert h.wanted_subscriptions() == obs_key and h.counters()["classifiers"] == 0
+    c = h.counters()
+    assert c["obs_subscribed"] is True and c["obs_subscription_changes"] == 5
+    # obs_always: the old behaviour, every obs twin received
+    h2 = _handler(site, seed, obs_always=True, obs_hold_s=0.0)
+    h2.handle([Incoming(alive, b"", LIVELINESS_PUT, 100.0), _in(_los(site, "t1", 1.0), 100.0)], 100.0)
+    assert h2.wanted_subscriptions() == obs_key

@@ -118,11 +118,16 @@ def test_acl_lets_the_pipeline_work_and_blocks_the_rest(tmp_path):
                 str((len(seen_obs), len(dash_poses), _all_stats(ops, keys).get("ingest")))
             time.sleep(1.0)
             stats = _ingest_stats(ops, keys)
+            # the localizer may watch the classifiers' liveliness tokens (while it sees none, it
+            # subscribes to obs/** as its fallback)
+            loc = _all_stats(ops, keys)["localizer"]
 
         obs = [codec.decode(Observations, b) for b in seen_obs]
         poses = [codec.decode(PoseEstimate, b) for b in dash_poses]
         assert obs and all(o.target_id == "tag" for o in obs)  # ingest's obs arrive, the forged one does not
         assert {p.target_id for p in poses} == {"tag"}
+        assert loc["classifiers"] == 1, loc
+        assert any(p.classifier_version != "unclassified" for p in poses)
         assert gw_poses == []  # a gateway may not subscribe pose/**
         assert stats["scans_received"] == len(rec.scans)  # the dashboard's scan never reached ingest
         assert all(p.poll() is None for p in procs.values()), {n: service_output(p) for n, p in procs.items()}

@@ -14,7 +14,15 @@ loses move. Inputs of targets owned by another instance are skipped (counted
 ``not_owned``); a target handed over is re-initialised by its new owner (global
 localisation, as at a first start), its old owner drops its filter.
 
-Fallback: the localizer hears both los/** and obs/**. Each obs waits up to
+Fallback: the localizer hears los/** and, when it may need them, obs/**: while
+no classifier holds a liveliness token, while no los came for ``obs_watch_s``
+(a classifier that is alive but silent), and for ``obs_hold_s`` after either or
+after an epoch was filtered unclassified (:meth:`LocalizerHandler.wanted_subscriptions`;
+``obs_always`` subscribes all the time). While the classifier keeps up, every
+obs would only be the twin of a los: not receiving them spares one message per
+scan (a Zenoh delivery and a callback, ~50 us of CPU live, about a tenth of the
+localizer's). What a classifier's death loses is then what was in flight to it
+(its queue), as for any process killed. Each obs that does come waits up to
 ``fallback_timeout_s`` for its los twin (same target and t_s), measured on
 the arrival times of the inputs handled since (the wall clock once inputs stop
 coming), so that the localizer's own backlog never makes a los late.
@@ -48,6 +56,8 @@ from blepos.settings import BusSettings
 from blepos.site import Site
 from blepos.surface import Grid
 from blepos.tracker import Epoch, Tracker
+
+CLASSIFIER_SERVICE = "classifier"  # its liveliness tokens alive/classifier/{id} tell whether one is alive
 
 SERVICE = "localizer"
 log = logging.getLogger("blepos.localizer")
@@ -84,6 +94,13 @@ class LocalizerSettings(BusSettings):
         "(the rest are filtered as usual, just not counted for health)")
     health_interval_s: float = Field(
         5.0, ge=0.0, description="publish each anchor's BeaconHealth on health/{anchor} every N s (0: never)")
+    obs_watch_s: float = Field(
+        1.0, gt=0.0, description="subscribe to obs/** (the fallback) when no los came for this long, s (wall clock); "
+        "also while no classifier is alive")
+    obs_hold_s: float = Field(
+        10.0, ge=0.0, description="keep the obs/** subscription this long after it was last needed, s")
+    obs_always: bool = Field(
+        False, description="subscribe to obs/** all the time (every obs twin delivered: one more message per scan)")
     batch_linger_s: float = Field(
         0.003, ge=0.0,
         description="wall clock: woken from idle by one input, wait this long for more before filtering, s; "
@@ -218,11 +235,17 @@ class LocalizerHandler:
         self._now_s = 0.0
         self.instance_id = self.settings.instance_id
         self.members: set[str] = {self.instance_id}  # live localizer instances, this one included
+        self.classifiers: set[str] = set()  # live classifier instances (their liveliness tokens)
+        self._last_los_wall = -math.inf  # now_s when a los (of any target) last came
+        self._obs_until = -math.inf  # keep obs/** subscribed until then
+        self._obs_keys = frozenset({keys.obs_all()})
         self._owner: dict[str, bool] = {}  # target -> owned by this instance (cache, cleared on changes)
         self.n = {"los_received": 0, "obs_received": 0, "poses_published": 0, "poses_unclassified": 0,
                   "obs_superseded": 0, "duplicates_skipped": 0, "fallback_switches": 0,
                   "classified_switches": 0, "evicted": 0, "model_infos": 0, "not_owned": 0,
-                  "handed_over": 0, "membership_changes": 0, "health_epochs_skipped": 0}
+                  "handed_over": 0, "membership_changes": 0, "health_epochs_skipped": 0,
+                  "obs_subscription_changes": 0}
+        self._obs_wanted = False
 
     # --------------------------------------------------------------- inputs
     def _target(self, target_id: str, now_s: float) -> _Target:
@@ -268,6 +291,9 @@ class LocalizerHandler:
             kind, (service, inst) = self.keys.parse(key)
         except (KeyParseError, ValueError) as exc:
             return [self.rejections.reject("schema", f"liveliness: {exc}", key, now_s)]
+        if kind == "alive" and service == CLASSIFIER_SERVICE:
+            (self.classifiers.add if encoding == LIVELINESS_PUT else self.classifiers.discard)(inst)
+            return []
         if kind != "alive" or service != SERVICE or inst == self.instance_id:
             return []
         before = set(self.members)
@@ -298,6 +324,8 @@ class LocalizerHandler:
             except KeyParseError as exc:
                 out.append(self.rejections.reject("schema", str(exc), item.key, now_s))
                 continue
+            if kind == "los":
+                self._last_los_wall = now_s  # the classifier works, whoever owns the target
             if kind in ("los", "obs") and not self.owns(rest[0]):
                 # another instance's target (known from the key: not even decoded)
                 self.n["los_received" if kind == "los" else "obs_received"] += 1
@@ -336,6 +364,19 @@ class LocalizerHandler:
         out += self._filter(ready, now_s)
         self._last_handle_s = now_s
         return self._with_late_rejections(out)
+
+    def wanted_subscriptions(self) -> frozenset[str]:
+        """The on-demand subscriptions wanted now (``blepos.bus.ServiceRuntime`` declares and undeclares
+        them): obs/** while no classifier is alive, while no los came for ``obs_watch_s``, and for
+        ``obs_hold_s`` after that or after an unclassified epoch; always with ``obs_always``."""
+        s, now = self.settings, self._now_s
+        if not self.classifiers or now - self._last_los_wall > s.obs_watch_s:
+            self._obs_until = max(self._obs_until, now + s.obs_hold_s)
+        wanted = s.obs_always or now < self._obs_until
+        if wanted != self._obs_wanted:
+            self._obs_wanted = wanted
+            self.n["obs_subscription_changes"] += 1
+        return self._obs_keys if wanted else frozenset()
 
     def _mismatch(self, key_target: str, msg_target: str, key: str, now_s: float) -> Outgoing:
         # as ingest does for scans: what a key may carry is what the access control allows
@@ -515,6 +556,7 @@ class LocalizerHandler:
         self.n["poses_published"] += 1
         if version == UNCLASSIFIED:
             self.n["poses_unclassified"] += 1
+            self._obs_until = max(self._obs_until, now_s + self.settings.obs_hold_s)  # still in fallback
             st = self.targets.get(e.target_id)
             if st is not None:
                 st.unclassified_wall = now_s
@@ -587,5 +629,6 @@ class LocalizerHandler:
 
     def counters(self) -> dict[str, Any]:
         return {**self.n, "targets": len(self.targets), "instances": len(self.members),
+                "classifiers": len(self.classifiers), "obs_subscribed": self._obs_wanted,
                 "rejected": self.rejections.total,
                 "rejected_by_reason": dict(self.rejections.by_reason), "variant": self.variant}

@@ -191,6 +191,9 @@ class ServiceRuntime:
     :class:`Incoming` with an empty payload and the encoding
     :data:`LIVELINESS_PUT` or :data:`LIVELINESS_DELETE` (the localizers share
     their targets this way).
+    A handler with a ``wanted_subscriptions()`` method (returning a frozenset of key expressions)
+    gets those subscribed on demand: the runtime asks after every handle and tick, declares the
+    new ones and undeclares the ones no longer wanted (the localizer's obs/** fallback).
     """
 
     def __init__(
@@ -226,6 +229,8 @@ class ServiceRuntime:
         self.linger_s = float(getattr(handler, "linger_s", linger_s))
         self.busy = 0.0  # share of the time in handle/tick lately (EWMA over ~1 s)
         self.batches = 0  # handle() calls
+        self._session: zenoh.Session | None = None
+        self._on_demand: dict[str, Any] = {}  # key -> subscriber declared for handler.wanted_subscriptions()
         self._t_loop = time.time()
         self._queue: queue.Queue[Incoming] = queue.Queue(maxsize=settings.queue_capacity)
         self._stop = threading.Event()
@@ -298,6 +303,8 @@ class ServiceRuntime:
             qbls = [session.declare_queryable(k, self._make_reply(fn)) for k, fn in queryables.items()]
             subs += [session.liveliness().declare_subscriber(k, self._on_alive, history=True)
                      for k in self.liveliness]
+            self._session = session
+            self._sync_on_demand()
             started: list[Input] = []
             try:
                 for inp in self.inputs:
@@ -336,8 +343,10 @@ class ServiceRuntime:
                     retry.join(5.0)  # it sees the stop flag within one query's timeout
                 for inp in started:
                     inp.stop()
-                for s in subs + qbls:
+                for s in subs + qbls + list(self._on_demand.values()):
                     s.undeclare()
+                self._on_demand.clear()
+                self._session = None
                 # flush what is still queued so no accepted sample is lost on shutdown
                 self._drain(pub, final=True)
                 token.undeclare()
@@ -380,6 +389,21 @@ class ServiceRuntime:
                 log.exception("query reply failed", extra={"event": "query_error"})
 
         return reply
+
+    def _sync_on_demand(self) -> None:
+        """Declare / undeclare the handler's on-demand subscriptions to match what it wants now."""
+        wanted_fn = getattr(self.handler, "wanted_subscriptions", None)
+        if wanted_fn is None or self._session is None:
+            return
+        wanted = wanted_fn()
+        if wanted == self._on_demand.keys():
+            return
+        for k in [k for k in self._on_demand if k not in wanted]:
+            self._on_demand.pop(k).undeclare()
+            log.info(f"unsubscribed from {k} (not needed now)", extra={"event": "unsubscribe", "key": k})
+        for k in sorted(wanted - self._on_demand.keys()):
+            self._on_demand[k] = self._session.declare_subscriber(k, self._on_sample)
+            log.info(f"subscribed to {k} (needed now)", extra={"event": "subscribe", "key": k})
 
     def _publish(self, pub: Publisher, out: list[Outgoing]) -> None:
         for o in out:
@@ -440,6 +464,7 @@ class ServiceRuntime:
             if now >= next_tick:
                 self._publish(pub, self.handler.tick(now))
                 next_tick = now + self.tick_interval_s
+            self._sync_on_demand()
             self._note_busy(now, time.time())
             if next_stats is not None and now >= next_stats:
                 log.info("counters", extra={"event": "stats", **self.counters()})

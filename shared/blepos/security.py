@@ -20,7 +20,8 @@ ops         subscribe and ask everything, publish nothing (`blepos tail`)
 
 Each service also holds its liveliness token ``alive/{service}/*`` and
 answers ``stats/{service}/*``; localizers watch each other's tokens (to
-share targets). Keys are ``{prefix}/*/{kind}/...``: one ACL serves every site.
+share targets) and the classifiers' (to subscribe ``obs/**`` while none is
+alive). Keys are ``{prefix}/*/{kind}/...``: one ACL serves every site.
 
 `blepos credentials --out DIR` writes a random password per role: the
 router's dictionary (``credentials.txt``), the router config with the ACL
@@ -75,10 +76,10 @@ def _role_rules(role: str, prefix: str) -> list[dict]:
         return [_rule(f"{role}-alive", ["ingress"], ["liveliness_token"], [f"alive/{service}/*"], prefix),
                 *answer(f"stats/{service}/*")]
 
-    def watch_alive(pattern):
+    def watch_alive(*patterns):
         return [_rule(f"{role}-watch", ["ingress"], ["declare_liveliness_subscriber", "liveliness_query"],
-                      [pattern], prefix),
-                _rule(f"{role}-watch-in", ["egress"], ["liveliness_token", "reply"], [pattern], prefix)]
+                      list(patterns), prefix),
+                _rule(f"{role}-watch-in", ["egress"], ["liveliness_token", "reply"], list(patterns), prefix)]
 
     if role == "gateway":
         return publish("scan/**")
@@ -89,7 +90,8 @@ def _role_rules(role: str, prefix: str) -> list[dict]:
                 *answer("model/**"), *alive("classifier")]
     if role == "localizer":
         return [*subscribe("los/**", "obs/**", "model/**"), *publish("pose/**", "health/**", "errors/localizer"),
-                *ask("model/**"), *alive("localizer"), *watch_alive("alive/localizer/*")]
+                *ask("model/**"), *alive("localizer"),
+                *watch_alive("alive/localizer/*", "alive/classifier/*")]
     if role == "dashboard":
         return [*subscribe("pose/**", "model/**", "errors/**", "health/**"), *ask("model/**", "stats/**"),
                 *watch_alive("alive/**"), *alive("dashboard")]
