@@ -155,7 +155,7 @@ def handler_costs(n_scans: int = 4000, n_phones: int = 1000, rate: float = 2000.
             if name == "ingest":
                 inputs["classifier"] = wire(out, now)
             elif name == "classifier":
-                inputs["localizer"] = inputs["classifier"] + wire(out, now)  # obs and their los twins
+                inputs["localizer"] = wire(out, now)  # the los (obs/** is subscribed only for the fallback)
     n = n_scans - n_scans // 4
     return {name: round(v / n * 1e6, 1) for name, v in spent.items()}
 
