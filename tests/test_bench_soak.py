@@ -53,3 +53,25 @@ def test_the_benchmark_phones_write_what_the_codec_writes():
                      readings=tuple(ScanReading(id=a, rssi_dbm=r) for a, r in zip(ids, rssi)))
     assert scan_payload("phone0042", 1797499083.347, 12, "bench", ids, rssi) == codec.encode(msg)
     assert codec.decode(ScanReport, scan_payload("phone0042", 1797499083.347, 12, "bench", ids, rssi)) == msg
+
+
+def test_bench_handlers_compares_two_checkouts_interleaved():
+    # the repository against itself: both columns come from real measurements of the three handlers
+    # (fresh subprocesses, each importing the tree it measures), and the ratio column is their quotient
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-m", "blepos.cli", "bench", "handlers", "--scans", "300",
+                           "--rounds", "1", "--repeat", "1", "--batch", "20", "--against", str(root)],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in done.stdout.splitlines() if line.startswith("| ") and not line.startswith("| batch")}
+    assert set(rows) == {"ingest", "classifier", "localizer", "total"}, done.stdout
+    for name, (this, other, ratio) in rows.items():
+        a, b = float(this.split("/")[0]), float(other.split("/")[0])
+        assert a > 0 and b > 0 and abs(float(ratio.split(",")[0]) - a / b) < 0.01, (name, this, other, ratio)
+    # a folder that is no checkout is refused with a reason
+    bad = subprocess.run([sys.executable, "-m", "blepos.cli", "bench", "handlers", "--against", str(root / "docs")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "not a blepos checkout" in bad.stderr

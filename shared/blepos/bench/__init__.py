@@ -13,6 +13,8 @@ BENCHES = {
                    "points: time and AUC"),
     "fuzz": ("blepos.bench.fuzz", "random and mutated input against the real ingest process: nothing valid lost, "
              "every rejection counted"),
+    "handlers": ("blepos.bench.handlers", "each service's handler alone, us per scan, on the soak's workload; "
+                 "--against DIR compares another checkout, interleaved"),
     "soak": ("blepos.bench.soak", "one rate for a long time (default 2,000 scans/s, 1,000 targets, 60 s): "
              "loss, latency, memory growth"),
 }
