@@ -137,6 +137,23 @@ def test_predict_noise_covariance_is_q(rng):
     assert np.all(np.abs(C - Q) <= 5 * np.sqrt(2.0 / n) * np.outer(sd, sd))
 
 
+@pytest.mark.parametrize("sigmas", [(0.1, 0.05), (0.3, 0.0), (0.0, 0.2)])
+def test_predict_adds_the_factor_times_the_drawn_normals(sigmas):
+    # predict picks and scales columns instead of multiplying by Q's factor S (Q is diagonal): the
+    # same numbers bit for bit as F x + u S^T with the normals u the generator draws (T N x 4)
+    cfg = pf.make_config("PFG", sigma_u_m=sigmas[0], sigma_v_mps=sigmas[1])
+    X = np.random.default_rng(1).normal(size=(5, 40, 4))
+    dt_s = np.linspace(0.0, 2.0, 5)
+    got = pf.predict(X, dt_s, cfg, np.random.default_rng(9))
+    u = np.random.default_rng(9).standard_normal((5 * 40, 4))
+    S = pf._sqrt_psd(pf.cv_process_cov(*sigmas), "Q")
+    np.testing.assert_allclose(S @ S.T, pf.cv_process_cov(*sigmas), atol=1e-15)
+    want = (u @ S.T).reshape(5, 40, 4) + X
+    want[..., 0] += dt_s[:, None] * X[..., 1]
+    want[..., 2] += dt_s[:, None] * X[..., 3]
+    np.testing.assert_array_equal(got, want)
+
+
 def test_init_uniform(rng):
     X, lw = pf.init_uniform(2, 500, (1.0, 4.0, -2.0, 3.0), rng)
     assert X.shape == (2, 500, 4) and lw.shape == (2, 500)

@@ -105,6 +105,18 @@ def _process_sqrt(sigma_u_m: float, sigma_v_mps: float) -> np.ndarray:
     return S
 
 
+@functools.lru_cache(maxsize=64)
+def _process_columns(sigma_u_m: float, sigma_v_mps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Q is diagonal, so its factor S has one non-zero per row: column j(i) and value s(i) of row i,
+    with ``u @ S.T == u[:, j] * s`` exactly (each output is one product; the zeros add nothing)."""
+    S = _process_sqrt(sigma_u_m, sigma_v_mps)
+    nz = S != 0.0
+    if not np.all(nz.sum(axis=1) <= 1):
+        raise ValueError("the process-noise factor must have one non-zero per row (a diagonal Q)")
+    cols = nz.argmax(axis=1)
+    return cols, S[np.arange(S.shape[0]), cols]
+
+
 def _sqrt_psd(C: np.ndarray, name: str) -> np.ndarray:
     """A factor S with S S^T = C for a symmetric PSD C (possibly singular): (..., d, d)."""
     C = np.asarray(C, dtype=float)
@@ -318,10 +330,14 @@ def predict(
     X = _check_particles(X)
     T, N, _ = X.shape
     dt = _dt_per_target(dt_s, T)
-    S = _process_sqrt(cfg.sigma_u_m, cfg.sigma_v_mps)
     # X F(dt)^T + u written out for the CV F of cv_transition (x += dt vx, y += dt vy), and u as one
-    # (T N, 4) x (4, 4) product: the same numbers as the batched matmuls, 3x faster at T = 1,000
-    out = (rng.standard_normal((T * N, 4)) @ S.T).reshape(T, N, 4)
+    # (T N, 4) x (4, 4) product: the same numbers as the batched matmuls, 3x faster at T = 1,000.
+    # Q is diagonal, so the product is one column pick and one multiply per value, bit for bit the
+    # same: no BLAS call, whose second thread spun for ~50 us of CPU per scan in a loaded localizer
+    cols, scale = _process_columns(cfg.sigma_u_m, cfg.sigma_v_mps)
+    out = np.take(rng.standard_normal((T * N, 4)), cols, axis=1)
+    out *= scale
+    out = out.reshape(T, N, 4)
     out += X
     out[..., 0] += dt[:, None] * X[..., 1]
     out[..., 2] += dt[:, None] * X[..., 3]
