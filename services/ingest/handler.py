@@ -541,7 +541,10 @@ class IngestHandler:
         """Observations for one closed window (split if it names more than MAX_READINGS anchors)."""
         try:
             anchors = sorted(w.rssi)
-            medians = [float(statistics.median(w.rssi[a])) for a in anchors]
+            # one scan per window is the common case (a phone scans every 0.1-0.5 s, the window is
+            # 0.25 s): a single reading is its own median, without statistics.median's sort
+            medians = [float(v[0]) if len(v) == 1 else float(statistics.median(v))
+                       for v in (w.rssi[a] for a in anchors)]
             counts = [len(w.rssi[a]) for a in anchors]
             ranges = self._ranges(anchors, medians)
             out = []
