@@ -43,8 +43,10 @@ def _use_tree(tree: Path) -> None:
     spec.loader.exec_module(mod)
 
 
-def _worker(batch: int, rounds: int, n_scans: int, seed: int = 0) -> list[dict[str, float]]:
-    """Per-round us per scan of each stage (the first round is warm-up, dropped)."""
+def stage_costs(batch: int, rounds: int, n_scans: int, seed: int = 0,
+                warmup_scans: int | None = None) -> list[dict[str, float]]:
+    """us per scan of each stage, one dict per measured round of ``n_scans`` scans, after a warm-up
+    round of ``warmup_scans`` (default ``n_scans``) that is not reported. Imports the blepos in use."""
     import time
 
     import numpy as np
@@ -68,17 +70,19 @@ def _worker(batch: int, rounds: int, n_scans: int, seed: int = 0) -> list[dict[s
               "localizer": LocalizerHandler(site, keys, LocalizerSettings(seed=seed))}
     # a localizer that asks for its subscriptions gets the obs only when it wants them (never here)
     obs_twins = not hasattr(stages["localizer"], "wanted_subscriptions")
-    t0, out = 1.8e9, []
-    for rnd in range(rounds + 1):
-        idx = np.arange(n_scans) % n_phones
-        t_rel = (np.arange(n_scans) + rnd * n_scans) / 2000.0
+    t0, out, first = 1.8e9, [], 0  # first: the index of the round's first scan in the whole stream
+    for rnd, size in enumerate([n_scans if warmup_scans is None else warmup_scans] + [n_scans] * rounds):
+        stream = first + np.arange(size)
+        first += size
+        idx = stream % n_phones
+        t_rel = stream / 2000.0
         _, order, rssi, k = phones.scans(idx, t_rel)
         scans = [Incoming(keys.scan(f"phone{i:04d}"),
-                          scan_payload(f"phone{i:04d}", float(t0 + t_rel[j]), (rnd * n_scans + j) // n_phones,
+                          scan_payload(f"phone{i:04d}", float(t0 + t_rel[j]), int(stream[j]) // n_phones,
                                        site.site_id, [ids[b] for b in order[j][:k[j]]], rssi[j][:k[j]].tolist()),
                           codec.ENCODING_MSGPACK, t0 + t_rel[j]) for j, i in enumerate(idx)]
         spent = dict.fromkeys(stages, 0.0)
-        for j in range(0, n_scans, batch):
+        for j in range(0, size, batch):
             now = t0 + t_rel[j]
             inputs = {"ingest": scans[j:j + batch]}
             for name, h in stages.items():
@@ -93,7 +97,7 @@ def _worker(batch: int, rounds: int, n_scans: int, seed: int = 0) -> list[dict[s
                 elif name == "classifier":
                     inputs["localizer"] = (inputs["classifier"] if obs_twins else []) + data
         if rnd:
-            out.append({name: v / n_scans * 1e6 for name, v in spent.items()})
+            out.append({name: v / size * 1e6 for name, v in spent.items()})
     return out
 
 
@@ -137,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.path[:] = [x for x in sys.path if x != here]  # run by path: its folder is no package root
         if args.tree is not None:
             _use_tree(args.tree)
-        print(json.dumps(_worker(batches[0], args.rounds, args.scans)))
+        print(json.dumps(stage_costs(batches[0], args.rounds, args.scans)))
         return 0
     trees = {"this": _this_tree()}
     if args.against is not None:

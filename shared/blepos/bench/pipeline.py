@@ -109,55 +109,15 @@ class Phones:
 # --------------------------------------------------------------------------- machine speed now
 
 
-def handler_costs(n_scans: int = 4000, n_phones: int = 1000, rate: float = 2000.0, batch: int = 10,
-                  seed: int = 0) -> dict[str, float]:
-    """Cost of each service's handler without Zenoh, us per scan, on this benchmark's workload,
-    in this process (ingest -> classifier -> localizer, batches of ``batch`` scans; the first quarter
-    is warm-up). A shared VM's speed changes from minute to minute: measured next to a live run,
-    this tells a slow machine from a slow pipeline."""
-    from blepos import codec
-    from blepos.bus import Incoming
-    from blepos.demo import bundled
-    from blepos.keys import Keys
-    from blepos.model import LosModel
-    from blepos.services.classifier.handler import ClassifierHandler, ClassifierSettings
-    from blepos.services.ingest.handler import IngestHandler, IngestSettings
-    from blepos.services.localizer.handler import LocalizerHandler, LocalizerSettings
+def handler_costs(n_scans: int = 4000, batch: int = 10, seed: int = 0) -> dict[str, float]:
+    """Cost of each service's handler without Zenoh, us per scan, on this benchmark's workload, in
+    this process (``blepos bench handlers``: ingest -> classifier -> localizer in batches of ``batch``
+    scans, outputs encoded; the first quarter is warm-up). A shared VM's speed changes from minute to
+    minute: measured next to a live run, this tells a slow machine from a slow pipeline."""
+    from .handlers import stage_costs
 
-    site = bench_site()
-    keys, ids = Keys(site.site_id), site.anchor_ids()
-    phones = Phones(site, n_phones, np.random.default_rng(seed))
-    idx = np.arange(n_scans) % n_phones
-    t_rel = np.arange(n_scans) / rate
-    _, order, rssi, k = phones.scans(idx, t_rel)
-    t0 = time.time()
-    scans = [Incoming(keys.scan(f"phone{i:04d}"),
-                      scan_payload(f"phone{i:04d}", float(t0 + t_rel[j]), j // n_phones, site.site_id,
-                                   [ids[b] for b in order[j][:k[j]]], rssi[j][:k[j]].tolist()),
-                      codec.ENCODING_MSGPACK, t0 + t_rel[j]) for j, i in enumerate(idx)]
-    stages = {"ingest": IngestHandler(site, keys, IngestSettings(max_future_s=None)),
-              "classifier": ClassifierHandler(LosModel.load(bundled("model")), site, keys, ClassifierSettings()),
-              "localizer": LocalizerHandler(site, keys, LocalizerSettings(seed=seed))}
-    spent = dict.fromkeys(stages, 0.0)
-
-    def wire(outs, now):
-        return [Incoming(o.key, codec.encode(o.message), codec.ENCODING_MSGPACK, now) for o in outs
-                if type(o.message).__name__ in ("Observations", "LosObservations")]
-
-    for j in range(0, n_scans, batch):
-        now = t0 + t_rel[j]
-        inputs = {"ingest": scans[j:j + batch]}
-        for name, h in stages.items():
-            a = time.perf_counter()
-            out = h.handle(inputs[name], now) + h.tick(now)
-            if j >= n_scans // 4:
-                spent[name] += time.perf_counter() - a
-            if name == "ingest":
-                inputs["classifier"] = wire(out, now)
-            elif name == "classifier":
-                inputs["localizer"] = wire(out, now)  # the los (obs/** is subscribed only for the fallback)
-    n = n_scans - n_scans // 4
-    return {name: round(v / n * 1e6, 1) for name, v in spent.items()}
+    (row,) = stage_costs(batch, rounds=1, n_scans=n_scans - n_scans // 4, seed=seed, warmup_scans=n_scans // 4)
+    return {name: round(v, 1) for name, v in row.items()}
 
 
 # --------------------------------------------------------------------------- publisher process
