@@ -1,0 +1,77 @@
+"""The runtime's bounded input queue under a handler that cannot keep up.
+
+A real ServiceRuntime (in a thread of this process, with a real Zenoh session) behind a real router;
+its handler blocks until the test lets it go, so the queue (capacity 20) fills while 200 samples
+arrive. Every sample must be counted exactly once: queued (``received``) or dropped
+(``queue_overflow``), never lost silently and never queued beyond the bound; everything queued is
+handled once the handler runs again, and the runtime stops cleanly.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+import zenoh
+from zenoh_helpers import client_config, router, wait_alive, wait_for, wait_matching  # noqa: F401 - fixture
+
+from blepos.bus import ServiceRuntime
+from blepos.keys import Keys
+from blepos.settings import BusSettings
+
+pytestmark = pytest.mark.integration
+
+N_SAMPLES = 200
+CAPACITY = 20
+
+
+class _BlockedHandler:
+    """Holds the worker in its first handle() call until ``gate`` is set."""
+
+    def __init__(self) -> None:
+        self.gate = threading.Event()
+        self.handled = 0
+        self.calls = 0
+
+    def handle(self, batch, now_s):
+        self.calls += 1
+        self.gate.wait(60)
+        self.handled += len(batch)
+        return []
+
+    def tick(self, now_s):
+        return []
+
+    def counters(self):
+        return {"handled": self.handled}
+
+
+def test_a_full_queue_counts_every_sample_it_drops(router):  # noqa: F811 - pytest fixture
+    keys = Keys("lab")
+    h = _BlockedHandler()
+    rt = ServiceRuntime("probe", BusSettings(connect=[router], queue_capacity=CAPACITY, stats_interval_s=0),
+                        keys, h, [keys.obs_all()])
+    worker = threading.Thread(target=rt.run, name="probe-runtime", daemon=True)
+    worker.start()
+    try:
+        with zenoh.open(client_config(router)) as session:
+            wait_alive(session, keys, "probe")
+            pub = session.declare_publisher(keys.obs("t1"), congestion_control=zenoh.CongestionControl.BLOCK)
+            wait_matching(pub)
+            pub.put(b"first")  # wakes the worker, which then blocks in handle()
+            assert wait_for(lambda: h.calls == 1, 30)
+            for i in range(N_SAMPLES - 1):
+                pub.put(b"sample %d" % i)
+            assert wait_for(lambda: rt.received + rt.overflow == N_SAMPLES, 30), rt.counters()
+            c = rt.counters()
+            # the worker holds the first sample, the queue at most its capacity; the rest were dropped
+            assert c["received"] <= 1 + CAPACITY and c["queue_depth"] <= CAPACITY, c
+            assert c["queue_overflow"] == N_SAMPLES - c["received"] > 0, c
+            h.gate.set()
+            assert wait_for(lambda: h.handled == rt.received, 30), (h.handled, rt.counters())
+    finally:
+        h.gate.set()
+        rt.stop()
+        worker.join(20)
+    assert not worker.is_alive()
+    assert h.handled == rt.received and rt.received + rt.overflow == N_SAMPLES
