@@ -259,21 +259,7 @@ def decode_scan_partial(
     data = _as_bytes(payload)
     _check_size(data, max_bytes)
     fmt = detect_format(data, encoding)
-    scans = _adapter(ScanReport)
-    # the common case first: the whole scan is valid, one validation (18 against 28 us for 9 readings)
-    if fmt == "msgpack":
-        obj = _unpack(data)
-        try:
-            return scans.validate_python(obj, strict=True), ()
-        except ValidationError:
-            obj = _to_tuples(obj)
-    else:
-        try:
-            return scans.validate_json(data, strict=True), ()
-        except ValidationError:
-            obj = _to_tuples(_load(data, fmt))
-        except RecursionError as exc:
-            raise DecodeError("malformed", "JSON nested too deeply") from exc
+    obj = _unpack(data) if fmt == "msgpack" else _to_tuples(_load(data, fmt))
     if not isinstance(obj, dict):
         raise DecodeError("schema", f"<root>: a scan must be a map/object (got {type(obj).__name__})")
     raw = obj.get("readings", ())
@@ -282,6 +268,12 @@ def decode_scan_partial(
         # before validating 10^5 readings one by one only to refuse the scan
         raise DecodeError("too_large", f"readings: {len(raw)} readings in one scan, at most {MAX_READINGS}; "
                                        "split the batch into several scans")
+    scans = _adapter(ScanReport)
+    # the common case first: the whole scan is valid, one validation (18 against 28 us for 9 readings)
+    try:
+        return scans.validate_python(obj, strict=True), ()
+    except ValidationError:
+        pass  # some part is invalid: the readings one by one, then the rest
     if isinstance(raw, tuple):
         good = []
         reading = _adapter(ScanReading)
