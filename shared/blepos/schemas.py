@@ -18,12 +18,10 @@ and readings always name the anchor.
 
 from __future__ import annotations
 
-from functools import lru_cache
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import (BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, ValidationInfo, field_validator,
-                      model_validator)
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from .keys import KeyChunk, Keys
 
@@ -204,7 +202,7 @@ class _PerAnchor(Message):
         parsed = []
         for i, r in enumerate(rows):
             try:
-                parsed.append(r if isinstance(r, ObsReading) else _row_adapter().validate_python(r, strict=True))
+                parsed.append(ObsReading.model_validate(r, strict=True))
             except ValidationError as exc:
                 first = exc.errors()[0]
                 loc = ".".join(str(x) for x in first["loc"])
@@ -213,7 +211,7 @@ class _PerAnchor(Message):
         return {**{k: v for k, v in data.items() if k != "readings"}, **cols}
 
     @model_validator(mode="after")
-    def _one_per_anchor(self) -> Any:
+    def _columns_agree(self) -> Any:
         k = len(self.anchor_ids)
         if not len(self.rssi_dbm) == len(self.counts) == len(self.range_m) == k:
             raise ValueError(f"anchor_ids, rssi_dbm, counts and range_m must have one entry per reading: "
@@ -240,11 +238,6 @@ class _PerAnchor(Message):
 
     def key_id(self) -> tuple[str, ...]:
         return (self.target_id,)
-
-
-@lru_cache(maxsize=1)
-def _row_adapter() -> TypeAdapter:
-    return TypeAdapter(ObsReading)
 
 
 class Observations(_PerAnchor):
