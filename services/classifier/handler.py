@@ -308,11 +308,10 @@ class ClassifierHandler:
         """``obs`` with the LOS curves of one model state (default: the current one, read once)."""
         model, version, _, cache = self._current if state is None else state
         curves = self._curves(obs.rssi_dbm, model, cache)
-        # every field is already valid (obs was validated on decode, the curves are finite and in
-        # [0, 1] on the wire grid, the version is the model's): skip re-checking ~1,000 numbers
-        return LosObservations.model_construct(
-            **obs.columns(),
-            los_curves=b"".join(curves), distance_grid=self.wire, model_version=version)
+        # validated like any message: with the curves as bytes and the readings as columns this costs
+        # what model_construct does (~16 us), which skipped the checks only to save time
+        return LosObservations(**obs.columns(), los_curves=b"".join(curves), distance_grid=self.wire,
+                               model_version=version)
 
     def _annotate_or_rollback(self, obs: Observations, key: str, now_s: float) -> list[Outgoing]:
         state = self._current
