@@ -1,10 +1,12 @@
 """The runtime's bounded input queue under a handler that cannot keep up.
 
 A real ServiceRuntime (in a thread of this process, with a real Zenoh session) behind a real router;
-its handler blocks until the test lets it go, so the queue (capacity 20) fills while 200 samples
-arrive. Every sample must be counted exactly once: queued (``received``) or dropped
-(``queue_overflow``), never lost silently and never queued beyond the bound; everything queued is
-handled once the handler runs again, and the runtime stops cleanly.
+its handler blocks until the test lets it go while 200 samples arrive (queue capacity 20). Every
+sample must be counted exactly once: queued (``received``) or dropped (``queue_overflow``), never
+lost silently and never queued beyond the bound; everything queued is handled once the handler runs
+again, and the runtime stops cleanly. With the callback intake the samples are counted as they
+arrive, so the queue fills and overflows while the handler is blocked; with the channel intake (the
+default) they wait in Zenoh until the worker empties its channels again.
 """
 
 from __future__ import annotations
@@ -46,11 +48,12 @@ class _BlockedHandler:
         return {"handled": self.handled}
 
 
-def test_a_full_queue_counts_every_sample_it_drops(router):  # noqa: F811 - pytest fixture
+@pytest.mark.parametrize("intake", ["channel", "callback"])
+def test_a_full_queue_counts_every_sample_it_drops(router, intake):  # noqa: F811 - pytest fixture
     keys = Keys("lab")
     h = _BlockedHandler()
-    rt = ServiceRuntime("probe", BusSettings(connect=[router], queue_capacity=CAPACITY, stats_interval_s=0),
-                        keys, h, [keys.obs_all()])
+    settings = BusSettings(connect=[router], queue_capacity=CAPACITY, stats_interval_s=0, intake=intake)
+    rt = ServiceRuntime("probe", settings, keys, h, [keys.obs_all()])
     worker = threading.Thread(target=rt.run, name="probe-runtime", daemon=True)
     worker.start()
     try:
@@ -62,12 +65,20 @@ def test_a_full_queue_counts_every_sample_it_drops(router):  # noqa: F811 - pyte
             assert wait_for(lambda: h.calls == 1, 30)
             for i in range(N_SAMPLES - 1):
                 pub.put(b"sample %d" % i)
+            if intake == "callback":
+                # Zenoh's callback thread counts each sample as it arrives, while the handler is blocked
+                assert wait_for(lambda: rt.received + rt.overflow == N_SAMPLES, 30), rt.counters()
+            else:
+                # the samples wait in Zenoh (20 in the channel, the rest in the transport's buffers)
+                # until the worker is back: none is counted yet, none is dropped
+                assert wait_for(lambda: h.calls == 1 and rt.received == 1 and rt.overflow == 0, 5)
+            h.gate.set()
             assert wait_for(lambda: rt.received + rt.overflow == N_SAMPLES, 30), rt.counters()
             c = rt.counters()
-            # the worker holds the first sample, the queue at most its capacity; the rest were dropped
-            assert c["received"] <= 1 + CAPACITY and c["queue_depth"] <= CAPACITY, c
-            assert c["queue_overflow"] == N_SAMPLES - c["received"] > 0, c
-            h.gate.set()
+            if intake == "callback":
+                # the worker held the first sample, the queue at most its capacity; the rest were dropped
+                assert c["received"] <= 1 + CAPACITY, c
+                assert c["queue_overflow"] == N_SAMPLES - c["received"] > 0, c
             assert wait_for(lambda: h.handled == rt.received, 30), (h.handled, rt.counters())
     finally:
         h.gate.set()
@@ -75,3 +86,4 @@ def test_a_full_queue_counts_every_sample_it_drops(router):  # noqa: F811 - pyte
         worker.join(20)
     assert not worker.is_alive()
     assert h.handled == rt.received and rt.received + rt.overflow == N_SAMPLES
+    assert rt.counters()["queue_depth"] == 0

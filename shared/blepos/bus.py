@@ -2,8 +2,9 @@
 
 Rules from measurement (ARCHITECTURE.md, "Zenoh notes"):
 - sessions are always closed (``with``), never carried across fork;
-- subscriber callbacks never block: they copy the sample into a bounded queue
-  that one worker drains; overflow is counted and reported, never silent;
+- samples wait in Zenoh's own FIFO channels, which the one worker empties into
+  its bounded queue between handler calls (no second Python thread fighting
+  the worker for the GIL); overflow is counted and reported, never silent;
 - data hops publish with congestion control BLOCK (DROP loses data under load);
 - multicast scouting is off, endpoints are explicit, and clients wait for
   the router (``connect/timeout_ms = -1``) and reconnect after it restarts.
@@ -19,11 +20,10 @@ import gc
 import json
 import logging
 import os
-import queue
 import signal
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -178,6 +178,17 @@ class ServiceRuntime:
 
     subscriptions: key expressions whose samples go to ``handler.handle`` in
     batches (everything queued when the worker wakes, up to ``batch_max``).
+    How samples reach the queue is ``settings.intake``:
+
+    - ``"channel"`` (default): each subscription has a Zenoh FIFO channel of
+      ``queue_capacity`` samples, which the worker empties into its queue
+      before every handler call, so samples are counted (queued, or dropped as
+      overflow) between calls, not as they arrive. Idle, the worker looks
+      again after a tenth of the time it has been idle (0.25-20 ms). Only a
+      handler stuck for a whole channel's worth of samples pushes back on Zenoh.
+    - ``"callback"``: Zenoh's callback thread queues each sample as it arrives.
+      In ``blepos bench soak`` at 2,000 scans/s it cost each service more CPU
+      per sample, because that thread and the worker take the GIL in turns.
     linger_s: a worker woken from idle by one sample first waits this long for
     more (default 0: no wait). Worth it only for a handler with a large fixed
     cost per call, which then sets its own ``linger_s`` (the localizer: one
@@ -231,8 +242,12 @@ class ServiceRuntime:
         self.batches = 0  # handle() calls
         self._session: zenoh.Session | None = None
         self._on_demand: dict[str, Any] = {}  # key -> subscriber declared for handler.wanted_subscriptions()
-        self._t_loop = time.time()
-        self._queue: queue.Queue[Incoming] = queue.Queue(maxsize=settings.queue_capacity)
+        self._t_loop = self._t_input = time.time()  # the loop's last pass, the last handled input
+        self._capacity = settings.queue_capacity
+        self._queue: deque[Incoming] = deque()  # bounded by _capacity in _accept
+        self._lock = threading.Lock()  # the queue's bound and the counts, shared with callback threads
+        self._wake = threading.Event()  # set by submit: the worker stops waiting
+        self._channels: list[Any] = []  # subscribers with a FIFO channel (intake "channel")
         self._stop = threading.Event()
         self._t_start = time.time()
         self.received = 0
@@ -243,6 +258,7 @@ class ServiceRuntime:
     # ---------------------------------------------------------------- control
     def stop(self, *_args) -> None:
         self._stop.set()
+        self._wake.set()
 
     def install_signal_handlers(self) -> None:
         if threading.current_thread() is threading.main_thread():
@@ -251,20 +267,61 @@ class ServiceRuntime:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # never block here: copy out and hand over
-        self.submit(Incoming(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time()))
+        self.submit(_incoming(sample, time.time()))
 
     def submit(self, item: Incoming) -> bool:
         """Queue an input that did not come through Zenoh (see :class:`Input`); never blocks.
 
         Counted as received, or as overflow (returns False) when the queue is full.
         """
-        try:
-            self._queue.put_nowait(item)
-            self.received += 1
-            return True
-        except queue.Full:
-            self.overflow += 1
-            return False
+        accepted = self._accept([item]) == 1
+        self._wake.set()
+        return accepted
+
+    def _accept(self, items: list[Incoming]) -> int:
+        """Queue what fits under the capacity, count the rest as overflow; returns how many were queued."""
+        with self._lock:
+            n = min(len(items), max(0, self._capacity - len(self._queue)))
+            self._queue.extend(items if n == len(items) else items[:n])
+            self.received += n
+            self.overflow += len(items) - n
+        return n
+
+    def _subscribe(self, session: zenoh.Session, key: str, on_demand: bool = False) -> Any:
+        if self.settings.intake == "callback":
+            return session.declare_subscriber(key, self._on_sample)
+        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(self._capacity))
+        # the channels are emptied one after another, on-demand ones first: they carry what the fixed
+        # ones are computed from (the localizer's obs/**, whose los/** the classifier publishes later),
+        # so a take keeps the order in which the two were published
+        if on_demand:
+            self._channels.insert(0, sub)
+        else:
+            self._channels.append(sub)
+        return sub
+
+    def _unsubscribe(self, sub: Any) -> None:
+        if sub in self._channels:
+            self._take()
+            self._channels.remove(sub)
+        sub.undeclare()
+
+    def _take(self) -> int:
+        """Move what the Zenoh channels hold into the queue (intake "channel"); returns how many moved."""
+        moved = 0
+        now = time.time()
+        for sub in self._channels:
+            items: list[Incoming] = []
+            # at most one channel's worth: a channel filling as fast as it is emptied cannot hold the worker
+            for _ in range(self._capacity):
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                items.append(_incoming(sample, now))
+            if items:
+                self._accept(items)
+                moved += len(items)
+        return moved
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         kind = LIVELINESS_DELETE if sample.kind == zenoh.SampleKind.DELETE else LIVELINESS_PUT
@@ -275,7 +332,7 @@ class ServiceRuntime:
             "service": self.service,
             "received": self.received,
             "queue_overflow": self.overflow,
-            "queue_depth": self._queue.qsize(),
+            "queue_depth": len(self._queue),
             "published": self.published,
             "publish_errors": self.publish_errors,
             "batches": self.batches,
@@ -298,7 +355,7 @@ class ServiceRuntime:
             pub = Publisher(session)
             # subscribe first, then announce: whoever waits for the liveliness token
             # may publish right away
-            subs = [session.declare_subscriber(k, self._on_sample) for k in self.subscriptions]
+            subs = [self._subscribe(session, k) for k in self.subscriptions]
             queryables = {**self.queryables, self.keys.stats(self.service, self.settings.instance_id): self.stats}
             qbls = [session.declare_queryable(k, self._make_reply(fn)) for k, fn in queryables.items()]
             subs += [session.liveliness().declare_subscriber(k, self._on_alive, history=True)
@@ -344,7 +401,7 @@ class ServiceRuntime:
                 for inp in started:
                     inp.stop()
                 for s in subs + qbls + list(self._on_demand.values()):
-                    s.undeclare()
+                    self._unsubscribe(s)
                 self._on_demand.clear()
                 self._session = None
                 # flush what is still queued so no accepted sample is lost on shutdown
@@ -362,7 +419,7 @@ class ServiceRuntime:
             for reply in session.get(key, timeout=timeout_s):
                 if reply.ok is not None:
                     s = reply.ok
-                    self.submit(Incoming(str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time()))
+                    self.submit(_incoming(s, time.time()))
                     answered = True
         except Exception:  # noqa: BLE001 - nobody answering is normal at start
             pass
@@ -399,10 +456,10 @@ class ServiceRuntime:
         if wanted == self._on_demand.keys():
             return
         for k in [k for k in self._on_demand if k not in wanted]:
-            self._on_demand.pop(k).undeclare()
+            self._unsubscribe(self._on_demand.pop(k))
             log.info(f"unsubscribed from {k} (not needed now)", extra={"event": "unsubscribe", "key": k})
         for k in sorted(wanted - self._on_demand.keys()):
-            self._on_demand[k] = self._session.declare_subscriber(k, self._on_sample)
+            self._on_demand[k] = self._subscribe(self._session, k, on_demand=True)
             log.info(f"subscribed to {k} (needed now)", extra={"event": "subscribe", "key": k})
 
     def _publish(self, pub: Publisher, out: list[Outgoing]) -> None:
@@ -414,14 +471,15 @@ class ServiceRuntime:
                 self.publish_errors += 1
                 log.exception("publish failed", extra={"event": "publish_error", "key": o.key})
 
+    def _next_batch(self) -> list[Incoming]:
+        q = self._queue
+        with self._lock:
+            return [q.popleft() for _ in range(min(len(q), self.batch_max))]
+
     def _drain(self, pub: Publisher, final: bool = False) -> None:
         while True:
-            batch: list[Incoming] = []
-            while len(batch) < self.batch_max:
-                try:
-                    batch.append(self._queue.get_nowait())
-                except queue.Empty:
-                    break
+            self._take()
+            batch = self._next_batch()
             if batch:
                 self.batches += 1
                 self._publish(pub, self.handler.handle(batch, time.time()))
@@ -439,26 +497,45 @@ class ServiceRuntime:
             self.busy += w * ((t_work_end - t_work_start) / dt - self.busy)
         self._t_loop = t_work_end
 
+    def _wait(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for input; True if some is queued."""
+        self._wake.clear()
+        if self._take() or self._queue:
+            return True
+        if not self._channels:
+            self._wake.wait(timeout_s)
+            return bool(self._queue)
+        # Zenoh's channels cannot wake us: look again after a tenth of the time idle so far
+        t_end = time.time() + timeout_s
+        while not self._stop.is_set():
+            now = time.time()
+            if now >= t_end:
+                return False
+            poll_s = min(max(0.1 * (now - self._t_input), self.POLL_MIN_S), self.POLL_MAX_S, t_end - now)
+            if self._wake.wait(poll_s) or self._take():
+                return bool(self._queue)
+        return False
+
+    POLL_MIN_S = 0.00025
+    POLL_MAX_S = 0.02
+
     def _loop(self, pub: Publisher) -> None:
-        self._t_loop = time.time()
+        self._t_loop = self._t_input = time.time()
         next_tick = time.time() + self.tick_interval_s
         next_stats = time.time() + self.settings.stats_interval_s if self.settings.stats_interval_s else None
         while not self._stop.is_set():
             timeout = max(0.0, min(next_tick - time.time(), 0.2))
+            idle = not self._queue
             batch: list[Incoming] = []
-            idle = self._queue.empty()
-            try:
-                first = self._queue.get(timeout=timeout)
-                batch.append(first)
+            if self._wait(timeout):
                 if idle and self.linger_s > 0:
                     # woken by one sample: let the ones behind it gather into the same call
-                    time.sleep(max(0.0, first.t_recv_s + self.linger_s - time.time()))
-                while len(batch) < self.batch_max:
-                    batch.append(self._queue.get_nowait())
-            except queue.Empty:
-                pass
+                    time.sleep(max(0.0, self._queue[0].t_recv_s + self.linger_s - time.time()))
+                    self._take()
+                batch = self._next_batch()
             now = time.time()
             if batch:
+                self._t_input = now
                 self.batches += 1
                 self._publish(pub, self.handler.handle(batch, now))
             if now >= next_tick:
@@ -469,6 +546,10 @@ class ServiceRuntime:
             if next_stats is not None and now >= next_stats:
                 log.info("counters", extra={"event": "stats", **self.counters()})
                 next_stats = now + self.settings.stats_interval_s
+
+
+def _incoming(sample: zenoh.Sample, t_recv_s: float) -> Incoming:
+    return Incoming(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), t_recv_s)
 
 
 PROFILE_ENV = "BLEPOS_PROFILE_DIR"

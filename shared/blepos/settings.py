@@ -55,6 +55,11 @@ class BusSettings(BaseSettings):
     log_format: Literal["json", "text"] = Field("json", description="structured JSON logs or plain text")
     stats_interval_s: float = Field(10.0, ge=0.0, description="log counters every N s (0: never)")
     queue_capacity: int = Field(100_000, ge=1, description="bounded input queue; overflow is counted and reported")
+    intake: Literal["channel", "callback"] = Field(
+        "channel",
+        description="how samples reach the worker: 'channel' (Zenoh FIFO channels the worker empties between "
+        "handler calls: no second Python thread) or 'callback' (Zenoh's callback thread queues each sample)",
+    )
 
 
 S = TypeVar("S", bound=BaseSettings)
