@@ -90,6 +90,28 @@ def test_los_gives_pose_with_model_version(site, seed):
     assert c["los_received"] == 1 and c["poses_published"] == 1 and c["poses_unclassified"] == 0
 
 
+def test_readings_of_anchors_the_site_does_not_know_are_left_out(site, seed):
+    """A los that also names an anchor the site lacks ('zz', among its own) gives the same poses,
+    bit for bit, as the los without it, epoch after epoch (the anchor rows are cached by the
+    anchor tuple, so the second and third epochs take the cached path)."""
+    def with_stranger(los: LosObservations) -> LosObservations:
+        c = los.curves_array()
+        rows = list(zip(los.anchor_ids, los.rssi_dbm, los.counts, los.range_m, c))
+        rows.insert(2, ("zz", -60.0, 1, 3.0, np.full(GRID.n, 0.25)))
+        a, r, n, z, cc = zip(*rows)
+        return LosObservations(target_id=los.target_id, t_s=los.t_s, anchor_ids=a, rssi_dbm=r, counts=n,
+                               range_m=z, source_ids=los.source_ids, los_curves=np.array(cc),
+                               distance_grid=GRID, model_version=VERSION)
+
+    plain, mixed = _handler(site, seed), _handler(site, seed)
+    for k in range(3):
+        los = _los(site, "t1", 1.0 + k, xy=(3.0 + 0.2 * k, 5.0))
+        (a,), (b,) = (_poses(h.handle([_in(m, 10.0 + k)], 10.0 + k))
+                      for h, m in ((plain, los), (mixed, with_stranger(los))))
+        assert b.anchors_used == a.anchors_used == site.anchor_ids()
+        assert (b.x_m, b.y_m, b.cov_xy_m2, b.n_eff) == (a.x_m, a.y_m, a.cov_xy_m2, a.n_eff)
+
+
 def test_target_created_at_first_reading_and_evicted_when_idle(site, seed):
     h = _handler(site, seed, idle_timeout_s=10.0)
     assert "t1" not in h.targets and "t1" not in h.tracker

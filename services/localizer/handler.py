@@ -109,6 +109,8 @@ class LocalizerSettings(BusSettings):
     )
 
 
+ROWS_CACHE_MAX = 4096  # anchor sets (and grids) remembered by LocalizerHandler._epoch (cleared when full)
+
 # a los coming this long (wall clock) after an obs of its target was used unclassified is looked at
 # for being that obs's late twin before it is decoded (a later one is decoded and found out then)
 DUPLICATE_LOS_WINDOW_S = 10.0
@@ -217,6 +219,8 @@ class LocalizerHandler:
                                p_los=self._default_p_los)
         self.anchor_ids = site.anchor_ids()
         self.anchor_index = site.anchor_index()
+        self._rows: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray | None]] = {}  # see _anchor_rows
+        self._grids: dict[Any, Grid] = {}  # DistanceGrid -> Grid
         b = site.bounds
         self.tracker = Tracker(self.cfg, site.anchor_positions(), (b.xmin_m, b.xmax_m, b.ymin_m, b.ymax_m),
                                rng if rng is not None else np.random.default_rng(self.settings.seed))
@@ -259,21 +263,39 @@ class LocalizerHandler:
         if msg.t_s in st.recent_t:
             self.n["duplicates_skipped"] += 1
             return None
-        idx, z, keep = [], [], []
-        index = self.anchor_index
-        for k, (anchor, r) in enumerate(zip(msg.anchor_ids, msg.range_m)):
-            a = index.get(anchor)
-            if a is not None:
-                idx.append(a)
-                z.append(r)
-                keep.append(k)
+        idx, keep = self._anchor_rows(msg.anchor_ids)
+        z = np.array(msg.range_m, float)
         curves = grid = None
         if isinstance(msg, LosObservations):
-            curves = msg.curves_array()[keep]
+            curves = msg.curves_array()
             g = msg.distance_grid
-            grid = Grid(g.start_m, g.stop_m, g.n)
+            grid = self._grids.get(g)
+            if grid is None:
+                if len(self._grids) >= ROWS_CACHE_MAX:
+                    self._grids.clear()
+                grid = self._grids[g] = Grid(g.start_m, g.stop_m, g.n)
+        if keep is not None:  # some anchors are not the site's: their readings are left out
+            z = z[keep]
+            curves = None if curves is None else curves[keep]
         st.recent_t.append(msg.t_s)
-        return Epoch(msg.target_id, msg.t_s, np.asarray(idx, int), np.asarray(z, float), curves, grid)
+        return Epoch(msg.target_id, msg.t_s, idx, z, curves, grid)
+
+    def _anchor_rows(self, anchor_ids: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray | None]:
+        """The site's indices of the known anchors among ``anchor_ids``, and which readings they are
+        (None: all). Cached by the tuple (read-only arrays): the same few anchor sets come again and
+        again, and building the arrays cost about a third of an epoch's preparation."""
+        hit = self._rows.get(anchor_ids)
+        if hit is None:
+            rows = [(k, self.anchor_index[a]) for k, a in enumerate(anchor_ids) if a in self.anchor_index]
+            idx = np.array([i for _, i in rows], int)
+            keep = None if len(rows) == len(anchor_ids) else np.array([k for k, _ in rows], np.intp)
+            for a in (idx, keep):
+                if a is not None:
+                    a.flags.writeable = False
+            if len(self._rows) >= ROWS_CACHE_MAX:
+                self._rows.clear()
+            hit = self._rows[anchor_ids] = (idx, keep)
+        return hit
 
     # ------------------------------------------------------------ ownership
     def owns(self, target_id: str) -> bool:
@@ -547,7 +569,10 @@ class LocalizerHandler:
         pose = PoseEstimate(
             target_id=e.target_id, t_s=e.t_s, x_m=float(m[0]), y_m=float(m[2]),
             z_m=self.site.receiver_height_m, cov_xy_m2=cov, vx_mps=float(m[1]), vy_mps=float(m[3]),
-            n_eff=res.n_eff, anchors_used=tuple(self.anchor_ids[i] for i in e.anchor_idx),
+            n_eff=res.n_eff,
+            # the epoch's anchors are the message's known ones, in its order: all of them, mostly
+            anchors_used=(msg.anchor_ids if len(e.anchor_idx) == len(msg.anchor_ids)
+                          else tuple(self.anchor_ids[i] for i in e.anchor_idx.tolist())),
             anchors_nlos=tuple(self.anchor_ids[i] for i in res.nlos_idx),
             classifier_version=version,
             variant=self.variant if classified else self.cfg_plain_name(),

@@ -19,6 +19,7 @@ from __future__ import annotations
 import gc
 import json
 import logging
+import math
 import os
 import signal
 import threading
@@ -189,6 +190,13 @@ class ServiceRuntime:
     - ``"callback"``: Zenoh's callback thread queues each sample as it arrives.
       In ``blepos bench soak`` at 2,000 scans/s it cost each service more CPU
       per sample, because that thread and the worker take the GIL in turns.
+    ``settings.batch_interval_s`` (default 5 ms): while inputs keep coming, a
+    handler call starts at most this often, so each takes what arrived since
+    the last and its outputs leave in one burst. Zenoh's CPU per message falls
+    steeply with the burst size: a put between pauses cost the publishing
+    process ~120 us of CPU, one in a burst of 20 ~25 us; in interleaved soaks
+    at 1,000 scans/s, 5 ms took 6 % off the CPU per scan (the classifier's
+    20 %). After a pause the first input is handled at once.
     linger_s: a worker woken from idle by one sample first waits this long for
     more (default 0: no wait). Worth it only for a handler with a large fixed
     cost per call, which then sets its own ``linger_s`` (the localizer: one
@@ -250,6 +258,9 @@ class ServiceRuntime:
         self._channels: list[Any] = []  # subscribers with a FIFO channel (intake "channel")
         self._stop = threading.Event()
         self._t_start = time.time()
+        # the worker thread's CPU seconds by step (the process's other threads are Zenoh's)
+        self._cpu = {"intake": 0.0, "handle": 0.0, "publish": 0.0, "tick": 0.0}
+        self._cpu0 = time.process_time()
         self.received = 0
         self.overflow = 0
         self.published = 0
@@ -337,6 +348,8 @@ class ServiceRuntime:
             "publish_errors": self.publish_errors,
             "batches": self.batches,
             "busy_share": round(self.busy, 3),
+            "cpu_s": {**{k: round(v, 3) for k, v in self._cpu.items()},
+                      "process": round(time.process_time() - self._cpu0, 3)},
             **self.handler.counters(),
         }
 
@@ -523,24 +536,39 @@ class ServiceRuntime:
         self._t_loop = self._t_input = time.time()
         next_tick = time.time() + self.tick_interval_s
         next_stats = time.time() + self.settings.stats_interval_s if self.settings.stats_interval_s else None
+        interval, t_batch = self.settings.batch_interval_s, -math.inf
+        cpu = self._cpu
         while not self._stop.is_set():
             timeout = max(0.0, min(next_tick - time.time(), 0.2))
+            if interval > 0 and (rest := t_batch + interval - time.time()) > 0:
+                self._stop.wait(min(rest, timeout))
+                timeout = max(0.0, min(next_tick - time.time(), 0.2))
             idle = not self._queue
             batch: list[Incoming] = []
+            c0 = time.thread_time()
             if self._wait(timeout):
                 if idle and self.linger_s > 0:
                     # woken by one sample: let the ones behind it gather into the same call
                     time.sleep(max(0.0, self._queue[0].t_recv_s + self.linger_s - time.time()))
                     self._take()
                 batch = self._next_batch()
+                t_batch = time.time()
             now = time.time()
+            c1 = time.thread_time()
+            cpu["intake"] += c1 - c0
             if batch:
                 self._t_input = now
                 self.batches += 1
-                self._publish(pub, self.handler.handle(batch, now))
+                out = self.handler.handle(batch, now)
+                c2 = time.thread_time()
+                cpu["handle"] += c2 - c1
+                self._publish(pub, out)
+                c1 = time.thread_time()
+                cpu["publish"] += c1 - c2
             if now >= next_tick:
                 self._publish(pub, self.handler.tick(now))
                 next_tick = now + self.tick_interval_s
+                cpu["tick"] += time.thread_time() - c1
             self._sync_on_demand()
             self._note_busy(now, time.time())
             if next_stats is not None and now >= next_stats:

@@ -55,6 +55,12 @@ class BusSettings(BaseSettings):
     log_format: Literal["json", "text"] = Field("json", description="structured JSON logs or plain text")
     stats_interval_s: float = Field(10.0, ge=0.0, description="log counters every N s (0: never)")
     queue_capacity: int = Field(100_000, ge=1, description="bounded input queue; overflow is counted and reported")
+    batch_interval_s: float = Field(
+        0.005, ge=0.0, le=1.0,
+        description="while inputs keep coming, the worker starts a handler call at most this often, s: "
+        "what arrives meanwhile is handled together, and its outputs go to Zenoh in one burst (Zenoh's "
+        "CPU per message falls steeply with the burst size); costs up to this much latency per hop",
+    )
     intake: Literal["channel", "callback"] = Field(
         "channel",
         description="how samples reach the worker: 'channel' (Zenoh FIFO channels the worker empties between "
