@@ -110,7 +110,11 @@ LIVELINESS_DELETE = "blepos/liveliness-delete"
 
 @dataclass(frozen=True)
 class Incoming:
-    """A received sample, copied out of the Zenoh callback."""
+    """A received sample, copied out of Zenoh.
+
+    ``t_recv_s``: when the worker took it from Zenoh's channel (the default intake, at most one
+    batch interval and one handler call after it arrived) or when the callback queued it.
+    """
 
     key: str
     payload: bytes
@@ -188,8 +192,9 @@ class ServiceRuntime:
       again after a tenth of the time it has been idle (0.25-20 ms). Only a
       handler stuck for a whole channel's worth of samples pushes back on Zenoh.
     - ``"callback"``: Zenoh's callback thread queues each sample as it arrives.
-      In ``blepos bench soak`` at 2,000 scans/s it cost each service more CPU
-      per sample, because that thread and the worker take the GIL in turns.
+      In interleaved soaks at 1,000 scans/s it cost the localizer 6 % and
+      ingest 3 % more CPU per scan and tripled the median latency, because
+      that thread and the worker take the GIL in turns.
     ``settings.batch_interval_s`` (default 5 ms): while inputs keep coming, a
     handler call starts at most this often, so each takes what arrived since
     the last and its outputs leave in one burst. Zenoh's CPU per message falls
@@ -510,6 +515,9 @@ class ServiceRuntime:
             self.busy += w * ((t_work_end - t_work_start) / dt - self.busy)
         self._t_loop = t_work_end
 
+    POLL_MIN_S = 0.00025  # the idle worker's shortest and longest look at its channels, s
+    POLL_MAX_S = 0.02
+
     def _wait(self, timeout_s: float) -> bool:
         """Wait up to ``timeout_s`` for input; True if some is queued."""
         self._wake.clear()
@@ -528,9 +536,6 @@ class ServiceRuntime:
             if self._wake.wait(poll_s) or self._take():
                 return bool(self._queue)
         return False
-
-    POLL_MIN_S = 0.00025
-    POLL_MAX_S = 0.02
 
     def _loop(self, pub: Publisher) -> None:
         self._t_loop = self._t_input = time.time()
