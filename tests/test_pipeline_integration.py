@@ -72,7 +72,7 @@ def _obs_key(o):
 
 def _settle(bus: BusRecorder, pipe: Pipeline, cond, quiet_s: float = 2.0) -> tuple:
     ok, counts = wait_settled(bus.counts, cond, quiet_s=quiet_s, timeout=SETTLE_TIMEOUT_S, check=pipe.check)
-    assert ok, f"pipeline did not settle: (obs, los, poses, errors) = {counts}\n{pipe.logs()}"
+    assert ok, f"pipeline did not settle: (obs, los, poses, errors) = {counts}\n{pipe.stats()}\n{pipe.logs()}"
     return counts
 
 

@@ -30,7 +30,7 @@ import zenoh
 from blepos import codec
 from blepos.bus import zenoh_config
 from blepos.keys import Keys
-from blepos.schemas import ErrorReport, LosObservations, Observations, PoseEstimate
+from blepos.schemas import ErrorReport, LosObservations, Observations, PoseEstimate, ServiceStats
 
 __all__ = [
     "BusRecorder",
@@ -394,6 +394,20 @@ class Pipeline:
         if self.router_proc is not None:
             self.exit_codes["router"] = stop_service(self.router_proc, self.stop_timeout_s)
         return self.exit_codes
+
+    def stats(self, timeout: float = 3.0) -> str:
+        """Every running service's counters (its ``stats/`` queryable), one line each, for assertion
+        messages; what went wrong is often in a counter, not in a log line."""
+        lines = []
+        try:
+            with zenoh.open(client_config(self.endpoint)) as session:
+                for reply in session.get(self.keys.stats("*", "*"), timeout=timeout):
+                    if reply.ok is not None:
+                        st = codec.decode(ServiceStats, reply.ok.payload.to_bytes(), str(reply.ok.encoding))
+                        lines.append(f"{st.service}: {st.counters}")
+        except Exception as exc:  # noqa: BLE001 - diagnosis only
+            lines.append(f"<stats not available: {type(exc).__name__}: {exc}>")
+        return "\n".join(["--- counters:", *sorted(lines)])
 
     def logs(self, tail: int = 2000) -> str:
         """The last ``tail`` characters of every process's log, for assertion messages."""
