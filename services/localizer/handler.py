@@ -29,7 +29,8 @@ coming), so that the localizer's own backlog never makes a los late.
 If the twin comes, the los is used and the obs dropped; if not, the obs is
 filtered with the plain likelihood, the pose is marked "unclassified" and the
 target switches to fallback (later obs are used at once). The first los that
-arrives switches it back. An epoch is never filtered twice.
+arrives switches it back. An epoch is never filtered twice: each target remembers the times of
+its last 64 epochs, and an epoch older than all of them is not filtered (``too_old_skipped``).
 """
 
 from __future__ import annotations
@@ -151,6 +152,11 @@ class _RecentTimes:
         # epochs mostly come in time order: a time after the newest is not among them, without a scan
         return t_s <= self.newest and t_s in self.ts
 
+    def forgotten(self, t_s: float) -> bool:
+        """Whether ``t_s`` is older than every time the ring holds, the ring being full: an epoch
+        that may have been filtered and forgotten since (its twin filtered more than ``n`` epochs ago)."""
+        return t_s < self.newest and not math.isnan(self.ts[self.next]) and t_s < min(self.ts)
+
     def append(self, t_s: float) -> None:
         self.ts[self.next] = t_s
         self.next = (self.next + 1) % len(self.ts)
@@ -245,7 +251,7 @@ class LocalizerHandler:
         self._obs_keys = frozenset({keys.obs_all()})
         self._owner: dict[str, bool] = {}  # target -> owned by this instance (cache, cleared on changes)
         self.n = {"los_received": 0, "obs_received": 0, "poses_published": 0, "poses_unclassified": 0,
-                  "obs_superseded": 0, "duplicates_skipped": 0, "fallback_switches": 0,
+                  "obs_superseded": 0, "duplicates_skipped": 0, "too_old_skipped": 0, "fallback_switches": 0,
                   "classified_switches": 0, "evicted": 0, "model_infos": 0, "not_owned": 0,
                   "handed_over": 0, "membership_changes": 0, "health_epochs_skipped": 0,
                   "obs_subscription_changes": 0}
@@ -262,6 +268,11 @@ class LocalizerHandler:
     def _epoch(self, msg: Observations | LosObservations, st: _Target) -> Epoch | None:
         if msg.t_s in st.recent_t:
             self.n["duplicates_skipped"] += 1
+            return None
+        if st.recent_t.forgotten(msg.t_s):
+            # older than the last 64 epochs filtered: maybe the late twin of one of them, and in any
+            # case too late for a filter that has moved on
+            self.n["too_old_skipped"] += 1
             return None
         idx, keep = self._anchor_rows(msg.anchor_ids)
         z = np.array(msg.range_m, float)
