@@ -68,17 +68,16 @@ def test_a_full_queue_counts_every_sample_it_drops(router, intake):  # noqa: F81
             if intake == "callback":
                 # Zenoh's callback thread counts each sample as it arrives, while the handler is blocked
                 assert wait_for(lambda: rt.received + rt.overflow == N_SAMPLES, 30), rt.counters()
+                c = rt.counters()
+                # the worker holds the first sample, the queue at most its capacity; the rest were dropped
+                assert c["received"] <= 1 + CAPACITY and c["queue_depth"] <= CAPACITY, c
+                assert c["queue_overflow"] == N_SAMPLES - c["received"] > 0, c
             else:
                 # the samples wait in Zenoh (20 in the channel, the rest in the transport's buffers)
                 # until the worker is back: none is counted yet, none is dropped
                 assert wait_for(lambda: h.calls == 1 and rt.received == 1 and rt.overflow == 0, 5)
             h.gate.set()
             assert wait_for(lambda: rt.received + rt.overflow == N_SAMPLES, 30), rt.counters()
-            c = rt.counters()
-            if intake == "callback":
-                # the worker held the first sample, the queue at most its capacity; the rest were dropped
-                assert c["received"] <= 1 + CAPACITY, c
-                assert c["queue_overflow"] == N_SAMPLES - c["received"] > 0, c
             assert wait_for(lambda: h.handled == rt.received, 30), (h.handled, rt.counters())
     finally:
         h.gate.set()
