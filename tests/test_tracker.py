@@ -62,3 +62,28 @@ def test_the_particle_pool_keeps_each_target_apart_through_growth_and_eviction()
     # out-of-order epochs never move a target's time back
     tr.update([_epoch("t5", 0.5, [0], [1.0])])
     assert tr.last_t("t5") == 1.0
+
+
+def test_an_update_larger_than_max_group_is_the_same_as_its_parts_filtered_one_after_the_other():
+    # Tracker.max_group bounds the targets of one vectorised step: an update of 7 targets with a
+    # bound of 3 must equal the three updates [0:3], [3:6], [6:7] on a twin tracker with the same
+    # seed, result for result (a chunk's results matched to the wrong epochs fails here)
+    cfg = pf.make_config("PFG-C", n_particles=40, p_los=0.5)
+    rng_p = np.random.default_rng(5)
+    epochs = [_epoch(f"t{i}", 0.0, sorted(rng_p.choice(4, size=1 + i % 4, replace=False)),
+                     rng_p.uniform(0.0, 1.0, 1 + i % 4)) for i in range(7)]
+    chunked = Tracker(cfg, ANCHORS, (0.0, 10.0, 0.0, 10.0), np.random.default_rng(2))
+    chunked.max_group = 3
+    parts = Tracker(cfg, ANCHORS, (0.0, 10.0, 0.0, 10.0), np.random.default_rng(2))
+    got = chunked.update(epochs)
+    want = parts.update(epochs[0:3]) + parts.update(epochs[3:6]) + parts.update(epochs[6:7])
+    assert [r.target_id for r in got] == [e.target_id for e in epochs]
+    for g, w in zip(got, want):
+        assert g.target_id == w.target_id
+        np.testing.assert_array_equal(g.mean, w.mean)
+        np.testing.assert_array_equal(g.nlos_idx, w.nlos_idx)
+    for e in epochs:
+        np.testing.assert_array_equal(chunked.particles(e.target_id)[0], parts.particles(e.target_id)[0])
+    # and it differs from one step of all 7 (the chunks really are separate steps)
+    whole = Tracker(cfg, ANCHORS, (0.0, 10.0, 0.0, 10.0), np.random.default_rng(2))
+    assert not np.array_equal(whole.update(epochs)[6].mean, got[6].mean)

@@ -226,7 +226,7 @@ class LocalizerHandler:
         self.anchor_ids = site.anchor_ids()
         self.anchor_index = site.anchor_index()
         self._rows: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray | None]] = {}  # see _anchor_rows
-        self._grids: dict[Any, Grid] = {}  # DistanceGrid -> Grid
+        self._grids: dict[Any, Grid] = {}  # (start_m, stop_m, n) of a DistanceGrid -> Grid
         b = site.bounds
         self.tracker = Tracker(self.cfg, site.anchor_positions(), (b.xmin_m, b.xmax_m, b.ymin_m, b.ymax_m),
                                rng if rng is not None else np.random.default_rng(self.settings.seed))
@@ -280,11 +280,12 @@ class LocalizerHandler:
         if isinstance(msg, LosObservations):
             curves = msg.curves_array()
             g = msg.distance_grid
-            grid = self._grids.get(g)
+            gk = (g.start_m, g.stop_m, g.n)  # a tuple hashes in a third of the frozen model's time
+            grid = self._grids.get(gk)
             if grid is None:
                 if len(self._grids) >= ROWS_CACHE_MAX:
                     self._grids.clear()
-                grid = self._grids[g] = Grid(g.start_m, g.stop_m, g.n)
+                grid = self._grids[gk] = Grid(g.start_m, g.stop_m, g.n)
         if keep is not None:  # some anchors are not the site's: their readings are left out
             z = z[keep]
             curves = None if curves is None else curves[keep]
@@ -584,7 +585,7 @@ class LocalizerHandler:
             # the epoch's anchors are the message's known ones, in its order: all of them, mostly
             anchors_used=(msg.anchor_ids if len(e.anchor_idx) == len(msg.anchor_ids)
                           else tuple(self.anchor_ids[i] for i in e.anchor_idx.tolist())),
-            anchors_nlos=tuple(self.anchor_ids[i] for i in res.nlos_idx),
+            anchors_nlos=tuple([self.anchor_ids[i] for i in res.nlos_idx.tolist()]),
             classifier_version=version,
             variant=self.variant if classified else self.cfg_plain_name(),
             latency_ms=max(0.0, (now_s - t_recv) * 1e3),

@@ -64,6 +64,11 @@ class Tracker:
     (bounds_sigma_m; None turns it off, giving the paper's plain filter).
     """
 
+    max_group = 128
+    """Targets filtered in one vectorised step at most; larger updates go in several. The (T, N, K)
+    temporaries of 128 targets (100 particles, 9 readings: 0.9 MB each) stay in the core's cache,
+    those of 400 do not: the step cost 134-141 against 149-160 us a target at 400 (BENCHMARKS.md)."""
+
     def __init__(self, cfg: pf.FilterConfig, anchors_xyz: np.ndarray, bounds_xy, rng: np.random.Generator,
                  bounds_sigma_m: float | None = 0.5):
         self.cfg = cfg
@@ -150,9 +155,12 @@ class Tracker:
         for i, e in enumerate(epochs):
             key = ("c", e.grid) if (e.classified and self.cfg.use_classifier) else ("p",)
             groups.setdefault(key, []).append(i)
+        step = self.max_group
         for key, idx in groups.items():
-            for i, r in zip(idx, self._update_group([epochs[i] for i in idx], key[0] == "c")):
-                results[i] = r
+            for c0 in range(0, len(idx), step):
+                part = idx[c0:c0 + step]
+                for i, r in zip(part, self._update_group([epochs[i] for i in part], key[0] == "c")):
+                    results[i] = r
         return [results[i] for i in range(len(epochs))]
 
     def _update_group(self, epochs: list[Epoch], classified: bool) -> list[TrackResult]:
@@ -203,10 +211,11 @@ class Tracker:
         self._t[slots] = np.where(new, t_s, np.maximum(t_s, t_prev))
         out = []
         no_nlos = np.zeros(0, int)
+        judged = p_mean <= cfg.p_los if classified else None  # (T, K), one comparison for all
         for t, e in enumerate(epochs):
             nlos = no_nlos
             if classified:
-                nlos = np.asarray(e.anchor_idx)[p_mean[t, : len(e.anchor_idx)] <= cfg.p_los]
+                nlos = np.asarray(e.anchor_idx)[judged[t, : len(e.anchor_idx)]]
             out.append(TrackResult(e.target_id, e.t_s, info.mean[t], info.cov_xy[t], float(info.n_eff[t]),
                                    nlos, classified))
         return out
