@@ -266,6 +266,8 @@ class ServiceRuntime:
         # the worker thread's CPU seconds by step (the process's other threads are Zenoh's)
         self._cpu = {"intake": 0.0, "handle": 0.0, "publish": 0.0, "tick": 0.0}
         self._cpu0 = time.process_time()
+        self._gc = {"collections": 0, "s": 0.0}  # the cyclic garbage collector's runs and their CPU time
+        self._gc_t0 = 0.0
         self.received = 0
         self.overflow = 0
         self.published = 0
@@ -284,6 +286,14 @@ class ServiceRuntime:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # never block here: copy out and hand over
         self.submit(_incoming(sample, time.time()))
+
+    def _on_gc(self, phase: str, _info: dict) -> None:
+        # in whichever thread allocated: the worker nearly always (Zenoh's threads run no Python)
+        if phase == "start":
+            self._gc_t0 = time.thread_time()
+        else:
+            self._gc["collections"] += 1
+            self._gc["s"] += max(0.0, time.thread_time() - self._gc_t0)
 
     def submit(self, item: Incoming) -> bool:
         """Queue an input that did not come through Zenoh (see :class:`Input`); never blocks.
@@ -355,6 +365,7 @@ class ServiceRuntime:
             "busy_share": round(self.busy, 3),
             "cpu_s": {**{k: round(v, 3) for k, v in self._cpu.items()},
                       "process": round(time.process_time() - self._cpu0, 3)},
+            "gc": {"collections": self._gc["collections"], "s": round(self._gc["s"], 3)},
             **self.handler.counters(),
         }
 
@@ -406,12 +417,17 @@ class ServiceRuntime:
             # what exists now (modules, schemas, the model) lives as long as the process: keep it out
             # of the garbage collector's full passes, which otherwise take ~20 ms each (a latency spike)
             gc.freeze()
+            if self.settings.gc_threshold:
+                _, g1, g2 = gc.get_threshold()
+                gc.set_threshold(self.settings.gc_threshold, g1, g2)
+            gc.callbacks.append(self._on_gc)
             log.info("service started", extra={"event": "start", "service": self.service,
                                                 "subscriptions": self.subscriptions, "alive": alive_key})
             prof = _profiler_from_env()
             try:
                 self._loop(pub)
             finally:
+                gc.callbacks.remove(self._on_gc)
                 if prof is not None:
                     _dump_profile(prof, self.service)
                 if retry is not None:

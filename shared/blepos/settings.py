@@ -61,6 +61,12 @@ class BusSettings(BaseSettings):
         "what arrives meanwhile is handled together, and its outputs go to Zenoh in one burst (Zenoh's "
         "CPU per message falls steeply with the burst size); costs up to this much latency per hop",
     )
+    gc_threshold: int = Field(
+        10_000, ge=0,
+        description="allocations between two generation-0 runs of Python's cyclic garbage collector (0: "
+        "Python's default, 700): at the default, a localizer filtering hundreds of targets per call spent "
+        "about a twentieth of its time collecting young objects that its next call freed anyway",
+    )
     intake: Literal["channel", "callback"] = Field(
         "channel",
         description="how samples reach the worker: 'channel' (Zenoh FIFO channels the worker empties between "
