@@ -34,7 +34,7 @@ def test_a_short_soak_passes_and_reports_every_figure(tmp_path):
     assert p.returncode == 0, p.stdout + p.stderr[-3000:]
     for row in ("| scans published", "| poses matched | 1,200 |", "| scans without pose | 0 |",
                 "| queue overflows | 0 |", "| latency p50 / p99 / max |", "RSS after settling",
-                "handlers in one process before the run", "PASSED"):
+                "handlers in one process before the run", "the phones publishing every 10 ms", "PASSED"):
         assert row in p.stdout, (row, p.stdout)
     r = json.loads(out.read_text())
     assert r["passed"] and r["result"]["scans"] == 1200 and r["result"]["poses"] == 1200

@@ -135,14 +135,28 @@ def scan_payload(source_id: str, t_s: float, seq: int, site_id: str, anchor_ids:
                           "site_id": site_id}, use_bin_type=True)
 
 
+TICK_MS = 10.0
+"""The phones' pacing: every tick publishes the scans due by then, each stamped when it is put.
+
+The phones' process is test equipment sharing the machine with the system it measures. Ticks of
+1 ms (2 scans a tick at 2,000 scans/s) cost it 91-97 us of CPU per scan and the router 93; ticks of
+10 ms (20 scans, the bursts a BLE gateway forwards) 56-59 and 74-76 (BENCHMARKS.md, 2026-12-17
+night). Latency is measured from each scan's own put, so a tick adds no latency to the figures."""
+
+
+def add_tick_argument(p) -> None:
+    p.add_argument("--tick-ms", type=float, default=TICK_MS,
+                   help="the phones publish the scans due every this many ms, in one burst (a gateway's "
+                        "forwarding; 1 ms: nearly one scan at a time)")
+
+
 def _publisher(endpoint: str, site_path: str, rate: float, seconds: float, n_phones: int, warm_rate: float,
                seed: int, out_path: str, ready, go_warm, warm_done, go_run, run_done, may_exit,
-               tick_s: float = 0.001) -> None:
+               tick_s: float = TICK_MS / 1e3) -> None:
     """The phones: a spawned process with its own Zenoh session (never forked with one).
 
-    Paced on perf_counter in ticks of ``tick_s``: each tick publishes every scan
-    due by then (one at low rates, a few at high rates), each stamped with the
-    wall clock when it is published."""
+    Paced on perf_counter in ticks of ``tick_s`` (:data:`TICK_MS`): each tick publishes every
+    scan due by then, each stamped with the wall clock when it is published."""
     import zenoh
 
     from blepos.bus import Publisher, zenoh_config
@@ -367,7 +381,8 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
     ev = [ctx.Event() for _ in range(6)]
     out_path = log_dir / "published.npz"
     publisher = ctx.Process(target=_publisher, args=(endpoint, str(site_path), rate, args.seconds, args.targets,
-                                                     min(rate, args.warm_rate), args.seed, str(out_path), *ev))
+                                                     min(rate, args.warm_rate), args.seed, str(out_path), *ev,
+                                                     args.tick_ms / 1e3))
     try:
         with zenoh.open(zenoh_config("client", [endpoint])) as session:
             subs = [session.declare_subscriber(keys.pose_all(),
@@ -609,7 +624,8 @@ def format_table(rows: list[RateResult], meta: dict) -> str:
         ok = at_1000.sustained and at_1000.p99_ms < TARGET_P99_MS
         lines.append(f"p99 scan-to-pose latency at 1,000 scans/s: {at_1000.p99_ms:.1f} ms "
                      f"(target < {TARGET_P99_MS:.0f} ms: {'met' if ok else 'NOT met'})")
-    lines.append(f"setup: {meta['targets']} phones, {meta['seconds']:g} s per rate, ingest reorder_s "
+    lines.append(f"setup: {meta['targets']} phones publishing every {meta.get('tick_ms', TICK_MS):g} ms, "
+                 f"{meta['seconds']:g} s per rate, ingest reorder_s "
                  f"{meta['reorder_s']:g}, {meta['variant']} with 100 particles, {meta['cpus']} CPUs, "
                  f"load average at start {meta['load_start']}")
     fails = [r for r in rows if not r.sustained]
@@ -639,6 +655,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variant", default="PFG-C", help="localizer filter variant")
     p.add_argument("--warm-rate", type=float, default=1000.0, help="warm-up rate (one scan per phone), scans/s")
     p.add_argument("--seed", type=int, default=0)
+    add_tick_argument(p)
     p.add_argument("--stages", action="store_true",
                    help="also time scan->obs and scan->los (subscribes to obs and los: more load on the router)")
     p.add_argument("--json", type=Path, help="write the rows and the setup to this file")
@@ -657,7 +674,7 @@ def main(argv: list[str] | None = None) -> int:
     model_path = bundled("model")
     meta = {
         "targets": args.targets, "seconds": args.seconds, "reorder_s": args.reorder_s, "variant": args.variant,
-        "cpus": os.cpu_count(), "load_start": " ".join(f"{x:.2f}" for x in os.getloadavg()),
+        "tick_ms": args.tick_ms, "cpus": os.cpu_count(), "load_start": " ".join(f"{x:.2f}" for x in os.getloadavg()),
         "python": platform.python_version(), "site": "10 beacons, 20 x 20 m, receiver mode",
         "model": str(model_path), "log_dir": str(log_root),
     }

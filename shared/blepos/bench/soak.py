@@ -70,7 +70,8 @@ def _costs(c: dict) -> str:
 def format_report(res, args, passed: bool, why: list[str]) -> str:
     lines = [
         f"blepos bench soak: {args.settle_s:g} s settling + {args.seconds:g} s measured at {args.rate:,.0f} "
-        f"scans/s offered, {args.targets} targets, {args.variant}; load average at start {res.load_1min:.2f}",
+        f"scans/s offered, {args.targets} targets, {args.variant}, the phones publishing every {args.tick_ms:g} ms; "
+        f"load average at start {res.load_1min:.2f}",
         "",
         "| measure | value |",
         "|---|---|",
@@ -103,6 +104,8 @@ def format_report(res, args, passed: bool, why: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .pipeline import add_tick_argument
+
     p = argparse.ArgumentParser(prog="blepos bench soak", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=60.0, help="measured run length, s")
@@ -118,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reorder-s", type=float, default=0.0)
     p.add_argument("--warm-rate", type=float, default=1000.0)
     p.add_argument("--seed", type=int, default=0)
+    add_tick_argument(p)
     p.add_argument("--speed-scans", type=int, default=4000,
                    help="scans through the handlers in this process before and after the run, to tell "
                         "the machine's speed at the time (0: skip)")
