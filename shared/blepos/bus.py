@@ -195,13 +195,16 @@ class ServiceRuntime:
       In interleaved soaks at 1,000 scans/s it cost the localizer 6 % and
       ingest 3 % more CPU per scan and tripled the median latency, because
       that thread and the worker take the GIL in turns.
-    ``settings.batch_interval_s`` (default 5 ms): while inputs keep coming, a
-    handler call starts at most this often, so each takes what arrived since
-    the last and its outputs leave in one burst. Zenoh's CPU per message falls
-    steeply with the burst size: a put between pauses cost the publishing
-    process ~120 us of CPU, one in a burst of 20 ~25 us; in interleaved soaks
-    at 1,000 scans/s, 5 ms took 6 % off the CPU per scan (the classifier's
-    20 %). After a pause the first input is handled at once.
+    ``settings.batch_interval_s`` (default 20 ms): while inputs keep coming, a
+    handler call starts at most this often (:meth:`batch_wait_s`: the whole
+    interval for a worker busy half the time or more, a proportional part of
+    it for a less busy one), so each takes what arrived since the last and its
+    outputs leave in one burst. Zenoh's CPU per message falls steeply with the
+    burst size: a put between pauses cost the publishing process ~120 us of
+    CPU, one in a burst of 20 ~25 us. Each handler call also has a fixed cost,
+    large live (caches gone cold while the other processes ran): about 1 ms in
+    ingest and 0.6 ms in the classifier, estimated from their CPU per scan at
+    1,000 and 2,000 scans/s. After a pause the first input is handled at once.
     linger_s: a worker woken from idle by one sample first waits this long for
     more (default 0: no wait). Worth it only for a handler with a large fixed
     cost per call, which then sets its own ``linger_s`` (the localizer: one
@@ -533,6 +536,17 @@ class ServiceRuntime:
 
     POLL_MIN_S = 0.00025  # the idle worker's shortest and longest look at its channels, s
     POLL_MAX_S = 0.02
+    BUSY_FULL = 0.5
+    """A worker busy this share of the time or more waits the whole batch interval between handler
+    calls; a less busy one a proportional part of it (an idle one not at all)."""
+
+    def batch_wait_s(self) -> float:
+        """How long after a handler call the next one may start while inputs keep coming, s:
+        ``batch_interval_s`` scaled by the busy share. Waiting lets more inputs share one call and one
+        burst of puts, whose fixed costs then weigh less: worth it when CPU is short, and a busy worker
+        is the sign of that (its handler calls stretch when other processes take the cores); a mostly
+        idle worker handles its inputs as they come."""
+        return self.settings.batch_interval_s * min(1.0, self.busy / self.BUSY_FULL)
 
     def _wait(self, timeout_s: float) -> bool:
         """Wait up to ``timeout_s`` for input; True if some is queued."""
@@ -557,11 +571,11 @@ class ServiceRuntime:
         self._t_loop = self._t_input = time.time()
         next_tick = time.time() + self.tick_interval_s
         next_stats = time.time() + self.settings.stats_interval_s if self.settings.stats_interval_s else None
-        interval, t_batch = self.settings.batch_interval_s, -math.inf
+        t_batch = -math.inf
         cpu = self._cpu
         while not self._stop.is_set():
             timeout = max(0.0, min(next_tick - time.time(), 0.2))
-            if interval > 0 and (rest := t_batch + interval - time.time()) > 0:
+            if (rest := t_batch + self.batch_wait_s() - time.time()) > 0:
                 self._stop.wait(min(rest, timeout))
                 timeout = max(0.0, min(next_tick - time.time(), 0.2))
             idle = not self._queue

@@ -56,10 +56,11 @@ class BusSettings(BaseSettings):
     stats_interval_s: float = Field(10.0, ge=0.0, description="log counters every N s (0: never)")
     queue_capacity: int = Field(100_000, ge=1, description="bounded input queue; overflow is counted and reported")
     batch_interval_s: float = Field(
-        0.005, ge=0.0, le=1.0,
-        description="while inputs keep coming, the worker starts a handler call at most this often, s: "
-        "what arrives meanwhile is handled together, and its outputs go to Zenoh in one burst (Zenoh's "
-        "CPU per message falls steeply with the burst size); costs up to this much latency per hop",
+        0.02, ge=0.0, le=1.0,
+        description="while inputs keep coming, a busy worker starts a handler call at most this often, s "
+        "(one busy half of the time or more; a less busy one after a proportional part of it, an idle one "
+        "at once): what arrives meanwhile is handled together and its outputs go to Zenoh in one burst, "
+        "whose CPU per message falls steeply with the burst size; costs up to this much latency per hop",
     )
     gc_threshold: int = Field(
         10_000, ge=0,
