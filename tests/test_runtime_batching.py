@@ -9,12 +9,10 @@ gets them in a few large batches; the same handler without an interval again nea
 
 from __future__ import annotations
 
-import threading
 import time
 
 import pytest
-import zenoh
-from zenoh_helpers import client_config, router, wait_alive, wait_for, wait_matching  # noqa: F401 - fixture
+from zenoh_helpers import ProbeHandler, probe_runtime, router, wait_for  # noqa: F401 - fixture
 
 from blepos.bus import ServiceRuntime
 from blepos.keys import Keys
@@ -23,7 +21,7 @@ from blepos.settings import BusSettings
 N = 150
 
 
-class _Handler:
+class _Handler(ProbeHandler):
     def __init__(self, work_s: float) -> None:
         self.work_s = work_s
         self.sizes: list[int] = []
@@ -32,13 +30,8 @@ class _Handler:
         if self.work_s:
             time.sleep(self.work_s)
         self.sizes.append(len(batch))
+        self.handled += len(batch)
         return []
-
-    def tick(self, now_s):
-        return []
-
-    def counters(self):
-        return {"handled": sum(self.sizes)}
 
 
 def test_the_wait_is_the_interval_scaled_by_the_busy_share():
@@ -51,26 +44,13 @@ def test_the_wait_is_the_interval_scaled_by_the_busy_share():
 
 
 def _batch_sizes(router_ep: str, work_s: float, interval_s: float) -> list[int]:
-    keys = Keys("lab")
     h = _Handler(work_s)
-    settings = BusSettings(connect=[router_ep], stats_interval_s=0, batch_interval_s=interval_s)
-    rt = ServiceRuntime("probe", settings, keys, h, [keys.obs_all()])
-    worker = threading.Thread(target=rt.run, name="probe-runtime", daemon=True)
-    worker.start()
-    try:
-        with zenoh.open(client_config(router_ep)) as session:
-            wait_alive(session, keys, "probe")
-            pub = session.declare_publisher(keys.obs("t1"), congestion_control=zenoh.CongestionControl.BLOCK)
-            wait_matching(pub)
-            t0 = time.perf_counter()
-            for i in range(N):
-                time.sleep(max(0.0, t0 + i * 0.01 - time.perf_counter()))
-                pub.put(b"sample %d" % i)
-            assert wait_for(lambda: sum(h.sizes) == N, 30), rt.counters()
-    finally:
-        rt.stop()
-        worker.join(10)
-    assert not worker.is_alive()
+    with probe_runtime(router_ep, h, batch_interval_s=interval_s) as (rt, pub):
+        t0 = time.perf_counter()
+        for i in range(N):
+            time.sleep(max(0.0, t0 + i * 0.01 - time.perf_counter()))
+            pub.put(b"sample %d" % i)
+        assert wait_for(lambda: h.handled == N, 30), rt.counters()
     return h.sizes
 
 

@@ -9,16 +9,10 @@ garbage is freed without an explicit ``gc.collect()`` (weak references to it die
 from __future__ import annotations
 
 import gc
-import threading
 import weakref
 
 import pytest
-import zenoh
-from zenoh_helpers import client_config, router, wait_alive, wait_for, wait_matching  # noqa: F401 - fixture
-
-from blepos.bus import ServiceRuntime
-from blepos.keys import Keys
-from blepos.settings import BusSettings
+from zenoh_helpers import ProbeHandler, probe_runtime, router, wait_for  # noqa: F401 - fixture
 
 pytestmark = pytest.mark.integration
 
@@ -28,9 +22,8 @@ class _Node:
         self.me = self  # a reference cycle: reference counting alone never frees it
 
 
-class _CycleHandler:
+class _CycleHandler(ProbeHandler):
     def __init__(self) -> None:
-        self.handled = 0
         self.refs: list[weakref.ref] = []
         self.threshold_seen: int | None = None
 
@@ -42,36 +35,19 @@ class _CycleHandler:
         self.handled += len(batch)
         return []
 
-    def tick(self, now_s):
-        return []
-
-    def counters(self):
-        return {"handled": self.handled}
-
 
 def test_the_runtime_sets_the_gc_threshold_and_counts_the_collections(router):  # noqa: F811 - fixture
     before = gc.get_threshold()
-    keys = Keys("lab")
     h = _CycleHandler()
-    settings = BusSettings(connect=[router], stats_interval_s=0, gc_threshold=5000)
-    rt = ServiceRuntime("probe", settings, keys, h, [keys.obs_all()])
-    worker = threading.Thread(target=rt.run, name="probe-runtime", daemon=True)
-    worker.start()
     try:
-        with zenoh.open(client_config(router)) as session:
-            wait_alive(session, keys, "probe")
-            pub = session.declare_publisher(keys.obs("t1"), congestion_control=zenoh.CongestionControl.BLOCK)
-            wait_matching(pub)
+        with probe_runtime(router, h, gc_threshold=5000) as (rt, pub):
             for i in range(100):  # 100 x 300 cyclic objects: several generation-0 runs at 5,000
                 pub.put(b"sample %d" % i)
             assert wait_for(lambda: h.handled == 100, 30), rt.counters()
-        assert h.threshold_seen == 5000
-        c = rt.counters()["gc"]
-        assert c["collections"] >= 3 and c["s"] >= 0.0, c
-        # the collector still runs on its own: all but the last few thousand objects are freed already
-        assert sum(r() is None for r in h.refs) >= 80, sum(r() is None for r in h.refs)
+            assert h.threshold_seen == 5000
+            c = rt.counters()["gc"]
+            assert c["collections"] >= 3 and c["s"] >= 0.0, c
+            # the collector still runs on its own: all but the last few thousand objects are freed already
+            assert sum(r() is None for r in h.refs) >= 80, sum(r() is None for r in h.refs)
     finally:
-        rt.stop()
-        worker.join(10)
         gc.set_threshold(*before)
-    assert not worker.is_alive()

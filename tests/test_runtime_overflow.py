@@ -14,12 +14,7 @@ from __future__ import annotations
 import threading
 
 import pytest
-import zenoh
-from zenoh_helpers import client_config, router, wait_alive, wait_for, wait_matching  # noqa: F401 - fixture
-
-from blepos.bus import ServiceRuntime
-from blepos.keys import Keys
-from blepos.settings import BusSettings
+from zenoh_helpers import ProbeHandler, probe_runtime, router, wait_for  # noqa: F401 - fixture
 
 pytestmark = pytest.mark.integration
 
@@ -27,12 +22,11 @@ N_SAMPLES = 200
 CAPACITY = 20
 
 
-class _BlockedHandler:
+class _BlockedHandler(ProbeHandler):
     """Holds the worker in its first handle() call until ``gate`` is set."""
 
     def __init__(self) -> None:
         self.gate = threading.Event()
-        self.handled = 0
         self.calls = 0
 
     def handle(self, batch, now_s):
@@ -41,26 +35,12 @@ class _BlockedHandler:
         self.handled += len(batch)
         return []
 
-    def tick(self, now_s):
-        return []
-
-    def counters(self):
-        return {"handled": self.handled}
-
 
 @pytest.mark.parametrize("intake", ["channel", "callback"])
 def test_a_full_queue_counts_every_sample_it_drops(router, intake):  # noqa: F811 - pytest fixture
-    keys = Keys("lab")
     h = _BlockedHandler()
-    settings = BusSettings(connect=[router], queue_capacity=CAPACITY, stats_interval_s=0, intake=intake)
-    rt = ServiceRuntime("probe", settings, keys, h, [keys.obs_all()])
-    worker = threading.Thread(target=rt.run, name="probe-runtime", daemon=True)
-    worker.start()
-    try:
-        with zenoh.open(client_config(router)) as session:
-            wait_alive(session, keys, "probe")
-            pub = session.declare_publisher(keys.obs("t1"), congestion_control=zenoh.CongestionControl.BLOCK)
-            wait_matching(pub)
+    with probe_runtime(router, h, queue_capacity=CAPACITY, intake=intake) as (rt, pub):
+        try:
             pub.put(b"first")  # wakes the worker, which then blocks in handle()
             assert wait_for(lambda: h.calls == 1, 30)
             for i in range(N_SAMPLES - 1):
@@ -79,10 +59,7 @@ def test_a_full_queue_counts_every_sample_it_drops(router, intake):  # noqa: F81
             h.gate.set()
             assert wait_for(lambda: rt.received + rt.overflow == N_SAMPLES, 30), rt.counters()
             assert wait_for(lambda: h.handled == rt.received, 30), (h.handled, rt.counters())
-    finally:
-        h.gate.set()
-        rt.stop()
-        worker.join(20)
-    assert not worker.is_alive()
+        finally:
+            h.gate.set()  # before the runtime is stopped: a blocked handler would hold it
     assert h.handled == rt.received and rt.received + rt.overflow == N_SAMPLES
     assert rt.counters()["queue_depth"] == 0

@@ -12,6 +12,7 @@ condition with a generous timeout, never by asserting on wall time.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -28,9 +29,10 @@ import pytest
 import zenoh
 
 from blepos import codec
-from blepos.bus import zenoh_config
+from blepos.bus import ServiceRuntime, zenoh_config
 from blepos.keys import Keys
 from blepos.schemas import ErrorReport, LosObservations, Observations, PoseEstimate, ServiceStats
+from blepos.settings import BusSettings
 
 __all__ = [
     "BusRecorder",
@@ -227,6 +229,40 @@ def wait_matching(publisher, timeout: float = STARTUP_TIMEOUT_S) -> None:
 
     if not wait_for(matching, timeout):
         raise TimeoutError(f"no subscriber matched {publisher.key_expr} after {timeout} s")
+
+
+class ProbeHandler:
+    """Base of the runtime tests' handlers: no ticks, ``handled`` as the only counter."""
+
+    handled = 0
+
+    def tick(self, now_s):
+        return []
+
+    def counters(self):
+        return {"handled": self.handled}
+
+
+@contextlib.contextmanager
+def probe_runtime(router_ep: str, handler, **settings) -> Iterator[tuple[ServiceRuntime, zenoh.Publisher]]:
+    """A real ServiceRuntime ("probe", site "lab", subscribed to obs/**) in a thread of this process,
+    with ``BusSettings(**settings)``, and a publisher on obs/t1 that it matches. On exit the runtime
+    is stopped and must have ended within 20 s (a handler that blocks must be released first)."""
+    keys = Keys("lab")
+    rt = ServiceRuntime("probe", BusSettings(connect=[router_ep], stats_interval_s=0, **settings), keys, handler,
+                        [keys.obs_all()])
+    worker = threading.Thread(target=rt.run, name="probe-runtime", daemon=True)
+    worker.start()
+    try:
+        with zenoh.open(client_config(router_ep)) as session:
+            wait_alive(session, keys, "probe")
+            pub = session.declare_publisher(keys.obs("t1"), congestion_control=zenoh.CongestionControl.BLOCK)
+            wait_matching(pub)
+            yield rt, pub
+    finally:
+        rt.stop()
+        worker.join(20)
+    assert not worker.is_alive(), "the runtime did not stop"
 
 
 def wait_settled(counts: Callable[[], tuple], cond: Callable[[tuple], bool] = lambda c: True,
