@@ -4,9 +4,9 @@ The localizer service and the offline evaluator (`blepos eval`) both drive
 this class, so a live run and an offline run of the same recording go
 through the same numbers. Targets are created at their first epoch (global
 localisation: particles uniform over the site bounds) and evicted by the
-caller. All targets given to one :meth:`Tracker.update` call are filtered
-in one batched :func:`blepos.pf.step` per group (classified / plain), with
-arrays (T, N, 4).
+caller. The targets given to one :meth:`Tracker.update` call are filtered
+in batched :func:`blepos.pf.sir_step` calls per group (classified / plain),
+with arrays (T, N, 4), at most :attr:`Tracker.max_group` targets a call.
 """
 
 from __future__ import annotations
