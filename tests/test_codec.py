@@ -452,3 +452,15 @@ def test_peek_t_s_reads_only_a_valid_time():
                 msgpack.packb({"x": 1}), b"\xc1 not msgpack", b'{"t_s": 1.0}'):
         assert peek_t_s(bad, None) is None, bad
     assert peek_t_s(ok, ENCODING_MSGPACK, max_bytes=10) is None
+
+
+@pytest.mark.parametrize("name", sorted(ALL_MESSAGES))
+def test_msgpack_encoding_is_what_pydantic_dumps(name):
+    # encode packs a plain model's field values as they are (codec._plain); the reference is
+    # pydantic's own model_dump(mode="python"), packed: byte for byte the same for every message type
+    @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(ALL_MESSAGES[name])
+    def check(msg):
+        assert encode(msg) == msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
+
+    check()

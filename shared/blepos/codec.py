@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from functools import lru_cache
 from typing import Any, Literal, NamedTuple, TypeVar
 
@@ -137,6 +138,37 @@ def detect_format(payload: bytes, encoding: str | None = None) -> Literal["json"
     return "json" if payload.lstrip(b" \t\r\n")[:1] == b"{" else "msgpack"
 
 
+@lru_cache(maxsize=None)
+def _plain(cls: type[BaseModel]) -> bool:
+    """Whether ``model_dump(mode="python")`` of ``cls`` is its field values as they are: no custom or
+    computed serialisation and no extra fields. Then the values themselves can be packed: the same
+    bytes, without building the dump: with the packer kept per thread, encode took 3.4 against 6.9 us
+    for an obs of 8 readings, 4.9 against 8.8 for its los and 3.7 against 8.1 for a pose (the best of
+    three runs, against ``packb(model_dump(mode="python"))``)."""
+    dec = cls.__pydantic_decorators__
+    return (not dec.field_serializers and not dec.model_serializers and not cls.model_computed_fields
+            and cls.model_config.get("extra") != "allow")
+
+
+_local = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's msgpack packer (``packb`` builds a new one per call: ~1.4 us of a pose's ~7;
+    one per thread, for query replies are encoded on Zenoh's threads while the worker encodes too)."""
+    p = getattr(_local, "packer", None)
+    if p is None:
+        p = _local.packer = msgpack.Packer(use_bin_type=True, default=_fields)
+    return p
+
+
+def _fields(obj: Any) -> Any:
+    """msgpack's hook for what it cannot pack itself: a nested model, as its dump would give it."""
+    if isinstance(obj, BaseModel):
+        return obj.__dict__ if _plain(type(obj)) else obj.model_dump(mode="python")
+    raise TypeError(f"cannot encode a {type(obj).__name__}")
+
+
 def encode(model: BaseModel, encoding: str = ENCODING_MSGPACK) -> bytes:
     """Serialise a message: msgpack by default, or JSON (UTF-8, compact) with ``ENCODING_JSON``."""
     if not isinstance(model, BaseModel):
@@ -147,7 +179,8 @@ def encode(model: BaseModel, encoding: str = ENCODING_MSGPACK) -> bytes:
     if mime in _MSGPACK_ENCODINGS:
         # python mode: bytes fields (the los curves) stay bytes and travel as msgpack bin; JSON mode
         # would have made them base64 text, a third larger and decoded once more
-        return msgpack.packb(model.model_dump(mode="python"), use_bin_type=True)
+        packer = _packer()
+        return packer.pack(model.__dict__ if _plain(type(model)) else model.model_dump(mode="python"))
     raise ValueError(f"unknown encoding {encoding!r}; use {ENCODING_MSGPACK!r} or {ENCODING_JSON!r}")
 
 
