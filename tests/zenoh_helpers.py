@@ -37,8 +37,10 @@ from blepos.settings import BusSettings
 __all__ = [
     "BusRecorder",
     "Pipeline",
+    "ProbeHandler",
     "client_config",
     "free_port",
+    "probe_runtime",
     "router",
     "service_output",
     "start_cli",
