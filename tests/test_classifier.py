@@ -11,7 +11,7 @@ from blepos.bus import Incoming
 from blepos.keys import Keys
 from blepos.model import LosModel, train_los_model
 from blepos.pathloss import PathLossModel
-from blepos.schemas import ClassifierModelInfo, ErrorReport, LosObservations, ObsReading, Observations
+from blepos.schemas import Bundle, ClassifierModelInfo, ErrorReport, LosObservations, ObsReading, Observations
 from blepos.services.classifier import ClassifierHandler, ClassifierSettings
 from blepos.site import Anchor, Bounds, Site
 
@@ -76,3 +76,20 @@ def test_model_info_round_trips_and_swaps(model, site, tmp_path):
     assert h.model_version != model.version
     los = h.annotate(_obs())
     assert los.model_version == h.model_version
+
+
+def test_a_bundle_of_obs_is_annotated_as_the_same_obs_one_by_one(model, site):
+    keys = Keys("s")
+    obs = [Observations(**{**_obs((-60.0 - i, -80.0)).columns(), "target_id": f"t{i}"}) for i in range(5)]
+    one_by_one = ClassifierHandler(model, site, keys).handle(
+        [Incoming(keys.obs(o.target_id), codec.encode(o), codec.ENCODING_MSGPACK, 0.0) for o in obs], 0.0)
+    bundle = Bundle(items=tuple((o.target_id, codec.encode(o)) for o in obs))
+    h = ClassifierHandler(model, site, keys)
+    bad = Incoming(keys.bundle("obs", "ing"), b"\xc1", codec.ENCODING_MSGPACK, 0.0)
+    out = h.handle([bad, Incoming(keys.bundle("obs", "ing"), codec.encode(bundle), codec.ENCODING_MSGPACK, 0.0)],
+                   0.0)
+    err, los = out[0].message, out[1:]
+    assert isinstance(err, ErrorReport) and err.reason_code == "malformed" and err.key == keys.bundle("obs", "ing")
+    assert [(o.key, o.message) for o in los] == [(o.key, o.message) for o in one_by_one] and len(los) == 5
+    c = h.counters()
+    assert (c["obs_received"], c["los_published"], c["rejected"]) == (5, 5, 1)

@@ -12,7 +12,7 @@ import msgpack
 import pytest
 import zenoh
 from zenoh_helpers import (  # noqa: F401 - router is a fixture
-    client_config, router, service_output, start_service, stop_service, wait_alive, wait_for, wait_matching,
+    client_config, messages, router, service_output, start_service, stop_service, wait_alive, wait_for, wait_matching,
 )
 
 from blepos import codec
@@ -91,7 +91,7 @@ def test_ingest_end_to_end(router, site_file):  # noqa: F811 - pytest fixture
             def decoded():
                 with lock:
                     items = list(received)
-                obs = [codec.decode(Observations, p, e) for k, p, e in items if "/obs/" in k]
+                obs = [o for k, p, e in items if "/obs/" in k for o in messages(Observations, k, p, e)]
                 errs = [codec.decode(ErrorReport, p, e) for k, p, e in items if "/errors/" in k]
                 return obs, errs
 

@@ -16,7 +16,7 @@ from blepos import codec
 from blepos.bus import Incoming
 from blepos.keys import Keys
 from blepos.pf import make_config
-from blepos.schemas import UNCLASSIFIED, DistanceGrid, ErrorReport, LosObservations, ObsReading, Observations, \
+from blepos.schemas import UNCLASSIFIED, Bundle, DistanceGrid, ErrorReport, LosObservations, ObsReading, Observations, \
     PoseEstimate
 from blepos.services.localizer.handler import LocalizerHandler, LocalizerSettings
 from blepos.site import Anchor, Bounds, Site
@@ -467,3 +467,18 @@ def test_obs_are_subscribed_only_while_the_fallback_may_need_them(site, seed):
     h2 = _handler(site, seed, obs_always=True, obs_hold_s=0.0)
     h2.handle([Incoming(alive, b"", LIVELINESS_PUT, 100.0), _in(_los(site, "t1", 1.0), 100.0)], 100.0)
     assert h2.wanted_subscriptions() == obs_key
+
+
+def test_a_bundle_of_los_is_filtered_as_the_same_los_one_by_one(site, seed):
+    los = [_los(site, f"t{i}", 100.0, xy=(2.0 + i, 4.0)) for i in range(6)]
+    singles = [_in(m, t_recv_s=50.0) for m in los]
+    want = _poses(_handler(site, seed).handle(singles, now_s=50.02))
+    bundle = Bundle(items=tuple((m.target_id, codec.encode(m)) for m in los[1:]))
+    h = _handler(site, seed)
+    batch = [singles[0], Incoming(KEYS.bundle("los", "c1"), codec.encode(bundle), codec.ENCODING_MSGPACK, 50.0),
+             Incoming(KEYS.bundle("los", "c1"), msgpack.packb({"items": []}), codec.ENCODING_MSGPACK, 50.0)]
+    out = h.handle(batch, now_s=50.02)
+    assert _poses(out) == want and len(want) == 6  # same epochs, same random draws: the same poses
+    errs = [o.message for o in out if isinstance(o.message, ErrorReport)]
+    assert len(errs) == 1 and errs[0].reason_code == "schema" and errs[0].key == KEYS.bundle("los", "c1")
+    assert h.counters()["los_received"] == 6

@@ -12,7 +12,7 @@ import time
 
 import pytest
 import zenoh
-from zenoh_helpers import client_config, free_port, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching
+from zenoh_helpers import client_config, free_port, messages, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching
 
 from blepos import codec
 from blepos.bench.pipeline import bench_site
@@ -38,7 +38,8 @@ def test_two_meshed_routers_carry_a_site_across(tmp_path):
     try:
         with zenoh.open(client_config(ep_a)) as session:
             wait_alive(session, keys, "ingest", proc=procs["ingest"])  # its token crossed the mesh
-            session.declare_subscriber(keys.obs_all(), lambda s: got.append(s.payload.to_bytes()))
+            session.declare_subscriber(keys.obs_all(), lambda s: got.extend(
+                messages(Observations, str(s.key_expr), s.payload.to_bytes())))
             probe = session.declare_publisher(keys.scan("phone1"))
             wait_matching(probe)  # ingest's subscription has crossed the mesh to this session
             probe.undeclare()
@@ -49,7 +50,7 @@ def test_two_meshed_routers_carry_a_site_across(tmp_path):
                 session.put(keys.scan("phone1"), codec.encode(scan))
                 time.sleep(0.05)
             assert wait_for(lambda: len(got) >= 10, 30), (len(got), service_output(procs["ingest"]))
-        obs = [codec.decode(Observations, b) for b in got]
+        obs = got
         assert {o.target_id for o in obs} == {"phone1"} and all(len(o.readings) == 6 for o in obs)
     finally:
         for name in ("ingest", "router-b", "router-a"):

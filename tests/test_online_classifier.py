@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 import pytest
-from zenoh_helpers import router  # noqa: F401 - pytest fixture
+from zenoh_helpers import messages, router  # noqa: F401 - router is a pytest fixture
 
 from blepos import codec
 from blepos.bus import Incoming
@@ -260,7 +260,7 @@ def test_classifier_process_retrains_from_calib_stream(router, site, readings, m
     def keep(store, cls):
         def cb(sample):
             with lock:
-                store.append(codec.decode(cls, sample.payload.to_bytes(), str(sample.encoding)))
+                store.extend(messages(cls, str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding)))
         return cb
 
     try:

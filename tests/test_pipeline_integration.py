@@ -258,8 +258,11 @@ def test_bad_scans_are_reported_and_valid_readings_kept(bundle, offline):
     assert sum(r.count for o in obs for r in o.readings) == sum(len(s.readings) for s in rec.scans)
     assert len(los) == len(obs) == n_obs
     assert len(poses) == n_obs and sorted(p.t_s for p in poses) == sorted(o.t_s for o in obs)
+    # at full speed ingest closes many windows per call: their obs (and the classifier's los)
+    # travelled in bundles, and all of them were taken apart again
+    assert bus.bundles > 0
     print(f"\n{n_bad} bad scans -> {dict(Counter(e.reason_code for e in errors))}; "
-          f"{len(obs)} obs, {len(los)} los, {len(poses)} poses")
+          f"{len(obs)} obs, {len(los)} los, {len(poses)} poses; {bus.bundles} bundles")
 
 
 # --------------------------------------------------------------------------- d

@@ -19,7 +19,7 @@ import time
 
 import pytest
 import zenoh
-from zenoh_helpers import free_port, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching
+from zenoh_helpers import free_port, messages, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching
 
 from blepos import codec
 from blepos.bus import zenoh_config
@@ -27,7 +27,7 @@ from blepos.demo import bundled
 from blepos.keys import Keys
 from blepos.recording import read_recording
 from blepos.replay import replay
-from blepos.schemas import ObsReading, Observations, PoseEstimate, ScanReading, ScanReport, ServiceStats
+from blepos.schemas import Bundle, ObsReading, Observations, PoseEstimate, ScanReading, ScanReport, ServiceStats
 from blepos.security import ROLES, write_credentials
 from blepos.site import load_site
 
@@ -95,7 +95,8 @@ def test_acl_lets_the_pipeline_work_and_blocks_the_rest(tmp_path):
             for name, p in procs.items():
                 wait_alive(ops, keys, name, proc=p)
             seen_obs, dash_poses, gw_poses = [], [], []
-            ops.declare_subscriber(keys.obs_all(), lambda s: seen_obs.append(s.payload.to_bytes()))
+            ops.declare_subscriber(keys.obs_all(), lambda s: seen_obs.extend(
+                messages(Observations, str(s.key_expr), s.payload.to_bytes())))
             dash.declare_subscriber(keys.pose_all(), lambda s: dash_poses.append(s.payload.to_bytes()))
             gw.declare_subscriber(keys.pose_all(), lambda s: gw_poses.append(s.payload.to_bytes()))
             time.sleep(0.5)  # the subscriptions reach the router
@@ -104,6 +105,7 @@ def test_acl_lets_the_pipeline_work_and_blocks_the_rest(tmp_path):
             forged = Observations(target_id="forged", t_s=1.0, readings=(ObsReading(
                 anchor_id="a1", rssi_dbm=-60.0, count=1, range_m=2.0),))
             gw.put(forged.key_expr(keys), codec.encode(forged))
+            gw.put(keys.bundle("obs", "gw"), codec.encode(Bundle(items=(("forged", codec.encode(forged)),))))
             sneaky = ScanReport(source_id="a1", kind="gateway", t_s=rec.scans[0].t_s, seq=10**9,
                                 readings=(ScanReading(id="intruder", rssi_dbm=-60.0),))
             dash.put(sneaky.key_expr(keys), codec.encode(sneaky))
@@ -122,7 +124,7 @@ def test_acl_lets_the_pipeline_work_and_blocks_the_rest(tmp_path):
             # subscribes to obs/** as its fallback)
             loc = _all_stats(ops, keys)["localizer"]
 
-        obs = [codec.decode(Observations, b) for b in seen_obs]
+        obs = seen_obs
         poses = [codec.decode(PoseEstimate, b) for b in dash_poses]
         assert obs and all(o.target_id == "tag" for o in obs)  # ingest's obs arrive, the forged one does not
         assert {p.target_id for p in poses} == {"tag"}

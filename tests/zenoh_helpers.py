@@ -29,7 +29,7 @@ import pytest
 import zenoh
 
 from blepos import codec
-from blepos.bus import ServiceRuntime, zenoh_config
+from blepos.bus import ServiceRuntime, sample_items, zenoh_config
 from blepos.keys import Keys
 from blepos.schemas import ErrorReport, LosObservations, Observations, PoseEstimate, ServiceStats
 from blepos.settings import BusSettings
@@ -40,6 +40,7 @@ __all__ = [
     "ProbeHandler",
     "client_config",
     "free_port",
+    "messages",
     "probe_runtime",
     "router",
     "service_output",
@@ -70,6 +71,14 @@ _ROUTER_SCRIPT = textwrap.dedent(
         stop.wait()
     """
 )
+
+
+def messages(cls, key: str, payload: bytes, encoding: str | None = None) -> list:
+    """The messages of type ``cls`` one received sample carries: several when it is a bundle."""
+    items = sample_items(key, payload)
+    if len(items) == 1 and items[0][0] == key:
+        return [codec.decode(cls, payload, encoding)]
+    return [codec.decode(cls, p, codec.ENCODING_MSGPACK) for _, p in items]
 
 
 def free_port() -> int:
@@ -305,15 +314,24 @@ class BusRecorder:
     def __init__(self, session: zenoh.Session, keys: Keys):
         self._lock = threading.Lock()
         self._raw: dict[str, list[tuple[bytes, str]]] = {k: [] for k in self.KINDS}
+        self.bundles = 0  # samples that were bundles (their items are recorded one by one)
         self._subs = [session.declare_subscriber(keys.all(kind), self._callback(kind)) for kind in self.KINDS]
 
     def _callback(self, kind: str):
         store = self._raw[kind]
 
         def on_sample(sample: zenoh.Sample) -> None:
-            item = (sample.payload.to_bytes(), str(sample.encoding))
+            key, payload, enc = str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding)
+            try:
+                items = sample_items(key, payload)
+            except codec.DecodeError:
+                items = [(key, payload)]  # kept as it came: reading it fails where the test can see it
             with self._lock:
-                store.append(item)
+                if len(items) == 1 and items[0][0] == key:
+                    store.append((payload, enc))
+                else:
+                    self.bundles += 1
+                    store.extend((p, codec.ENCODING_MSGPACK) for _, p in items)
 
         return on_sample
 

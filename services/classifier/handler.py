@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import Field
 
 from blepos import codec
-from blepos.bus import Incoming, Outgoing, Rejections
+from blepos.bus import Incoming, Outgoing, Rejections, unbundle
 from blepos.keys import Keys
 from blepos.model import LosModel
 from blepos.online import CalibBuffer, RetrainConfig, RetrainResult, retrain
@@ -339,7 +339,8 @@ class ClassifierHandler:
         return key.startswith(self._calib_head)  # a prefix test: obs keys pay no parsing
 
     def handle(self, batch: list[Incoming], now_s: float) -> list[Outgoing]:
-        out: list[Outgoing] = []
+        batch, bad = unbundle(batch, self.keys)
+        out = [self.rejections.reject(exc.reason_code, f"bundle: {exc.detail}", inc.key, now_s) for inc, exc in bad]
         for item in batch:
             if self._is_calib(item.key):
                 out += self._on_calib(item, now_s)

@@ -48,7 +48,7 @@ import numpy as np
 from pydantic import Field
 
 from blepos import codec
-from blepos.bus import LIVELINESS_DELETE, LIVELINESS_PUT, Incoming, Outgoing, Rejections
+from blepos.bus import LIVELINESS_DELETE, LIVELINESS_PUT, Incoming, Outgoing, Rejections, unbundle
 from blepos.keys import KeyParseError, Keys
 from blepos.pf import VARIANTS, make_config
 from blepos.health import BeaconHealthTracker
@@ -346,7 +346,8 @@ class LocalizerHandler:
         return []
 
     def handle(self, batch: list[Incoming], now_s: float) -> list[Outgoing]:
-        out: list[Outgoing] = []
+        batch, bad = unbundle(batch, self.keys)
+        out = [self.rejections.reject(exc.reason_code, f"bundle: {exc.detail}", inc.key, now_s) for inc, exc in bad]
         self._now_s = now_s
         ready: list[tuple[Epoch, Any, float]] = []  # (epoch, source message, t_recv)
         for item in batch:

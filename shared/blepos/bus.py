@@ -33,8 +33,8 @@ from typing import Any, Protocol
 import zenoh
 
 from . import codec
-from .keys import Keys
-from .schemas import ErrorReport, Message, ServiceStats
+from .keys import BUNDLE_KINDS, Keys, bundle_head
+from .schemas import Bundle, ErrorReport, Message, ServiceStats
 from .settings import BusSettings
 
 log = logging.getLogger("blepos")
@@ -158,6 +158,95 @@ class Input(Protocol):
     def stop(self) -> None: ...
 
 
+BUNDLE_MAX_BYTES = 1 << 20
+"""A bundle is closed once its items reach this many bytes (a quarter of what a receiver decodes)."""
+
+
+def plan_puts(out: list[Outgoing], keys: Keys, instance_id: str,
+              max_items: int) -> list[tuple[str, Message | bytes, int]]:
+    """The puts that publish ``out``: ``(key, message or bytes, messages carried)``, in its order.
+
+    The obs (or los) of several targets go in bundles of up to ``max_items``
+    (:class:`~blepos.schemas.Bundle` on :meth:`Keys.bundle`), each where the
+    first of its kind was; one alone, and every other message, goes on its own
+    key. ``max_items`` 1 bundles nothing.
+    """
+    if max_items <= 1 or len(out) < 2:
+        return [(o.key, o.message, 1) for o in out]
+    slots: list[Outgoing | str] = []  # a message, or the kind of a bundle group at its first message
+    groups: dict[str, list[tuple[str, Message]]] = {}
+    for o in out:
+        kind = o.message.key_kind
+        if kind in BUNDLE_KINDS:
+            head = f"{keys.base}/{kind}/"
+            target = o.key[len(head):]
+            if o.key.startswith(head) and "/" not in target:
+                g = groups.get(kind)
+                if g is None:
+                    g = groups[kind] = []
+                    slots.append(kind)
+                g.append((target, o.message))
+                continue
+        slots.append(o)
+    puts: list[tuple[str, Message | bytes, int]] = []
+    for slot in slots:
+        if not isinstance(slot, str):
+            puts.append((slot.key, slot.message, 1))
+            continue
+        group = groups[slot]
+        if len(group) == 1:
+            target, msg = group[0]
+            puts.append((keys.key(slot, target), msg, 1))
+            continue
+        key = keys.bundle(slot, instance_id)
+        items: list[tuple[str, bytes]] = []
+        size = 0
+        for target, msg in group:
+            b = codec.encode(msg)
+            if items and (len(items) >= max_items or size + len(b) > BUNDLE_MAX_BYTES):
+                puts.append((key, codec.encode(Bundle.model_construct(items=tuple(items))), len(items)))
+                items, size = [], 0
+            items.append((target, b))
+            size += len(b)
+        puts.append((key, codec.encode(Bundle.model_construct(items=tuple(items))), len(items)))
+    return puts
+
+
+def unbundle(batch: list[Incoming], keys: Keys) -> tuple[list[Incoming], list[tuple[Incoming, codec.DecodeError]]]:
+    """``batch`` with every bundle replaced by its items, each an :class:`Incoming` as if it had come
+    alone on ``{kind}/{target}`` (msgpack, the bundle's receive time), in order; and the bundles that
+    could not be read, with the reason (to reject). A batch without bundles is returned as it is."""
+    items: list[Incoming] | None = None
+    bad: list[tuple[Incoming, codec.DecodeError]] = []
+    for n, inc in enumerate(batch):
+        kind = keys.bundle_kind(inc.key)
+        if kind is None:
+            if items is not None:
+                items.append(inc)
+            continue
+        if items is None:
+            items = batch[:n]
+        try:
+            b = codec.decode(Bundle, inc.payload, inc.encoding)
+        except codec.DecodeError as exc:
+            bad.append((inc, exc))
+            continue
+        head = f"{keys.base}/{kind}/"
+        items += [Incoming(head + target, payload, codec.ENCODING_MSGPACK, inc.t_recv_s)
+                  for target, payload in b.items]
+    return (batch if items is None else items), bad
+
+
+def sample_items(key: str, payload: bytes) -> list[tuple[str, bytes]]:
+    """``(key, payload)`` of each message a received sample carries: the items of a bundle under
+    their own keys, or the sample itself. For subscribers outside the services (tools, tests):
+    raises :class:`~blepos.codec.DecodeError` for a bundle that cannot be read."""
+    head = bundle_head(key)
+    if head is None:
+        return [(key, payload)]
+    return [(head + t, p) for t, p in codec.decode(Bundle, payload, codec.ENCODING_MSGPACK).items]
+
+
 @dataclass
 class Rejections:
     """Counts rejected input by reason and builds the ErrorReport for each one."""
@@ -273,7 +362,8 @@ class ServiceRuntime:
         self._gc_t0 = 0.0
         self.received = 0
         self.overflow = 0
-        self.published = 0
+        self.published = 0  # messages (a bundle counts what it carries)
+        self.bundles = 0  # puts of bundles (keys.Keys.bundle)
         self.publish_errors = 0
 
     # ---------------------------------------------------------------- control
@@ -363,6 +453,7 @@ class ServiceRuntime:
             "queue_overflow": self.overflow,
             "queue_depth": len(self._queue),
             "published": self.published,
+            "bundles_published": self.bundles,
             "publish_errors": self.publish_errors,
             "batches": self.batches,
             "busy_share": round(self.busy, 3),
@@ -500,13 +591,20 @@ class ServiceRuntime:
             log.info(f"subscribed to {k} (needed now)", extra={"event": "subscribe", "key": k})
 
     def _publish(self, pub: Publisher, out: list[Outgoing]) -> None:
-        for o in out:
+        try:
+            puts = plan_puts(out, self.keys, self.settings.instance_id, self.settings.bundle_max)
+        except Exception:  # noqa: BLE001 - a bug in bundling: each message goes alone, and fails alone
+            log.exception("bundling failed", extra={"event": "publish_error"})
+            puts = [(o.key, o.message, 1) for o in out]
+        for key, payload, n in puts:
             try:
-                pub.put(o.key, o.message)
-                self.published += 1
+                pub.put(key, payload)
+                self.published += n
+                if isinstance(payload, bytes) and self.keys.bundle_kind(key):
+                    self.bundles += 1
             except Exception:  # noqa: BLE001 - counted and logged, the service goes on
-                self.publish_errors += 1
-                log.exception("publish failed", extra={"event": "publish_error", "key": o.key})
+                self.publish_errors += n
+                log.exception("publish failed", extra={"event": "publish_error", "key": key, "messages": n})
 
     def _next_batch(self) -> list[Incoming]:
         q = self._queue

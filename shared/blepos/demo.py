@@ -33,7 +33,7 @@ import numpy as np
 import zenoh
 
 from . import codec
-from .bus import zenoh_config
+from .bus import sample_items, zenoh_config
 from .keys import Keys
 from .metrics import percentiles, rmse
 from .recording import read_recording
@@ -135,12 +135,14 @@ class Collector:
             self.poses.append((time.time(), msg))
 
     def on_obs(self, s):
+        n = len(sample_items(str(s.key_expr), s.payload.to_bytes()))  # a bundle carries several
         with self.lock:
-            self.n_obs += 1
+            self.n_obs += n
 
     def on_los(self, s):
+        n = len(sample_items(str(s.key_expr), s.payload.to_bytes()))
         with self.lock:
-            self.n_los += 1
+            self.n_los += n
 
     def on_error(self, s):
         msg = codec.decode(ErrorReport, s.payload.to_bytes(), str(s.encoding))

@@ -15,7 +15,15 @@ key                                    builder             payload
 ``{p}/{site}/alive/{service}/{id}``    ``Keys.alive``      liveliness token
 ``{p}/{site}/health/{anchor}``         ``Keys.health``     BeaconHealth
 ``{p}/{site}/stats/{service}/{id}``    ``Keys.stats``      ServiceStats (queryable)
+``{p}/{site}/obs/bundle/{id}``         ``Keys.bundle``     Bundle of Observations
+``{p}/{site}/los/bundle/{id}``         ``Keys.bundle``     Bundle of LosObservations
 =====================================  ==================  ====================
+
+A *bundle* carries the obs (or los) that one call of a service's handler made,
+for many targets, in one Zenoh put (:class:`blepos.schemas.Bundle`; see
+:mod:`blepos.bus`). Its key has one chunk more than a target's, so it cannot be
+mistaken for one (a target may be called ``bundle``), and ``obs/**`` matches
+both: subscriptions and access rules written for ``obs/**`` cover bundles.
 
 Ids that go into a key (site, source, target, anchor, service, instance) must be
 one valid *key chunk*; see :func:`valid_chunk` for the rule. The pydantic type
@@ -34,12 +42,14 @@ from pydantic import AfterValidator
 
 __all__ = [
     "DEFAULT_PREFIX",
+    "BUNDLE_KINDS",
     "KINDS",
     "MAX_CHUNK_LEN",
     "KeyChunk",
     "KeyParseError",
     "Keys",
     "ParsedKey",
+    "bundle_head",
     "check_chunk",
     "chunk_problem",
     "valid_chunk",
@@ -65,6 +75,10 @@ KINDS: dict[str, int] = {
     "health": 1,
     "stats": 2,
 }
+
+BUNDLE_KINDS = ("obs", "los")
+"""Kinds whose messages may travel in bundles, ``{kind}/bundle/{instance}`` (:meth:`Keys.bundle`)."""
+_BUNDLE = "bundle"
 
 
 # every printable ASCII character but space and _FORBIDDEN; first character not '@'
@@ -156,6 +170,26 @@ def _build_key(base: str, kind: str, chunks: tuple[str, ...]) -> str:
     return "/".join((base, kind, *(_arg(c) for c in chunks)))
 
 
+def bundle_head(key: str) -> str | None:
+    """For a concrete bundle key ``{prefix}/{site}/{kind}/bundle/{instance}``, the head of its items'
+    keys, ``{prefix}/{site}/{kind}/``; None for any other key. No other key has this shape (only obs
+    and los bundle, and a target's key has one chunk after the kind)."""
+    if "/" + _BUNDLE + "/" not in key:
+        return None
+    head, b, inst = key.rsplit("/", 2) if key.count("/") >= 4 else ("", "", "")
+    if b != _BUNDLE or head.rpartition("/")[2] not in BUNDLE_KINDS or not valid_chunk(inst):
+        return None
+    return head + "/"
+
+
+@functools.lru_cache(maxsize=4096)
+def _bundle_kind(base: str, key: str) -> str | None:
+    head = bundle_head(key)
+    if head is None or head.count("/") != base.count("/") + 2 or not head.startswith(base + "/"):
+        return None
+    return head[len(base) + 1:-1]
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions for one site under one prefix.
@@ -230,6 +264,17 @@ class Keys:
 
     def stats(self, service: str = "*", id: str = "*") -> str:  # noqa: A002 - as alive()
         return self.key("stats", service, id)
+
+    def bundle(self, kind: str, instance: str) -> str:
+        """``{prefix}/{site}/{kind}/bundle/{instance}``: the bundles of ``kind`` (obs or los) that
+        one service instance publishes."""
+        if kind not in BUNDLE_KINDS:
+            raise ValueError(f"kind {kind!r} does not travel in bundles; bundled kinds: {', '.join(BUNDLE_KINDS)}")
+        return "/".join((self.base, kind, _BUNDLE, _arg(instance)))
+
+    def bundle_kind(self, key: str) -> str | None:
+        """The kind (obs or los) when ``key`` is a concrete bundle key of this site, else None."""
+        return _bundle_kind(self.base, key) if "/" + _BUNDLE + "/" in key else None
 
     def scan_all(self) -> str:
         return self.all("scan")

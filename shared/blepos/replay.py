@@ -14,7 +14,7 @@ from pathlib import Path
 import zenoh
 
 from . import codec
-from .bus import Publisher, zenoh_config
+from .bus import Publisher, sample_items, zenoh_config
 from .keys import Keys
 from .recording import Recording, read_recording
 from .schemas import (
@@ -154,17 +154,24 @@ def tail_main(argv=None) -> int:
             tp = TAIL_KINDS[args.kind]
 
             def on_sample(s: zenoh.Sample) -> None:
+                key, enc = str(s.key_expr), str(s.encoding)
                 try:
-                    msg = codec.decode(tp, s.payload.to_bytes(), str(s.encoding))
-                    d = msg.model_dump(mode="json")
-                    if args.brief:
-                        if "los_curves" in d:
-                            d["los_curves"] = f"<{len(msg.anchor_ids)} curves of {msg.distance_grid.n}>"
-                        if "surface" in d:
-                            d["surface"] = f"<{len(d['surface'])} rows>"
-                    emit({"key": str(s.key_expr), "msg": d})
+                    items = sample_items(key, s.payload.to_bytes())  # a bundle: each of its messages
                 except codec.DecodeError as exc:
-                    emit({"key": str(s.key_expr), "error": exc.reason_code, "detail": exc.detail})
+                    emit({"key": key, "error": exc.reason_code, "detail": f"bundle: {exc.detail}"})
+                    return
+                for k, payload in items:
+                    try:
+                        msg = codec.decode(tp, payload, enc if k == key else codec.ENCODING_MSGPACK)
+                        d = msg.model_dump(mode="json")
+                        if args.brief:
+                            if "los_curves" in d:
+                                d["los_curves"] = f"<{len(msg.anchor_ids)} curves of {msg.distance_grid.n}>"
+                            if "surface" in d:
+                                d["surface"] = f"<{len(d['surface'])} rows>"
+                        emit({"key": k, "msg": d})
+                    except codec.DecodeError as exc:
+                        emit({"key": k, "error": exc.reason_code, "detail": exc.detail})
 
             sub = session.declare_subscriber(f"{base}/{args.kind}/**", on_sample)
         while not stop.wait(0.2):

@@ -33,7 +33,9 @@ __all__ = [
     "RSSI_MAX_DBM",
     "RSSI_MIN_DBM",
     "UNCLASSIFIED",
+    "MAX_BUNDLE_ITEMS",
     "BeaconHealth",
+    "Bundle",
     "CalibBatch",
     "CalibReading",
     "ClassifierModelInfo",
@@ -61,6 +63,7 @@ MAX_GRID_N = 1024
 MAX_CALIB_READINGS = 65536
 MAX_DETAIL_LEN = 500
 MAX_KEY_LEN = 1024
+MAX_BUNDLE_ITEMS = 4096
 
 UNCLASSIFIED = "unclassified"
 """``PoseEstimate.classifier_version`` when the localizer fell back to plain obs."""
@@ -383,6 +386,25 @@ class LosObservations(_PerAnchor):
         """LOS curves as an array of p(LOS): (K, n)."""
         q = np.frombuffer(self.los_curves, dtype="<u2").reshape(len(self.anchor_ids), self.distance_grid.n)
         return q * (1.0 / CURVE_LEVELS)
+
+
+# --------------------------------------------------------------------------- bundle
+
+
+class Bundle(_Frozen):
+    """Several obs (or los) of one handler call in one Zenoh put, on ``{kind}/bundle/{instance}``.
+
+    Each item is a target id and the message's bytes exactly as they would travel alone on
+    ``{kind}/{target}`` (msgpack): a receiver reads each as if it had come on that key, and may skip
+    one it does not need (another localizer's target, an obs twin) without decoding it. The kind is
+    the key's. A put costs the publisher, the router and each subscriber a fixed amount of CPU
+    whatever it carries (docs/protocol.md, "Bundles"). Bundles travel as msgpack only (JSON has no bytes).
+    """
+
+    schema_version: Literal[1] = 1
+    items: tuple[tuple[KeyChunk, bytes], ...] = Field(
+        min_length=1, max_length=MAX_BUNDLE_ITEMS,
+        description="(target id, the message as published alone on {kind}/{target}) per target")
 
 
 # --------------------------------------------------------------------------- pose

@@ -62,6 +62,12 @@ class BusSettings(BaseSettings):
         "at once): what arrives meanwhile is handled together and its outputs go to Zenoh in one burst, "
         "whose CPU per message falls steeply with the burst size; costs up to this much latency per hop",
     )
+    bundle_max: int = Field(
+        256, ge=1, le=4096,
+        description="obs and los: the messages of one handler call for several targets leave in one Zenoh put "
+        "of up to this many, on {kind}/bundle/{instance} (1: each on its own key, as a single one always does); "
+        "a put costs the publisher, the router and every subscriber a fixed amount of CPU, whatever it carries",
+    )
     gc_threshold: int = Field(
         10_000, ge=0,
         description="allocations between two generation-0 runs of Python's cyclic garbage collector (0: "

@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from blepos import codec
-    from blepos.bus import zenoh_config
+    from blepos.bus import sample_items, zenoh_config
     from blepos.demo import Processes, free_port, wait_alive
     from blepos.keys import Keys
     from blepos.schemas import Observations, ServiceStats
@@ -158,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
         raise RuntimeError("ingest did not answer its stats query")
 
     def on_obs(s):
-        obs_readings[0] += sum(codec.decode(Observations, s.payload.to_bytes()).counts)
+        for _, p in sample_items(str(s.key_expr), s.payload.to_bytes()):  # a bundle carries several
+            obs_readings[0] += sum(codec.decode(Observations, p).counts)
 
     result: dict = {}
     try:

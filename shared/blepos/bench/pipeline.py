@@ -355,7 +355,7 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
     import zenoh
 
     from blepos import codec
-    from blepos.bus import zenoh_config
+    from blepos.bus import sample_items, zenoh_config
     from blepos.demo import Collector, Processes, free_port, wait_alive
     from blepos.keys import Keys
     from blepos.schemas import UNCLASSIFIED, LosObservations, Observations, PoseEstimate
@@ -374,8 +374,8 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
 
     # the subscriber only appends (arrival wall time, payload); decoding waits for the end
     raw: list[tuple[float, bytes]] = []
-    raw_obs: list[tuple[float, bytes]] = []
-    raw_los: list[tuple[float, bytes]] = []
+    raw_obs: list[tuple[float, str, bytes]] = []  # (arrival, key, payload): a bundle is taken apart at the end
+    raw_los: list[tuple[float, str, bytes]] = []
     col = Collector()
     ctx = mp.get_context("spawn")
     ev = [ctx.Event() for _ in range(6)]
@@ -389,10 +389,10 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
                                                lambda s: raw.append((time.time(), s.payload.to_bytes()))),
                     session.declare_subscriber(keys.errors_all(), col.on_error)]
             if args.stages:  # diagnosis: two more streams (los ~9 kB each) through the router to us
-                subs += [session.declare_subscriber(keys.obs_all(),
-                                                    lambda s: raw_obs.append((time.time(), s.payload.to_bytes()))),
-                         session.declare_subscriber(keys.los_all(),
-                                                    lambda s: raw_los.append((time.time(), s.payload.to_bytes())))]
+                subs += [session.declare_subscriber(
+                             keys.obs_all(), lambda s: raw_obs.append((time.time(), str(s.key_expr), s.payload.to_bytes()))),
+                         session.declare_subscriber(
+                             keys.los_all(), lambda s: raw_los.append((time.time(), str(s.key_expr), s.payload.to_bytes())))]
             wait_alive(session, keys, SERVICES, procs)
             publisher.start()
             ready, go_warm, warm_done, go_run, run_done, may_exit = ev
@@ -496,8 +496,8 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
     if args.stages:
         t_pub = {(names[i], t): t for i, t in zip(pub["idx"].tolist(), pub["t_s"].tolist())}
         for name, tp, items in (("obs", Observations, raw_obs), ("los", LosObservations, raw_los)):
-            lat = [(w - m.t_s) * 1e3 for w, b in items for m in (codec.decode(tp, b),)
-                   if (m.target_id, m.t_s) in t_pub]
+            lat = [(w - m.t_s) * 1e3 for w, k, sample in items for _, b in sample_items(k, sample)
+                   for m in (codec.decode(tp, b),) if (m.target_id, m.t_s) in t_pub]
             if lat:
                 res.stage_ms[name] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99))}
         res.stage_ms["pose"] = {"p50": res.p50_ms, "p99": res.p99_ms}
