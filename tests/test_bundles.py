@@ -186,3 +186,32 @@ def test_a_runtime_publishes_the_los_of_one_call_in_bundles(router):  # noqa: F8
     keys_seen, got, c = _live(router, 10, bundle_max=1)
     assert keys_seen == [KEYS.los(f"e{i}") for i in range(10)] and len(got) == 10
     assert (c["published"], c["bundles_published"]) == (10, 0)
+
+
+class _Sizes(ProbeHandler):
+    def __init__(self) -> None:
+        self.sizes: list[int] = []
+        self.keys: list[str] = []
+
+    def handle(self, batch, now_s):
+        self.sizes.append(len(batch))
+        self.keys += [i.key for i in batch]
+        self.handled += len(batch)
+        return []
+
+
+@pytest.mark.integration
+def test_a_runtime_queues_and_batches_the_messages_a_bundle_carries(router):  # noqa: F811
+    h = _Sizes()
+    obs = [_obs(f"t{i}") for i in range(10)]
+    with probe_runtime(router, h) as (rt, _), zenoh.open(client_config(router)) as session:
+        rt.batch_max = 4  # read at every batch
+        pub = session.declare_publisher(KEYS.bundle("obs", "x"))
+        wait_for(lambda: bool(getattr(pub.matching_status, "matching", pub.matching_status)), 30)
+        pub.put(codec.encode(Bundle(items=tuple((o.target_id, codec.encode(o)) for o in obs))))
+        pub.put(b"\xc1 not a bundle")  # kept whole: the handler's unbundle rejects it
+        assert wait_for(lambda: h.handled == 11, 30), (h.sizes, rt.counters())
+        c = rt.counters()
+    assert max(h.sizes) <= 4 and sum(h.sizes) == 11
+    assert h.keys == [KEYS.obs(f"t{i}") for i in range(10)] + [KEYS.bundle("obs", "x")]
+    assert (c["received"], c["bundles_received"], c["queue_overflow"]) == (11, 1, 0)

@@ -7,7 +7,12 @@ Rules from measurement (ARCHITECTURE.md, "Zenoh notes"):
   the worker for the GIL); overflow is counted and reported, never silent;
 - data hops publish with congestion control BLOCK (DROP loses data under load);
 - multicast scouting is off, endpoints are explicit, and clients wait for
-  the router (``connect/timeout_ms = -1``) and reconnect after it restarts.
+  the router (``connect/timeout_ms = -1``) and reconnect after it restarts;
+- the obs (los) that one handler call makes for several targets leave in one
+  put, a :class:`~blepos.schemas.Bundle` (:func:`plan_puts`); a receiving
+  handler takes bundles apart first (:func:`unbundle`), tools use
+  :func:`sample_items`. A put costs each process it passes a fixed amount
+  of CPU, whatever it carries.
 
 A service is a *handler* (pure: decoded input -> messages to publish, testable
 without Zenoh) run by :class:`ServiceRuntime`, which owns the session, the
@@ -364,6 +369,7 @@ class ServiceRuntime:
         self.overflow = 0
         self.published = 0  # messages (a bundle counts what it carries)
         self.bundles = 0  # puts of bundles (keys.Keys.bundle)
+        self.bundles_received = 0  # bundles taken apart on intake (received counts their messages)
         self.publish_errors = 0
 
     # ---------------------------------------------------------------- control
@@ -378,7 +384,20 @@ class ServiceRuntime:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # never block here: copy out and hand over
-        self.submit(_incoming(sample, time.time()))
+        self._accept(self._expand(_incoming(sample, time.time())))
+        self._wake.set()
+
+    def _expand(self, inc: Incoming) -> list[Incoming]:
+        """A sample as the messages it carries: a bundle's items in its place (so the queue's bound
+        and ``batch_max`` count messages, not puts), anything else as it is. A bundle that cannot be
+        read stays whole: the handler's :func:`unbundle` rejects it with the reason."""
+        if self.keys.bundle_kind(inc.key) is None:
+            return [inc]
+        items, bad = unbundle([inc], self.keys)
+        if bad:
+            return [inc]
+        self.bundles_received += 1
+        return items
 
     def _on_gc(self, phase: str, _info: dict) -> None:
         # in whichever thread allocated: the worker nearly always (Zenoh's threads run no Python)
@@ -436,7 +455,11 @@ class ServiceRuntime:
                 sample = sub.try_recv()
                 if sample is None:
                     break
-                items.append(_incoming(sample, now))
+                inc = _incoming(sample, now)
+                if self.keys.bundle_kind(inc.key) is None:
+                    items.append(inc)
+                else:
+                    items += self._expand(inc)
             if items:
                 self._accept(items)
                 moved += len(items)
@@ -450,6 +473,7 @@ class ServiceRuntime:
         return {
             "service": self.service,
             "received": self.received,
+            "bundles_received": self.bundles_received,
             "queue_overflow": self.overflow,
             "queue_depth": len(self._queue),
             "published": self.published,
