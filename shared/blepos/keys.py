@@ -313,17 +313,24 @@ class Keys:
         """
         if not isinstance(key, str):
             raise KeyParseError(f"key must be a string, got {type(key).__name__}")
-        head = self.base + "/"
-        if not key.startswith(head):
-            raise KeyParseError(f"key {key!r} is not under {self.base!r}")
-        parts = key[len(head):].split("/")
-        kind, rest = parts[0], tuple(parts[1:])
-        if kind not in KINDS:
-            raise KeyParseError(f"key {key!r}: unknown kind {kind!r}")
-        if len(rest) != KINDS[kind]:
-            raise KeyParseError(f"key {key!r}: kind {kind!r} takes {KINDS[kind]} chunk(s), got {len(rest)}")
-        for chunk in rest:
-            problem = chunk_problem(chunk)
-            if problem is not None:
-                raise KeyParseError(f"key {key!r}: chunk {chunk!r} {problem}")
-        return ParsedKey(kind, rest)
+        return _parse(self.base, key)
+
+
+@functools.lru_cache(maxsize=65536)
+def _parse(base: str, key: str) -> ParsedKey:
+    """:meth:`Keys.parse`, cached: every input of a service is parsed, and the same keys come again
+    and again (one per target and kind); a key that raises is not cached."""
+    head = base + "/"
+    if not key.startswith(head):
+        raise KeyParseError(f"key {key!r} is not under {base!r}")
+    parts = key[len(head):].split("/")
+    kind, rest = parts[0], tuple(parts[1:])
+    if kind not in KINDS:
+        raise KeyParseError(f"key {key!r}: unknown kind {kind!r}")
+    if len(rest) != KINDS[kind]:
+        raise KeyParseError(f"key {key!r}: kind {kind!r} takes {KINDS[kind]} chunk(s), got {len(rest)}")
+    for chunk in rest:
+        problem = chunk_problem(chunk)
+        if problem is not None:
+            raise KeyParseError(f"key {key!r}: chunk {chunk!r} {problem}")
+    return ParsedKey(kind, rest)
