@@ -9,6 +9,7 @@ behind a real router publishes its outputs, and a plain Zenoh subscriber counts 
 
 from __future__ import annotations
 
+import json
 import threading
 
 import msgpack
@@ -17,7 +18,9 @@ import pytest
 import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from zenoh_helpers import ProbeHandler, client_config, messages, probe_runtime, router, wait_for  # noqa: F401
+from zenoh_helpers import (  # noqa: F401 - router is a fixture
+    ProbeHandler, client_config, messages, probe_runtime, router, service_output, start_cli, stop_service, wait_for,
+)
 
 from blepos import codec
 from blepos.bus import BUNDLE_MAX_BYTES, Incoming, Outgoing, plan_puts, sample_items, unbundle
@@ -215,3 +218,24 @@ def test_a_runtime_queues_and_batches_the_messages_a_bundle_carries(router):  # 
     assert max(h.sizes) <= 4 and sum(h.sizes) == 11
     assert h.keys == [KEYS.obs(f"t{i}") for i in range(10)] + [KEYS.bundle("obs", "x")]
     assert (c["received"], c["bundles_received"], c["queue_overflow"]) == (11, 1, 0)
+
+
+@pytest.mark.integration
+def test_blepos_tail_prints_each_message_of_a_bundle(router):  # noqa: F811
+    obs = [_obs(f"t{i}") for i in range(3)]
+    proc = start_cli(["tail", "obs", "--site-id", "lab", "--connect", router, "--count", "4"], name="tail")
+    try:
+        with zenoh.open(client_config(router)) as session:
+            pub = session.declare_publisher(KEYS.bundle("obs", "ing"))
+            # the tail's subscription is up once our publisher matches it; then one bundle and one alone
+            assert wait_for(lambda: bool(getattr(pub.matching_status, "matching", pub.matching_status)), 30), \
+                service_output(proc)
+            pub.put(codec.encode(Bundle(items=tuple((o.target_id, codec.encode(o)) for o in obs))))
+            session.put(KEYS.obs("solo"), codec.encode(_obs("solo")))
+            proc.wait(30)
+    finally:
+        stop_service(proc)
+    lines = [json.loads(x) for x in service_output(proc).splitlines() if x.startswith("{")]
+    assert [(d["key"], d["msg"]["target_id"]) for d in lines] == \
+        [(KEYS.obs(t), t) for t in ("t0", "t1", "t2", "solo")]
+    assert Observations.model_validate(lines[0]["msg"]) == obs[0]
