@@ -277,6 +277,10 @@ class ServiceRuntime:
 
     subscriptions: key expressions whose samples go to ``handler.handle`` in
     batches (everything queued when the worker wakes, up to ``batch_max``).
+    A bundle is taken apart as it enters the queue: the queue's bound,
+    ``batch_max`` and ``received`` count the messages it carries. What one
+    handler call returns is published by :func:`plan_puts` (obs and los of
+    several targets in bundles of up to ``settings.bundle_max``).
     How samples reach the queue is ``settings.intake``:
 
     - ``"channel"`` (default): each subscription has a Zenoh FIFO channel of
