@@ -232,14 +232,17 @@ def unbundle(batch: list[Incoming], keys: Keys) -> tuple[list[Incoming], list[tu
         if items is None:
             items = batch[:n]
         try:
-            b = codec.decode(Bundle, inc.payload, inc.encoding)
+            pairs = _bundle_items(f"{keys.base}/{kind}/", inc.payload)
         except codec.DecodeError as exc:
             bad.append((inc, exc))
             continue
-        head = f"{keys.base}/{kind}/"
-        items += [Incoming(head + target, payload, codec.ENCODING_MSGPACK, inc.t_recv_s)
-                  for target, payload in b.items]
+        items += [Incoming(key, payload, codec.ENCODING_MSGPACK, inc.t_recv_s) for key, payload in pairs]
     return (batch if items is None else items), bad
+
+
+def _bundle_items(head: str, payload: bytes) -> list[tuple[str, bytes]]:
+    # a bundle is msgpack whatever encoding it came with (JSON has no bytes)
+    return [(head + t, p) for t, p in codec.decode(Bundle, payload, codec.ENCODING_MSGPACK).items]
 
 
 def sample_items(key: str, payload: bytes) -> list[tuple[str, bytes]]:
@@ -247,9 +250,7 @@ def sample_items(key: str, payload: bytes) -> list[tuple[str, bytes]]:
     their own keys, or the sample itself. For subscribers outside the services (tools, tests):
     raises :class:`~blepos.codec.DecodeError` for a bundle that cannot be read."""
     head = bundle_head(key)
-    if head is None:
-        return [(key, payload)]
-    return [(head + t, p) for t, p in codec.decode(Bundle, payload, codec.ENCODING_MSGPACK).items]
+    return [(key, payload)] if head is None else _bundle_items(head, payload)
 
 
 @dataclass
@@ -459,11 +460,7 @@ class ServiceRuntime:
                 sample = sub.try_recv()
                 if sample is None:
                     break
-                inc = _incoming(sample, now)
-                if self.keys.bundle_kind(inc.key) is None:
-                    items.append(inc)
-                else:
-                    items += self._expand(inc)
+                items += self._expand(_incoming(sample, now))
             if items:
                 self._accept(items)
                 moved += len(items)
