@@ -398,7 +398,7 @@ class Bundle(_Frozen):
     ``{kind}/{target}`` (msgpack): a receiver reads each as if it had come on that key, and may skip
     one it does not need (another localizer's target, an obs twin) without decoding it. The kind is
     the key's. A put costs the publisher, the router and each subscriber a fixed amount of CPU
-    whatever it carries (docs/protocol.md, "Bundles"). Bundles travel as msgpack only (JSON has no bytes).
+    whatever it carries (docs/protocol.md, section "Bundle"). Bundles travel as msgpack only (JSON has no bytes).
     """
 
     schema_version: Literal[1] = 1
