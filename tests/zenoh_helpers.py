@@ -30,7 +30,7 @@ import zenoh
 
 from blepos import codec
 from blepos.bus import ServiceRuntime, sample_items, zenoh_config
-from blepos.keys import Keys
+from blepos.keys import Keys, bundle_head
 from blepos.schemas import ErrorReport, LosObservations, Observations, PoseEstimate, ServiceStats
 from blepos.settings import BusSettings
 
@@ -75,10 +75,9 @@ _ROUTER_SCRIPT = textwrap.dedent(
 
 def messages(cls, key: str, payload: bytes, encoding: str | None = None) -> list:
     """The messages of type ``cls`` one received sample carries: several when it is a bundle."""
-    items = sample_items(key, payload)
-    if len(items) == 1 and items[0][0] == key:
+    if bundle_head(key) is None:
         return [codec.decode(cls, payload, encoding)]
-    return [codec.decode(cls, p, codec.ENCODING_MSGPACK) for _, p in items]
+    return [codec.decode(cls, p, codec.ENCODING_MSGPACK) for _, p in sample_items(key, payload)]
 
 
 def free_port() -> int:
@@ -323,11 +322,11 @@ class BusRecorder:
         def on_sample(sample: zenoh.Sample) -> None:
             key, payload, enc = str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding)
             try:
-                items = sample_items(key, payload)
+                items = None if bundle_head(key) is None else sample_items(key, payload)
             except codec.DecodeError:
-                items = [(key, payload)]  # kept as it came: reading it fails where the test can see it
+                items = None  # kept as it came: reading it fails where the test can see it
             with self._lock:
-                if len(items) == 1 and items[0][0] == key:
+                if items is None:
                     store.append((payload, enc))
                 else:
                     self.bundles += 1
