@@ -245,6 +245,34 @@ def test_log_likelihood_classifier_eqs_3_4(variant):
     )
 
 
+@pytest.mark.parametrize("variant", ["PFG", "PFG-C", "PFL", "PFL-C"])
+def test_float32_likelihood_agrees_with_float64(variant, rng):
+    """likelihood_dtype="float32": the per-reading arithmetic in float32, the sum in float64.
+    Reference: the float64 path (itself checked against the closed forms above). float32 carries
+    ~7 digits, so each per-reading term is within ~1e-6 of its value; the sums agree to 1e-5."""
+    cfg64 = pf.make_config(variant)
+    cfg32 = pf.make_config(variant, likelihood_dtype="float32")
+    T, N, K = 5, 200, 6
+    X = np.stack([rng.uniform(-1, 11, (T, N)), rng.normal(0, 0.3, (T, N)),
+                  rng.uniform(-1, 11, (T, N)), rng.normal(0, 0.3, (T, N))], axis=-1)
+    A = np.broadcast_to(ANCHORS_XYZ, (T, K, 3))
+    z = rng.uniform(0.5, 12.0, (T, K))
+    mask = rng.uniform(size=(T, K)) < 0.8
+    mask[0] = False  # a target without readings: 0
+    p = rng.uniform(0.0, 1.0, (T, 1, K))  # per reading, so a 0.4 threshold splits them
+    d64 = pf.particle_distances(X, A, 1.0)
+    d32 = pf.particle_distances(X, A, 1.0, np.float32)
+    assert d32.dtype == np.float32 and d64.dtype == np.float64
+    np.testing.assert_allclose(d32, d64, rtol=1e-6)
+    ll64 = pf.make_range_loglik(A, z, mask, cfg64, p)(X)
+    ll32 = pf.make_range_loglik(A, z, mask, cfg32, p)(X)
+    assert ll32.dtype == np.float64 and ll32.shape == (T, N)
+    np.testing.assert_array_equal(ll32[0], 0.0)
+    np.testing.assert_allclose(ll32, ll64, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="likelihood_dtype"):
+        pf.make_config(variant, likelihood_dtype="float16")
+
+
 def test_log_likelihood_input_checks():
     with pytest.raises(ValueError, match="p_los_particles"):
         pf.log_likelihood(pf.make_config("PFG-C"), HAND_D, HAND_Z, HAND_MASK, None)

@@ -49,6 +49,27 @@ def test_slice_then_interp_equals_lookup(fitted, rng):
     np.testing.assert_allclose(p, surf.lookup(rssi[:, None, :], d), atol=1e-12)
 
 
+def test_float32_interpolation_agrees_and_clamps_at_the_last_node(rng):
+    """float32 distances interpolate in float32: within 2e-5 of float64 (the cell position
+    u = d / step, up to 121 here, carries float32's 6e-8 relative error, times a slope of up to 1
+    per cell for these random curves), and at or beyond the last node the curve's last value. In
+    float32 the float64 clamp (G - 1)(1 - 1e-12) rounds to G - 1, whose upper neighbour is past the
+    end of the last row: the clamp must be the float32 just below G - 1."""
+    T, N, K, G = 3, 40, 4, 122
+    grid = Grid(0.0, 12.1, G)
+    curves = rng.uniform(0.0, 1.0, (T, K, G))
+    curves[:, :, -1] = 0.25
+    curves[:, :, 0] = 0.75  # the value a spill into the next row would pick up
+    d = rng.uniform(-1.0, 13.0, (T, N, K))
+    d[:, 0, :] = 12.1
+    d[:, 1, :] = 1e6
+    p64 = interp_curves(curves, grid, d)
+    p32 = interp_curves(curves.astype(np.float32), grid, d.astype(np.float32))
+    assert p32.dtype == np.float32
+    np.testing.assert_allclose(p32, p64, atol=2e-5)
+    np.testing.assert_allclose(p32[:, :2, :], 0.25, atol=1e-5)
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.floats(-300, 300), st.floats(-100, 100))
 def test_lookup_is_a_probability(r, d):

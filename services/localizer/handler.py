@@ -42,7 +42,7 @@ import math
 from array import array
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -77,6 +77,11 @@ class LocalizerSettings(BusSettings):
 
     variant: str = Field("PFG-C", description=f"filter variant: one of {', '.join(VARIANTS)}")
     n_particles: int = Field(100, ge=1, description="particles per target (Table I: 100)")
+    likelihood_dtype: Literal["float32", "float64"] = Field(
+        "float32", description="precision of the range likelihood's per-reading arithmetic (distances, "
+        "LOS lookups, log-densities); particles, weights and sums stay float64. float64 is what the "
+        "paper experiments use; float32 changes a particle's log-likelihood by ~1e-6 of its value and "
+        "costs the filter ~30 % less (BENCHMARKS.md)")
     p_los: float | None = Field(
         None, ge=0.0, le=1.0, description="LOS threshold; default: the model's p_los, else 0.4 (Table I)"
     )
@@ -222,7 +227,7 @@ class LocalizerHandler:
         self._default_p_los = self.settings.p_los if self.settings.p_los is not None else 0.4
         self.cfg = make_config(self.variant, n_particles=self.settings.n_particles,
                                receiver_height_m=site.receiver_height_m, d0_m=site.pathloss.d0_m,
-                               p_los=self._default_p_los)
+                               p_los=self._default_p_los, likelihood_dtype=self.settings.likelihood_dtype)
         self.anchor_ids = site.anchor_ids()
         self.anchor_index = site.anchor_index()
         self._rows: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray | None]] = {}  # see _anchor_rows

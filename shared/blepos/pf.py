@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from typing import Literal, Union
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, DTypeLike
 
 __all__ = [
     "FilterConfig",
@@ -148,6 +148,14 @@ class FilterConfig:
     ``receiver_height_m`` is the fixed height of the target (the phone or tag)
     used in the 3-D particle-anchor distance; the paper does not list it, 1 m is
     our assumption for a hand-held phone, and the site file should override it.
+
+    ``likelihood_dtype`` is the precision of the per-reading arithmetic of the
+    range likelihood (the particle-anchor distances, the classifier lookup and
+    the log-densities, arrays of T x N x K values). The particles, the weights
+    and each particle's summed log-likelihood stay float64 whatever it is.
+    "float32" halves the memory those arrays take and doubles the SIMD lanes;
+    the log-likelihood of a particle then differs from float64's by ~1e-6 of
+    its value. The localizer uses it; the paper's experiments keep float64.
     """
 
     n_particles: int = 100  # Table I: n_p
@@ -162,6 +170,7 @@ class FilterConfig:
     p_rand: float | None = None  # Table I (see p_rand_value): weight of rejected readings
     d0_m: float = 1.78  # Table I: reference distance d0
     receiver_height_m: float = 1.0  # not in Table I: assumed phone height, site overrides
+    likelihood_dtype: Literal["float64", "float32"] = "float64"  # not in the paper: see below
 
     def __post_init__(self) -> None:
         if isinstance(self.n_particles, bool) or int(self.n_particles) != self.n_particles:
@@ -172,6 +181,10 @@ class FilterConfig:
         if self.likelihood not in ("gaussian", "lognormal"):
             raise ValueError(
                 f"likelihood must be 'gaussian' or 'lognormal', got {self.likelihood!r}"
+            )
+        if self.likelihood_dtype not in ("float64", "float32"):
+            raise ValueError(
+                f"likelihood_dtype must be 'float64' or 'float32', got {self.likelihood_dtype!r}"
             )
         checks = {
             "n_threshold": (self.n_threshold, 0.0, False),
@@ -357,22 +370,24 @@ def _check_particles(X: np.ndarray) -> np.ndarray:
 
 
 def particle_distances(
-    X: np.ndarray, anchors_xyz: ArrayLike, receiver_height_m: float
+    X: np.ndarray, anchors_xyz: ArrayLike, receiver_height_m: float, dtype: DTypeLike = np.float64
 ) -> np.ndarray:
     """3-D particle-anchor distances d = sqrt((x-ax)^2 + (y-ay)^2 + (h-az)^2).
 
     X: (T, N, 4); anchors_xyz: (K, 3) or (T, K, 3) in m; receiver_height_m: h,
-    the fixed height of the target. Returns distance_m: (T, N, K).
+    the fixed height of the target; dtype: of the arithmetic and the result
+    (float64 or float32, :attr:`FilterConfig.likelihood_dtype`). Returns
+    distance_m: (T, N, K).
     """
     X = _check_particles(X)
-    A = _anchors(anchors_xyz, X.shape[0])
+    A = _anchors(anchors_xyz, X.shape[0]).astype(dtype, copy=False)
     # hot path (T * N * K values per step): contiguous operands, in-place arithmetic
-    d = np.subtract(np.ascontiguousarray(X[:, :, 0])[:, :, None], A[:, None, :, 0])
+    d = np.subtract(X[:, :, 0].astype(dtype)[:, :, None], A[:, None, :, 0])
     d *= d
-    dy = np.subtract(np.ascontiguousarray(X[:, :, 2])[:, :, None], A[:, None, :, 1])
+    dy = np.subtract(X[:, :, 2].astype(dtype)[:, :, None], A[:, None, :, 1])
     dy *= dy
     d += dy
-    d += (receiver_height_m - A[:, None, :, 2]) ** 2
+    d += (A.dtype.type(receiver_height_m) - A[:, None, :, 2]) ** 2
     return np.sqrt(d, out=d)
 
 
@@ -400,8 +415,17 @@ def _loglik_lognormal(z_m: np.ndarray, distance_m: np.ndarray, sigma_ln: float) 
     log p(z | d) = -log(z sigma sqrt(2 pi)) - (ln z - ln d)^2 / (2 sigma^2).
     """
     log_z = np.log(z_m)
-    r = (log_z - np.log(np.maximum(distance_m, _MIN_DISTANCE_M))) / sigma_ln
-    return -0.5 * r * r - log_z - math.log(sigma_ln) - _LOG_SQRT_2PI
+    # in place, in the order of -0.5 r r - ln z - ln sigma - ln sqrt(2 pi), r = (ln z - ln d) / sigma
+    # (the same numbers as that expression written out, without its four temporaries)
+    r = np.log(np.maximum(distance_m, _MIN_DISTANCE_M))
+    np.subtract(log_z, r, out=r)
+    r /= sigma_ln
+    out = np.multiply(r, -0.5)
+    out *= r
+    out -= log_z
+    out -= math.log(sigma_ln)
+    out -= _LOG_SQRT_2PI
+    return out
 
 
 def log_likelihood(
@@ -413,7 +437,8 @@ def log_likelihood(
 ) -> np.ndarray:
     """Log-likelihood of each particle given one epoch's readings: (T, N).
 
-    distance_m: (T, N, K) particle-anchor distances; z_m: (T, K) ranges from the
+    distance_m: (T, N, K) particle-anchor distances (with float32 ones the
+    arithmetic is float32, the sum over readings float64); z_m: (T, K) ranges from the
     path-loss inverse; mask: (T, K) bool, True where a reading exists (z_m is
     ignored elsewhere, NaN allowed there); p_los_particles: p(c | z, x^[i]) for
     each particle and reading, broadcastable to (T, N, K) (e.g. (T, 1, K) when
@@ -429,7 +454,10 @@ def log_likelihood(
     and of log p(z_k | x) alone without the classifier. A target with no valid
     reading gets 0 (its weights are unchanged).
     """
-    distance_m = np.asarray(distance_m, dtype=float)
+    distance_m = np.asarray(distance_m)
+    if distance_m.dtype != np.float32:  # float32 distances keep their precision (likelihood_dtype)
+        distance_m = distance_m.astype(float, copy=False)
+    dtype = distance_m.dtype
     if distance_m.ndim != 3:
         raise ValueError(f"distance_m must have shape (T, N, K), got {distance_m.shape}")
     T, N, K = distance_m.shape
@@ -446,7 +474,7 @@ def log_likelihood(
         raise ValueError("z_m must be > 0 where mask is True for the log-normal likelihood")
 
     # Masked-out slots get a harmless placeholder so no NaN/inf is computed there.
-    z = np.where(mask, z_m, 1.0)[:, None, :]
+    z = np.where(mask, z_m, 1.0).astype(dtype, copy=False)[:, None, :]
     if cfg.likelihood == "gaussian":
         ll = _loglik_gaussian(z, distance_m, cfg.sigma_n_m)
     else:
@@ -457,19 +485,22 @@ def log_likelihood(
             raise ValueError(
                 "cfg.use_classifier is True: p_los_particles (T, N, K) is required"
             )
-        p_c = np.broadcast_to(np.asarray(p_los_particles, dtype=float), (T, N, K))
+        p_c = np.broadcast_to(np.asarray(p_los_particles, dtype=dtype), (T, N, K))
         # eq. 4: accept the reading only if the classifier finds it LOS enough
         # (NaN probabilities compare False, i.e. are treated as rejected).
-        accept = p_c > cfg.p_los
+        rejected = np.logical_not(np.greater(p_c, cfg.p_los))
         # eq. 3: joint weight p(c | z, x) p(z | x) of an accepted reading
         # (log of p_c where accepted, in place; rejected slots get log p_rand).
         with np.errstate(divide="ignore", invalid="ignore"):
             ll += np.log(p_c)  # -inf / NaN only where rejected, overwritten next
-        np.copyto(ll, math.log(cfg.p_rand_value), where=~accept)
+        # putmask rather than copyto(where=): the same values, in a third of the time
+        np.putmask(ll, rejected, math.log(cfg.p_rand_value))
 
     if not mask.all():
-        np.copyto(ll, 0.0, where=~mask[:, None, :])
-    return ll.sum(axis=-1)
+        # every slot is finite here (placeholder z, rejected slots set), so x 0 gives 0 where no
+        # reading is and x 1 leaves the rest exact: cheaper than copyto(where=) broadcast
+        ll *= mask[:, None, :]
+    return ll.sum(axis=-1, dtype=float)
 
 
 # Optional motion parts of sir_step: a hook (X_prev, X_pred) -> (X, lw_add (T, N))
@@ -498,7 +529,7 @@ def make_range_loglik(
     """
 
     def loglik_fn(X: np.ndarray) -> np.ndarray:
-        distance_m = particle_distances(X, anchors_xyz, cfg.receiver_height_m)
+        distance_m = particle_distances(X, anchors_xyz, cfg.receiver_height_m, cfg.likelihood_dtype)
         p_los = None
         if cfg.use_classifier:
             p_los = p_los_particles(distance_m) if callable(p_los_particles) else p_los_particles

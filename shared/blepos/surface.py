@@ -15,6 +15,7 @@ filter interpolates it at each particle's distance (:func:`interp_curves`).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -71,6 +72,15 @@ def interp_regular(values: np.ndarray, grid: Grid, x) -> np.ndarray:
     return v0 + t * (v1 - v0)
 
 
+@functools.lru_cache(maxsize=64)
+def _below(ftype: type, n: int) -> float:
+    """A value of ``ftype`` just below ``n``: n (1 - 1e-12) in float64, the next float32 below n in
+    float32 (where n (1 - 1e-12) rounds to n)."""
+    if ftype is np.float64:
+        return n * (1.0 - 1e-12)
+    return float(np.nextafter(ftype(n), ftype(0)))
+
+
 def interp_curves(curves: np.ndarray, grid: Grid, distance_m: np.ndarray) -> np.ndarray:
     """p(LOS) per particle from per-reading curves.
 
@@ -81,15 +91,17 @@ def interp_curves(curves: np.ndarray, grid: Grid, distance_m: np.ndarray) -> np.
     T, K, G = curves.shape
     if G != grid.n:
         raise ValueError(f"curves have {G} points but the grid has {grid.n}")
-    # hot path of the -C filters (T * N * K values per step): in-place arithmetic
-    u = np.subtract(distance_m, grid.start, dtype=float)
+    # hot path of the -C filters (T * N * K values per step): in-place arithmetic, in float32 when
+    # the distances are float32 (FilterConfig.likelihood_dtype), else in float64
+    ftype = np.float32 if getattr(distance_m, "dtype", None) == np.float32 else np.float64
+    u = np.subtract(distance_m, grid.start, dtype=ftype)
     u *= 1.0 / grid.step
     # clamp just below the last node so i0 <= G - 2 without another pass
-    np.clip(u, 0.0, (G - 1) * (1.0 - 1e-12), out=u)
+    np.clip(u, 0.0, _below(ftype, G - 1), out=u)
     i0 = u.astype(np.intp)
     u -= i0
     i0 += ((np.arange(T)[:, None, None] * K + np.arange(K)[None, None, :]) * G)
-    flat = curves.reshape(-1)
+    flat = curves.reshape(-1).astype(ftype, copy=False)
     v0 = flat[i0]
     i0 += 1
     v1 = flat[i0]

@@ -189,7 +189,7 @@ class Tracker:
         curves = None
         if classified:
             G = epochs[0].grid.n
-            curves = np.zeros((T, K, G))
+            curves = np.zeros((T, K, G), cfg.likelihood_dtype)
             if ks.sum():
                 curves[mask] = np.concatenate([e.curves for e in epochs])
             grid = epochs[0].grid
@@ -205,7 +205,7 @@ class Tracker:
             m = info.mean
             d = np.sqrt((anchors[..., 0] - m[:, 0:1]) ** 2 + (anchors[..., 1] - m[:, 2:3]) ** 2
                         + (anchors[..., 2] - cfg.receiver_height_m) ** 2)
-            p_mean = interp_curves(curves, epochs[0].grid, d[:, None, :])[:, 0]
+            p_mean = interp_curves(curves, epochs[0].grid, d[:, None, :].astype(curves.dtype))[:, 0]
         self._X[slots] = X
         self._lw[slots] = lw
         self._t[slots] = np.where(new, t_s, np.maximum(t_s, t_prev))
