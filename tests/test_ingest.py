@@ -183,6 +183,27 @@ def test_duplicate_rejected_and_seq_reset_accepted():
     assert_balanced(h, obs)
 
 
+@hsettings(max_examples=200, deadline=None)
+@given(st.integers(1, 6), st.lists(st.tuples(st.integers(0, 12), st.floats(0, 100)), max_size=60))
+def test_seq_memory_remembers_the_last_n_new_seqs(n, ops):
+    """_SeqMemory against a reference written here: an insertion-ordered map of the last n distinct
+    seqs added (a seq seen again keeps its place and takes the new time). Counting up, down and
+    restarting (seqs 0..12 in any order) all go through both its fast path and its search."""
+    from collections import OrderedDict
+
+    from blepos.services.ingest.handler import _SeqMemory
+
+    mem, ref = _SeqMemory(n), OrderedDict()
+    for seq, t in ops:
+        assert mem.seen(seq) == ref.get(seq)
+        mem.add(seq, t)
+        if seq not in ref and len(ref) == n:
+            ref.popitem(last=False)
+        ref[seq] = t
+    for seq in range(14):
+        assert mem.seen(seq) == ref.get(seq)
+
+
 def test_dedup_memory_is_bounded():
     h = make(receiver_site(), dedup_window=3, max_sources=2)
     msgs = [scan_msg(h, "p", s, 1.0 + s, [("b1", -60)]) for s in range(5)]
@@ -524,4 +545,6 @@ def test_ranges_equal_the_path_loss_inverse(rssi, gamma, a_dbm):
     h = make(site)
     anchors = ["b1"] * len(rssi)
     want = np.clip(PathLossModel(a_dbm=a_dbm, gamma=gamma, d0_m=1.78, sigma_db=3.0).range_m(rssi), 0.05, 1000.0)
+    assert h._ranges(anchors, rssi) == pytest.approx(want.tolist(), rel=1e-12)
+    # again, now from the handler's (anchor, rssi) cache: the same values
     assert h._ranges(anchors, rssi) == pytest.approx(want.tolist(), rel=1e-12)

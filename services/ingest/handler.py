@@ -81,6 +81,7 @@ readings of one tag from several gateways are gathered over a longer window
 than the paper's 10 ms median of co-located beacons."""
 RANGE_MIN_M = 0.05
 RANGE_MAX_M = 1000.0
+RANGE_CACHE_MAX = 65_536  # (anchor, rssi) ranges kept (about 10 MB at most); cleared when full
 _DETAIL_ITEMS = 5  # bad readings named in one ErrorReport's detail
 
 
@@ -153,17 +154,22 @@ class _SeqMemory:
 
     Two preallocated rings of unboxed numbers: a source costs its 16 n bytes from its first scan
     on, so memory is flat from the first scan of every source (a deque and a dict per source grew
-    by ~7 kB each as they filled: 7 MB over 1,000 phones in `blepos bench soak`).
+    by ~7 kB each as they filled: 7 MB over 1,000 phones in `blepos bench soak`). A source counts
+    up, so most seqs are above every one in the ring (``top`` bounds them): those are answered
+    without searching it (two linear searches of the ring were ~4 % of ingest's CPU live).
     """
 
-    __slots__ = ("seqs", "ts", "next")
+    __slots__ = ("seqs", "ts", "next", "top")
 
     def __init__(self, n: int) -> None:
         self.seqs = array("q", [-1]) * n  # seq >= 0 by the schema: -1 is an empty slot
         self.ts = array("d", [0.0]) * n
         self.next = 0
+        self.top = -1  # >= every seq in the ring (the largest ever added)
 
     def _index(self, seq: int) -> int:
+        if seq > self.top:
+            return -1
         try:
             return self.seqs.index(seq)
         except ValueError:
@@ -179,6 +185,8 @@ class _SeqMemory:
             i = self.next
             self.seqs[i] = seq
             self.next = (i + 1) % len(self.seqs)
+            if seq > self.top:
+                self.top = seq
         self.ts[i] = t_s
 
 
@@ -243,6 +251,7 @@ class IngestHandler:
             m = PathLossModel(**site.pathloss_for(a).model_dump())
             self.models[a] = shared.setdefault(m, m)
         self.rejections = Rejections(SERVICE, keys)
+        self._range_cache: dict[tuple[str, float], float] = {}  # (anchor, rssi_dbm) -> range_m, see _ranges
 
         self._seqs: OrderedDict[str, _SeqMemory] = OrderedDict()  # LRU by source
         self._heap: list[_Pending] = []
@@ -529,12 +538,20 @@ class IngestHandler:
         """Path-loss ranges, m, clipped to [RANGE_MIN_M, RANGE_MAX_M]: PathLossModel.range_m,
         z = d0 10 ** ((a - rssi) / (10 gamma)), in plain floats (numpy on the 6-10 readings of a
         scan cost ~20 us of setup, the arithmetic well under 1)."""
+        # receivers report whole dBm (medians: halves), so a few hundred (anchor, rssi) pairs make
+        # up a site's readings: each range is computed once (6 % of ingest's CPU live before)
+        cache = self._range_cache
+        if len(cache) > RANGE_CACHE_MAX:
+            cache.clear()
         out = []
         for a, r in zip(anchors, rssi_dbm):
-            m = self.models[a]
-            e = (m.a_dbm - r) / (10.0 * m.gamma)
-            z = m.d0_m * 10.0 ** e if e < 300.0 else math.inf  # 10 ** 300 m is past any clip anyway
-            out.append(min(max(z, RANGE_MIN_M), RANGE_MAX_M))
+            z = cache.get((a, r))
+            if z is None:
+                m = self.models[a]
+                e = (m.a_dbm - r) / (10.0 * m.gamma)
+                z = m.d0_m * 10.0 ** e if e < 300.0 else math.inf  # 10 ** 300 m is past any clip anyway
+                z = cache[(a, r)] = min(max(z, RANGE_MIN_M), RANGE_MAX_M)
+            out.append(z)
         return out
 
     def _emit(self, target: str, w: _Window) -> list[Outgoing]:
