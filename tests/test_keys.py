@@ -7,7 +7,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import BaseModel, ValidationError
 
-from blepos.keys import KINDS, KeyChunk, KeyParseError, Keys, ParsedKey, chunk_problem, valid_chunk
+from blepos.keys import KINDS, KeyChunk, KeyChunks, KeyParseError, Keys, ParsedKey, chunk_problem, valid_chunk
 
 CHUNK_ALPHABET = "".join(chr(c) for c in range(0x21, 0x7F) if chr(c) not in "/*$?#")
 chunks = st.text(alphabet=CHUNK_ALPHABET, min_size=1, max_size=40).filter(lambda s: not s.startswith("@"))
@@ -102,6 +102,36 @@ def test_keychunk_in_a_model_names_the_problem():
     assert M(id="ok").id == "ok"
     with pytest.raises(ValidationError, match="must not contain '/'"):
         M(id="a/b")
+
+
+def test_keychunks_in_a_model_checks_every_id_and_names_the_first_bad_one():
+    class M(BaseModel):
+        ids: KeyChunks = ()
+
+    assert M(ids=["a", "b-1", "c@"]).ids == ("a", "b-1", "c@")
+    assert M(ids=("a", "b-1", "c@")).ids == ("a", "b-1", "c@")  # again: the cached answer
+    for bad, i, problem in [(("a", "b/c", "d*"), 1, "must not contain '/'"),
+                            (("@x",), 0, "must not start with '@'"),
+                            (("ok", "", "x"), 1, "must not be empty"),
+                            (("ok", "sp ace"), 1, "must be printable ASCII"),
+                            (("ok", "é"), 1, "must be printable ASCII"),
+                            (("ok", "x" * 129), 1, "must be at most 128")]:
+        with pytest.raises(ValidationError, match=f"at index {i}: {problem}"):
+            M(ids=bad)
+    with pytest.raises(ValidationError):
+        M(ids=["a", 3])
+
+@given(st.lists(st.one_of(chunks, st.text(max_size=5)), max_size=8))
+def test_keychunks_accepts_a_tuple_exactly_when_every_id_is_a_keychunk(ids):
+    class M(BaseModel):
+        ids: KeyChunks = ()
+
+    try:
+        M(ids=ids)
+        ok = True
+    except ValidationError:
+        ok = False
+    assert ok == all(valid_chunk(c) for c in ids)
 
 
 @given(chunks, chunks, chunks)

@@ -46,11 +46,13 @@ __all__ = [
     "KINDS",
     "MAX_CHUNK_LEN",
     "KeyChunk",
+    "KeyChunks",
     "KeyParseError",
     "Keys",
     "ParsedKey",
     "bundle_head",
     "check_chunk",
+    "check_chunks",
     "chunk_problem",
     "valid_chunk",
 ]
@@ -139,6 +141,28 @@ def check_chunk(s: str) -> str:
 
 KeyChunk = Annotated[str, AfterValidator(check_chunk)]
 """An id usable as a single Zenoh key chunk (see :func:`chunk_problem`)."""
+
+
+@functools.lru_cache(maxsize=4096)
+def _valid_tuple(ids: tuple[str, ...]) -> bool:
+    return all(s.__class__ is str and _valid_str(s) for s in ids)
+
+
+def check_chunks(ids: tuple[str, ...]) -> tuple[str, ...]:
+    """Return ``ids`` unchanged, or raise ValueError naming the first invalid one and its index."""
+    # one call for the whole tuple, cached by it: the anchors of a message come in the same few
+    # sets again and again (one call per id from pydantic cost ~0.4 us each, ~10 a message)
+    if _valid_tuple(ids):
+        return ids
+    for i, s in enumerate(ids):
+        problem = chunk_problem(s)
+        if problem is not None:
+            raise ValueError(f"invalid id {s!r} at index {i}: {problem}")
+    return ids
+
+
+KeyChunks = Annotated[tuple[str, ...], AfterValidator(check_chunks)]
+"""A tuple of ids, each a :data:`KeyChunk`, checked in one call (error: the first bad one, its index)."""
 
 
 class KeyParseError(ValueError):

@@ -23,7 +23,7 @@ from typing import Annotated, Any, ClassVar, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
-from .keys import KeyChunk, Keys
+from .keys import KeyChunk, KeyChunks, Keys
 
 __all__ = [
     "CURVE_LEVELS",
@@ -173,7 +173,7 @@ class _PerAnchor(Message):
 
     target_id: KeyChunk
     t_s: TimeS = Field(description="end of the aggregation window, s")
-    anchor_ids: tuple[KeyChunk, ...] = Field(default=(), max_length=MAX_READINGS,
+    anchor_ids: KeyChunks = Field(default=(), max_length=MAX_READINGS,
                                              description="anchor of each reading, each at most once")
     rssi_dbm: tuple[RssiDbm, ...] = Field(default=(), max_length=MAX_READINGS,
                                           description="median RSSI over the window, dBm, per anchor")
@@ -181,7 +181,7 @@ class _PerAnchor(Message):
                                       description="number of raw readings aggregated, per anchor")
     range_m: tuple[RangeM, ...] = Field(default=(), max_length=MAX_READINGS,
                                         description="range from the path-loss model, m, per anchor")
-    source_ids: tuple[KeyChunk, ...] = Field(default=(), max_length=MAX_READINGS)
+    source_ids: KeyChunks = Field(default=(), max_length=MAX_READINGS)
 
     @model_validator(mode="before")
     @classmethod
@@ -427,8 +427,8 @@ class PoseEstimate(Message):
     vx_mps: float = 0.0
     vy_mps: float = 0.0
     n_eff: float = Field(ge=0.0, description="effective sample size of the particle set")
-    anchors_used: tuple[KeyChunk, ...] = Field(default=(), max_length=MAX_READINGS)
-    anchors_nlos: tuple[KeyChunk, ...] = Field(
+    anchors_used: KeyChunks = Field(default=(), max_length=MAX_READINGS)
+    anchors_nlos: KeyChunks = Field(
         default=(), max_length=MAX_READINGS, description="anchors whose readings were judged NLOS"
     )
     classifier_version: Version = Field(description=f"model version used, or {UNCLASSIFIED!r} (obs fallback)")
