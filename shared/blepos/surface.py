@@ -98,8 +98,11 @@ def interp_curves(curves: np.ndarray, grid: Grid, distance_m: np.ndarray) -> np.
     u *= 1.0 / grid.step
     # clamp just below the last node so i0 <= G - 2 without another pass
     np.clip(u, 0.0, _below(ftype, G - 1), out=u)
-    i0 = u.astype(np.intp)
-    u -= i0
+    # u >= 0: floor is the cell; u - floor(u) in u's own type (u -= i0 would cast u to float64 and
+    # back, 5x the time of this in float32), the same numbers
+    cell = np.floor(u)
+    i0 = cell.astype(np.intp)
+    u -= cell
     i0 += ((np.arange(T)[:, None, None] * K + np.arange(K)[None, None, :]) * G)
     flat = curves.reshape(-1).astype(ftype, copy=False)
     v0 = flat[i0]
