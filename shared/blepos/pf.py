@@ -571,11 +571,14 @@ def n_eff(lw: ArrayLike) -> np.ndarray:
     the square (Kong-Liu ESS) is clearly meant. Always in [1, N]: N for uniform
     weights, 1 when one particle holds all the weight.
     """
-    lwn = normalise(lw)
-    # normalised: every weight is <= 1 and the largest >= 1/N, so the plain sum neither over- nor
-    # underflows (scipy's logsumexp cost ~200 us a call in checks, a third of a 4-target update)
-    value = 1.0 / np.exp(2.0 * lwn).sum(axis=1)
-    return np.clip(value, 1.0, lwn.shape[1])
+    return _n_eff_of(np.exp(normalise(lw)))
+
+
+def _n_eff_of(w: np.ndarray) -> np.ndarray:
+    # normalised weights: every one is <= 1 and the largest >= 1/N, so the plain sum neither over-
+    # nor underflows (scipy's logsumexp cost ~200 us a call in checks, a third of a 4-target update)
+    value = 1.0 / (w * w).sum(axis=1)
+    return np.clip(value, 1.0, w.shape[1])
 
 
 def systematic_resample(lw: ArrayLike, rng: np.random.Generator) -> np.ndarray:
@@ -588,9 +591,13 @@ def systematic_resample(lw: ArrayLike, rng: np.random.Generator) -> np.ndarray:
     exactly N. This is searchsorted(c, (U + j) / N, side="right") done for all
     rows at once without a sort.
     """
-    lwn = normalise(lw)
-    T, N = lwn.shape
-    c = np.cumsum(np.exp(lwn), axis=1)
+    return _systematic_of(np.exp(normalise(lw)), rng)
+
+
+def _systematic_of(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """:func:`systematic_resample` of normalised weights w (T, N)."""
+    T, N = w.shape
+    c = np.cumsum(w, axis=1)
     c /= c[:, -1:]
     c[:, -1] = 1.0  # exact, so that every row's counts telescope to N
     u = rng.random(T)[:, None]
@@ -612,12 +619,18 @@ def resample_if_needed(
     """
     X = _check_particles(X)
     lw = np.asarray(lw, dtype=float)
-    resampled = n_eff(lw) < n_threshold
+    w = np.exp(normalise(lw))
+    return _resample_where(X, lw, w, _n_eff_of(w) < n_threshold, rng)
+
+
+def _resample_where(X: np.ndarray, lw: np.ndarray, w: np.ndarray, resampled: np.ndarray,
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`resample_if_needed` with the normalised weights w and the targets to resample given."""
     if not np.any(resampled):
         return X, lw, resampled
     X = X.copy()
     lw = lw.copy()
-    idx = systematic_resample(lw[resampled], rng)
+    idx = _systematic_of(w[resampled], rng)
     X[resampled] = np.take_along_axis(X[resampled], idx[:, :, None], axis=1)
     lw[resampled] = -math.log(lw.shape[1])
     return X, lw, resampled
@@ -630,8 +643,11 @@ def estimate(X: np.ndarray, lw: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     weighted second central moment sum_i w_i (p_i - mu)(p_i - mu)^T (no
     small-sample correction).
     """
-    X = _check_particles(X)
-    w = np.exp(normalise(lw))
+    return _estimate_of(_check_particles(X), np.exp(normalise(lw)))
+
+
+def _estimate_of(X: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`estimate` with the normalised weights w (T, N)."""
     mean = np.einsum("tn,tnd->td", w, X)
     r = X[:, :, [0, 2]] - mean[:, None, [0, 2]]
     cov_xy = np.einsum("tn,tni,tnj->tij", w, r, r)
@@ -688,9 +704,12 @@ def correct(
     skipped = ~np.isfinite(lw_post.max(axis=1))
     lw_post[skipped] = lw[skipped]
     lw_post = normalise(lw_post)
-    mean, cov_xy = estimate(X, lw_post)
-    ess = n_eff(lw_post)
-    X, lw_post, resampled = resample_if_needed(X, lw_post, cfg.n_threshold, rng)
+    # the weights once for the estimate, n_eff and the resampling (each normalised and exponentiated
+    # them again: ~10 % of a localizer's filter step)
+    w = np.exp(lw_post)
+    mean, cov_xy = _estimate_of(X, w)
+    ess = _n_eff_of(w)
+    X, lw_post, resampled = _resample_where(X, lw_post, w, ess < cfg.n_threshold, rng)
     return X, lw_post, StepInfo(mean, cov_xy, ess, resampled, skipped)
 
 
