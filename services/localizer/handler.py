@@ -283,7 +283,7 @@ class LocalizerHandler:
         z = np.array(msg.range_m, float)
         curves = grid = None
         if isinstance(msg, LosObservations):
-            curves = msg.curves_array()
+            curves = msg.curves_array(self.cfg.likelihood_dtype)  # the tracker's precision
             g = msg.distance_grid
             gk = (g.start_m, g.stop_m, g.n)  # a tuple hashes in a third of the frozen model's time
             grid = self._grids.get(gk)
@@ -581,12 +581,12 @@ class LocalizerHandler:
     def _pose(self, res, msg, e: Epoch, now_s: float, t_recv: float) -> Outgoing:
         classified = isinstance(msg, LosObservations) and res.classified
         version = msg.model_version if isinstance(msg, LosObservations) else UNCLASSIFIED
-        m = res.mean
-        c = res.cov_xy
-        cov = ((float(c[0, 0]), float(0.5 * (c[0, 1] + c[1, 0]))), (float(0.5 * (c[0, 1] + c[1, 0])), float(c[1, 1])))
+        x, vx, y, vy = res.mean.tolist()  # one conversion to floats, not one per element
+        (c00, c01), (c10, c11) = res.cov_xy.tolist()
+        cxy = 0.5 * (c01 + c10)
         pose = PoseEstimate(
-            target_id=e.target_id, t_s=e.t_s, x_m=float(m[0]), y_m=float(m[2]),
-            z_m=self.site.receiver_height_m, cov_xy_m2=cov, vx_mps=float(m[1]), vy_mps=float(m[3]),
+            target_id=e.target_id, t_s=e.t_s, x_m=x, y_m=y,
+            z_m=self.site.receiver_height_m, cov_xy_m2=((c00, cxy), (cxy, c11)), vx_mps=vx, vy_mps=vy,
             n_eff=res.n_eff,
             # the epoch's anchors are the message's known ones, in its order: all of them, mostly
             anchors_used=(msg.anchor_ids if len(e.anchor_idx) == len(msg.anchor_ids)

@@ -382,10 +382,10 @@ class LosObservations(_PerAnchor):
         """The plain Observations inside (what the fallback path would have seen)."""
         return Observations(**self.columns())
 
-    def curves_array(self) -> np.ndarray:
-        """LOS curves as an array of p(LOS): (K, n)."""
+    def curves_array(self, dtype: Any = np.float64) -> np.ndarray:
+        """LOS curves as an array of p(LOS): (K, n), float64 or (``dtype``) float32."""
         q = np.frombuffer(self.los_curves, dtype="<u2").reshape(len(self.anchor_ids), self.distance_grid.n)
-        return q * (1.0 / CURVE_LEVELS)
+        return np.multiply(q, 1.0 / CURVE_LEVELS, dtype=dtype)
 
 
 # --------------------------------------------------------------------------- bundle
