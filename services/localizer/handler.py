@@ -81,7 +81,7 @@ class LocalizerSettings(BusSettings):
         "float32", description="precision of the range likelihood's per-reading arithmetic (distances, "
         "LOS lookups, log-densities); particles, weights and sums stay float64. float64 is what the "
         "paper experiments use; float32 changes a particle's log-likelihood by ~1e-6 of its value and "
-        "costs the filter ~30 % less (BENCHMARKS.md)")
+        "took 5-7 % off the localizer's handler (BENCHMARKS.md, 2026-12-18)")
     p_los: float | None = Field(
         None, ge=0.0, le=1.0, description="LOS threshold; default: the model's p_los, else 0.4 (Table I)"
     )
