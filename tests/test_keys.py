@@ -121,6 +121,7 @@ def test_keychunks_in_a_model_checks_every_id_and_names_the_first_bad_one():
     with pytest.raises(ValidationError):
         M(ids=["a", 3])
 
+
 @given(st.lists(st.one_of(chunks, st.text(max_size=5)), max_size=8))
 def test_keychunks_accepts_a_tuple_exactly_when_every_id_is_a_keychunk(ids):
     class M(BaseModel):

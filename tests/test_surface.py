@@ -59,7 +59,7 @@ def test_float32_interpolation_agrees_and_clamps_at_the_last_node(rng):
     grid = Grid(0.0, 12.1, G)
     curves = rng.uniform(0.0, 1.0, (T, K, G))
     curves[:, :, -1] = 0.25
-    curves[:, :, 0] = 0.75  # the value a spill into the next row would pick up
+    curves[:, :, 0] = 0.75  # the next row's first value, where a clamp at G - 1 looks for the upper neighbour
     d = rng.uniform(-1.0, 13.0, (T, N, K))
     d[:, 0, :] = 12.1
     d[:, 1, :] = 1e6

@@ -705,7 +705,7 @@ def correct(
     lw_post[skipped] = lw[skipped]
     lw_post = normalise(lw_post)
     # the weights once for the estimate, n_eff and the resampling (each normalised and exponentiated
-    # them again: ~10 % of a localizer's filter step)
+    # them again; normalise alone, all its calls, was 14 of the tracker's 180 us a los at 40 targets)
     w = np.exp(lw_post)
     mean, cov_xy = _estimate_of(X, w)
     ess = _n_eff_of(w)
