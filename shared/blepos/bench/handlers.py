@@ -4,7 +4,8 @@ The soak's workload (1,000 phones, 2,000 scans/s of data time, 6-12 beacons a sc
 three handlers in batches of ``--batch`` scans: ingest decodes the scans and publishes obs, the
 classifier annotates them, the localizer filters the los (and the obs twins too, for a localizer that
 subscribes to obs/** all the time, as blepos did before 0.2). Each stage's time includes encoding
-its outputs, as a live service does before publishing. Rounds of ``--scans`` scans follow one
+its outputs as a live service publishes them (:func:`blepos.bus.plan_puts`: the obs and los of a
+call in bundles), and the next stage takes the bundles apart, as its runtime does. Rounds of ``--scans`` scans follow one
 another on the same handlers (the first is warm-up and not reported).
 
 ``--against DIR`` measures a second checkout (a ``git worktree`` of another revision) the same way,
@@ -70,6 +71,14 @@ def stage_costs(batch: int, rounds: int, n_scans: int, seed: int = 0,
               "localizer": LocalizerHandler(site, keys, LocalizerSettings(seed=seed))}
     # a localizer that asks for its subscriptions gets the obs only when it wants them (never here)
     obs_twins = not hasattr(stages["localizer"], "wanted_subscriptions")
+    try:
+        from blepos.bus import plan_puts
+        from blepos.settings import BusSettings
+
+        bundle_max = BusSettings().bundle_max
+    except ImportError:
+        plan_puts = None
+    obs_head, los_head = f"{keys.base}/obs/", f"{keys.base}/los/"
     t0, out, first = 1.8e9, [], 0  # first: the index of the round's first scan in the whole stream
     for rnd, size in enumerate([n_scans if warmup_scans is None else warmup_scans] + [n_scans] * rounds):
         stream = first + np.arange(size)
@@ -88,10 +97,14 @@ def stage_costs(batch: int, rounds: int, n_scans: int, seed: int = 0,
             for name, h in stages.items():
                 a = time.perf_counter()
                 res = h.handle(inputs[name], now) + h.tick(now)
-                wired = [Incoming(o.key, codec.encode(o.message), codec.ENCODING_MSGPACK, now) for o in res]
+                if plan_puts is None:  # a tree from before bundles: one put a message
+                    puts = [(o.key, o.message, 1) for o in res]
+                else:
+                    puts = plan_puts(res, keys, name, bundle_max)
+                wired = [(k, Incoming(k, p if isinstance(p, bytes) else codec.encode(p), codec.ENCODING_MSGPACK, now))
+                         for k, p, _ in puts]
                 spent[name] += time.perf_counter() - a
-                data = [w for w, o in zip(wired, res)
-                        if type(o.message).__name__ in ("Observations", "LosObservations")]
+                data = [w for k, w in wired if k.startswith((obs_head, los_head))]
                 if name == "ingest":
                     inputs["classifier"] = data
                 elif name == "classifier":
