@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import Field
 
 from blepos import codec
-from blepos.bus import Incoming, Outgoing, Rejections, unbundle
+from blepos.bus import Incoming, Outgoing, Rejections, decode_incoming, unbundle
 from blepos.keys import Keys
 from blepos.model import LosModel
 from blepos.online import CalibBuffer, RetrainConfig, RetrainResult, retrain
@@ -35,6 +35,7 @@ from blepos.schemas import (
     PathLossParams,
     RssiGrid,
     quantise_curves,
+    trusted,
 )
 from blepos.settings import BusSettings
 from blepos.site import Site
@@ -308,10 +309,11 @@ class ClassifierHandler:
         """``obs`` with the LOS curves of one model state (default: the current one, read once)."""
         model, version, _, cache = self._current if state is None else state
         curves = self._curves(obs.rssi_dbm, model, cache)
-        # validated like any message: with the curves as bytes and the readings as columns this costs
-        # what model_construct does (~16 us), which skipped the checks only to save time
-        return LosObservations(**obs.columns(), los_curves=b"".join(curves), distance_grid=self.wire,
-                               model_version=version)
+        # not validated again: the obs was (on receipt), the curves are the model's on the wire grid,
+        # checked finite and clipped to [0, 1], and the version is a key chunk. The localizer validates
+        # the los it receives (~20 us a los; here 2 against 16)
+        return trusted(LosObservations, {**obs.__dict__, "los_curves": b"".join(curves),
+                                         "distance_grid": self.wire, "model_version": version})
 
     def _annotate_or_rollback(self, obs: Observations, key: str, now_s: float) -> list[Outgoing]:
         state = self._current
@@ -347,7 +349,7 @@ class ClassifierHandler:
                 continue
             self.obs_received += 1
             try:
-                obs = codec.decode(Observations, item.payload, item.encoding)
+                obs = decode_incoming(Observations, item)
             except codec.DecodeError as exc:
                 out.append(self.rejections.reject(exc.reason_code, exc.detail, item.key, now_s))
                 continue

@@ -57,7 +57,7 @@ from blepos.bus import Incoming, Outgoing, Rejections
 from blepos.codec import DecodeError, RejectedReading, decode_scan_partial
 from blepos.keys import KeyParseError, Keys, chunk_problem
 from blepos.pathloss import PathLossModel
-from blepos.schemas import MAX_READINGS, Observations, ScanReport
+from blepos.schemas import MAX_READINGS, Observations, ScanReport, trusted
 from blepos.settings import BusSettings
 from blepos.site import Site
 
@@ -568,9 +568,13 @@ class IngestHandler:
             for lo in range(0, len(anchors), MAX_READINGS):
                 part = slice(lo, lo + MAX_READINGS)
                 sources = dict.fromkeys(s for a in anchors[part] for s in w.sources[a])
-                obs = Observations(target_id=target, t_s=w.t_last, anchor_ids=tuple(anchors[part]),
-                                   rssi_dbm=tuple(medians[part]), counts=tuple(counts[part]),
-                                   range_m=tuple(ranges[part]), source_ids=tuple(sources))
+                # not validated again (the classifier validates what it receives): the target and
+                # the anchors are ids of validated scans, each anchor once (the window's keys), the
+                # medians of valid RSSI, the counts >= 1, the ranges clipped, t_s a scan's
+                obs = trusted(Observations, {
+                    "schema_version": 1, "target_id": target, "t_s": float(w.t_last), "anchor_ids": tuple(anchors[part]),
+                    "rssi_dbm": tuple(medians[part]), "counts": tuple(counts[part]),
+                    "range_m": tuple(ranges[part]), "source_ids": tuple(sources)})
                 out.append(Outgoing(obs.key_expr(self.keys), obs))
         except Exception as exc:  # noqa: BLE001 - counted as dropped: a bug, not bad input
             log.exception("ingest could not build obs", extra={"event": "internal_error", "target": target})

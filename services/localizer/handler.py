@@ -48,7 +48,16 @@ import numpy as np
 from pydantic import Field
 
 from blepos import codec
-from blepos.bus import LIVELINESS_DELETE, LIVELINESS_PUT, Incoming, Outgoing, Rejections, unbundle
+from blepos.bus import (
+    LIVELINESS_DELETE,
+    LIVELINESS_PUT,
+    Incoming,
+    Outgoing,
+    Rejections,
+    decode_incoming,
+    peek_incoming_t_s,
+    unbundle,
+)
 from blepos.keys import KeyParseError, Keys
 from blepos.pf import VARIANTS, make_config
 from blepos.health import BeaconHealthTracker
@@ -362,7 +371,9 @@ class LocalizerHandler:
             try:
                 kind, rest = self.keys.parse(item.key)
             except KeyParseError as exc:
-                out.append(self.rejections.reject("schema", str(exc), item.key, now_s))
+                # a bundle's row without a usable target id comes on the bundle's key, with its reason
+                why = item.error if item.error is not None else codec.DecodeError("schema", str(exc))
+                out.append(self.rejections.reject(why.reason_code, why.detail, item.key, now_s))
                 continue
             if kind == "los":
                 self._last_los_wall = now_s  # the classifier works, whoever owns the target
@@ -378,7 +389,7 @@ class LocalizerHandler:
                     self.n["los_received"] += 1
                     if self._los_duplicate(rest[0], item, now_s):
                         continue
-                    msg = codec.decode(LosObservations, item.payload, item.encoding)
+                    msg = decode_incoming(LosObservations, item)
                     if msg.target_id != rest[0]:
                         out.append(self._mismatch(rest[0], msg.target_id, item.key, now_s))
                         continue
@@ -387,7 +398,7 @@ class LocalizerHandler:
                     self.n["obs_received"] += 1
                     if self._on_obs_lazily(rest[0], item, now_s):
                         continue
-                    msg = codec.decode(Observations, item.payload, item.encoding)
+                    msg = decode_incoming(Observations, item)
                     if msg.target_id != rest[0]:
                         out.append(self._mismatch(rest[0], msg.target_id, item.key, now_s))
                         continue
@@ -436,7 +447,7 @@ class LocalizerHandler:
         st = self.targets.get(target_id)
         if st is None or now_s - st.unclassified_wall > DUPLICATE_LOS_WINDOW_S:
             return False  # no obs of it used unclassified lately: a duplicate is unlikely, not worth a peek
-        t_s = codec.peek_t_s(item.payload, item.encoding)
+        t_s = peek_incoming_t_s(item)
         if t_s is None or t_s not in st.recent_t:
             return False
         st.last_input_wall = now_s
@@ -462,14 +473,17 @@ class LocalizerHandler:
         st = self.targets.get(target_id)
         if st is None or st.fallback:
             return False
-        t_s = codec.peek_t_s(item.payload, item.encoding)
+        t_s = peek_incoming_t_s(item)
         if t_s is None:
             return False
         st.last_input_wall = now_s
         if t_s in st.recent_t:  # its los came first
             self.n["obs_superseded"] += 1
         else:
-            st.pending_obs.append((_RawObs(target_id, t_s, item.payload, item.encoding, item.key), item.t_recv_s))
+            # a bundle's row comes validated (its target checked against the key too): kept as it is
+            kept = item.message if item.message is not None else _RawObs(target_id, t_s, item.payload,
+                                                                         item.encoding, item.key)
+            st.pending_obs.append((kept, item.t_recv_s))
             self._pending_order.append((item.t_recv_s, target_id))
         return True
 

@@ -9,7 +9,7 @@ Rules from measurement (ARCHITECTURE.md, "Zenoh notes"):
 - multicast scouting is off, endpoints are explicit, and clients wait for
   the router (``connect/timeout_ms = -1``) and reconnect after it restarts;
 - the obs (los) that one handler call makes for several targets leave in one
-  put, a :class:`~blepos.schemas.Bundle` (:func:`plan_puts`); a receiving
+  put, as columns (:class:`~blepos.schemas.Columns`, :func:`plan_puts`); a receiving
   handler takes bundles apart first (:func:`unbundle`), tools use
   :func:`sample_items`. A put costs each process it passes a fixed amount
   of CPU, whatever it carries.
@@ -38,8 +38,8 @@ from typing import Any, Protocol
 import zenoh
 
 from . import codec
-from .keys import BUNDLE_KINDS, Keys, bundle_head
-from .schemas import Bundle, ErrorReport, Message, ServiceStats
+from .keys import BUNDLE_KINDS, Keys, bundle_head, valid_chunk
+from .schemas import ErrorReport, Message, ServiceStats
 from .settings import BusSettings
 
 log = logging.getLogger("blepos")
@@ -125,6 +125,30 @@ class Incoming:
     payload: bytes
     encoding: str
     t_recv_s: float
+    message: Any = None
+    """A row of a :class:`~blepos.schemas.Columns` bundle: its message, validated (``payload`` empty)."""
+    error: codec.DecodeError | None = None
+    """A row of a Columns bundle that is not a valid message: why (``payload`` empty)."""
+
+
+def decode_incoming(tp: type, inc: Incoming) -> Any:
+    """The ``tp`` message ``inc`` carries: a bundle row's (validated when the bundle was read), or its
+    payload decoded (:func:`blepos.codec.decode`). Raises :class:`~blepos.codec.DecodeError`."""
+    if inc.error is not None:
+        raise inc.error
+    m = inc.message
+    if m is None:
+        return codec.decode(tp, inc.payload, inc.encoding)
+    if type(m) is not tp:
+        raise codec.DecodeError("schema", f"a {type(m).__name__} where a {tp.__name__} belongs")
+    return m
+
+
+def peek_incoming_t_s(inc: Incoming) -> float | None:
+    """``t_s`` of what ``inc`` carries without decoding it (:func:`blepos.codec.peek_t_s`), or None."""
+    if inc.message is not None:
+        return inc.message.t_s
+    return None if inc.error is not None else codec.peek_t_s(inc.payload, inc.encoding)
 
 
 @dataclass
@@ -167,14 +191,25 @@ BUNDLE_MAX_BYTES = 1 << 20
 """A bundle is closed once its items reach this many bytes (a quarter of what a receiver decodes)."""
 
 
+_ROW_BYTES = 64  # a row's share of a Columns bundle besides its ids and curves, bytes (about)
+
+
+def _same_bundle(first: Message, msg: Message) -> bool:
+    """Whether ``msg`` may join the Columns bundle that ``first`` opened (los: one grid and model)."""
+    a, b = first.__dict__, msg.__dict__
+    ga, gb = a.get("distance_grid"), b.get("distance_grid")
+    return (ga is gb or ga == gb) and a.get("model_version") == b.get("model_version")
+
+
 def plan_puts(out: list[Outgoing], keys: Keys, instance_id: str,
               max_items: int) -> list[tuple[str, Message | bytes, int]]:
     """The puts that publish ``out``: ``(key, message or bytes, messages carried)``, in its order.
 
     The obs (or los) of several targets go in bundles of up to ``max_items``
-    (:class:`~blepos.schemas.Bundle` on :meth:`Keys.bundle`), each where the
-    first of its kind was; one alone, and every other message, goes on its own
-    key. ``max_items`` 1 bundles nothing.
+    (:class:`~blepos.schemas.Columns` on :meth:`Keys.bundle`), each where the
+    first of its kind was (los of another distance grid or model version open
+    a new one); one alone, and every other message, goes on its own key.
+    ``max_items`` 1 bundles nothing.
     """
     if max_items <= 1 or len(out) < 2:
         return [(o.key, o.message, 1) for o in out]
@@ -204,27 +239,32 @@ def plan_puts(out: list[Outgoing], keys: Keys, instance_id: str,
             puts.append((keys.key(slot, target), msg, 1))
             continue
         key = keys.bundle(slot, instance_id)
-        items: list[tuple[str, bytes]] = []
+        rows: list[Message] = []
         size = 0
-        for target, msg in group:
-            b = codec.encode(msg)
-            if items and (len(items) >= max_items or size + len(b) > BUNDLE_MAX_BYTES):
-                puts.append((key, codec.encode(Bundle.model_construct(items=tuple(items))), len(items)))
-                items, size = [], 0
-            items.append((target, b))
-            size += len(b)
-        puts.append((key, codec.encode(Bundle.model_construct(items=tuple(items))), len(items)))
+        for _, msg in group:
+            d = msg.__dict__
+            b = _ROW_BYTES + 40 * (len(d["anchor_ids"]) + len(d["source_ids"])) + len(d.get("los_curves", b""))
+            if rows and (len(rows) >= max_items or size + b > BUNDLE_MAX_BYTES or not _same_bundle(rows[0], msg)):
+                puts.append((key, codec.encode_columns(rows), len(rows)))
+                rows, size = [], 0
+            rows.append(msg)
+            size += b
+        puts.append((key, codec.encode_columns(rows), len(rows)))
     return puts
 
 
 def unbundle(batch: list[Incoming], keys: Keys) -> tuple[list[Incoming], list[tuple[Incoming, codec.DecodeError]]]:
-    """``batch`` with every bundle replaced by its items, each an :class:`Incoming` as if it had come
-    alone on ``{kind}/{target}`` (msgpack, the bundle's receive time), in order; and the bundles that
-    could not be read, with the reason (to reject). A batch without bundles is returned as it is."""
+    """``batch`` with every bundle replaced by its messages, each an :class:`Incoming` as if it had
+    come alone on ``{kind}/{target}`` (the bundle's receive time), in order; and the bundles that
+    could not be read, with the reason (to reject). A row of a :class:`~blepos.schemas.Columns`
+    bundle carries its message, validated (``Incoming.message``), or why it is none
+    (``Incoming.error``; :func:`decode_incoming` raises it); an item of a
+    :class:`~blepos.schemas.Bundle` carries its bytes. A batch without bundles is returned as it is."""
     items: list[Incoming] | None = None
     bad: list[tuple[Incoming, codec.DecodeError]] = []
     for n, inc in enumerate(batch):
-        kind = keys.bundle_kind(inc.key)
+        # a row already taken apart that had no target id to put in a key keeps the bundle's key
+        kind = keys.bundle_kind(inc.key) if inc.error is None else None
         if kind is None:
             if items is not None:
                 items.append(inc)
@@ -232,25 +272,35 @@ def unbundle(batch: list[Incoming], keys: Keys) -> tuple[list[Incoming], list[tu
         if items is None:
             items = batch[:n]
         try:
-            pairs = _bundle_items(f"{keys.base}/{kind}/", inc.payload)
+            items += _bundle_incoming(f"{keys.base}/{kind}/", kind, inc)
         except codec.DecodeError as exc:
             bad.append((inc, exc))
-            continue
-        items += [Incoming(key, payload, codec.ENCODING_MSGPACK, inc.t_recv_s) for key, payload in pairs]
     return (batch if items is None else items), bad
 
 
-def _bundle_items(head: str, payload: bytes) -> list[tuple[str, bytes]]:
+def _bundle_incoming(head: str, kind: str, inc: Incoming) -> list[Incoming]:
     # a bundle is msgpack whatever encoding it came with (JSON has no bytes)
-    return [(head + t, p) for t, p in codec.decode(Bundle, payload, codec.ENCODING_MSGPACK).items]
+    rows = codec.read_bundle(inc.payload, kind)
+    t, m = inc.t_recv_s, codec.ENCODING_MSGPACK
+    if rows and isinstance(rows[0], codec.ColumnRow):
+        return [Incoming(head + r.target_id if r.message is not None or valid_chunk(r.target_id) else inc.key,
+                         b"", m, t, r.message, r.error) for r in rows]
+    return [Incoming(head + target, payload, m, t) for target, payload in rows]
 
 
 def sample_items(key: str, payload: bytes) -> list[tuple[str, bytes]]:
-    """``(key, payload)`` of each message a received sample carries: the items of a bundle under
-    their own keys, or the sample itself. For subscribers outside the services (tools, tests):
-    raises :class:`~blepos.codec.DecodeError` for a bundle that cannot be read."""
+    """``(key, payload)`` of each message a received sample carries: the messages of a bundle under
+    their own keys (a Columns row as msgpack: its message, or the plain map of one that is not
+    valid), or the sample itself. For subscribers outside the services (tools, tests): raises
+    :class:`~blepos.codec.DecodeError` for a bundle that cannot be read."""
     head = bundle_head(key)
-    return [(key, payload)] if head is None else _bundle_items(head, payload)
+    if head is None:
+        return [(key, payload)]
+    rows = codec.read_bundle(payload, head.rstrip("/").rpartition("/")[2])
+    if rows and isinstance(rows[0], codec.ColumnRow):
+        return [(head + str(r.target_id), codec.encode(r.message) if r.message is not None
+                 else codec.encode_plain(r.raw)) for r in rows]
+    return [(head + t, p) for t, p in rows]
 
 
 @dataclass

@@ -32,20 +32,40 @@ from functools import lru_cache
 from typing import Any, Literal, NamedTuple, TypeVar
 
 import msgpack
+import numpy as np
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
-from .schemas import MAX_READINGS, ScanReading, ScanReport
+from .keys import valid_chunk, valid_chunks
+
+from .schemas import (
+    MAX_READINGS,
+    Bundle,
+    RSSI_MAX_DBM,
+    RSSI_MIN_DBM,
+    Columns,
+    DistanceGrid,
+    LosObservations,
+    Observations,
+    ScanReading,
+    ScanReport,
+    trusted,
+)
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
     "ENCODING_JSON",
     "ENCODING_MSGPACK",
+    "ColumnRow",
     "DecodeError",
     "RejectedReading",
     "decode",
+    "decode_columns",
     "decode_scan_partial",
     "detect_format",
     "encode",
+    "encode_columns",
+    "encode_plain",
+    "read_bundle",
     "format_validation_error",
 ]
 
@@ -182,6 +202,11 @@ def encode(model: BaseModel, encoding: str = ENCODING_MSGPACK) -> bytes:
         packer = _packer()
         return packer.pack(model.__dict__ if _plain(type(model)) else model.model_dump(mode="python"))
     raise ValueError(f"unknown encoding {encoding!r}; use {ENCODING_MSGPACK!r} or {ENCODING_JSON!r}")
+
+
+def encode_plain(obj: Any) -> bytes:
+    """msgpack of plain values (maps, tuples, strings, numbers, bytes), as a message's fields travel."""
+    return _packer().pack(obj)
 
 
 def _unpack(data: bytes) -> Any:
@@ -325,3 +350,162 @@ def decode_scan_partial(
     except ValidationError as exc:
         raise DecodeError("schema", format_validation_error(exc)) from exc
     return scan, tuple(rejected)
+
+
+# --------------------------------------------------------------------------- columns (bundles)
+
+_COLUMN_TYPES = {"obs": Observations, "los": LosObservations}
+
+
+def encode_columns(messages: list) -> bytes:
+    """Several Observations (or LosObservations, all on one ``distance_grid`` and ``model_version``)
+    as one :class:`~blepos.schemas.Columns` bundle, msgpack. Each message's values as they are: the
+    receiver gives back equal messages (:func:`decode_columns`)."""
+    if not messages:
+        raise ValueError("encode_columns takes at least one message")
+    kind = messages[0].key_kind
+    cls = _COLUMN_TYPES.get(kind)
+    if cls is None or any(type(m) is not cls for m in messages):
+        raise TypeError(f"encode_columns takes messages of one type, Observations or LosObservations; "
+                        f"got {sorted({type(m).__name__ for m in messages})}")
+    d = [m.__dict__ for m in messages]
+    cols: dict[str, Any] = {
+        "schema_version": 1, "kind": kind,
+        "target_ids": [x["target_id"] for x in d],
+        "t_s": np.array([x["t_s"] for x in d], "<f8").tobytes(),
+        "n_readings": np.array([len(x["anchor_ids"]) for x in d], "<u4").tobytes(),
+        "n_sources": np.array([len(x["source_ids"]) for x in d], "<u4").tobytes(),
+        "anchor_ids": [a for x in d for a in x["anchor_ids"]],
+        "rssi_dbm": np.array([v for x in d for v in x["rssi_dbm"]], "<f8").tobytes(),
+        "counts": np.array([v for x in d for v in x["counts"]], "<i8").tobytes(),
+        "range_m": np.array([v for x in d for v in x["range_m"]], "<f8").tobytes(),
+        "source_ids": [a for x in d for a in x["source_ids"]],
+    }
+    if kind == "los":
+        grid, version = d[0]["distance_grid"], d[0]["model_version"]
+        if any((x["distance_grid"] is not grid and x["distance_grid"] != grid) or x["model_version"] != version
+               for x in d):
+            raise ValueError("the los of one Columns bundle share one distance_grid and model_version")
+        cols.update(los_curves=b"".join(x["los_curves"] for x in d), distance_grid=grid.__dict__,
+                    model_version=version)
+    return _packer().pack(cols)
+
+
+class ColumnRow(NamedTuple):
+    """One row of a :class:`~blepos.schemas.Columns` bundle: the message, or why it is not one.
+
+    ``target_id`` as the bundle gave it (any type, for the rejection's key); ``message`` the
+    validated message or None; ``error`` the :class:`DecodeError` when it is None; ``raw`` the
+    row as the plain map its message would be made of (only for a row that went the slow way)."""
+
+    target_id: Any
+    message: Any
+    error: DecodeError | None
+    raw: dict | None
+
+
+@lru_cache(maxsize=4096)
+def _distinct_ids(ids: tuple[str, ...]) -> bool:
+    """Every id a valid chunk, none twice: a row's anchors (the same few sets again and again)."""
+    return valid_chunks(ids) and len(set(ids)) == len(ids)
+
+
+def _column(b: bytes, dtype: str, n: int, name: str) -> np.ndarray:
+    size = np.dtype(dtype).itemsize
+    if len(b) != n * size:
+        raise DecodeError("schema", f"column {name}: {len(b)} bytes for {n} values of {size}")
+    return np.frombuffer(b, dtype)
+
+
+def decode_columns(payload: Any, kind: str | None = None, *, max_bytes: int = DEFAULT_MAX_BYTES,
+                   fast: bool = True) -> list[ColumnRow]:
+    """The rows of a :class:`~blepos.schemas.Columns` bundle, each validated as its own message.
+
+    A bundle whose columns do not fit together (lengths, a kind other than ``kind``) raises
+    :class:`DecodeError`; a row that is not a valid message comes back with its error, and the
+    others are kept. Each column is checked in one numpy call; when anything fails there (or with
+    ``fast=False``) every row is built as a plain map and validated by pydantic as the message
+    alone would be, so a row is accepted or refused, with the same reason, either way.
+    """
+    data = _as_bytes(payload)
+    _check_size(data, max_bytes)
+    return _column_rows(_unpack(data), kind, fast)
+
+
+def read_bundle(payload: Any, kind: str | None = None, *,
+                max_bytes: int = DEFAULT_MAX_BYTES) -> list[ColumnRow] | list[tuple[str, bytes]]:
+    """A bundle of either form: the rows of a :class:`~blepos.schemas.Columns` bundle
+    (:func:`decode_columns`), or the ``(target id, message bytes)`` items of a
+    :class:`~blepos.schemas.Bundle` (the form blepos 0.2 wrote). Raises :class:`DecodeError`."""
+    data = _as_bytes(payload)
+    _check_size(data, max_bytes)
+    obj = _unpack(data)
+    if isinstance(obj, dict) and "items" in obj:
+        try:
+            return list(_adapter(Bundle).validate_python(obj, strict=True).items)
+        except ValidationError as exc:
+            raise DecodeError("schema", format_validation_error(exc)) from exc
+    return _column_rows(obj, kind, True)
+
+
+def _column_rows(obj: Any, kind: str | None, fast: bool) -> list[ColumnRow]:
+    try:
+        c = _adapter(Columns).validate_python(obj, strict=True)
+    except ValidationError as exc:
+        raise DecodeError("schema", format_validation_error(exc)) from exc
+    if kind is not None and c.kind != kind:
+        raise DecodeError("schema", f"a bundle of {c.kind} on a {kind} key")
+    cls = _COLUMN_TYPES[c.kind]
+    los = c.kind == "los"
+    T = len(c.target_ids)
+    t_s = _column(c.t_s, "<f8", T, "t_s")
+    nk = _column(c.n_readings, "<u4", T, "n_readings").astype(np.int64)
+    ns = _column(c.n_sources, "<u4", T, "n_sources").astype(np.int64)
+    K, S = int(nk.sum()), int(ns.sum())
+    if len(c.anchor_ids) != K or len(c.source_ids) != S:
+        raise DecodeError("schema", f"{len(c.anchor_ids)} anchor_ids and {len(c.source_ids)} source_ids "
+                                    f"for rows of {K} readings and {S} sources")
+    rssi = _column(c.rssi_dbm, "<f8", K, "rssi_dbm")
+    counts = _column(c.counts, "<i8", K, "counts")
+    rng = _column(c.range_m, "<f8", K, "range_m")
+    n = 0
+    if los:
+        if c.los_curves is None or c.distance_grid is None or c.model_version is None:
+            raise DecodeError("schema", "a bundle of los needs los_curves, distance_grid and model_version")
+        n = c.distance_grid.n
+        if len(c.los_curves) != 2 * K * n:
+            raise DecodeError("schema", f"los_curves of {len(c.los_curves)} bytes for {K} curves of {n}")
+    elif c.los_curves is not None or c.distance_grid is not None or c.model_version is not None:
+        raise DecodeError("schema", "los_curves, distance_grid and model_version belong to los bundles")
+    ends = np.cumsum(nk).tolist()
+    s_ends = np.cumsum(ns).tolist()
+    t_l, r_l, c_l, z_l = t_s.tolist(), rssi.tolist(), counts.tolist(), rng.tolist()
+    ok = fast and bool(
+        np.all(np.isfinite(t_s) & (t_s >= 0.0)) and np.all(nk <= MAX_READINGS) and np.all(ns <= MAX_READINGS)
+        and np.all((rssi >= RSSI_MIN_DBM) & (rssi <= RSSI_MAX_DBM)) and np.all(counts >= 1)
+        and np.all(np.isfinite(rng) & (rng > 0.0)))
+    grid, version = c.distance_grid, c.model_version
+    ok = ok and (not los or valid_chunk(version))
+    anchors, sources, blob = c.anchor_ids, c.source_ids, c.los_curves
+    rows: list[ColumnRow] = []
+    lo = s_lo = 0
+    for i, tid in enumerate(c.target_ids):
+        hi, s_hi = ends[i], s_ends[i]
+        a, src = anchors[lo:hi], sources[s_lo:s_hi]
+        fields = {"schema_version": 1, "target_id": tid, "t_s": t_l[i], "anchor_ids": a,
+                  "rssi_dbm": tuple(r_l[lo:hi]), "counts": tuple(c_l[lo:hi]), "range_m": tuple(z_l[lo:hi]),
+                  "source_ids": src}
+        if los:
+            fields["los_curves"] = blob[2 * lo * n:2 * hi * n]
+            fields["distance_grid"] = grid
+            fields["model_version"] = version
+        if ok and valid_chunk(tid) and _distinct_ids(a) and valid_chunks(src):
+            rows.append(ColumnRow(tid, trusted(cls, fields), None, None))
+        else:
+            raw = {**fields, "distance_grid": grid.__dict__} if los else fields
+            try:
+                rows.append(ColumnRow(tid, _adapter(cls).validate_python(raw, strict=True), None, raw))
+            except ValidationError as exc:
+                rows.append(ColumnRow(tid, None, DecodeError("schema", format_validation_error(exc)), raw))
+        lo, s_lo = hi, s_hi
+    return rows

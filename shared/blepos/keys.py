@@ -15,12 +15,12 @@ key                                    builder             payload
 ``{p}/{site}/alive/{service}/{id}``    ``Keys.alive``      liveliness token
 ``{p}/{site}/health/{anchor}``         ``Keys.health``     BeaconHealth
 ``{p}/{site}/stats/{service}/{id}``    ``Keys.stats``      ServiceStats (queryable)
-``{p}/{site}/obs/bundle/{id}``         ``Keys.bundle``     Bundle of Observations
-``{p}/{site}/los/bundle/{id}``         ``Keys.bundle``     Bundle of LosObservations
+``{p}/{site}/obs/bundle/{id}``         ``Keys.bundle``     Columns of Observations
+``{p}/{site}/los/bundle/{id}``         ``Keys.bundle``     Columns of LosObservations
 =====================================  ==================  ====================
 
 A *bundle* carries the obs (or los) that one call of a service's handler made,
-for many targets, in one Zenoh put (:class:`blepos.schemas.Bundle`; see
+for many targets, in one Zenoh put (:class:`blepos.schemas.Columns`; see
 :mod:`blepos.bus`). Its key has one chunk more than a target's, so it cannot be
 mistaken for one (a target may be called ``bundle``), and ``obs/**`` matches
 both: subscriptions and access rules written for ``obs/**`` cover bundles.
@@ -55,6 +55,7 @@ __all__ = [
     "check_chunks",
     "chunk_problem",
     "valid_chunk",
+    "valid_chunks",
 ]
 
 DEFAULT_PREFIX = "blepos"
@@ -119,7 +120,7 @@ def chunk_problem(s: object) -> str | None:
 
 def valid_chunk(s: object) -> bool:
     """True when ``s`` can be used as one Zenoh key chunk (rule in :func:`chunk_problem`)."""
-    return chunk_problem(s) is None
+    return (s.__class__ is str and _valid_str(s)) or chunk_problem(s) is None
 
 
 @functools.lru_cache(maxsize=8192)
@@ -159,6 +160,11 @@ def check_chunks(ids: tuple[str, ...]) -> tuple[str, ...]:
         if problem is not None:
             raise ValueError(f"invalid id {s!r} at index {i}: {problem}")
     return ids
+
+
+def valid_chunks(ids: tuple[str, ...]) -> bool:
+    """True when every id of the tuple ``ids`` is a valid chunk (cached by the tuple, as :func:`check_chunks`)."""
+    return _valid_tuple(ids)
 
 
 KeyChunks = Annotated[tuple[str, ...], AfterValidator(check_chunks)]

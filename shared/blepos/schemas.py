@@ -18,7 +18,7 @@ and readings always name the anchor.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
@@ -37,6 +37,7 @@ __all__ = [
     "BeaconHealth",
     "Bundle",
     "CalibBatch",
+    "Columns",
     "CalibReading",
     "ClassifierModelInfo",
     "DistanceGrid",
@@ -54,6 +55,7 @@ __all__ = [
     "ScanReading",
     "ScanReport",
     "quantise_curves",
+    "trusted",
 ]
 
 RSSI_MIN_DBM = -127.0
@@ -89,6 +91,9 @@ RssiDbm = Annotated[
 TimeS = Annotated[float, Field(ge=0.0, description="time, s (unix epoch or session epoch, one clock per site)")]
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 Version = Annotated[KeyChunk, Field(description="model version label (a key chunk)")]
+
+
+M = TypeVar("M", bound=BaseModel)
 
 
 class _Frozen(BaseModel):
@@ -241,6 +246,26 @@ class _PerAnchor(Message):
 
     def key_id(self) -> tuple[str, ...]:
         return (self.target_id,)
+
+
+_new = object.__new__
+_set = object.__setattr__
+
+
+def trusted(cls: type[M], fields: dict[str, Any]) -> M:
+    """A message of ``cls`` from ``fields`` (every field, by name) without validating them, in a fifth
+    of ``model_construct``'s time: for values its maker already holds to the schema (a service's own
+    output from validated input). Whoever receives it validates it as any message
+    (:func:`blepos.codec.decode`, :func:`blepos.codec.decode_columns`)."""
+    names = cls.model_fields.keys()
+    if fields.keys() != names:
+        raise TypeError(f"trusted {cls.__name__}: fields {sorted(fields)} are not {sorted(names)}")
+    m = _new(cls)
+    _set(m, "__dict__", fields)
+    _set(m, "__pydantic_fields_set__", set(names))
+    _set(m, "__pydantic_extra__", None)
+    _set(m, "__pydantic_private__", None)
+    return m
 
 
 class Observations(_PerAnchor):
@@ -405,6 +430,36 @@ class Bundle(_Frozen):
     items: tuple[tuple[KeyChunk, bytes], ...] = Field(
         min_length=1, max_length=MAX_BUNDLE_ITEMS,
         description="(target id, the message as published alone on {kind}/{target}) per target")
+
+
+class Columns(_Frozen):
+    """The obs (or los) of several targets as columns, in one Zenoh put on ``{kind}/bundle/{instance}``.
+
+    What :class:`Bundle` carries as one message per target, this carries as arrays: row ``i`` is
+    target ``target_ids[i]``, whose ``n_readings[i]`` readings come next in the per-reading
+    columns and whose ``n_sources[i]`` sources come next in ``source_ids``. Numbers travel as
+    little-endian binary (float64; uint32 counts of rows, int64 ``counts``), the LOS curves of
+    every reading in one blob, on the one ``distance_grid`` and ``model_version`` of the bundle.
+    A receiver checks each column in one numpy call instead of one message at a time
+    (:func:`blepos.codec.decode_columns`), and every row must hold what its message would alone
+    on ``{kind}/{target}``; a row that does not is rejected with its reason, the others kept.
+    Bundles travel as msgpack only (docs/protocol.md, section "Bundle").
+    """
+
+    schema_version: Literal[1] = 1
+    kind: Literal["obs", "los"]
+    target_ids: tuple[str, ...] = Field(min_length=1, max_length=MAX_BUNDLE_ITEMS)
+    t_s: bytes = Field(description="float64 per row")
+    n_readings: bytes = Field(description="uint32 per row")
+    n_sources: bytes = Field(description="uint32 per row")
+    anchor_ids: tuple[str, ...] = Field(max_length=MAX_BUNDLE_ITEMS * MAX_READINGS)
+    rssi_dbm: bytes = Field(description="float64 per reading")
+    counts: bytes = Field(description="int64 per reading")
+    range_m: bytes = Field(description="float64 per reading")
+    source_ids: tuple[str, ...] = Field(max_length=MAX_BUNDLE_ITEMS * MAX_READINGS)
+    los_curves: bytes | None = Field(default=None, description="los: uint16 per reading and grid point")
+    distance_grid: DistanceGrid | None = None
+    model_version: str | None = None
 
 
 # --------------------------------------------------------------------------- pose
