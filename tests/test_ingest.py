@@ -112,6 +112,28 @@ def test_receiver_scan_median_count_range():
     assert codec.decode(Observations, codec.encode(o)) == o
 
 
+@hsettings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["b1", "b2", "b3"]),
+                          st.one_of(st.integers(-127, 20), st.floats(-127.0, 20.0))), min_size=1, max_size=8))
+def test_each_scan_is_one_obs_of_medians_counts_and_ranges(rs):
+    """Window 0 (each scan its own obs; ingest takes a shortcut when every anchor is heard once): the
+    obs against the aggregate computed here, and valid as the schema wants it (ingest does not
+    validate what it makes; the classifier does)."""
+    site = receiver_site()
+    h = make(site)
+    obs, errs = run(h, [scan_msg(h, "phone1", 0, 1000.0, rs)])
+    assert errs == []
+    (o,) = obs
+    anchors = sorted({a for a, _ in rs})
+    med = {a: float(statistics.median([r for b, r in rs if b == a])) for a in anchors}
+    assert o.anchor_ids == tuple(anchors) and o.rssi_dbm == tuple(med[a] for a in anchors)
+    assert o.counts == tuple(sum(b == a for b, _ in rs) for a in anchors)
+    assert o.range_m == pytest.approx([ref_range(site.pathloss_for(a), med[a]) for a in anchors], rel=1e-12)
+    assert o.source_ids == ("phone1",) and o.t_s == 1000.0 and type(o.t_s) is float
+    assert codec.decode(Observations, codec.encode(o)) == o
+    assert_balanced(h, obs)
+
+
 def test_range_clipped_at_1000_m():
     site = receiver_site(pathloss=PathLossParams(a_dbm=-40.0, gamma=0.5, d0_m=1.0))
     h = make(site)

@@ -46,6 +46,7 @@ import logging
 import math
 import statistics
 from array import array
+from operator import itemgetter
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple
@@ -83,6 +84,7 @@ RANGE_MIN_M = 0.05
 RANGE_MAX_M = 1000.0
 RANGE_CACHE_MAX = 65_536  # (anchor, rssi) ranges kept (about 10 MB at most); cleared when full
 _DETAIL_ITEMS = 5  # bad readings named in one ErrorReport's detail
+_first = itemgetter(0)
 
 
 class IngestSettings(BusSettings):
@@ -510,13 +512,9 @@ class IngestHandler:
         if last is not None and t_s < last:
             # behind the target's last obs: never lost, sent on its own
             self.late += 1
-            w = _Window(t_s, t_s, t_s)
-            w.add(t_s, source, items)
-            return self._emit(target, w)
+            return self._emit_scan(target, t_s, source, items)
         if self.window_s <= 0.0:
-            w = _Window(t_s, t_s, t_s)
-            w.add(t_s, source, items)
-            return self._emit(target, w)
+            return self._emit_scan(target, t_s, source, items)
         out: list[Outgoing] = []
         w = self._windows.get(target)
         if w is not None and t_s >= w.t_end:
@@ -563,26 +561,55 @@ class IngestHandler:
             medians = [float(v[0]) if len(v) == 1 else float(statistics.median(v))
                        for v in (w.rssi[a] for a in anchors)]
             counts = [len(w.rssi[a]) for a in anchors]
-            ranges = self._ranges(anchors, medians)
-            out = []
-            for lo in range(0, len(anchors), MAX_READINGS):
-                part = slice(lo, lo + MAX_READINGS)
-                sources = dict.fromkeys(s for a in anchors[part] for s in w.sources[a])
-                # not validated again (the classifier validates what it receives): the target and
-                # the anchors are ids of validated scans, each anchor once (the window's keys), the
-                # medians of valid RSSI, the counts >= 1, the ranges clipped, t_s a scan's
-                obs = trusted(Observations, {
-                    "schema_version": 1, "target_id": target, "t_s": float(w.t_last), "anchor_ids": tuple(anchors[part]),
-                    "rssi_dbm": tuple(medians[part]), "counts": tuple(counts[part]),
-                    "range_m": tuple(ranges[part]), "source_ids": tuple(sources)})
-                out.append(Outgoing(obs.key_expr(self.keys), obs))
+            sources = [tuple(dict.fromkeys(s for a in anchors[lo:lo + MAX_READINGS] for s in w.sources[a]))
+                       for lo in range(0, len(anchors), MAX_READINGS)]
+            out = self._obs(target, w.t_last, anchors, medians, counts, sources)
         except Exception as exc:  # noqa: BLE001 - counted as dropped: a bug, not bad input
-            log.exception("ingest could not build obs", extra={"event": "internal_error", "target": target})
-            self.readings_dropped_internal += w.n
-            return [self._reject("internal", f"obs for {target!r}: {type(exc).__name__}: {exc}", "",
-                                 count=w.n)]
+            return self._dropped(target, w.n, exc)
+        return self._emitted(target, w.t_last, out)
+
+    def _emit_scan(self, target: str, t_s: float, source: str, items: list[tuple[str, float]]) -> list[Outgoing]:
+        """The one obs of one scan's readings of ``target`` (window 0, or behind its last obs): what
+        :meth:`_emit` makes of a window holding only them, without building one when each anchor is
+        heard once (each reading its own median, count 1), which is nearly always so."""
+        if len(items) > MAX_READINGS or len({a for a, _ in items}) != len(items):
+            w = _Window(t_s, t_s, t_s)
+            w.add(t_s, source, items)
+            return self._emit(target, w)
+        try:
+            items = sorted(items, key=_first)
+            out = self._obs(target, t_s, [a for a, _ in items], [float(r) for _, r in items], [1] * len(items),
+                            [(source,)])
+        except Exception as exc:  # noqa: BLE001 - counted as dropped: a bug, not bad input
+            return self._dropped(target, len(items), exc)
+        return self._emitted(target, t_s, out)
+
+    def _obs(self, target: str, t_s: float, anchors: list[str], medians: list[float], counts: list[int],
+             sources: list[tuple[str, ...]]) -> list[Outgoing]:
+        """The obs of one target's aggregated readings, MAX_READINGS anchors each (``sources``: one
+        tuple of source ids per part)."""
+        ranges = self._ranges(anchors, medians)
+        out = []
+        for part_sources, lo in zip(sources, range(0, len(anchors), MAX_READINGS)):
+            part = slice(lo, lo + MAX_READINGS)
+            # not validated again (the classifier validates what it receives): the target and
+            # the anchors are ids of validated scans, each anchor once (the window's keys), the
+            # medians of valid RSSI, the counts >= 1, the ranges clipped, t_s a scan's
+            obs = trusted(Observations, {
+                "schema_version": 1, "target_id": target, "t_s": float(t_s), "anchor_ids": tuple(anchors[part]),
+                "rssi_dbm": tuple(medians[part]), "counts": tuple(counts[part]),
+                "range_m": tuple(ranges[part]), "source_ids": part_sources})
+            out.append(Outgoing(obs.key_expr(self.keys), obs))
+        return out
+
+    def _dropped(self, target: str, n: int, exc: Exception) -> list[Outgoing]:
+        log.error("ingest could not build obs", exc_info=exc, extra={"event": "internal_error", "target": target})
+        self.readings_dropped_internal += n
+        return [self._reject("internal", f"obs for {target!r}: {type(exc).__name__}: {exc}", "", count=n)]
+
+    def _emitted(self, target: str, t_s: float, out: list[Outgoing]) -> list[Outgoing]:
         self.obs_published += len(out)
-        self._last_emitted[target] = max(w.t_last, self._last_emitted.get(target, -math.inf))
+        self._last_emitted[target] = max(t_s, self._last_emitted.get(target, -math.inf))
         self._last_emitted.move_to_end(target)
         while len(self._last_emitted) > self.settings.max_sources:
             self._last_emitted.popitem(last=False)

@@ -18,6 +18,7 @@ and readings always name the anchor.
 
 from __future__ import annotations
 
+import functools
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import numpy as np
@@ -252,12 +253,17 @@ _new = object.__new__
 _set = object.__setattr__
 
 
+@functools.lru_cache(maxsize=None)
+def _field_names(cls: type[BaseModel]) -> frozenset[str]:
+    return frozenset(cls.model_fields)
+
+
 def trusted(cls: type[M], fields: dict[str, Any]) -> M:
     """A message of ``cls`` from ``fields`` (every field, by name) without validating them, in a fifth
     of ``model_construct``'s time: for values its maker already holds to the schema (a service's own
     output from validated input). Whoever receives it validates it as any message
     (:func:`blepos.codec.decode`, :func:`blepos.codec.decode_columns`)."""
-    names = cls.model_fields.keys()
+    names = _field_names(cls)
     if fields.keys() != names:
         raise TypeError(f"trusted {cls.__name__}: fields {sorted(fields)} are not {sorted(names)}")
     m = _new(cls)
