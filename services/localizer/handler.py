@@ -55,6 +55,7 @@ from blepos.bus import (
     Outgoing,
     Rejections,
     decode_incoming,
+    incoming_error,
     peek_incoming_t_s,
     unbundle,
 )
@@ -146,9 +147,7 @@ class _RawObs:
 
     target_id: str
     t_s: float
-    payload: bytes
-    encoding: str
-    key: str
+    item: Incoming  # as received: a payload, or a bundle's row
 
 
 class _RecentTimes:
@@ -372,7 +371,7 @@ class LocalizerHandler:
                 kind, rest = self.keys.parse(item.key)
             except KeyParseError as exc:
                 # a bundle's row without a usable target id comes on the bundle's key, with its reason
-                why = item.error if item.error is not None else codec.DecodeError("schema", str(exc))
+                why = incoming_error(item) or codec.DecodeError("schema", str(exc))
                 out.append(self.rejections.reject(why.reason_code, why.detail, item.key, now_s))
                 continue
             if kind == "los":
@@ -480,10 +479,7 @@ class LocalizerHandler:
         if t_s in st.recent_t:  # its los came first
             self.n["obs_superseded"] += 1
         else:
-            # a bundle's row comes validated (its target checked against the key too): kept as it is
-            kept = item.message if item.message is not None else _RawObs(target_id, t_s, item.payload,
-                                                                         item.encoding, item.key)
-            st.pending_obs.append((kept, item.t_recv_s))
+            st.pending_obs.append((_RawObs(target_id, t_s, item), item.t_recv_s))
             self._pending_order.append((item.t_recv_s, target_id))
         return True
 
@@ -492,13 +488,14 @@ class LocalizerHandler:
         obs, tr = pending
         if isinstance(obs, _RawObs):
             try:
-                msg = codec.decode(Observations, obs.payload, obs.encoding)
+                msg = decode_incoming(Observations, obs.item)
             except codec.DecodeError as exc:
-                self._late_rejections.append(self.rejections.reject(exc.reason_code, exc.detail, obs.key,
+                self._late_rejections.append(self.rejections.reject(exc.reason_code, exc.detail, obs.item.key,
                                                                     self._now_s))
                 return
             if msg.target_id != obs.target_id:
-                self._late_rejections.append(self._mismatch(obs.target_id, msg.target_id, obs.key, self._now_s))
+                self._late_rejections.append(self._mismatch(obs.target_id, msg.target_id, obs.item.key,
+                                                            self._now_s))
                 return
             obs = msg
         e = self._epoch(obs, st)

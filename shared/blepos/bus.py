@@ -33,7 +33,7 @@ from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import zenoh
 
@@ -113,42 +113,49 @@ LIVELINESS_DELETE = "blepos/liveliness-delete"
 """``Incoming.encoding`` of a liveliness token that went away."""
 
 
-@dataclass(frozen=True)
-class Incoming:
+class Incoming(NamedTuple):
     """A received sample, copied out of Zenoh.
 
     ``t_recv_s``: when the worker took it from Zenoh's channel (the default intake, at most one
     batch interval and one handler call after it arrived) or when the callback queued it.
+    A named tuple: one is made for every sample and every bundle row, in a third of a frozen
+    dataclass's time.
     """
 
     key: str
     payload: bytes
     encoding: str
     t_recv_s: float
-    message: Any = None
-    """A row of a :class:`~blepos.schemas.Columns` bundle: its message, validated (``payload`` empty)."""
-    error: codec.DecodeError | None = None
-    """A row of a Columns bundle that is not a valid message: why (``payload`` empty)."""
+    row: Any = None
+    """Row ``i`` of a :class:`~blepos.schemas.Columns` bundle, ``(codec.ColumnRows, i)``, built when
+    read (:func:`decode_incoming`; ``payload`` is empty)."""
 
 
 def decode_incoming(tp: type, inc: Incoming) -> Any:
-    """The ``tp`` message ``inc`` carries: a bundle row's (validated when the bundle was read), or its
-    payload decoded (:func:`blepos.codec.decode`). Raises :class:`~blepos.codec.DecodeError`."""
-    if inc.error is not None:
-        raise inc.error
-    m = inc.message
-    if m is None:
+    """The ``tp`` message ``inc`` carries: a bundle row's (built and checked now), or its payload
+    decoded (:func:`blepos.codec.decode`). Raises :class:`~blepos.codec.DecodeError`."""
+    if inc.row is None:
         return codec.decode(tp, inc.payload, inc.encoding)
-    if type(m) is not tp:
-        raise codec.DecodeError("schema", f"a {type(m).__name__} where a {tp.__name__} belongs")
-    return m
+    rows, i = inc.row
+    r = rows.row(i)
+    if r.error is not None:
+        raise r.error
+    if type(r.message) is not tp:
+        raise codec.DecodeError("schema", f"a {type(r.message).__name__} where a {tp.__name__} belongs")
+    return r.message
+
+
+def incoming_error(inc: Incoming) -> codec.DecodeError | None:
+    """Why the bundle row ``inc`` carries is not a valid message (None: it is, or ``inc`` is no row)."""
+    return None if inc.row is None else inc.row[0].row(inc.row[1]).error
 
 
 def peek_incoming_t_s(inc: Incoming) -> float | None:
     """``t_s`` of what ``inc`` carries without decoding it (:func:`blepos.codec.peek_t_s`), or None."""
-    if inc.message is not None:
-        return inc.message.t_s
-    return None if inc.error is not None else codec.peek_t_s(inc.payload, inc.encoding)
+    if inc.row is None:
+        return codec.peek_t_s(inc.payload, inc.encoding)
+    rows, i = inc.row
+    return rows.t_s_of(i)
 
 
 @dataclass
@@ -257,14 +264,14 @@ def unbundle(batch: list[Incoming], keys: Keys) -> tuple[list[Incoming], list[tu
     """``batch`` with every bundle replaced by its messages, each an :class:`Incoming` as if it had
     come alone on ``{kind}/{target}`` (the bundle's receive time), in order; and the bundles that
     could not be read, with the reason (to reject). A row of a :class:`~blepos.schemas.Columns`
-    bundle carries its message, validated (``Incoming.message``), or why it is none
-    (``Incoming.error``; :func:`decode_incoming` raises it); an item of a
-    :class:`~blepos.schemas.Bundle` carries its bytes. A batch without bundles is returned as it is."""
+    bundle is built when read (``Incoming.row``, :func:`decode_incoming`: its message, or the
+    reason it is none); an item of a :class:`~blepos.schemas.Bundle` carries its bytes. A batch
+    without bundles is returned as it is."""
     items: list[Incoming] | None = None
     bad: list[tuple[Incoming, codec.DecodeError]] = []
     for n, inc in enumerate(batch):
         # a row already taken apart that had no target id to put in a key keeps the bundle's key
-        kind = keys.bundle_kind(inc.key) if inc.error is None else None
+        kind = keys.bundle_kind(inc.key) if inc.row is None else None
         if kind is None:
             if items is not None:
                 items.append(inc)
@@ -282,9 +289,10 @@ def _bundle_incoming(head: str, kind: str, inc: Incoming) -> list[Incoming]:
     # a bundle is msgpack whatever encoding it came with (JSON has no bytes)
     rows = codec.read_bundle(inc.payload, kind)
     t, m = inc.t_recv_s, codec.ENCODING_MSGPACK
-    if rows and isinstance(rows[0], codec.ColumnRow):
-        return [Incoming(head + r.target_id if r.message is not None or valid_chunk(r.target_id) else inc.key,
-                         b"", m, t, r.message, r.error) for r in rows]
+    if isinstance(rows, codec.ColumnRows):
+        # a row whose target id cannot be in a key comes on the bundle's key (and is refused when read)
+        return [Incoming(head + tid if valid_chunk(tid) else inc.key, b"", m, t, (rows, i))
+                for i, tid in enumerate(rows.target_ids)]
     return [Incoming(head + target, payload, m, t) for target, payload in rows]
 
 
@@ -297,9 +305,13 @@ def sample_items(key: str, payload: bytes) -> list[tuple[str, bytes]]:
     if head is None:
         return [(key, payload)]
     rows = codec.read_bundle(payload, head.rstrip("/").rpartition("/")[2])
-    if rows and isinstance(rows[0], codec.ColumnRow):
-        return [(head + str(r.target_id), codec.encode(r.message) if r.message is not None
-                 else codec.encode_plain(r.raw)) for r in rows]
+    if isinstance(rows, codec.ColumnRows):
+        out = []
+        for i in range(len(rows)):
+            r = rows.row(i)
+            out.append((head + str(r.target_id),
+                        codec.encode(r.message) if r.message is not None else codec.encode_plain(r.raw)))
+        return out
     return [(head + t, p) for t, p in rows]
 
 

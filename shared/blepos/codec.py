@@ -56,6 +56,7 @@ __all__ = [
     "ENCODING_JSON",
     "ENCODING_MSGPACK",
     "ColumnRow",
+    "ColumnRows",
     "DecodeError",
     "RejectedReading",
     "decode",
@@ -424,18 +425,19 @@ def decode_columns(payload: Any, kind: str | None = None, *, max_bytes: int = DE
     A bundle whose columns do not fit together (lengths, a kind other than ``kind``) raises
     :class:`DecodeError`; a row that is not a valid message comes back with its error, and the
     others are kept. Each column is checked in one numpy call; when anything fails there (or with
-    ``fast=False``) every row is built as a plain map and validated by pydantic as the message
-    alone would be, so a row is accepted or refused, with the same reason, either way.
+    ``fast=False``) a row is built as a plain map and validated by pydantic as the message alone
+    would be, so a row is accepted or refused, with the same reason, either way.
     """
     data = _as_bytes(payload)
     _check_size(data, max_bytes)
-    return _column_rows(_unpack(data), kind, fast)
+    rows = ColumnRows(_unpack(data), kind, fast)
+    return [rows.row(i) for i in range(len(rows))]
 
 
 def read_bundle(payload: Any, kind: str | None = None, *,
-                max_bytes: int = DEFAULT_MAX_BYTES) -> list[ColumnRow] | list[tuple[str, bytes]]:
-    """A bundle of either form: the rows of a :class:`~blepos.schemas.Columns` bundle
-    (:func:`decode_columns`), or the ``(target id, message bytes)`` items of a
+                max_bytes: int = DEFAULT_MAX_BYTES) -> ColumnRows | list[tuple[str, bytes]]:
+    """A bundle of either form: a :class:`~blepos.schemas.Columns` bundle, its columns checked and its
+    rows built when asked (:class:`ColumnRows`), or the ``(target id, message bytes)`` items of a
     :class:`~blepos.schemas.Bundle` (the form blepos 0.2 wrote). Raises :class:`DecodeError`."""
     data = _as_bytes(payload)
     _check_size(data, max_bytes)
@@ -445,67 +447,80 @@ def read_bundle(payload: Any, kind: str | None = None, *,
             return list(_adapter(Bundle).validate_python(obj, strict=True).items)
         except ValidationError as exc:
             raise DecodeError("schema", format_validation_error(exc)) from exc
-    return _column_rows(obj, kind, True)
+    return ColumnRows(obj, kind, True)
 
 
-def _column_rows(obj: Any, kind: str | None, fast: bool) -> list[ColumnRow]:
-    try:
-        c = _adapter(Columns).validate_python(obj, strict=True)
-    except ValidationError as exc:
-        raise DecodeError("schema", format_validation_error(exc)) from exc
-    if kind is not None and c.kind != kind:
-        raise DecodeError("schema", f"a bundle of {c.kind} on a {kind} key")
-    cls = _COLUMN_TYPES[c.kind]
-    los = c.kind == "los"
-    T = len(c.target_ids)
-    t_s = _column(c.t_s, "<f8", T, "t_s")
-    nk = _column(c.n_readings, "<u4", T, "n_readings").astype(np.int64)
-    ns = _column(c.n_sources, "<u4", T, "n_sources").astype(np.int64)
-    K, S = int(nk.sum()), int(ns.sum())
-    if len(c.anchor_ids) != K or len(c.source_ids) != S:
-        raise DecodeError("schema", f"{len(c.anchor_ids)} anchor_ids and {len(c.source_ids)} source_ids "
-                                    f"for rows of {K} readings and {S} sources")
-    rssi = _column(c.rssi_dbm, "<f8", K, "rssi_dbm")
-    counts = _column(c.counts, "<i8", K, "counts")
-    rng = _column(c.range_m, "<f8", K, "range_m")
-    n = 0
-    if los:
-        if c.los_curves is None or c.distance_grid is None or c.model_version is None:
-            raise DecodeError("schema", "a bundle of los needs los_curves, distance_grid and model_version")
-        n = c.distance_grid.n
-        if len(c.los_curves) != 2 * K * n:
-            raise DecodeError("schema", f"los_curves of {len(c.los_curves)} bytes for {K} curves of {n}")
-    elif c.los_curves is not None or c.distance_grid is not None or c.model_version is not None:
-        raise DecodeError("schema", "los_curves, distance_grid and model_version belong to los bundles")
-    ends = np.cumsum(nk).tolist()
-    s_ends = np.cumsum(ns).tolist()
-    t_l, r_l, c_l, z_l = t_s.tolist(), rssi.tolist(), counts.tolist(), rng.tolist()
-    ok = fast and bool(
-        np.all(np.isfinite(t_s) & (t_s >= 0.0)) and np.all(nk <= MAX_READINGS) and np.all(ns <= MAX_READINGS)
-        and np.all((rssi >= RSSI_MIN_DBM) & (rssi <= RSSI_MAX_DBM)) and np.all(counts >= 1)
-        and np.all(np.isfinite(rng) & (rng > 0.0)))
-    grid, version = c.distance_grid, c.model_version
-    ok = ok and (not los or valid_chunk(version))
-    anchors, sources, blob = c.anchor_ids, c.source_ids, c.los_curves
-    rows: list[ColumnRow] = []
-    lo = s_lo = 0
-    for i, tid in enumerate(c.target_ids):
-        hi, s_hi = ends[i], s_ends[i]
-        a, src = anchors[lo:hi], sources[s_lo:s_hi]
-        fields = {"schema_version": 1, "target_id": tid, "t_s": t_l[i], "anchor_ids": a,
+class ColumnRows:
+    """The rows of one :class:`~blepos.schemas.Columns` bundle: its columns checked together at once
+    (raises :class:`DecodeError` when they do not fit), each row's message built when asked
+    (:meth:`row`), so a receiver that skips a row (another localizer's target, an obs twin it
+    does not need) pays little for it."""
+
+    def __init__(self, obj: Any, kind: str | None = None, fast: bool = True) -> None:
+        try:
+            c = _adapter(Columns).validate_python(obj, strict=True)
+        except ValidationError as exc:
+            raise DecodeError("schema", format_validation_error(exc)) from exc
+        if kind is not None and c.kind != kind:
+            raise DecodeError("schema", f"a bundle of {c.kind} on a {kind} key")
+        los = c.kind == "los"
+        T = len(c.target_ids)
+        t_s = _column(c.t_s, "<f8", T, "t_s")
+        nk = _column(c.n_readings, "<u4", T, "n_readings").astype(np.int64)
+        ns = _column(c.n_sources, "<u4", T, "n_sources").astype(np.int64)
+        K, S = int(nk.sum()), int(ns.sum())
+        if len(c.anchor_ids) != K or len(c.source_ids) != S:
+            raise DecodeError("schema", f"{len(c.anchor_ids)} anchor_ids and {len(c.source_ids)} source_ids "
+                                        f"for rows of {K} readings and {S} sources")
+        rssi = _column(c.rssi_dbm, "<f8", K, "rssi_dbm")
+        counts = _column(c.counts, "<i8", K, "counts")
+        rng = _column(c.range_m, "<f8", K, "range_m")
+        self.n = 0
+        if los:
+            if c.los_curves is None or c.distance_grid is None or c.model_version is None:
+                raise DecodeError("schema", "a bundle of los needs los_curves, distance_grid and model_version")
+            self.n = c.distance_grid.n
+            if len(c.los_curves) != 2 * K * self.n:
+                raise DecodeError("schema", f"los_curves of {len(c.los_curves)} bytes for {K} curves of {self.n}")
+        elif c.los_curves is not None or c.distance_grid is not None or c.model_version is not None:
+            raise DecodeError("schema", "los_curves, distance_grid and model_version belong to los bundles")
+        self.c, self.los, self.cls = c, los, _COLUMN_TYPES[c.kind]
+        self.target_ids = c.target_ids
+        self.ends = [0, *np.cumsum(nk).tolist()]
+        self.s_ends = [0, *np.cumsum(ns).tolist()]
+        self.t_s = t_s.tolist()
+        self.cols = (rssi.tolist(), counts.tolist(), rng.tolist())
+        # the columns hold the schema's bounds (NaN fails every comparison): rows need only their ids checked
+        self.ok = fast and bool(
+            np.all(np.isfinite(t_s) & (t_s >= 0.0)) and np.all(nk <= MAX_READINGS) and np.all(ns <= MAX_READINGS)
+            and np.all((rssi >= RSSI_MIN_DBM) & (rssi <= RSSI_MAX_DBM)) and np.all(counts >= 1)
+            and np.all(np.isfinite(rng) & (rng > 0.0))) and (not los or valid_chunk(c.model_version))
+
+    def __len__(self) -> int:
+        return len(self.target_ids)
+
+    def t_s_of(self, i: int) -> float | None:
+        """Row ``i``'s ``t_s`` without building it, when it is a valid time; else None."""
+        t = self.t_s[i]
+        return t if 0.0 <= t < math.inf else None
+
+    def row(self, i: int) -> ColumnRow:
+        """Row ``i`` as its message, or the reason it is none."""
+        c, lo, hi = self.c, self.ends[i], self.ends[i + 1]
+        r_l, c_l, z_l = self.cols
+        tid, a, src = c.target_ids[i], c.anchor_ids[lo:hi], c.source_ids[self.s_ends[i]:self.s_ends[i + 1]]
+        fields = {"schema_version": 1, "target_id": tid, "t_s": self.t_s[i], "anchor_ids": a,
                   "rssi_dbm": tuple(r_l[lo:hi]), "counts": tuple(c_l[lo:hi]), "range_m": tuple(z_l[lo:hi]),
                   "source_ids": src}
-        if los:
-            fields["los_curves"] = blob[2 * lo * n:2 * hi * n]
-            fields["distance_grid"] = grid
-            fields["model_version"] = version
-        if ok and valid_chunk(tid) and _distinct_ids(a) and valid_chunks(src):
-            rows.append(ColumnRow(tid, trusted(cls, fields), None, None))
-        else:
-            raw = {**fields, "distance_grid": grid.__dict__} if los else fields
-            try:
-                rows.append(ColumnRow(tid, _adapter(cls).validate_python(raw, strict=True), None, raw))
-            except ValidationError as exc:
-                rows.append(ColumnRow(tid, None, DecodeError("schema", format_validation_error(exc)), raw))
-        lo, s_lo = hi, s_hi
-    return rows
+        if self.los:
+            n = self.n
+            fields["los_curves"] = c.los_curves[2 * lo * n:2 * hi * n]
+            fields["distance_grid"] = c.distance_grid
+            fields["model_version"] = c.model_version
+        if self.ok and valid_chunk(tid) and _distinct_ids(a) and valid_chunks(src):
+            return ColumnRow(tid, trusted(self.cls, fields), None, None)
+        raw = {**fields, "distance_grid": c.distance_grid.__dict__} if self.los else fields
+        try:
+            return ColumnRow(tid, _adapter(self.cls).validate_python(raw, strict=True), None, raw)
+        except ValidationError as exc:
+            return ColumnRow(tid, None, DecodeError("schema", format_validation_error(exc)), raw)
