@@ -12,6 +12,8 @@ import subprocess
 import sys
 from types import SimpleNamespace
 
+import pytest
+
 from blepos.bench.soak import growth_pct, rebase_memory, verdict
 
 
@@ -53,6 +55,18 @@ def test_the_benchmark_phones_write_what_the_codec_writes():
                      readings=tuple(ScanReading(id=a, rssi_dbm=r) for a, r in zip(ids, rssi)))
     assert scan_payload("phone0042", 1797499083.347, 12, "bench", ids, rssi) == codec.encode(msg)
     assert codec.decode(ScanReport, scan_payload("phone0042", 1797499083.347, 12, "bench", ids, rssi)) == msg
+
+
+@pytest.mark.parametrize("seq", [0, 127, 128, 65536, 2**40])
+def test_the_phones_spliced_scans_are_scan_payload_byte_for_byte(seq):
+    # the phones pack each scan's readings before the run and splice in the time and the seq
+    from blepos.bench.pipeline import ScanBytes, scan_payload
+
+    ids, rssi = ["b00", "b03", "b07"], [-61.0, -77.0, -90.0]
+    sb = ScanBytes("phone0042", "bench")
+    for t_s in (1797499083.347, 0.0, 1e-9):
+        assert sb.payload(t_s, seq, sb.tail(ids, rssi)) == scan_payload("phone0042", t_s, seq, "bench", ids, rssi)
+    assert sb.payload(1.0, seq, sb.tail([], [])) == scan_payload("phone0042", 1.0, seq, "bench", [], [])
 
 
 def test_bench_handlers_compares_two_checkouts_interleaved():

@@ -37,6 +37,7 @@ import multiprocessing as mp
 import os
 import platform
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
@@ -135,6 +136,33 @@ def scan_payload(source_id: str, t_s: float, seq: int, site_id: str, anchor_ids:
                           "site_id": site_id}, use_bin_type=True)
 
 
+class ScanBytes:
+    """:func:`scan_payload`'s bytes for one phone, in two parts: what comes before ``t_s`` is fixed per
+    phone, what comes after ``seq`` (the readings and the site) is packed before the run, so a scan
+    costs the phones only the time and the seq spliced in between when it is published."""
+
+    def __init__(self, source_id: str, site_id: str) -> None:
+        import msgpack
+
+        self._pack = msgpack.Packer(use_bin_type=True).pack
+        self.site_id = site_id
+        p = self._pack
+        # a map of 7 entries, in codec.encode's order: schema_version, source_id, kind, t_s, seq, readings, site_id
+        self.head = b"\x87" + p("schema_version") + p(1) + p("source_id") + p(source_id) + p("kind") + p("receiver") \
+            + p("t_s") + b"\xcb"
+
+    def tail(self, anchor_ids: list[str], rssi_dbm: list[float]) -> bytes:
+        p = self._pack
+        return (p("readings") + p([{"id": a, "rssi_dbm": float(r)} for a, r in zip(anchor_ids, rssi_dbm)])
+                + p("site_id") + p(self.site_id))
+
+    def payload(self, t_s: float, seq: int, tail: bytes) -> bytes:
+        return b"".join((self.head, _F64(float(t_s)), b"\xa3seq", self._pack(seq), tail))
+
+
+_F64 = struct.Struct(">d").pack  # msgpack's float 64 (after its 0xcb)
+
+
 TICK_MS = 10.0
 """The phones' pacing: every tick publishes the scans due by then, each stamped when it is put.
 
@@ -177,13 +205,19 @@ def _publisher(endpoint: str, site_path: str, rate: float, seconds: float, n_pho
     run_idx = order[np.arange(n_run) % n_phones]
     xy, beacon, rssi, k = phones.scans(run_idx, np.arange(n_run) / rate)
 
+    scan_bytes = [ScanBytes(n, site.site_id) for n in names]
+    # each scan's readings packed now: publishing then costs the phones (which share the machine with
+    # the system they measure) the time and the seq alone
+    run_list = run_idx.tolist()
+    tails = [scan_bytes[i].tail([ids[b] for b in b_row[:kk]], r_row[:kk].tolist())
+             for i, b_row, r_row, kk in zip(run_list, beacon, rssi, k.tolist())]
+
     with zenoh.open(zenoh_config("client", [endpoint])) as session:
         pub = Publisher(session)
 
-        def put(i: int, b_row, r_row, kk: int) -> float:
+        def put(i: int, tail: bytes) -> float:
             t_s = time.time()
-            pub.put(scan_keys[i], scan_payload(names[i], t_s, int(seq[i]), site.site_id,
-                                               [ids[b] for b in b_row[:kk]], r_row[:kk].tolist()))
+            pub.put(scan_keys[i], scan_bytes[i].payload(t_s, int(seq[i]), tail))
             seq[i] += 1
             return t_s
 
@@ -194,7 +228,7 @@ def _publisher(endpoint: str, site_path: str, rate: float, seconds: float, n_pho
         t_warm = np.empty(n_phones)
         t0 = time.perf_counter()
         for j, i in enumerate(order):
-            t_warm[j] = put(int(i), wb[j], wr[j], int(wk[j]))
+            t_warm[j] = put(int(i), scan_bytes[i].tail([ids[b] for b in wb[j][:wk[j]]], wr[j][:wk[j]].tolist()))
             due = t0 + (j + 1) / warm_rate
             while (dt := due - time.perf_counter()) > 0:
                 time.sleep(dt)
@@ -212,7 +246,7 @@ def _publisher(endpoint: str, site_path: str, rate: float, seconds: float, n_pho
             due_n = min(n_run, int((now - t0) * rate) + 1)
             while j < due_n:
                 lag_s[j] = time.perf_counter() - (t0 + j / rate)
-                t_pub[j] = put(int(run_idx[j]), beacon[j], rssi[j], int(k[j]))
+                t_pub[j] = put(run_list[j], tails[j])
                 j += 1
             if j < n_run:
                 time.sleep(max(0.0, max(t0 + j / rate, now + tick_s) - time.perf_counter()))
