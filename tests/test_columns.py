@@ -83,6 +83,16 @@ def test_columns_give_back_equal_messages(kind):
     assert [codec.encode(r.message) for r in rows] == [codec.encode(m) for m in msgs]
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_a_rows_curves_from_the_bundle_are_its_messages_curves_exactly(dtype):
+    msgs = [_los(f"t{i}", k=1 + i % 4) for i in range(5)]
+    rows = codec.read_bundle(encode_columns(msgs), "los")
+    for i, m in enumerate(msgs):
+        c = rows.curves(i, dtype)
+        assert c.dtype == dtype and np.array_equal(c, m.curves_array(dtype)) and not c.flags.writeable
+    assert codec.read_bundle(encode_columns([_obs("t0"), _obs("t1")]), "obs").curves(0, dtype) is None
+
+
 def test_a_row_without_readings_and_one_with_many_sources_travel_too():
     empty = Observations(target_id="t0", t_s=0.0, source_ids=())
     many = _obs("t1", k=4).model_copy(update={"source_ids": tuple(f"s{i}" for i in range(9))})

@@ -55,6 +55,7 @@ from blepos.bus import (
     Outgoing,
     Rejections,
     decode_incoming,
+    incoming_curves,
     incoming_error,
     peek_incoming_t_s,
     unbundle,
@@ -278,7 +279,10 @@ class LocalizerHandler:
         st.last_input_wall = now_s
         return st
 
-    def _epoch(self, msg: Observations | LosObservations, st: _Target) -> Epoch | None:
+    def _epoch(self, msg: Observations | LosObservations, st: _Target,
+               curves: np.ndarray | None = None) -> Epoch | None:
+        """The tracker's epoch of ``msg`` (None: a duplicate or too old). ``curves``: its LOS curves
+        in the filter's precision when already at hand (a bundle row's), else read from ``msg``."""
         if msg.t_s in st.recent_t:
             self.n["duplicates_skipped"] += 1
             return None
@@ -289,9 +293,12 @@ class LocalizerHandler:
             return None
         idx, keep = self._anchor_rows(msg.anchor_ids)
         z = np.array(msg.range_m, float)
-        curves = grid = None
-        if isinstance(msg, LosObservations):
-            curves = msg.curves_array(self.cfg.likelihood_dtype)  # the tracker's precision
+        grid = None
+        if not isinstance(msg, LosObservations):
+            curves = None
+        else:
+            if curves is None:
+                curves = msg.curves_array(self.cfg.likelihood_dtype)  # the tracker's precision
             g = msg.distance_grid
             gk = (g.start_m, g.stop_m, g.n)  # a tuple hashes in a third of the frozen model's time
             grid = self._grids.get(gk)
@@ -392,7 +399,8 @@ class LocalizerHandler:
                     if msg.target_id != rest[0]:
                         out.append(self._mismatch(rest[0], msg.target_id, item.key, now_s))
                         continue
-                    ready += self._on_los(msg, item.t_recv_s, now_s)
+                    ready += self._on_los(msg, item.t_recv_s, now_s,
+                                          incoming_curves(item, self.cfg.likelihood_dtype))
                 elif kind == "obs":
                     self.n["obs_received"] += 1
                     if self._on_obs_lazily(rest[0], item, now_s):
@@ -502,7 +510,7 @@ class LocalizerHandler:
         if e is not None:
             ready.append((e, obs, tr))
 
-    def _on_los(self, los: LosObservations, t_recv: float, now_s: float):
+    def _on_los(self, los: LosObservations, t_recv: float, now_s: float, curves: np.ndarray | None = None):
         st = self._target(los.target_id, now_s)
         ready = []
         self._switch_back(st, los.target_id, now_s)
@@ -512,7 +520,7 @@ class LocalizerHandler:
         while st.pending_obs and st.pending_obs[0][0].t_s == los.t_s:
             st.pending_obs.popleft()
             self.n["obs_superseded"] += 1
-        e = self._epoch(los, st)
+        e = self._epoch(los, st, curves)
         if e is not None:
             ready.append((e, los, t_recv))
         return ready

@@ -150,6 +150,12 @@ def incoming_error(inc: Incoming) -> codec.DecodeError | None:
     return None if inc.row is None else inc.row[0].row(inc.row[1]).error
 
 
+def incoming_curves(inc: Incoming, dtype: Any) -> Any:
+    """The LOS curves of the los bundle row ``inc`` carries, as its message's ``curves_array(dtype)``
+    would give them (converted once for the whole bundle); None when ``inc`` is no such row."""
+    return None if inc.row is None else inc.row[0].curves(inc.row[1], dtype)
+
+
 def peek_incoming_t_s(inc: Incoming) -> float | None:
     """``t_s`` of what ``inc`` carries without decoding it (:func:`blepos.codec.peek_t_s`), or None."""
     if inc.row is None:

@@ -21,6 +21,12 @@ validation runs in pydantic strict mode (no string-to-number coercion; an int
 is accepted where a float is expected). Every failure raises
 :class:`DecodeError` with a reason code: ``too_large``, ``malformed`` (bytes
 that are not msgpack/JSON) or ``schema`` (decodes, but is not the message).
+
+Bundles (the obs or los of several targets in one put) travel as columns,
+:class:`~blepos.schemas.Columns`: :func:`encode_columns` writes one,
+:class:`ColumnRows` checks its columns with numpy and builds each row's
+message when it is read, refusing a bad row with the reason pydantic gives
+that message alone (:func:`decode_columns` reads them all).
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from pydantic import BaseModel, TypeAdapter, ValidationError
 from .keys import valid_chunk, valid_chunks
 
 from .schemas import (
+    CURVE_LEVELS,
     MAX_READINGS,
     Bundle,
     RSSI_MAX_DBM,
@@ -485,6 +492,7 @@ class ColumnRows:
         elif c.los_curves is not None or c.distance_grid is not None or c.model_version is not None:
             raise DecodeError("schema", "los_curves, distance_grid and model_version belong to los bundles")
         self.c, self.los, self.cls = c, los, _COLUMN_TYPES[c.kind]
+        self._curves: dict[Any, np.ndarray] = {}  # dtype -> every row's curves (see curves)
         self.target_ids = c.target_ids
         self.ends = [0, *np.cumsum(nk).tolist()]
         self.s_ends = [0, *np.cumsum(ns).tolist()]
@@ -498,6 +506,18 @@ class ColumnRows:
 
     def __len__(self) -> int:
         return len(self.target_ids)
+
+    def curves(self, i: int, dtype: Any = np.float64) -> np.ndarray | None:
+        """Row ``i``'s LOS curves as p(LOS), (K, n), what its ``curves_array(dtype)`` gives, read-only:
+        a view of the whole bundle's, converted once (None for obs)."""
+        if not self.los:
+            return None
+        arr = self._curves.get(dtype)
+        if arr is None:
+            q = np.frombuffer(self.c.los_curves, "<u2").reshape(-1, self.n)
+            arr = self._curves[dtype] = np.multiply(q, 1.0 / CURVE_LEVELS, dtype=dtype)
+            arr.flags.writeable = False
+        return arr[self.ends[i]:self.ends[i + 1]]
 
     def t_s_of(self, i: int) -> float | None:
         """Row ``i``'s ``t_s`` without building it, when it is a valid time; else None."""
