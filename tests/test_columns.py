@@ -10,6 +10,7 @@ others and count each bad one (count in = count out + rejected).
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -41,16 +42,19 @@ def _los(target: str, t_s: float = 1.0, k: int = 3, version: str = "v1") -> LosO
 
 
 def _columns(kind: str, rows: list[dict], /, **extra) -> bytes:
-    """A Columns bundle from plain rows (values as given: the test's own encoder of the format)."""
+    """A Columns bundle from plain rows, values as given (this test's own encoder of the format,
+    with struct, not the codec's numpy)."""
+    def binary(fmt: str, values: list) -> bytes:
+        return struct.pack(f"<{len(values)}{fmt}", *values)
+
+    readings = [x for r in rows for x in zip(r["anchor_ids"], r["rssi_dbm"], r["counts"], r["range_m"])]
     cols = {"schema_version": 1, "kind": kind, "target_ids": [r["target_id"] for r in rows],
-            "t_s": np.array([r["t_s"] for r in rows], "<f8").tobytes(),
-            "n_readings": np.array([len(r["anchor_ids"]) for r in rows], "<u4").tobytes(),
-            "n_sources": np.array([len(r["source_ids"]) for r in rows], "<u4").tobytes(),
-            "anchor_ids": [a for r in rows for a in r["anchor_ids"]],
-            "rssi_dbm": np.array([v for r in rows for v in r["rssi_dbm"]], "<f8").tobytes(),
-            "counts": np.array([v for r in rows for v in r["counts"]], "<i8").tobytes(),
-            "range_m": np.array([v for r in rows for v in r["range_m"]], "<f8").tobytes(),
-            "source_ids": [s for r in rows for s in r["source_ids"]]}
+            "t_s": binary("d", [r["t_s"] for r in rows]),
+            "n_readings": binary("I", [len(r["anchor_ids"]) for r in rows]),
+            "n_sources": binary("I", [len(r["source_ids"]) for r in rows]),
+            "anchor_ids": [a for a, _, _, _ in readings], "rssi_dbm": binary("d", [v for _, v, _, _ in readings]),
+            "counts": binary("q", [c for _, _, c, _ in readings]), "range_m": binary("d", [z for _, _, _, z in readings]),
+            "source_ids": [x for r in rows for x in r["source_ids"]]}
     if kind == "los":
         cols.update(los_curves=b"".join(r["los_curves"] for r in rows), distance_grid=GRID.model_dump(),
                     model_version="v1")
