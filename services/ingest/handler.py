@@ -46,9 +46,9 @@ import logging
 import math
 import statistics
 from array import array
-from operator import itemgetter
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from operator import itemgetter
 from typing import Any, Literal, NamedTuple
 
 import numpy as np

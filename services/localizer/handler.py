@@ -294,9 +294,7 @@ class LocalizerHandler:
         idx, keep = self._anchor_rows(msg.anchor_ids)
         z = np.array(msg.range_m, float)
         grid = None
-        if not isinstance(msg, LosObservations):
-            curves = None
-        else:
+        if isinstance(msg, LosObservations):
             if curves is None:
                 curves = msg.curves_array(self.cfg.likelihood_dtype)  # the tracker's precision
             g = msg.distance_grid
@@ -306,6 +304,8 @@ class LocalizerHandler:
                 if len(self._grids) >= ROWS_CACHE_MAX:
                     self._grids.clear()
                 grid = self._grids[gk] = Grid(g.start_m, g.stop_m, g.n)
+        else:
+            curves = None
         if keep is not None:  # some anchors are not the site's: their readings are left out
             z = z[keep]
             curves = None if curves is None else curves[keep]
