@@ -430,7 +430,8 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
             wait_alive(session, keys, SERVICES, procs)
             publisher.start()
             ready, go_warm, warm_done, go_run, run_done, may_exit = ev
-            if not ready.wait(60):
+            # the phones pack every scan before they are ready (~30,000 a second here; 10,000 allowed)
+            if not ready.wait(60 + rate * args.seconds / 10_000):
                 raise RuntimeError("publisher did not start")
             go_warm.set()
             if not warm_done.wait(120):
