@@ -55,4 +55,6 @@ def test_two_meshed_routers_carry_a_site_across(tmp_path):
     finally:
         for name in ("ingest", "router-b", "router-a"):
             codes[name] = stop_service(procs[name])
-    assert all(c == 0 for c in codes.values()), codes
+    # a service that had to be killed shows where its shutdown stopped (its log's last lines)
+    assert all(c == 0 for c in codes.values()), (codes, {n: service_output(procs[n])[-3000:]
+                                                         for n, c in codes.items() if c != 0})
