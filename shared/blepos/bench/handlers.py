@@ -5,8 +5,8 @@ three handlers in batches of ``--batch`` scans: ingest decodes the scans and pub
 classifier annotates them, the localizer filters the los (and the obs twins too, for a localizer that
 subscribes to obs/** all the time, as blepos did before 0.2). Each stage's time includes encoding
 its outputs as a live service publishes them (:func:`blepos.bus.plan_puts`: the obs and los of a
-call in bundles), and the next stage takes the bundles apart, as its runtime does. Rounds of ``--scans`` scans follow one
-another on the same handlers (the first is warm-up and not reported).
+call in bundles), and the next stage takes the bundles apart, as its runtime does. Rounds of
+``--scans`` scans follow one another on the same handlers (the first is warm-up and not reported).
 
 ``--against DIR`` measures a second checkout (a ``git worktree`` of another revision) the same way,
 interleaved with this one (A, B, A, B, ...), and prints the ratios side by side: on a shared VM
@@ -101,10 +101,10 @@ def stage_costs(batch: int, rounds: int, n_scans: int, seed: int = 0,
                     puts = [(o.key, o.message, 1) for o in res]
                 else:
                     puts = plan_puts(res, keys, name, bundle_max)
-                wired = [(k, Incoming(k, p if isinstance(p, bytes) else codec.encode(p), codec.ENCODING_MSGPACK, now))
+                wired = [Incoming(k, p if isinstance(p, bytes) else codec.encode(p), codec.ENCODING_MSGPACK, now)
                          for k, p, _ in puts]
                 spent[name] += time.perf_counter() - a
-                data = [w for k, w in wired if k.startswith((obs_head, los_head))]
+                data = [w for w in wired if w.key.startswith((obs_head, los_head))]
                 if name == "ingest":
                     inputs["classifier"] = data
                 elif name == "classifier":
