@@ -321,6 +321,8 @@ def test_demo_sigterm_stops_its_services():
         orphans = _group_left(proc.pid)
     out = service_output(proc)
     assert not orphans, f"the demo left processes behind after SIGTERM\n{out[-4000:]}"
+    assert "interrupted; router and services stopped" in out and "Traceback" not in out, out[-4000:]
+    assert proc.returncode == 130, out[-4000:]
     log_dir = Path(re.search(r"service logs in (\S+)", out).group(1))
     for name in ("ingest", "classifier", "localizer"):
         assert "service stopped" in (log_dir / f"{name}.log").read_text(), f"{name}:\n{out}"

@@ -59,13 +59,13 @@ STARTUP_TIMEOUT_S = 30.0
 # A router in its own process (`blepos router` will do this too; tests do not depend on it).
 _ROUTER_SCRIPT = textwrap.dedent(
     """
-    import signal, sys, threading
+    import sys, threading
     import zenoh
     from blepos.bus import zenoh_config
+    from blepos.signals import on_signals
 
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    on_signals(stop.set)
     with zenoh.open(zenoh_config("router", listen=[sys.argv[1]])):
         print("ready", flush=True)
         stop.wait()

@@ -10,7 +10,6 @@ then stops the web server, the feeder and the session, and exits 0.
 from __future__ import annotations
 
 import logging
-import signal
 import sys
 import threading
 import time
@@ -23,6 +22,7 @@ from blepos.bus import Publisher, Rejections, open_session, setup_logging
 from blepos.keys import Keys
 from blepos.services.common import fail
 from blepos.settings import parse_settings
+from blepos.signals import on_signals
 from blepos.site import SiteError, load_site
 
 from . import SERVICE
@@ -100,8 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         return fail(SERVICE, str(exc))
 
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    on_signals(stop.set)
     state = DashboardState(site, keys, trail_points=settings.trail_points, forget_after_s=settings.forget_after_s,
                            expected_services=settings.expected_services)
     inbox = Inbox()

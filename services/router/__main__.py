@@ -7,7 +7,6 @@ In docker-compose the official eclipse/zenoh router image is used instead
 from __future__ import annotations
 
 import logging
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -18,6 +17,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from blepos.bus import setup_logging, zenoh_config
 from blepos.settings import parse_settings
+from blepos.signals import on_signals
 
 log = logging.getLogger("blepos.router")
 
@@ -51,8 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     setup_logging(s.log_level, s.log_format)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    on_signals(stop.set)
     cfg = zenoh_config("router", s.connect, s.listen, str(s.zenoh_config) if s.zenoh_config else None)
     try:
         session = zenoh.open(cfg)

@@ -26,7 +26,6 @@ import json
 import logging
 import math
 import os
-import signal
 import threading
 import time
 from collections import OrderedDict, deque
@@ -41,6 +40,7 @@ from . import codec
 from .keys import BUNDLE_KINDS, Keys, bundle_head, valid_chunk
 from .schemas import ErrorReport, Message, ServiceStats
 from .settings import BusSettings
+from .signals import on_signals
 
 log = logging.getLogger("blepos")
 
@@ -452,8 +452,7 @@ class ServiceRuntime:
 
     def install_signal_handlers(self) -> None:
         if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, self.stop)
-            signal.signal(signal.SIGINT, self.stop)
+            on_signals(self.stop)  # not signal.signal: see blepos.signals
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # never block here: copy out and hand over

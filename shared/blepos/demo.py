@@ -308,7 +308,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     # SIGTERM stops the services as Ctrl-C does (run_demo's finally) instead of orphaning them
     signal.signal(signal.SIGTERM, _interrupt)
-    s = run_demo(args.speed, args.loop, args.variant, args.recording, args.site, args.model,
-                 dashboard=not args.no_dashboard, dashboard_port=args.dashboard_port, open_browser=args.open)
+    try:
+        s = run_demo(args.speed, args.loop, args.variant, args.recording, args.site, args.model,
+                     dashboard=not args.no_dashboard, dashboard_port=args.dashboard_port, open_browser=args.open)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: run_demo has stopped the services already
+        print("blepos demo: interrupted; router and services stopped", file=sys.stderr)
+        return 130
     ok = s["lost"] == 0 and all(v == 0 for v in s["exit_codes"].values())
     return 0 if ok else 1

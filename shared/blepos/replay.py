@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 import time
@@ -27,6 +26,7 @@ from .schemas import (
     ScanReport,
 )
 from .settings import DEFAULT_ROUTER_ENDPOINT
+from .signals import on_signals
 
 
 def replay(
@@ -99,8 +99,7 @@ def replay_main(argv=None) -> int:
         return 2
     keys = Keys(site_id, args.prefix)
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    on_signals(stop.set)
     total = 0
     with _client(args.connect or [DEFAULT_ROUTER_ENDPOINT]) as session:
         while not stop.is_set():
@@ -131,8 +130,7 @@ def tail_main(argv=None) -> int:
     p.add_argument("--brief", action="store_true", help="shorten LOS curves and surfaces")
     args = p.parse_args(argv)
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    on_signals(stop.set)
     lock = threading.Lock()
     seen = [0]
 
