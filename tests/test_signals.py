@@ -90,3 +90,25 @@ def test_a_later_call_replaces_the_callback_of_its_signals_only():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "a,b"
+
+
+def test_a_forked_child_stops_on_sigterm_as_by_default():
+    """The watcher thread is not forked: a child forked after on_signals dies of SIGTERM (not ignored)."""
+    code = textwrap.dedent(
+        """
+        import os, signal, time
+        from blepos.signals import on_signals
+        on_signals(lambda: None)
+        pid = os.fork()
+        if pid == 0:
+            time.sleep(30)
+            os._exit(0)
+        time.sleep(0.2)
+        os.kill(pid, signal.SIGTERM)
+        _, status = os.waitpid(pid, 0)
+        print(os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGTERM)
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "True"

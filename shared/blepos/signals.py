@@ -49,6 +49,18 @@ def on_signals(callback: Callable[[], object], signals: Iterable[int] = STOP_SIG
             signal.signal(s, _handler)
 
 
+def _after_fork_in_child() -> None:
+    # the watcher thread does not survive a fork: a forked child stops on these signals as by default
+    global _write_fd
+    for signum in list(_callbacks):
+        signal.signal(signum, signal.SIG_DFL)
+    _callbacks.clear()
+    _write_fd = None
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
 def _handler(signum: int, _frame) -> None:
     # takes no lock: the watcher thread does the rest
     try:
