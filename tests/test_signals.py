@@ -60,7 +60,7 @@ def test_every_signal_reaches_the_callback_and_none_hangs_the_loop():
         assert _line(proc, 30.0) == "ready"
         rng = random.Random(7)
         for i in range(1, n + 1):
-            # an unbuffered pipe line per acknowledgement: at most one signal is in flight
+            # the next signal goes only when the child has answered this one: one in flight at a time
             os.kill(proc.pid, signal.SIGTERM if i % 2 else signal.SIGINT)
             got = _line(proc, 10.0)
             assert got == str(i), f"signal {i}: the child answered {got!r} (None: it hung)"
@@ -78,12 +78,13 @@ def test_a_later_call_replaces_the_callback_of_its_signals_only():
         """
         import signal, threading, os
         from blepos.signals import on_signals
-        calls, done = [], threading.Event()
-        on_signals(lambda: calls.append("a"), [signal.SIGUSR1, signal.SIGUSR2])
-        on_signals(lambda: (calls.append("b"), done.set()), [signal.SIGUSR1])
+        calls, a_done, b_done = [], threading.Event(), threading.Event()
+        on_signals(lambda: (calls.append("a"), a_done.set()), [signal.SIGUSR1, signal.SIGUSR2])
+        on_signals(lambda: (calls.append("b"), b_done.set()), [signal.SIGUSR1])
         os.kill(os.getpid(), signal.SIGUSR2)
+        assert a_done.wait(10), calls
         os.kill(os.getpid(), signal.SIGUSR1)
-        assert done.wait(10), calls
+        assert b_done.wait(10), calls
         print(",".join(calls))
         """
     )
