@@ -13,10 +13,13 @@ log = logging.getLogger("blepos.localizer")
 
 def _build(settings: LocalizerSettings, site, keys):
     handler = LocalizerHandler(site, keys, settings)
-    log.info("localizer configured", extra={"event": "config", "variant": handler.variant,
-                                            "n_particles": settings.n_particles, "anchors": len(site.anchors)})
-    # the model info (its p_los) is published when the classifier starts; ask for it in case we start later
-    return handler, [keys.los_all(), keys.model_classifier()], {
+    log.info(f"localizer configured: {handler.variant}, {handler.cfg.n_particles} particles",
+             extra={"event": "config", "variant": handler.variant, "n_particles": handler.cfg.n_particles,
+                    "anchors": len(site.anchors)})
+    # a filter without the classifier takes the obs; one with it the los (obs on demand, the fallback).
+    # The model info (its p_los) is published when the classifier starts; ask for it in case we start later
+    inputs = keys.los_all() if handler.uses_classifier else keys.obs_all()
+    return handler, [inputs, keys.model_classifier()], {
         "tick_interval_s": 0.05, "initial_queries": [keys.model_classifier()],
         # the other localizer instances: targets are shared among the live ones; the classifiers: while
         # none is alive, obs/** is subscribed (on demand, see LocalizerHandler.wanted_subscriptions)

@@ -61,13 +61,14 @@ from blepos.bus import (
     unbundle,
 )
 from blepos.keys import KeyParseError, Keys
-from blepos.pf import VARIANTS, make_config
+from blepos.engine import DEFAULT_SPEC, Engine, EngineParams, Geometry, parse_spec
 from blepos.health import BeaconHealthTracker
 from blepos.schemas import UNCLASSIFIED, BeaconHealth, ClassifierModelInfo, LosObservations, Observations, PoseEstimate
 from blepos.settings import BusSettings
 from blepos.site import Site
 from blepos.surface import Grid
 from blepos.tracker import Epoch, Tracker
+from pathlib import Path
 
 CLASSIFIER_SERVICE = "classifier"  # its liveliness tokens alive/classifier/{id} tell whether one is alive
 
@@ -86,13 +87,18 @@ class LocalizerSettings(BusSettings):
     fallback path). Every flag is also a BLEPOS_* environment variable.
     """
 
-    variant: str = Field("PFG-C", description=f"filter variant: one of {', '.join(VARIANTS)}")
-    n_particles: int = Field(100, ge=1, description="particles per target (Table I: 100)")
+    model: Path | None = Field(
+        None, description="model file from `blepos train`: the learned filter parameters and the spec its "
+        "cross-validation chose (default: none, the site file's path loss and general defaults)")
+    variant: str | None = Field(
+        None, description="filter spec, e.g. PFL+wall-loss+walls+tuned or the paper's PFG, PFG-C, PFL, PFL-C "
+        f"(default: the model's choice, else {DEFAULT_SPEC})")
+    n_particles: int | None = Field(
+        None, ge=1, description="particles per target (default: 100 for the paper's filters (Table I), the "
+        "model's number for +tuned specs)")
     likelihood_dtype: Literal["float32", "float64"] = Field(
-        "float32", description="precision of the range likelihood's per-reading arithmetic (distances, "
-        "LOS lookups, log-densities); particles, weights and sums stay float64. float64 is what the "
-        "paper experiments use; float32 changes a particle's log-likelihood by ~1e-6 of its value and "
-        "took 5-7 % off the localizer's handler (BENCHMARKS.md, 2026-12-18)")
+        "float32", description="precision of the range likelihood's per-reading arithmetic; particles, "
+        "weights and sums stay float64 (float32 changes a log-likelihood by ~1e-6 of its value)")
     p_los: float | None = Field(
         None, ge=0.0, le=1.0, description="LOS threshold; default: the model's p_los, else 0.4 (Table I)"
     )
@@ -227,23 +233,33 @@ class LocalizerHandler:
     """los/obs in, poses out. Pure: no Zenoh inside."""
 
     def __init__(self, site: Site, keys: Keys, settings: LocalizerSettings | None = None,
-                 rng: np.random.Generator | None = None):
+                 rng: np.random.Generator | None = None, model=None):
         self.settings = settings or LocalizerSettings()
         self.keys = keys
         self.site = site
-        self.variant = self.settings.variant.strip().upper()
         self.linger_s = self.settings.batch_linger_s  # read by blepos.bus.ServiceRuntime
-        self._default_p_los = self.settings.p_los if self.settings.p_los is not None else 0.4
-        self.cfg = make_config(self.variant, n_particles=self.settings.n_particles,
-                               receiver_height_m=site.receiver_height_m, d0_m=site.pathloss.d0_m,
-                               p_los=self._default_p_los, likelihood_dtype=self.settings.likelihood_dtype)
+        if model is None and self.settings.model is not None:
+            from blepos.model import Model
+
+            model = Model.load(self.settings.model)
+        params = model.params if model is not None and model.params is not None else EngineParams.from_site(site)
+        self.spec = parse_spec(self.settings.variant or (model.spec if model is not None and model.spec else None)
+                               or DEFAULT_SPEC)
+        self.variant = self.spec.name
+        model_p_los = model.los.p_los if model is not None and model.los is not None else None
+        self._default_p_los = next(p for p in (self.settings.p_los, model_p_los, 0.4) if p is not None)
+        self.engine = Engine(self.spec, params, Geometry.of_site(site), n_particles=self.settings.n_particles,
+                             p_los=self._default_p_los, likelihood_dtype=self.settings.likelihood_dtype)
+        self.cfg = self.engine.cfg
+        # a filter without the classifier filters each obs at once (its los twin would bring nothing)
+        self.uses_classifier = self.spec.uses_classifier
         self.anchor_ids = site.anchor_ids()
         self.anchor_index = site.anchor_index()
         self._rows: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray | None]] = {}  # see _anchor_rows
         self._grids: dict[Any, Grid] = {}  # (start_m, stop_m, n) of a DistanceGrid -> Grid
         b = site.bounds
-        self.tracker = Tracker(self.cfg, site.anchor_positions(), (b.xmin_m, b.xmax_m, b.ymin_m, b.ymax_m),
-                               rng if rng is not None else np.random.default_rng(self.settings.seed))
+        self.tracker = Tracker.from_engine(self.engine,
+                                           rng if rng is not None else np.random.default_rng(self.settings.seed))
         self.targets: dict[str, _Target] = {}
         self.health = BeaconHealthTracker.for_site(site)
         self._next_health_s: float | None = None
@@ -268,7 +284,7 @@ class LocalizerHandler:
                   "obs_superseded": 0, "duplicates_skipped": 0, "too_old_skipped": 0, "fallback_switches": 0,
                   "classified_switches": 0, "evicted": 0, "model_infos": 0, "not_owned": 0,
                   "handed_over": 0, "membership_changes": 0, "health_epochs_skipped": 0,
-                  "obs_subscription_changes": 0}
+                  "obs_subscription_changes": 0, "internal_errors": 0}
         self._obs_wanted = False
 
     # --------------------------------------------------------------- inputs
@@ -310,7 +326,10 @@ class LocalizerHandler:
             z = z[keep]
             curves = None if curves is None else curves[keep]
         st.recent_t.append(msg.t_s)
-        return Epoch(msg.target_id, msg.t_s, idx, z, curves, grid)
+        rssi = np.array(msg.rssi_dbm, float)
+        if keep is not None:
+            rssi = rssi[keep]
+        return Epoch(msg.target_id, msg.t_s, idx, z, curves, grid, rssi)
 
     def _anchor_rows(self, anchor_ids: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray | None]:
         """The site's indices of the known anchors among ``anchor_ids``, and which readings they are
@@ -403,7 +422,7 @@ class LocalizerHandler:
                                           incoming_curves(item, self.cfg.likelihood_dtype))
                 elif kind == "obs":
                     self.n["obs_received"] += 1
-                    if self._on_obs_lazily(rest[0], item, now_s):
+                    if self.uses_classifier and self._on_obs_lazily(rest[0], item, now_s):
                         continue
                     msg = decode_incoming(Observations, item)
                     if msg.target_id != rest[0]:
@@ -428,6 +447,8 @@ class LocalizerHandler:
         them): obs/** while no classifier is alive, while no los came for ``obs_watch_s``, and for
         ``obs_hold_s`` after that or after an unclassified epoch; always with ``obs_always``."""
         s, now = self.settings, self._now_s
+        if not self.uses_classifier:
+            return frozenset()  # obs/** is subscribed for good (blepos.services.localizer)
         if not self.classifiers or now - self._last_los_wall > s.obs_watch_s:
             self._obs_until = max(self._obs_until, now + s.obs_hold_s)
         wanted = s.obs_always or now < self._obs_until
@@ -530,7 +551,7 @@ class LocalizerHandler:
         if obs.t_s in st.recent_t:  # its los came first
             self.n["obs_superseded"] += 1
             return []
-        if st.fallback:
+        if st.fallback or not self.uses_classifier:
             e = self._epoch(obs, st)
             return [] if e is None else [(e, obs, t_recv)]
         st.pending_obs.append((obs, t_recv))
@@ -583,17 +604,28 @@ class LocalizerHandler:
                 (rest if r[0].target_id in seen else this).append(r)
                 seen.add(r[0].target_id)
             ready = rest
-            versions = {m.model_version for _, m, _ in this if isinstance(m, LosObservations)}
-            # the classifier threshold is per model version; one version per round in practice
-            if versions:
-                p = self._p_los_for(sorted(versions)[-1])
-                if p != self.tracker.cfg.p_los:
-                    self.tracker.cfg = dataclasses.replace(self.tracker.cfg, p_los=p)
-            results = self.tracker.update([e for e, _, _ in this])
-            for (e, msg, t_recv), res in zip(this, results):
-                o = self._pose(res, msg, e, now_s, t_recv)
-                out.append(o)
-                self._update_health(o.message, msg)
+            # the classifier threshold is per model version: during a model switch a round holds
+            # epochs of two versions, each filtered with its own p_los
+            by_version: dict[str | None, list] = {}
+            for r in this:
+                by_version.setdefault(r[1].model_version if isinstance(r[1], LosObservations) else None, []).append(r)
+            for version, part in by_version.items():
+                if version is not None:
+                    p = self._p_los_for(version)
+                    if p != self.tracker.cfg.p_los:
+                        self.tracker.cfg = dataclasses.replace(self.tracker.cfg, p_los=p)
+                try:
+                    results = self.tracker.update([e for e, _, _ in part])
+                except Exception as exc:  # noqa: BLE001 - a bug must not kill the service: report it
+                    self.n["internal_errors"] += 1
+                    log.exception("localizer internal error", extra={"event": "internal_error"})
+                    out += [self.rejections.reject("internal", f"filter: {type(exc).__name__}: {exc}",
+                                                   msg.key_expr(self.keys), now_s) for _, msg, _ in part]
+                    continue
+                for (e, msg, t_recv), res in zip(part, results):
+                    o = self._pose(res, msg, e, now_s, t_recv)
+                    out.append(o)
+                    self._update_health(o.message, msg)
         self._evict_over_capacity()
         return out
 
@@ -655,7 +687,7 @@ class LocalizerHandler:
         return out
 
     def cfg_plain_name(self) -> str:
-        return self.variant.removesuffix("-C")
+        return self.spec.plain.name
 
     def _evict_over_capacity(self) -> None:
         if len(self.targets) <= self.settings.max_targets:

@@ -25,7 +25,7 @@ from .metrics import choose_threshold, roc_auc, roc_curve
 from .pathloss import PathLossModel
 from .surface import DecisionSurface, Grid, interp_regular, training_domain
 
-__all__ = ["LosModel", "load_classifier_with_extras", "train_los_model"]
+__all__ = ["LosModel", "Model", "load_classifier_with_extras", "train_los_model"]
 
 
 @dataclass
@@ -71,7 +71,7 @@ class LosModel:
         return self.surface.lookup(rssi_dbm, distance_m)
 
     # ------------------------------------------------------------------ I/O
-    def save(self, path) -> Path:
+    def save(self, path, extra_meta: dict | None = None, extra_arrays: dict | None = None) -> Path:
         meta = {
             "kind": "blepos-los-model",
             "version": self.version,
@@ -80,8 +80,10 @@ class LosModel:
             "anchor_pathloss": {k: v.to_dict() for k, v in self.anchor_pathloss.items()},
             "summary": self.summary,
             "created_t_s": self.created_t_s,
+            **(extra_meta or {}),
         }
-        return self.classifier.save(path, extra_metadata=meta, arrays=self.surface.to_arrays())
+        return self.classifier.save(path, extra_metadata=meta, arrays={**self.surface.to_arrays(),
+                                                                       **(extra_arrays or {})})
 
     @classmethod
     def load(cls, path) -> "LosModel":
@@ -103,6 +105,62 @@ class LosModel:
         if model.version != meta.get("version"):
             raise ValueError(f"{path}: content does not match its recorded version {meta.get('version')}")
         return model
+
+
+MODEL_KIND = "blepos-model"  # a model file without a classifier (calibration with one class only)
+
+
+@dataclass
+class Model:
+    """Everything `blepos train` learned, in one file: the filter engine's parameters, the spec that
+    cross-validation chose, its table, and the LOS classifier when the calibration had both classes.
+
+    A file with a classifier is a LOS-model file (the classifier service loads
+    it with :meth:`LosModel.load`) whose metadata also carries the engine's
+    part; one without is a small .npz of kind ``blepos-model``. A LOS-model
+    file written before the engine existed loads with ``params`` None.
+    """
+
+    spec: str | None
+    params: "EngineParams | None"
+    los: LosModel | None = None
+    cv: dict = field(default_factory=dict)
+
+    def save(self, path) -> Path:
+        meta, arrays = self.params.to_meta() if self.params is not None else (None, {})
+        extra = {"engine": meta, "spec": self.spec, "cv": self.cv}
+        arrays = {f"engine_{k}": v for k, v in arrays.items()}
+        if self.los is not None:
+            return self.los.save(path, extra, arrays)
+        payload = {"metadata_json": np.array(json.dumps({"kind": MODEL_KIND, **extra}, default=float)), **arrays}
+        path = Path(path)
+        with open(path, "wb") as fh:
+            np.savez_compressed(fh, **payload)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "Model":
+        from .engine import EngineParams
+
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"model file {path} not found (write one with `blepos train`)")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["metadata_json"]))
+                if meta.get("kind") == MODEL_KIND:
+                    arrays = {k[7:]: z[k] for k in z.files if k.startswith("engine_")}
+                    los = None
+                else:
+                    meta, arrays, los = None, None, None
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f"{path}: not a blepos model file ({exc})") from None
+        if meta is None:
+            los = LosModel.load(path)
+            _, meta, extra = load_classifier_with_extras(path)
+            arrays = {k[7:]: v for k, v in extra.items() if k.startswith("engine_")}
+        params = EngineParams.from_meta(meta["engine"], arrays) if meta.get("engine") else None
+        return cls(meta.get("spec"), params, los, dict(meta.get("cv") or {}))
 
 
 def load_classifier_with_extras(path):

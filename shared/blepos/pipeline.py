@@ -9,8 +9,10 @@ its own t_s.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -52,11 +54,14 @@ def annotate_offline(obs: list[Observations], model: LosModel, site: Site, keys:
     return [h.annotate(o) for o in obs]
 
 
-def localize_offline(msgs: list, site: Site, keys: Keys, variant: str, seed: int, **loc_kw) -> list[PoseEstimate]:
-    """Run the localizer handler over los (or obs) messages in order."""
+def localize_offline(msgs: list, site: Site, keys: Keys, variant: str | None, seed: int, model=None,
+                     **loc_kw) -> list[PoseEstimate]:
+    """Run the localizer handler over los (or obs) messages in order (``model``: a loaded
+    :class:`blepos.model.Model` whose engine parameters and spec it uses)."""
     from blepos.services.localizer.handler import LocalizerHandler, LocalizerSettings
 
-    h = LocalizerHandler(site, keys, LocalizerSettings(variant=variant, **loc_kw), rng=np.random.default_rng(seed))
+    h = LocalizerHandler(site, keys, LocalizerSettings(variant=variant, **loc_kw), rng=np.random.default_rng(seed),
+                         model=model)
     poses = []
     for m in msgs:
         key = m.key_expr(keys)
@@ -69,65 +74,130 @@ def localize_offline(msgs: list, site: Site, keys: Keys, variant: str, seed: int
 
 
 def score(poses: list[PoseEstimate], rec: Recording) -> dict:
-    """Position errors of the poses against the recording's ground truth (interpolated at pose t_s)."""
-    est, true = [], []
+    """Position errors of the poses against the recording's ground truth (interpolated at pose t_s), and
+    whether each truth lies inside the pose's 2-sigma ellipse."""
+    est, true, cov = [], [], []
     for p in poses:
         if p.target_id in rec.truth:
             xy = rec.truth_at(p.target_id, p.t_s)
             if np.all(np.isfinite(xy)):
                 est.append((p.x_m, p.y_m))
                 true.append(xy)
+                cov.append(p.cov_xy_m2)
     if not est:
         raise ValueError("no pose has ground truth at its time")
     est, true = np.asarray(est), np.asarray(true)
     err = np.linalg.norm(est - true, axis=1)
-    return {"n": int(len(err)), "rmse_m": rmse(est, true), "errors": err,
+    from .learn import _mahalanobis2
+
+    inside = _mahalanobis2(est - true, np.asarray(cov, float)) <= 4.0
+    return {"n": int(len(err)), "rmse_m": rmse(est, true), "errors": err, "inside_2sigma": inside,
             **{f"p{int(q)}_m": v for q, v in percentiles(err, (50, 90, 95)).items()}}
+
+
+def score_baselines(obs: list[Observations], rec: Recording, site: Site, params) -> dict[str, dict]:
+    """The baselines of :mod:`blepos.baselines` on the same epochs (ingest's obs), ranges from the
+    engine's per-anchor path loss; scored against the truth at each epoch."""
+    from .baselines import BASELINES, multilaterate, nadaraya_watson, nearest_anchor
+    from .engine import Geometry
+
+    g = Geometry.of_site(site)
+    p = params.for_anchors(g.anchor_ids, params)
+    index = site.anchor_index()
+    errs: dict[str, list] = {b: [] for b in BASELINES}
+    for target in sorted({o.target_id for o in obs} & set(rec.truth)):
+        mine = [o for o in obs if o.target_id == target]
+        R = np.full((len(mine), len(index)), np.nan)
+        for m, o in enumerate(mine):
+            for a, v in zip(o.anchor_ids, o.rssi_dbm):
+                if a in index:
+                    R[m, index[a]] = v
+        truth = rec.truth_at(target, np.array([o.t_s for o in mine]))
+        z = p.anchor_pl.range_m(R)
+        ests = {"multilateration": multilaterate(z, g.anchors_xyz, g.height_m, g.bounds_xy),
+                "nadaraya-watson": nadaraya_watson(z, g.anchors_xyz),
+                "nearest-anchor": nearest_anchor(R, g.anchors_xyz)}
+        ok = np.all(np.isfinite(truth), axis=1)
+        for b, e in ests.items():
+            errs[b].append(np.linalg.norm(e[ok] - truth[ok], axis=1))
+    out = {}
+    for b, parts in errs.items():
+        e = np.concatenate(parts) if parts else np.zeros(0)
+        if e.size:
+            pc = percentiles(e, (50, 90))
+            out[b] = {"rmse_m_mean": float(np.sqrt(np.mean(e**2))), "rmse_m_se": 0.0, "median_m": pc[50],
+                      "p90_m": pc[90], "n": int(e.size)}
+    return out
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(
         prog="blepos eval",
         description="Run ingest -> classifier -> localizer offline (the services' handlers, no Zenoh) on a "
-                    "recording with ground truth; print RMSE, percentiles and the error CDF.",
+                    "recording with ground truth; print RMSE, percentiles, the error CDF and the baselines "
+                    "a user would otherwise run (multilateration, Nadaraya-Watson, nearest anchor).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("recording", help="recording (.jsonl[.gz]) with scans and truth poses")
-    p.add_argument("--site", help="site file (default: the bundled Kolakowski site if the recording is it)")
-    p.add_argument("--model", help="model file from `blepos train` (needed for -C variants)")
-    p.add_argument("--variant", default="PFG-C", help="PFG, PFG-C, PFL, PFL-C (comma-separated for several)")
+    p.add_argument("--site", help="site file (default: the bundled Kolakowski site)")
+    p.add_argument("--model", help="model file from `blepos train` (default: none, the site's path loss)")
+    p.add_argument("--variant", default=None,
+                   help="filter spec(s), comma-separated, e.g. PFL+wall-loss+walls+tuned,PFG-C "
+                        "(default: the model's choice, else the engine's default spec)")
     p.add_argument("--seeds", type=int, default=5, help="independent filter runs (seeds 0..N-1)")
+    p.add_argument("--json", type=Path, default=None, help="also write the results as JSON to this file")
     args = p.parse_args(argv)
     from .demo import bundled
+    from .engine import DEFAULT_SPEC, EngineParams, parse_spec
+    from .model import Model
 
     try:
         rec = read_recording(args.recording)
         site = load_site(args.site) if args.site else load_site(bundled("site"))
-        model = LosModel.load(args.model) if args.model else None
+        model = Model.load(args.model) if args.model else None
+        default = parse_spec((model.spec if model is not None and model.spec else None) or DEFAULT_SPEC).name
+        variants = [parse_spec(v).name for v in args.variant.split(",")] if args.variant else [default]
     except (OSError, ValueError) as exc:
         print(f"blepos eval: {exc}", file=sys.stderr)
         return 2
+    los_model = model.los if model is not None else None
+    params = model.params if model is not None and model.params is not None else EngineParams.from_site(site)
     keys = Keys(site.site_id)
     obs, rejected = ingest_offline(rec, site, keys)
-    print(f"{len(rec.scans)} scans -> {len(obs)} obs ({rejected} readings rejected)")
-    los = annotate_offline(obs, model, site, keys) if model else None
+    print(f"{len(rec.scans)} scans -> {len(obs)} obs ({rejected} readings rejected); default spec {default}"
+          + ("" if model is not None else " (no model: the site's path loss)"))
+    los = annotate_offline(obs, los_model, site, keys) if los_model is not None else None
     # the live localizer takes p_los from the model info the classifier publishes
-    loc_kw = {"p_los": float(model.p_los)} if model else {}
-    for variant in [v.strip() for v in args.variant.split(",")]:
-        use_c = variant.upper().endswith("-C")
+    loc_kw = {"p_los": float(los_model.p_los)} if los_model is not None else {}
+    result: dict = {"default": default, "variants": {}, "baselines": {}}
+    marks = [0.5, 1.0, 1.5, 2.0, 3.0, 5.0]
+    for variant in variants:
+        use_c = parse_spec(variant).uses_classifier
         if use_c and los is None:
-            print(f"blepos eval: {variant} needs --model", file=sys.stderr)
+            print(f"blepos eval: {variant} needs a model with a classifier (--model)", file=sys.stderr)
             return 2
-        rm, allerr = [], []
+        rm, allerr, inside = [], [], []
         for seed in range(args.seeds):
-            poses = localize_offline(los if use_c else obs, site, keys, variant, seed, **loc_kw)
+            poses = localize_offline(los if use_c else obs, site, keys, variant, seed, model=model, **loc_kw)
             s = score(poses, rec)
             rm.append(s["rmse_m"])
             allerr.append(s["errors"])
+            inside.append(s["inside_2sigma"])
         m, se = mean_se(rm) if len(rm) > 1 else (rm[0], float("nan"))
         err = np.concatenate(allerr)
         pc = percentiles(err, (50, 90, 95))
-        print(f"{variant:6s}: RMSE {m:.3f} +/- {se:.3f} m over {args.seeds} seeds; "
-              f"median {pc[50]:.2f} m, p90 {pc[90]:.2f} m, p95 {pc[95]:.2f} m")
-        marks = [0.5, 1.0, 1.5, 2.0, 3.0, 5.0]
+        cover = float(np.mean(np.concatenate(inside)))
+        print(f"{variant:30s} RMSE {m:.3f} +/- {se:.3f} m over {args.seeds} seeds; median {pc[50]:.2f} m, "
+              f"p90 {pc[90]:.2f} m, p95 {pc[95]:.2f} m; truth inside the 2-sigma ellipse {cover:.0%}")
         print("        CDF: " + ", ".join(f"P(e<={t:g} m)={np.mean(err <= t):.2f}" for t in marks))
+        result["variants"][variant] = {"rmse_m_mean": m, "rmse_m_se": se, "median_m": pc[50], "p90_m": pc[90],
+                                       "coverage_2sigma": cover, "seeds": args.seeds}
+    print("baselines on the same epochs (ranges from the same path loss):")
+    for name, b in score_baselines(obs, rec, site, params).items():
+        print(f"  {name:28s} RMSE {b['rmse_m_mean']:.3f} m; median {b['median_m']:.2f} m, p90 {b['p90_m']:.2f} m")
+        result["baselines"][name] = b
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2, default=float))
+        print(f"wrote {args.json}")
     return 0

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import pf
+from .engine import Engine, EngineParams, Geometry, parse_spec
 from .surface import Grid, interp_curves
 
 __all__ = ["Epoch", "TrackResult", "Tracker"]
@@ -28,7 +29,8 @@ class Epoch:
 
     anchor_idx: (K,) indices into the tracker's anchors; z_m: (K,) ranges
     from the path-loss inverse; curves: (K, G) LOS curves on ``grid`` (None
-    for an unclassified epoch).
+    for an unclassified epoch); rssi_dbm: (K,) the readings (the engine's dB
+    models and learned path loss need them).
     """
 
     target_id: str
@@ -37,6 +39,7 @@ class Epoch:
     z_m: np.ndarray
     curves: np.ndarray | None = None
     grid: Grid | None = None
+    rssi_dbm: np.ndarray | None = None
 
     @property
     def classified(self) -> bool:
@@ -55,13 +58,15 @@ class TrackResult:
 
 
 class Tracker:
-    """Per-target SIR filters with batched updates.
+    """Per-target SIR filters with batched updates, each step built by a :class:`blepos.engine.Engine`.
 
     cfg: the variant's FilterConfig (its use_classifier says whether
-    classified epochs use eqs. 3-4); unclassified epochs always use the plain
-    likelihood of the same family. anchors_xyz: (A, 3); bounds_xy: (xmin,
+    classified epochs use the classifier); unclassified epochs always use the
+    plain filter of the same family. anchors_xyz: (A, 3); bounds_xy: (xmin,
     xmax, ymin, ymax) for initialisation and the soft floor constraint
     (bounds_sigma_m; None turns it off, giving the paper's plain filter).
+    engine: the filter of any spec (:meth:`from_engine`); without it, the
+    paper's filter named by cfg with Table I parameters.
     """
 
     max_group = 128
@@ -70,13 +75,25 @@ class Tracker:
     those of 400 do not: the step cost 134-141 against 149-160 us a target at 400 (BENCHMARKS.md)."""
 
     def __init__(self, cfg: pf.FilterConfig, anchors_xyz: np.ndarray, bounds_xy, rng: np.random.Generator,
-                 bounds_sigma_m: float | None = 0.5):
-        self.cfg = cfg
-        self.plain_cfg = dataclasses.replace(cfg, use_classifier=False)
+                 bounds_sigma_m: float | None = 0.5, engine: Engine | None = None):
         self.anchors = np.asarray(anchors_xyz, float)
         self.bounds_xy = tuple(float(b) for b in bounds_xy)
         self.rng = rng
         self.bounds_sigma_m = bounds_sigma_m
+        if engine is None:
+            name = cfg.likelihood == "gaussian" and "PFG" or "PFL"
+            ids = tuple(f"a{k}" for k in range(len(self.anchors)))
+            from .fit import PathLossTable
+
+            K = len(ids)
+            row = PathLossTable(np.full(K, -64.53), np.full(K, 1.72), np.full(K, 4.0), cfg.d0_m)
+            engine = Engine(name + ("-C" if cfg.use_classifier else ""), EngineParams(ids, row, row),
+                            Geometry(ids, self.anchors, self.bounds_xy, np.zeros((0, 4)), cfg.receiver_height_m),
+                            bounds_sigma_m=bounds_sigma_m)
+            engine.cfg = cfg
+        self.engine = engine
+        self.plain_spec = engine.spec.plain
+        cfg = engine.cfg
         # every target's particles live in one pool, a slot each: an update gathers its targets'
         # clouds with one fancy index and scatters them back with another (a Python loop over the
         # targets cost ~20 us a target at 256 targets), and memory is one block, freed slots reused
@@ -87,19 +104,18 @@ class Tracker:
         self._lw = np.empty((0, n))
         self._t = np.empty(0)
 
-    def _bounds_loglik(self, X: np.ndarray) -> np.ndarray:
-        """Soft floor constraint: -0.5 (d_out / bounds_sigma_m)^2 for a particle d_out m outside the bounds.
+    @classmethod
+    def from_engine(cls, engine: Engine, rng: np.random.Generator) -> "Tracker":
+        g = engine.geometry
+        return cls(engine.cfg, g.anchors_xyz, g.bounds_xy, rng, engine.bounds_sigma_m, engine)
 
-        Without it a target whose readings are all judged NLOS (eq. 4 gives
-        them the constant p_rand) coasts on the constant-velocity model and
-        drifts off the floor; with it the cloud stays on the site. X: (T, N, 4) -> (T, N).
-        """
-        if self.bounds_sigma_m is None:
-            return np.zeros(X.shape[:2])
-        xmin, xmax, ymin, ymax = self.bounds_xy
-        dx = np.maximum(xmin - X[..., 0], 0.0) + np.maximum(X[..., 0] - xmax, 0.0)
-        dy = np.maximum(ymin - X[..., 2], 0.0) + np.maximum(X[..., 2] - ymax, 0.0)
-        return -0.5 * (dx * dx + dy * dy) / self.bounds_sigma_m**2
+    @property
+    def cfg(self) -> pf.FilterConfig:
+        return self.engine.cfg
+
+    @cfg.setter
+    def cfg(self, value: pf.FilterConfig) -> None:
+        self.engine.cfg = value
 
     def __contains__(self, target_id: str) -> bool:
         return target_id in self._slot
@@ -164,27 +180,34 @@ class Tracker:
         return [results[i] for i in range(len(epochs))]
 
     def _update_group(self, epochs: list[Epoch], classified: bool) -> list[TrackResult]:
-        cfg = self.cfg if classified else self.plain_cfg
+        cfg = self.cfg if classified else dataclasses.replace(self.cfg, use_classifier=False)
+        eng = self.engine
         T, N = len(epochs), cfg.n_particles
         ks = np.fromiter((len(e.anchor_idx) for e in epochs), np.intp, T)
         K = max(1, int(ks.max()))
         # the readings of all epochs, padded to K: valid slots in row-major order are the epochs'
         # readings one after the other, so one boolean assignment fills each array
         mask = np.arange(K)[None, :] < ks[:, None]
-        anchors = np.zeros((T, K, 3))
+        idx = np.zeros((T, K), np.intp)
         z = np.ones((T, K))
+        rssi = None
         if ks.sum():
-            anchors[mask] = self.anchors[np.concatenate([e.anchor_idx for e in epochs]).astype(np.intp)]
+            idx[mask] = np.concatenate([e.anchor_idx for e in epochs]).astype(np.intp)
             z[mask] = np.concatenate([e.z_m for e in epochs])
+            if all(e.rssi_dbm is not None for e in epochs):
+                rssi = np.full((T, K), -70.0)
+                rssi[mask] = np.concatenate([e.rssi_dbm for e in epochs])
+        anchors = self.anchors[idx]
         slots, new = self._slots(epochs)
         X = self._X[slots]
         lw = self._lw[slots]
         t_s = np.fromiter((e.t_s for e in epochs), float, T)
         t_prev = self._t[slots]
-        # a new target starts from the uniform prior; dt = 0 (the prediction only adds the per-step noise Q)
+        # a new target starts from the engine's first cloud with dt = 0 (no motion; the paper's
+        # prediction still adds its per-step noise Q)
         dt = np.where(new, 0.0, np.maximum(0.0, t_s - t_prev))
         if new.any():
-            X[new], lw[new] = pf.init_uniform(int(new.sum()), N, self.bounds_xy, self.rng)
+            X[new], lw[new] = eng.init(int(new.sum()), N, self.rng)
         los_fn = None
         curves = None
         if classified:
@@ -197,8 +220,11 @@ class Tracker:
             def los_fn(distance_m):  # (T, N, K) -> (T, N, K)
                 return interp_curves(curves, grid, distance_m)
 
-        range_ll = pf.make_range_loglik(anchors, z, mask, cfg, los_fn)
-        X, lw, info = pf.sir_step(X, lw, dt, lambda P: range_ll(P) + self._bounds_loglik(P), cfg, self.rng)
+        spec = eng.spec if classified else self.plain_spec
+        loglik = eng.loglik(idx, z, rssi, mask, los_fn, spec)
+        X, lw, info = pf.sir_step(X, lw, dt, loglik, cfg, self.rng, motion_hook=eng.motion_hook,
+                                  predict_fn=eng.predict_fn)
+        cov_xy = eng.report_cov(info.cov_xy)
         if classified:
             # the readings judged NLOS at each target's estimate: p(LOS) at the mean's distances, all
             # targets in one lookup (T, 1, K)
@@ -216,6 +242,41 @@ class Tracker:
             nlos = no_nlos
             if classified:
                 nlos = np.asarray(e.anchor_idx)[judged[t, : len(e.anchor_idx)]]
-            out.append(TrackResult(e.target_id, e.t_s, info.mean[t], info.cov_xy[t], float(info.n_eff[t]),
+            out.append(TrackResult(e.target_id, e.t_s, info.mean[t], cov_xy[t], float(info.n_eff[t]),
                                    nlos, classified))
         return out
+
+
+def run_track(tracker: Tracker, t_s: np.ndarray, rssi_dbm: np.ndarray, n_runs: int = 1,
+              session: np.ndarray | None = None, z_m: np.ndarray | None = None,
+              curves_fn=None) -> tuple[np.ndarray, np.ndarray]:
+    """Filter one track offline through ``tracker``, ``n_runs`` independent runs side by side (as targets).
+
+    t_s: (M,); rssi_dbm: (M, K_all) over the tracker's anchors, NaN = not heard;
+    session: (M,) a new session starts new filters (global localisation);
+    z_m: (M, K_all) ranges for the untuned range filters (default: the
+    engine's global path-loss inverse); curves_fn(m, anchor_idx) -> (curves,
+    grid) or None for classified epochs. Returns estimates (R, M, 2) and
+    reported covariances (R, M, 2, 2).
+    """
+    M = len(t_s)
+    session = np.zeros(M, int) if session is None else np.asarray(session)
+    if z_m is None:
+        t = tracker.engine.params.global_pl
+        z_m = np.clip(t.range_m(rssi_dbm), 0.05, 1000.0)
+    est = np.full((n_runs, M, 2), np.nan)
+    cov = np.full((n_runs, M, 2, 2), np.nan)
+    for m in range(M):
+        ok = np.flatnonzero(np.isfinite(rssi_dbm[m]))
+        if ok.size == 0:
+            if m:
+                est[:, m], cov[:, m] = est[:, m - 1], cov[:, m - 1]
+            continue
+        cg = curves_fn(m, ok) if curves_fn is not None else None
+        curves, grid = cg if cg is not None else (None, None)
+        epochs = [Epoch(f"run{r}-s{session[m]}", float(t_s[m]), ok, z_m[m, ok], curves, grid, rssi_dbm[m, ok])
+                  for r in range(n_runs)]
+        for r, res in enumerate(tracker.update(epochs)):
+            est[r, m] = res.mean[[0, 2]]
+            cov[r, m] = res.cov_xy
+    return est, cov

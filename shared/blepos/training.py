@@ -237,45 +237,83 @@ def site_with_pathloss(site: Site, model: LosModel) -> Site:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(
         prog="blepos train",
-        description="Fit the path-loss model and train the GP LOS/NLOS classifier from labelled readings; "
-                    "print the ROC AUC and the chosen p_los; save the model file the classifier service loads.",
+        description="Learn everything the filter engine needs from a calibration recording (path loss, wall "
+                    "loss, radio map, motion noise, temperature) and the GP LOS/NLOS classifier; choose the "
+                    "filter spec by cross-validation on the calibration data alone and print that table; "
+                    "save one model file that the localizer, the classifier, eval and the demo use.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--data", required=True, type=Path,
-                   help="recording (.jsonl[.gz]) with calib lines or scans + truth poses")
-    p.add_argument("--site", required=True, type=Path, help="site file (anchors, walls)")
+                   help="recording (.jsonl[.gz]) with scans + truth poses (or calib lines: classifier only)")
+    p.add_argument("--site", required=True, type=Path, help="site file (anchors, bounds, walls)")
     p.add_argument("--out", required=True, type=Path, help="model file to write (.npz)")
-    p.add_argument("--max-train", type=int, default=1000, help="GPC training points (subsample; paper ~1,000)")
-    p.add_argument("--holdout", type=float, default=0.3, help="fraction held out for the ROC (spatial blocks)")
-    p.add_argument("--threshold", choices=["youden", "target_fpr"], default="youden")
-    p.add_argument("--site-out", type=Path,
-                   help="also write the site with the fitted path loss (global + per anchor), for ingest")
-    p.add_argument("--global-pathloss", action="store_true", help="do not fit per-anchor path loss")
-    p.add_argument("--sparse", action="store_true",
+    p.add_argument("--specs", default=None,
+                   help="comma-separated candidate specs for the cross-validation (default: every dB-domain "
+                        "spec the site and the data allow)")
+    p.add_argument("--no-classifier", action="store_true", help="do not train the GP classifier")
+    g = p.add_argument_group("classifier")
+    g.add_argument("--max-train", type=int, default=1000, help="GPC training points (subsample; paper ~1,000)")
+    g.add_argument("--holdout", type=float, default=0.3, help="fraction held out for the ROC (spatial blocks)")
+    g.add_argument("--threshold", choices=["youden", "target_fpr"], default="youden", help="how p_los is chosen")
+    g.add_argument("--site-out", type=Path, default=None,
+                   help="also write the site with the classifier's LOS path loss (global + per anchor)")
+    g.add_argument("--global-pathloss", action="store_true", help="do not fit per-anchor LOS path loss")
+    g.add_argument("--sparse", action="store_true",
                    help="train the sparse FITC-EP classifier on every training reading (--max-train ignored)")
-    p.add_argument("--inducing", type=int, default=200, help="inducing inputs of the sparse classifier")
-    p.add_argument("--surface-domain", choices=["training", "full"], default="training",
-                   help="sample the decision surface over the training readings only, clamped outside "
-                        "(default), or over the full 0-30 m box (the GP then extrapolates)")
-    p.add_argument("--seed", type=int, default=0)
+    g.add_argument("--inducing", type=int, default=200, help="inducing inputs of the sparse classifier")
+    g.add_argument("--surface-domain", choices=["training", "full"], default="training",
+                   help="sample the decision surface over the training readings only, clamped outside, or "
+                        "over the full 0-30 m box (the GP then extrapolates)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     args = p.parse_args(argv)
+    from .engine import DEFAULT_SPEC, EngineParams
+    from .learn import calib_track, choose
+    from .model import Model
+
     try:
         site = load_site(args.site)
+        rec = read_recording(args.data)
         data = readings_from_recording(args.data, site)
     except (OSError, ValueError) as exc:
         print(f"blepos train: {exc}", file=sys.stderr)
         return 2
-    prog = _Progress()
-    model = train_from_readings(data, seed=args.seed, max_train=args.max_train, holdout=args.holdout,
-                                threshold=args.threshold, progress=prog, per_anchor=not args.global_pathloss,
-                                sparse=args.sparse, n_inducing=args.inducing,
-                                surface_domain=args.surface_domain,
-                                log=lambda s: (prog.done() if prog.tty else None, print(s)))
-    prog.done()
+    track = calib_track(rec, site)
+    if track is None:
+        spec, params, cv = DEFAULT_SPEC, EngineParams.from_site(site), {}
+        print(f"filter engine: the recording has no scans with truth; using {spec} with the site's path loss")
+    else:
+        print(f"filter engine: {len(track)} epochs with truth in {int(track.session.max()) + 1} sessions; "
+              "cross-validating the candidate specs (held-out RMSE):")
+        try:
+            spec, params, cv = choose(track, site, specs=args.specs.split(",") if args.specs else None,
+                                      seed=args.seed)
+        except ValueError as exc:
+            print(f"blepos train: {exc}", file=sys.stderr)
+            return 2
+        c = cv["chosen"]
+        print(f"chosen: {spec} with temperature {c['temperature']:g} (held-out RMSE {c['rmse_m_mean']:.3f} m over "
+              f"{cv['folds']} folds by {cv['fold_of']}); covariance scale {cv['cov_scale']:g}; motion q "
+              f"{params.motion_q:.4f} m^2/s^3 ({params.info['motion_q_source']})")
+    los = None
+    n_los = int(data.los.sum())
+    if args.no_classifier:
+        print("classifier: not trained (--no-classifier)")
+    elif n_los == 0 or n_los == len(data):
+        print(f"classifier: not trained: all {len(data)} readings are {'LOS' if n_los else 'NLOS'} (the site has no "
+              "walls and the calibration no labels); the filters without the classifier do not need it")
+    else:
+        prog = _Progress()
+        los = train_from_readings(data, seed=args.seed, max_train=args.max_train, holdout=args.holdout,
+                                  threshold=args.threshold, progress=prog, per_anchor=not args.global_pathloss,
+                                  sparse=args.sparse, n_inducing=args.inducing,
+                                  surface_domain=args.surface_domain,
+                                  log=lambda s: (prog.done() if prog.tty else None, print(s)))
+        prog.done()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    model.save(args.out)
-    print(f"wrote {args.out} (version {model.version})")
-    if args.site_out:
+    Model(spec, params, los, cv).save(args.out)
+    print(f"wrote {args.out} (spec {spec}" + (f", classifier {los.version})" if los is not None else ", no classifier)"))
+    if args.site_out and los is not None:
         args.site_out.parent.mkdir(parents=True, exist_ok=True)
-        save_site(site_with_pathloss(site, model), args.site_out)
+        save_site(site_with_pathloss(site, los), args.site_out)
         print(f"wrote {args.site_out} (site with the fitted path loss)")
     return 0

@@ -1,0 +1,181 @@
+"""What `blepos train` learns for the filter engine, and how it chooses a spec: cross-validation on the
+calibration recording alone.
+
+1. :func:`calib_track`: the recording's scans through the ingest handler
+   (the live windows), each epoch paired with the truth at its time;
+   sessions split at gaps in time.
+2. :func:`learn_params`: path loss (global and per anchor), wall loss, radio
+   map, motion noise (from the trajectories; a walker's default when the tag
+   stood still), range spread.
+3. :func:`cross_validate`: for each candidate spec and temperature, leave
+   one fold (a session, or a run of them) out: learn on the rest, track the
+   held-out fold with the same :class:`blepos.tracker.Tracker` the localizer
+   runs, score the RMSE. The lowest mean RMSE wins; the covariance scale is
+   then set from its held-out errors so the 2-sigma ellipse holds about
+   86.5 % of the truths (its chi-square share).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from .engine import TWO_SIGMA_COVERAGE, WALKING_Q_M2PS3, Engine, EngineParams, Geometry, parse_spec
+from .fit import (CalibTrack, distances, fit_anchor_pathloss, fit_radio_map, fit_wall_loss, motion_noise_q,
+                  session_folds)
+from .tracker import Tracker, run_track
+
+__all__ = ["calib_track", "candidate_specs", "cross_validate", "learn_params", "score_track"]
+
+SESSION_GAP_S = 10.0
+TEMPERATURES = (2.0, 4.0, 8.0, 16.0)
+CV_PARTICLES = 300
+CV_RUNS = 2
+
+
+def calib_track(rec, site) -> CalibTrack | None:
+    """Epochs with truth from a recording's scans (the ingest handler's windows); None without truth."""
+    from .keys import Keys
+    from .pipeline import ingest_offline
+
+    if not rec.truth or not rec.scans:
+        return None
+    obs, _ = ingest_offline(rec, site, Keys(site.site_id))
+    index = site.anchor_index()
+    rows_t, rows_xy, rows_r = [], [], []
+    for o in obs:
+        if o.target_id not in rec.truth:
+            continue
+        xy = rec.truth_at(o.target_id, o.t_s)
+        if not np.all(np.isfinite(xy)):
+            continue
+        r = np.full(len(index), np.nan)
+        for a, v in zip(o.anchor_ids, o.rssi_dbm):
+            if a in index:
+                r[index[a]] = v
+        rows_t.append(o.t_s)
+        rows_xy.append(xy)
+        rows_r.append(r)
+    if not rows_t:
+        return None
+    t = np.asarray(rows_t, float)
+    order = np.argsort(t, kind="stable")
+    t, xy, R = t[order], np.asarray(rows_xy)[order], np.asarray(rows_r)[order]
+    session = np.concatenate([[0], np.cumsum(np.diff(t) > SESSION_GAP_S)])
+    return CalibTrack(t, xy, R, session.astype(int))
+
+
+def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature: float | None = None,
+                 log=None) -> EngineParams:
+    """Every parameter the engine's options need, learned from ``track`` (see the module docstring)."""
+    g = Geometry.of_site(site)
+    A, h = g.anchors_xyz, g.height_m
+    glob, per, notes = fit_anchor_pathloss(track, A, h)
+    d = distances(A, track.xy_m, h)
+    walls = g.walls
+    crossed = (np.stack([site.walls_crossed(track.xy_m, np.broadcast_to(A[k, :2], track.xy_m.shape))
+                         for k in range(len(A))], -1) if len(walls) else np.zeros(d.shape, int))
+    wl = fit_wall_loss(track.rssi_dbm, d, crossed, glob.d0_m, fallback=per)
+    rm = None
+    if radio_map:
+        mu = wl.mean_dbm(d, crossed)
+        rm = fit_radio_map(track, track.rssi_dbm - mu, g.bounds_xy)
+    q = motion_noise_q(track)
+    heard = np.isfinite(track.rssi_dbm)
+    err = glob.range_m(track.rssi_dbm)[heard] - d[heard]
+    sigma_n = float(1.482602218505602 * np.median(np.abs(err - np.median(err))))
+    info = {"n_epochs": len(track), "n_sessions": int(len(np.unique(track.session))),
+            "motion_q_source": "calibration trajectories" if q is not None else
+            "walking default (the calibration tag stood still)", "notes": notes}
+    if log:
+        for n in notes:
+            log(f"  note: {n}")
+    return EngineParams(g.anchor_ids, glob, per, wl, rm, WALKING_Q_M2PS3 if q is None else float(q),
+                        4.0 if temperature is None else temperature, sigma_n_m=max(sigma_n, 0.5), fitted=True,
+                        info=info)
+
+
+def candidate_specs(site, params: EngineParams) -> list[str]:
+    """The specs cross-validation compares: dB-domain filters, with the site's walls when it has them."""
+    walls = len(site.walls) > 0
+    out = ["PFL+tuned", "PFL+per-anchor+tuned"]
+    if walls:
+        out += ["PFL+per-anchor+walls+tuned", "PFL+wall-loss+tuned", "PFL+wall-loss+walls+tuned"]
+    if params.radio_map is not None:
+        out += ["PFL+radio-map+tuned"] + (["PFL+radio-map+walls+tuned"] if walls else [])
+    return out
+
+
+def score_track(est: np.ndarray, cov: np.ndarray, truth_xy: np.ndarray) -> dict:
+    """RMSE per run (mean, s.e.), median, p90 and the 2-sigma coverage of est (R, M, 2) against truth (M, 2)."""
+    e = est - truth_xy[None]
+    ok = np.all(np.isfinite(e), axis=-1)
+    err = np.sqrt((e**2).sum(-1))
+    rm = np.array([math.sqrt(float(np.mean(err[r, ok[r]] ** 2))) for r in range(est.shape[0]) if ok[r].any()])
+    d2 = _mahalanobis2(e[ok], cov[ok])
+    return {"rmse_m_mean": float(rm.mean()), "rmse_m_se": float(rm.std(ddof=1) / math.sqrt(len(rm))) if len(rm) > 1
+            else 0.0, "median_m": float(np.median(err[ok])), "p90_m": float(np.percentile(err[ok], 90)),
+            "coverage_2sigma": float(np.mean(d2 <= 4.0)), "_d2": d2}
+
+
+def _mahalanobis2(e: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """e^T C^-1 e for errors (n, 2) and covariances (n, 2, 2) (a singular C gets a 1 mm^2 floor)."""
+    C = C + 1e-6 * np.eye(2)
+    det = C[:, 0, 0] * C[:, 1, 1] - C[:, 0, 1] * C[:, 1, 0]
+    x, y = e[:, 0], e[:, 1]
+    return (C[:, 1, 1] * x * x - 2 * C[:, 0, 1] * x * y + C[:, 0, 0] * y * y) / det
+
+
+def cross_validate(track: CalibTrack, site, specs: list[str], *, temperatures=TEMPERATURES,
+                   n_particles: int = CV_PARTICLES, n_runs: int = CV_RUNS, seed: int = 0, log=print) -> dict:
+    """Leave-one-fold-out RMSE of each spec and temperature (see the module docstring).
+
+    Returns {"folds": n, "table": [{spec, temperature, rmse_m per fold, mean}], "chosen": {...},
+    "cov_scale": float}.
+    """
+    folds = session_folds(track)
+    nf = int(folds.max()) + 1
+    g = Geometry.of_site(site)
+    t0 = time.perf_counter()
+    fitted = []
+    for f in range(nf):
+        train = track.rows(folds != f)
+        fitted.append((learn_params(train, site, radio_map=any("radio-map" in s for s in specs)),
+                       track.rows(folds == f)))
+    table = []
+    held: dict[tuple, np.ndarray] = {}
+    for spec in specs:
+        for T in temperatures:
+            rm, d2 = [], []
+            for f, (params, test) in enumerate(fitted):
+                params.temperature = T
+                eng = Engine(spec, params, g, n_particles=n_particles)
+                tr = Tracker.from_engine(eng, np.random.default_rng(seed + f))
+                est, cov = run_track(tr, test.t_s, test.rssi_dbm, n_runs, test.session)
+                s = score_track(est, cov, test.xy_m)
+                rm.append(s["rmse_m_mean"])
+                d2.append(s["_d2"])
+            row = {"spec": spec, "temperature": T, "rmse_m_per_fold": [round(x, 3) for x in rm],
+                   "rmse_m_mean": round(float(np.mean(rm)), 4)}
+            held[(spec, T)] = np.concatenate(d2)
+            table.append(row)
+            log(f"  {spec:30s} T={T:<4g} held-out RMSE {row['rmse_m_mean']:.3f} m  (per fold {row['rmse_m_per_fold']})")
+    best = min(table, key=lambda r: r["rmse_m_mean"])
+    d2 = held[(best["spec"], best["temperature"])]
+    cov_scale = float(np.clip(np.quantile(d2, TWO_SIGMA_COVERAGE) / 4.0, 0.25, 400.0)) if len(d2) else 1.0
+    return {"folds": nf, "fold_of": "session" if 2 <= len(np.unique(track.session)) <= 4 else "time block",
+            "n_particles": n_particles, "n_runs": n_runs, "table": table, "chosen": best,
+            "cov_scale": round(cov_scale, 4), "time_s": round(time.perf_counter() - t0, 1)}
+
+
+def choose(track: CalibTrack, site, *, specs: list[str] | None = None, seed: int = 0,
+           log=print) -> tuple[str, EngineParams, dict]:
+    """Learn everything on the whole track, cross-validate the candidates, return (spec, params, cv)."""
+    params = learn_params(track, site, log=log)
+    specs = candidate_specs(site, params) if specs is None else [parse_spec(s).name for s in specs]
+    cv = cross_validate(track, site, specs, seed=seed, log=log)
+    params.temperature = float(cv["chosen"]["temperature"])
+    params.cov_scale = float(cv["cov_scale"])
+    return cv["chosen"]["spec"], params, cv
