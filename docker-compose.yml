@@ -97,7 +97,8 @@ services:
     command: ["blepos", "localizer"]
     environment:
       <<: *env
-      BLEPOS_VARIANT: PFG-C
+      # the learned filter parameters and the spec `blepos train` chose (BLEPOS_VARIANT overrides it)
+      BLEPOS_MODEL: /data/model.npz
     depends_on:
       router:
         condition: service_started

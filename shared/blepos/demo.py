@@ -150,7 +150,7 @@ class Collector:
             self.errors.append(msg)
 
 
-def run_demo(speed: float = 10.0, loop: bool = False, variant: str = "PFG-C", recording: Path | None = None,
+def run_demo(speed: float = 10.0, loop: bool = False, variant: str | None = None, recording: Path | None = None,
              site_path: Path | None = None, model_path: Path | None = None, quiet: bool = False,
              out=sys.stdout, dashboard: bool = True, dashboard_port: int = DASHBOARD_PORT,
              open_browser: bool = False) -> dict:
@@ -172,7 +172,8 @@ def run_demo(speed: float = 10.0, loop: bool = False, variant: str = "PFG-C", re
     procs.start("router", ["router", "--listen", endpoint, "--log-format", "text"])
     procs.start("ingest", ["ingest", *common])
     procs.start("classifier", ["classifier", *common, "--model", str(model_path)])
-    procs.start("localizer", ["localizer", *common, "--variant", variant])
+    procs.start("localizer", ["localizer", *common, "--model", str(model_path),
+                              *(["--variant", variant] if variant else [])])
     services = SERVICES
     url = None
     if dashboard and dashboard_available():
@@ -217,7 +218,9 @@ def run_demo(speed: float = 10.0, loop: bool = False, variant: str = "PFG-C", re
                         if np.all(np.isfinite(xy)):
                             msg += (f"  truth ({xy[0]:5.2f}, {xy[1]:5.2f})  error "
                                     f"{float(np.hypot(p.x_m - xy[0], p.y_m - xy[1])):4.2f} m")
-                    msg += f"  NLOS: {','.join(p.anchors_nlos) or '-'}  [{p.classifier_version}]"
+                    if p.classifier_version != "unclassified":
+                        msg += f"  NLOS: {','.join(p.anchors_nlos) or '-'}"
+                    msg += f"  [{p.variant}]"
                     say(msg)
 
             while True:
@@ -265,6 +268,7 @@ def summarize(col: Collector, published, rec, n_scans) -> dict:
     return {
         "scans_published": len(published), "scans_in_recording": n_scans, "obs": col.n_obs, "los": col.n_los,
         "poses": len(col.poses), "errors": len(col.errors),
+        "variant": col.poses[-1][1].variant if col.poses else None,
         "unclassified_poses": sum(1 for _, p in col.poses if p.classifier_version == "unclassified"),
         "rmse_m": rmse(np.asarray(est), np.asarray(true)) if est else float("nan"),
         "latency_ms_p50": lat_pc[50], "latency_ms_p99": lat_pc[99], "lost": lost,
@@ -274,8 +278,9 @@ def summarize(col: Collector, published, rec, n_scans) -> dict:
 def print_summary(s: dict, out=sys.stdout) -> None:
     print("\nsummary", file=out)
     print(f"  scans published {s['scans_published']} / {s['scans_in_recording']}; obs {s['obs']}, "
-          f"los {s['los']}, poses {s['poses']} ({s['unclassified_poses']} unclassified); "
+          f"los {s['los']}, poses {s['poses']} ({s['unclassified_poses']} without the classifier); "
           f"error reports {s['errors']}", file=out)
+    print(f"  filter: {s.get('variant')}", file=out)
     print(f"  RMSE against ground truth: {s['rmse_m']:.2f} m", file=out)
     print(f"  scan-to-pose latency: p50 {s['latency_ms_p50']:.1f} ms, p99 {s['latency_ms_p99']:.1f} ms", file=out)
     print(f"  messages lost: {s['lost']}", file=out)
@@ -297,7 +302,8 @@ def main(argv=None) -> int:
     )
     p.add_argument("--speed", type=float, default=10.0, help="replay speed factor (1 = real time, 352 s)")
     p.add_argument("--loop", action="store_true", help="replay again and again until Ctrl-C")
-    p.add_argument("--variant", default="PFG-C", help="filter variant: PFG, PFG-C, PFL, PFL-C")
+    p.add_argument("--variant", default=None,
+                   help="filter spec, e.g. PFG-C or PFL+wall-loss+walls+tuned (default: the model's choice)")
     p.add_argument("--recording", type=Path, help="another recording (with --site and --model)")
     p.add_argument("--site", type=Path)
     p.add_argument("--model", type=Path)
