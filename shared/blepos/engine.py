@@ -14,6 +14,11 @@ A spec is a base filter with options, e.g. ``PFL+wall-loss+walls+tuned``:
   residuals (PFL only; fingerprinting, not the paper's range model);
 - ``+walls``: a predicted move through a wall is undone, and the first cloud
   is drawn inside the site's outline;
+- ``+relative`` (dB models): only the differences between an epoch's
+  readings count: the residuals' weighted mean is removed, which is the
+  likelihood with an unknown offset common to all readings (the tag's
+  transmit power, a reference power nobody calibrated) integrated out under
+  a flat prior;
 - ``+tuned``: the parameters `blepos train` learned: white-noise-acceleration
   motion whose noise grows with the real time step (density q), particles
   kept inside the site's bounds, likelihood spreads from the fit, a share of
@@ -45,10 +50,11 @@ from .walls import WallConstraint, WallCountMap, inside_outline
 __all__ = ["BASES", "DEFAULT_SPEC", "Engine", "EngineParams", "FilterSpec", "OPTIONS", "parse_spec"]
 
 BASES = ("PFG", "PFG-C", "PFL", "PFL-C", "PFL-M")
-OPTIONS = ("per-anchor", "wall-loss", "radio-map", "walls", "tuned")
-DEFAULT_SPEC = "PFL+per-anchor+tuned"
-"""The spec used when no model names one: dB-domain log-normal ranging with the site's path loss, motion
-noise per second and the outlier share; it needs no calibration, no classifier and no walls."""
+OPTIONS = ("per-anchor", "wall-loss", "radio-map", "walls", "relative", "tuned")
+DEFAULT_SPEC = "PFL+per-anchor+relative+tuned"
+"""The spec used when no model names one: dB-domain log-normal ranging with the site's path loss, blind to
+a common offset of the epoch's readings (an uncalibrated site's reference power is a guess), motion noise
+per second and the outlier share; it needs no calibration, no classifier and no walls."""
 
 WALKING_Q_M2PS3 = 0.5
 """White-noise-acceleration density for a person walking: the velocity's standard deviation grows by
@@ -71,8 +77,11 @@ class FilterSpec:
     per_anchor: bool = False
     walls: bool = False
     tuned: bool = False
+    relative: bool = False
 
     def __post_init__(self) -> None:
+        if self.relative and (not self.db_domain or self.base == "PFL-M"):
+            raise ValueError("+relative applies to the dB-domain filters: PFL+tuned, wall-loss, radio-map")
         if self.base not in BASES:
             raise ValueError(f"unknown base filter {self.base!r}; bases: {', '.join(BASES)}")
         if self.measurement not in ("range", "wall-loss", "radio-map"):
@@ -86,7 +95,8 @@ class FilterSpec:
     def name(self) -> str:
         parts = [self.base] + (["per-anchor"] if self.per_anchor else [])
         parts += [self.measurement] if self.measurement != "range" else []
-        return "+".join(parts + (["walls"] if self.walls else []) + (["tuned"] if self.tuned else []))
+        parts += (["walls"] if self.walls else []) + (["relative"] if self.relative else [])
+        return "+".join(parts + (["tuned"] if self.tuned else []))
 
     def __str__(self) -> str:
         return self.name
@@ -116,7 +126,8 @@ class FilterSpec:
         base = {"PFG-C": "PFG", "PFL-C": "PFL", "PFL-M": "PFL"}.get(self.base, self.base)
         if self.base == "PFL-M":
             return dataclasses.replace(self, base=base, per_anchor=False, measurement="range")
-        return dataclasses.replace(self, base=base)
+        return dataclasses.replace(self, base=base, relative=self.relative and (base != "PFL" or self.tuned
+                                                                                 or self.measurement != "range"))
 
 
 def parse_spec(text: str | FilterSpec) -> FilterSpec:
@@ -132,7 +143,7 @@ def parse_spec(text: str | FilterSpec) -> FilterSpec:
             if "measurement" in kw:
                 raise ValueError(f"{text!r}: give one of wall-loss and radio-map")
             kw["measurement"] = o
-        elif o in ("walls", "tuned"):
+        elif o in ("walls", "tuned", "relative"):
             kw[o] = True
         else:
             raise ValueError(f"unknown option {o!r} in {text!r}; options: {', '.join(OPTIONS)}")
@@ -307,7 +318,7 @@ class Engine:
             raise ValueError(f"{spec}: the model has no radio map (train on a recording with true positions)")
         if spec.walls and len(walls) == 0:
             raise ValueError(f"{spec}: the site has no walls")
-        self.count_map = (WallCountMap.build(self.anchors, walls, self.bounds_xy, step_m=0.05)
+        self.count_map = (_count_map(self.anchors, walls, self.bounds_xy)
                           if spec.measurement != "range" and len(walls) else None)
         self.hook = WallConstraint(walls) if spec.walls else None
         self._outline = walls if spec.walls and _closed_outline(walls, self.bounds_xy) else None
@@ -470,15 +481,36 @@ class Engine:
                 return np.where(m, ll, 0.0).sum(-1, dtype=float)
             return loglik
 
+        relative = spec.relative
+        if relative:
+            wt_k = np.where(m, 1.0 / s_k**2, 0.0)
+            wt_sum = np.maximum(wt_k.sum(-1, keepdims=True), 1e-12)
+
         def loglik(X):
             d = pf.particle_distances(X, A, h, dtype)
-            u = (r - mean_dbm(X, d)) / s_k
-            return np.where(m, gaussian(u), 0.0).sum(-1, dtype=float)
+            e = r - mean_dbm(X, d)
+            if relative:  # the common offset's maximum-likelihood value (its flat-prior marginal up to a constant)
+                e = e - (wt_k * e).sum(-1, keepdims=True) / wt_sum
+            return np.where(m, gaussian(e / s_k), 0.0).sum(-1, dtype=float)
         return loglik
 
     def report_cov(self, cov_xy: np.ndarray) -> np.ndarray:
         """The covariance a pose reports: the cloud's, times the calibrated scale of a tuned spec."""
         return cov_xy * self.params.cov_scale if self.spec.tuned else cov_xy
+
+
+_COUNT_MAPS: dict = {}
+
+
+def _count_map(anchors: np.ndarray, walls: np.ndarray, bounds_xy) -> WallCountMap:
+    """The site's wall-count raster, built once per geometry (engines of one site share it)."""
+    key = (anchors.tobytes(), walls.tobytes(), tuple(bounds_xy))
+    m = _COUNT_MAPS.get(key)
+    if m is None:
+        if len(_COUNT_MAPS) >= 8:
+            _COUNT_MAPS.clear()
+        m = _COUNT_MAPS[key] = WallCountMap.build(anchors, walls, bounds_xy, step_m=0.05)
+    return m
 
 
 def _closed_outline(walls: np.ndarray, bounds_xy) -> bool:

@@ -100,11 +100,12 @@ def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature
 def candidate_specs(site, params: EngineParams) -> list[str]:
     """The specs cross-validation compares: dB-domain filters, with the site's walls when it has them."""
     walls = len(site.walls) > 0
-    out = ["PFL+tuned", "PFL+per-anchor+tuned"]
+    out = ["PFL+tuned", "PFL+per-anchor+tuned", "PFL+per-anchor+relative+tuned"]
     if walls:
         out += ["PFL+per-anchor+walls+tuned", "PFL+wall-loss+tuned", "PFL+wall-loss+walls+tuned"]
     if params.radio_map is not None:
-        out += ["PFL+radio-map+tuned"] + (["PFL+radio-map+walls+tuned"] if walls else [])
+        out += ["PFL+radio-map+tuned", "PFL+radio-map+relative+tuned"]
+        out += ["PFL+radio-map+walls+tuned"] if walls else []
     return out
 
 

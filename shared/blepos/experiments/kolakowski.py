@@ -55,17 +55,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.special import log_ndtr
 
-from .. import pf
+from .. import fit, pf
+from ..baselines import multilaterate, nadaraya_watson, nearest_anchor
 from ..datasets import kolakowski as kol
+from ..engine import WALKING_Q_M2PS3, Engine, EngineParams, FilterSpec, Geometry, parse_spec
+from ..fit import CalibTrack, PathLossTable, RadioMap, fit_wall_loss
+from ..fit import WallLoss as WallLossModel
+from ..tracker import Tracker, run_track
 from ..metrics import mean_se, percentiles, roc_auc, roc_curve
 from ..model import LosModel, train_los_model
 from ..pathloss import PathLossFit, fit_pathloss, fit_per_anchor
 from ..site import Site
 from ..training import spatial_holdout
-from ..walls import WallConstraint, WallCountMap, inside_outline
 
 __all__ = [
     "DEFAULT_TEMPERATURE",
@@ -101,29 +103,12 @@ TEMPERATURE_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 DEFAULT_TEMPERATURE = 16.0
 TUNED_PARTICLES = 1000
 MOTION_LAG_S = 1.0  # velocity structure function lag for the motion noise q
-RADIO_MAP_BANDWIDTHS_M = (0.1, 0.15, 0.25, 0.5, 1.0)
-RADIO_MAP_STEP_M = 0.05
-CV_BLOCK_M = 1.0
 
 
 # --------------------------------------------------------------------------- data
 
 
-@dataclass(frozen=True)
-class Track:
-    """Rows of one *_df.csv: t_s (M,) s, xy_m (M, 2) true tag position, rssi_dbm (M, K) (NaN = not heard),
-    session (M,) int (the data set's recording sessions; 0 for the test track)."""
-
-    t_s: np.ndarray
-    xy_m: np.ndarray
-    rssi_dbm: np.ndarray
-    session: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.t_s.shape[0])
-
-    def rows(self, idx) -> "Track":
-        return Track(self.t_s[idx], self.xy_m[idx], self.rssi_dbm[idx], self.session[idx])
+Track = CalibTrack  # rows of one *_df.csv: t_s, xy_m, rssi_dbm (NaN = not heard), session
 
 
 @dataclass(frozen=True)
@@ -175,162 +160,14 @@ def load_flat(data_dir: str | Path) -> Flat:
 
 
 # --------------------------------------------------------------------------- measurement models
+# (the models live in the library: blepos.fit fits them, blepos.engine filters with them)
 
 
-@dataclass(frozen=True)
-class WallLossModel:
-    """Per-anchor multi-wall path loss: rssi = a_k - 10 gamma_k log10(d / d0) - wall_db_k n_k + e, e ~ N(0, sigma_k^2).
-
-    n_k: wall faces crossed by the link (the layout draws an interior wall as
-    two faces). a_dbm, gamma, wall_db, sigma_db: (K,); wall_db is per face,
-    dB, >= 0; nlos_extra_db: (K,) mean extra loss of the NLOS calibration
-    links (wall_db times their mean face count), the NLOS scale of PFL-M.
-    """
-
-    a_dbm: np.ndarray
-    gamma: np.ndarray
-    wall_db: np.ndarray
-    sigma_db: np.ndarray
-    nlos_extra_db: np.ndarray
-    d0_m: float = D0_M
-
-    def los_mean_dbm(self, distance_m: np.ndarray) -> np.ndarray:
-        """Mean RSSI without walls at distances (..., K), dBm."""
-        return self.a_dbm - 10.0 * self.gamma * np.log10(np.maximum(distance_m, 1e-3) / self.d0_m)
-
-    def mean_dbm(self, distance_m: np.ndarray, crossed: np.ndarray) -> np.ndarray:
-        """Mean RSSI at distances (..., K) through ``crossed`` (..., K) wall faces, dBm."""
-        return self.los_mean_dbm(distance_m) - self.wall_db * crossed
-
-    def to_dict(self) -> dict:
-        return {"a_dbm": self.a_dbm.tolist(), "gamma": self.gamma.tolist(), "wall_db_per_face": self.wall_db.tolist(),
-                "sigma_db": self.sigma_db.tolist(), "nlos_extra_db": self.nlos_extra_db.tolist(), "d0_m": self.d0_m}
-
-
-def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndarray,
-                  d0_m: float = D0_M) -> WallLossModel:
-    """Least-squares fit of :class:`WallLossModel` per anchor on the heard readings.
-
-    rssi_dbm, distance_m, crossed: (M, K); NaN RSSI = not heard. The model is
-    linear in (a, gamma, wall_db): one lstsq per anchor; wall_db is clipped at
-    0 (a wall cannot amplify) and the others refitted then.
-    """
-    K = rssi_dbm.shape[1]
-    out = {k: np.empty(K) for k in ("a", "g", "w", "s", "x")}
-    for k in range(K):
-        ok = np.isfinite(rssi_dbm[:, k])
-        if ok.sum() < 4:
-            raise ValueError(f"anchor {k}: {int(ok.sum())} readings, need >= 4 for the wall-loss fit")
-        y, n = rssi_dbm[ok, k], crossed[ok, k].astype(float)
-        u = -10.0 * np.log10(distance_m[ok, k] / d0_m)
-        X = np.column_stack([np.ones_like(u), u, -n])
-        th, *_ = np.linalg.lstsq(X, y, rcond=None)
-        if th[2] < 0.0:
-            th = np.r_[np.linalg.lstsq(X[:, :2], y, rcond=None)[0], 0.0]
-        r = y - X @ th
-        out["a"][k], out["g"][k], out["w"][k] = th
-        out["s"][k] = math.sqrt(float(np.sum(r**2)) / max(len(r) - 3, 1))
-        out["x"][k] = th[2] * (n[n > 0].mean() if np.any(n > 0) else 0.0)
-    return WallLossModel(out["a"], out["g"], out["w"], out["s"], out["x"], float(d0_m))
-
-
-@dataclass(frozen=True)
-class RadioMap:
-    """Mean RSSI = wall-loss model + a smoothed residual map: residual_dbm (nx, ny, K) on a grid.
-
-    origin_xy: centre of cell (0, 0), m; step_m; sigma_db: (K,) spread of the
-    held-out residuals (spatial-block CV); bandwidth_m: kernel width chosen by
-    that CV.
-    """
-
-    origin_xy: np.ndarray
-    step_m: float
-    residual_dbm: np.ndarray
-    sigma_db: np.ndarray
-    bandwidth_m: float
-    cv_rmse_db: dict
-
-    def residual_at(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
-        """Residual map at points (...) by nearest cell, clamped: (..., K) dB."""
-        nx, ny = self.residual_dbm.shape[:2]
-        i = np.clip(np.rint((x_m - self.origin_xy[0]) / self.step_m), 0, nx - 1).astype(np.intp)
-        j = np.clip(np.rint((y_m - self.origin_xy[1]) / self.step_m), 0, ny - 1).astype(np.intp)
-        return self.residual_dbm[i, j]
-
-
-def _grid(bounds_xy, step_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Cell centres of a raster over the bounds: gx (nx,), gy (ny,), m."""
-    xmin, xmax, ymin, ymax = bounds_xy
-    return np.arange(xmin, xmax + 0.5 * step_m, step_m), np.arange(ymin, ymax + 0.5 * step_m, step_m)
-
-
-def _cells(xy_m: np.ndarray, gx: np.ndarray, gy: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
-    i = np.clip(np.rint((xy_m[:, 0] - gx[0]) / step_m), 0, len(gx) - 1).astype(np.intp)
-    j = np.clip(np.rint((xy_m[:, 1] - gy[0]) / step_m), 0, len(gy) - 1).astype(np.intp)
-    return i, j
-
-
-def _kernel_smooth_grid(xy_m: np.ndarray, r: np.ndarray, gx: np.ndarray, gy: np.ndarray, step_m: float,
-                        bandwidth_m: float, shrink: float = 1.0) -> np.ndarray:
-    """Nadaraya-Watson residual map shrunk towards 0: sum_i w_i r_i / (sum_i w_i + shrink), (nx, ny).
-
-    Gaussian kernel w_i = exp(-|x - x_i|^2 / (2 bandwidth^2)); the points are
-    binned to the nearest cell first (an error of at most step/2 in position)
-    and the sums are Gaussian-filtered on the raster. ``shrink`` acts as that
-    many pseudo-readings of residual 0 at the cell, so far from every
-    calibration point the map falls back to 0 (the wall-loss model).
-    """
-    from scipy.ndimage import gaussian_filter
-
-    i, j = _cells(xy_m, gx, gy, step_m)
-    S = np.zeros((len(gx), len(gy)))
-    C = np.zeros_like(S)
-    np.add.at(S, (i, j), r)
-    np.add.at(C, (i, j), 1.0)
-    sig = bandwidth_m / step_m
-    # gaussian_filter normalises its kernel to sum 1: the raw kernel sum is that times 2 pi sig^2
-    Sf = gaussian_filter(S, sig, mode="constant", truncate=4.0)
-    Cf = gaussian_filter(C, sig, mode="constant", truncate=4.0)
-    return Sf / (Cf + shrink / (2.0 * math.pi * sig**2))
-
-
-def fit_radio_map(flat: Flat, wall_loss: WallLossModel, *, bandwidths_m=RADIO_MAP_BANDWIDTHS_M,
-                  step_m: float = RADIO_MAP_STEP_M, block_m: float = CV_BLOCK_M, n_folds: int = 5,
-                  seed: int = 0) -> RadioMap:
-    """Residual radio map from the calibration set; bandwidth and sigma by spatial-block cross-validation.
-
-    Residuals r = rssi - wall-loss mean at the calibration points; folds are
-    whole block_m x block_m squares (neighbouring rows 2 cm apart would leak
-    otherwise). The bandwidth minimises the held-out RMS residual error pooled
-    over anchors; sigma_db per anchor is that held-out RMS at the chosen width.
-    """
+def fit_radio_map(flat: Flat, wall_loss: WallLossModel, **kw) -> RadioMap:
+    """:func:`blepos.fit.fit_radio_map` on the calibration set's residuals from the wall-loss mean."""
     c = flat.calib
     mu = wall_loss.mean_dbm(flat.distances(c.xy_m), flat.crossed(c.xy_m))
-    R = c.rssi_dbm - mu
-    gx, gy = _grid(flat.bounds_xy, step_m)
-    ci, cj = _cells(c.xy_m, gx, gy, step_m)
-    blocks = np.floor(c.xy_m / block_m).astype(np.int64)
-    _, inv = np.unique(blocks, axis=0, return_inverse=True)
-    inv = inv.ravel()
-    fold = (np.random.default_rng(seed).permutation(inv.max() + 1) % n_folds)[inv]
-    K = R.shape[1]
-    cv: dict[float, np.ndarray] = {}
-    for bw in bandwidths_m:
-        sq = np.zeros(K)
-        cnt = np.zeros(K)
-        for f in range(n_folds):
-            for k in range(K):
-                tr = (fold != f) & np.isfinite(R[:, k])
-                te = (fold == f) & np.isfinite(R[:, k])
-                grid = _kernel_smooth_grid(c.xy_m[tr], R[tr, k], gx, gy, step_m, bw)
-                sq[k] += np.sum((R[te, k] - grid[ci[te], cj[te]]) ** 2)
-                cnt[k] += te.sum()
-        cv[bw] = np.sqrt(sq / np.maximum(cnt, 1))
-    best = min(cv, key=lambda b: float(np.sqrt(np.mean(cv[b] ** 2))))
-    res = np.stack([_kernel_smooth_grid(c.xy_m[np.isfinite(R[:, k])], R[np.isfinite(R[:, k]), k], gx, gy,
-                                        step_m, best) for k in range(K)], -1)
-    return RadioMap(np.array([gx[0], gy[0]]), float(step_m), res, cv[best], float(best),
-                    {f"{b:g}": [round(float(v), 3) for v in cv[b]] for b in cv})
+    return fit.fit_radio_map(c, c.rssi_dbm - mu, flat.bounds_xy, **kw)
 
 
 @dataclass
@@ -342,7 +179,6 @@ class Models:
     pl_global_los: PathLossFit  # LOS readings only (reference: what the paper's LOS fit gives here)
     pl_anchor: list[PathLossFit]  # per anchor, all readings
     wall_loss: WallLossModel
-    count_map: WallCountMap
     sigma_n_m: float  # robust spread of range - true distance (global fit), for the tuned Gaussian likelihood
     motion_q: float  # m^2/s^3
     temperature: float = DEFAULT_TEMPERATURE
@@ -383,63 +219,13 @@ def fit_models(flat: Flat, calib: Track | None = None) -> Models:
     z = glob.model.range_m(c.rssi_dbm[heard])
     err = z - d[heard]
     sigma_n = float(1.482602218505602 * np.median(np.abs(err - np.median(err))))
-    cmap = WallCountMap.build(flat.anchors_xyz, flat.walls, flat.bounds_xy, step_m=0.05)
-    return Models(flat, glob, glob_los, [per[k] for k in range(d.shape[1])], wl, cmap, sigma_n, motion_noise_q(c))
+    return Models(flat, glob, glob_los, [per[k] for k in range(d.shape[1])], wl, sigma_n, motion_noise_q(c))
 
 
 def motion_noise_q(track: Track, lag_s: float = MOTION_LAG_S) -> float:
-    """Spectral density q (m^2/s^3) of the white-noise-acceleration model from true trajectories.
-
-    For that model the velocity is a Wiener process of intensity q. The
-    velocities used are position differences over tau = ``lag_s`` (longer than
-    the SLAM jitter of consecutive rows), i.e. means of v over adjacent
-    windows of length tau, and the difference of two such means has variance
-    (2/3) q tau per axis (integrate the Wiener kernel), so
-    q = 1.5 mean(dv^2) / tau, pooled over both axes and all sessions. Windows
-    that contain a time gap are skipped.
-    """
-    sum_sq, count = 0.0, 0
-    for s in np.unique(track.session):
-        idx = np.flatnonzero(track.session == s)
-        t, xy = track.t_s[idx], track.xy_m[idx]
-        if len(t) < 4:
-            continue
-        dt = float(np.median(np.diff(t)))
-        L = max(1, int(round(lag_s / dt)))
-        if len(t) < 2 * L + 1:
-            continue
-        v = (xy[L:] - xy[:-L]) / (t[L:] - t[:-L])[:, None]
-        dv = v[L:] - v[:-L]
-        ok = np.abs((t[2 * L:] - t[:-2 * L]) - 2 * L * dt) < 0.1 * dt  # no gap inside the window
-        sum_sq += 1.5 * float((dv[ok] ** 2).sum()) / (L * dt)
-        count += 2 * int(ok.sum())
-    if count == 0:
-        raise ValueError("no trajectory segment long enough to estimate the motion noise")
-    return sum_sq / count
-
-
-def make_dwna_predict(q_m2ps3: float) -> pf.PredictFn:
-    """Constant velocity with white-noise acceleration of density q: Q(dt) per axis = q [[dt^3/3, dt^2/2],
-    [dt^2/2, dt]] (Bar-Shalom et al. 2001, Sec. 6.2.2), so the noise grows with the real time step."""
-
-    def predict_fn(X: np.ndarray, dt_s, rng: np.random.Generator) -> np.ndarray:
-        dt = float(np.max(dt_s))
-        F = pf.cv_transition(dt)
-        q = q_m2ps3
-        c11, c12, c22 = q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt
-        # Cholesky of the 2x2 block, applied to (x, vx) and (y, vy)
-        l11 = math.sqrt(c11) if c11 > 0 else 0.0
-        l21 = c12 / l11 if l11 > 0 else 0.0
-        l22 = math.sqrt(max(c22 - l21**2, 0.0))
-        e = rng.standard_normal(X.shape)
-        out = X @ F.T
-        out[..., 0] += l11 * e[..., 0]
-        out[..., 1] += l21 * e[..., 0] + l22 * e[..., 1]
-        out[..., 2] += l11 * e[..., 2]
-        out[..., 3] += l21 * e[..., 2] + l22 * e[..., 3]
-        return out
-
-    return predict_fn
+    """:func:`blepos.fit.motion_noise_q`; a still tag gives the engine's walking default."""
+    q = fit.motion_noise_q(track, lag_s)
+    return WALKING_Q_M2PS3 if q is None else q
 
 
 # --------------------------------------------------------------------------- classifier
@@ -497,106 +283,11 @@ def _thin(n: int, k: int = 201) -> np.ndarray:
 # --------------------------------------------------------------------------- baselines
 
 
-def multilaterate(z_m: np.ndarray, anchors_xyz: np.ndarray, height_m: float,
-                  bounds_xy: tuple[float, float, float, float], x0_xy=None, max_nfev: int = 100) -> np.ndarray:
-    """Weighted least-squares multilateration per epoch, as ESPresense-companion does it.
-
-    z_m: (M, K) ranges from the path-loss inverse (NaN = no reading). Epoch m
-    minimises sum_k ((|x - a_k| - z_k) / z_k)^2 over x = (x, y) at the tag
-    height, inside the floor bounds (scipy least_squares, trust region
-    reflective), started from the previous fix (the first from x0_xy, default
-    the anchors' centroid): weights 1 / z_k fall with distance. An epoch with
-    fewer than 3 readings keeps the previous fix. Returns (M, 2), m.
-    """
-    A = np.asarray(anchors_xyz, float)
-    dz2 = (A[:, 2] - height_m) ** 2
-    lo = np.array([bounds_xy[0], bounds_xy[2]])
-    hi = np.array([bounds_xy[1], bounds_xy[3]])
-    x = np.clip(np.asarray(A[:, :2].mean(0) if x0_xy is None else x0_xy, float), lo, hi)
-    out = np.empty((z_m.shape[0], 2))
-    for m, z in enumerate(np.asarray(z_m, float)):
-        ok = np.isfinite(z) & (z > 0)
-        if ok.sum() >= 3:
-            a, zz, h2 = A[ok, :2], z[ok], dz2[ok]
-
-            def res(p, a=a, zz=zz, h2=h2):
-                return (np.sqrt(((p - a) ** 2).sum(1) + h2) - zz) / zz
-
-            x = least_squares(res, np.clip(x, lo + 1e-9, hi - 1e-9), bounds=(lo, hi), method="trf",
-                              max_nfev=max_nfev).x
-        out[m] = x
-    return out
-
-
-def nearest_anchor(rssi_dbm: np.ndarray, anchors_xyz: np.ndarray) -> np.ndarray:
-    """Position of the anchor with the strongest RSSI per epoch: (M, K) -> (M, 2), m (a silent epoch keeps
-    the previous one; before the first reading, the anchors' centroid)."""
-    A = np.asarray(anchors_xyz, float)
-    out = np.empty((rssi_dbm.shape[0], 2))
-    last = A[:, :2].mean(0)
-    for m, r in enumerate(rssi_dbm):
-        if np.any(np.isfinite(r)):
-            last = A[int(np.nanargmax(r)), :2]
-        out[m] = last
-    return out
-
-
 # --------------------------------------------------------------------------- filters
 
 
-@dataclass(frozen=True)
-class Variant:
-    """One filter: base (PFG, PFG-C, PFL, PFL-C, PFL-M), measurement ("range", "wall-loss", "radio-map")
-    and options (see the module docstring)."""
-
-    base: str
-    measurement: str = "range"
-    per_anchor: bool = False
-    walls: bool = False
-    tuned: bool = False
-
-    def __post_init__(self) -> None:
-        if self.base not in ("PFG", "PFG-C", "PFL", "PFL-C", "PFL-M"):
-            raise ValueError(f"unknown base filter {self.base!r}")
-        if self.measurement not in ("range", "wall-loss", "radio-map"):
-            raise ValueError(f"unknown measurement model {self.measurement!r}")
-        if self.measurement != "range" and self.base != "PFL":
-            raise ValueError("wall-loss / radio-map are log-normal (dB-domain) models: use them with PFL")
-        if self.per_anchor and (self.measurement != "range" or self.base == "PFL-M"):
-            raise ValueError("wall-loss, radio-map and PFL-M are per-anchor fits already: drop +per-anchor")
-
-    @property
-    def classifier(self) -> bool:
-        return self.base in ("PFG-C", "PFL-C", "PFL-M")
-
-    @property
-    def name(self) -> str:
-        parts = [self.base]
-        if self.per_anchor:
-            parts.append("per-anchor")
-        if self.measurement != "range":
-            parts.append(self.measurement)
-        if self.walls:
-            parts.append("walls")
-        if self.tuned:
-            parts.append("tuned")
-        return "+".join(parts)
-
-
-def parse_variant(name: str) -> Variant:
-    """'PFL+wall-loss+walls+tuned' -> Variant. Raises ValueError for an unknown part."""
-    base, *opts = name.strip().split("+")
-    kw: dict = {}
-    for o in opts:
-        if o == "per-anchor":
-            kw["per_anchor"] = True
-        elif o in ("wall-loss", "radio-map"):
-            kw["measurement"] = o
-        elif o in ("walls", "tuned"):
-            kw[o] = True
-        else:
-            raise ValueError(f"unknown option {o!r} in {name!r} (per-anchor, walls, tuned, wall-loss, radio-map)")
-    return Variant(base.upper(), **kw)
+Variant = FilterSpec  # the engine's filter spec (blepos.engine)
+parse_variant = parse_spec
 
 
 def _default_variants() -> list[Variant]:
@@ -615,167 +306,53 @@ VARIANTS: tuple[Variant, ...] = tuple(_default_variants())
 BASELINES = ("multilateration", "multilateration+per-anchor", "nearest-anchor")
 
 
-def _bounds_loglik(X: np.ndarray, bounds_xy) -> np.ndarray:
-    """The localizer's soft floor constraint (blepos.tracker): -0.5 (d_out / 0.5 m)^2. X (T, N, 4) -> (T, N)."""
-    xmin, xmax, ymin, ymax = bounds_xy
-    dx = np.maximum(xmin - X[..., 0], 0.0) + np.maximum(X[..., 0] - xmax, 0.0)
-    dy = np.maximum(ymin - X[..., 2], 0.0) + np.maximum(X[..., 2] - ymax, 0.0)
-    return -0.5 * (dx * dx + dy * dy) / BOUNDS_SIGMA_M**2
+def engine_params(models: Models, temperature: float | None = None) -> EngineParams:
+    """The library engine's parameters from everything fitted on the calibration set."""
+    f = models.flat
+    ids = f.site.anchor_ids()
+    K = len(ids)
+    g = models.pl_global
+    glob = PathLossTable(np.full(K, g.model.a_dbm), np.full(K, g.model.gamma), np.full(K, g.sigma_db), D0_M)
+    per = PathLossTable(np.array([p.model.a_dbm for p in models.pl_anchor]),
+                        np.array([p.model.gamma for p in models.pl_anchor]),
+                        np.array([p.sigma_db for p in models.pl_anchor]), D0_M)
+    return EngineParams(ids, glob, per, models.wall_loss, models.radio_map, models.motion_q,
+                        models.temperature if temperature is None else temperature, TUNED_PARTICLES,
+                        models.sigma_n_m, 1.0, fitted=True)
 
 
-def _init_particles(T: int, N: int, flat: Flat, inside: bool, rng: np.random.Generator):
-    """Uniform over the floor bounds, or (inside=True) over the flat's outline by rejection."""
-    if not inside:
-        return pf.init_uniform(T, N, flat.bounds_xy, rng)
-    X = np.empty((T, N, 4))
-    for t in range(T):
-        got = np.empty((0, 4))
-        while len(got) < N:
-            c, _ = pf.init_uniform(1, 2 * N, flat.bounds_xy, rng)
-            got = np.vstack([got, c[0][inside_outline(c[0][:, [0, 2]], flat.walls)]])
-        X[t] = got[:N]
-    return X, np.full((T, N), -math.log(N))
-
-
-def _config(v: Variant, models: Models, n_particles: int | None) -> pf.FilterConfig:
-    base = "PFL" if v.base == "PFL-M" else v.base
-    kw: dict = {"receiver_height_m": models.flat.height_m}
-    if v.tuned:
-        kw["n_particles"] = n_particles or TUNED_PARTICLES
-        kw["n_threshold"] = 0.2 * kw["n_particles"]  # Table I ratio n_thr / n_p = 20 / 100
-        kw["sigma_n_m"] = models.sigma_n_m
-        kw["sigma_ln"] = float(np.median(models.sigma_ln(v.per_anchor)))
-    if v.classifier and models.los_model is not None:
-        kw["p_los"] = float(models.los_model.p_los)
-    return pf.make_config(base, **kw)
-
-
-def _measurement(v: Variant, models: Models, cfg: pf.FilterConfig, rssi: np.ndarray):
-    """Epoch m's log-likelihood X (T, N, 4) -> (T, N), as a factory m -> function (before tempering)."""
-    flat = models.flat
-    A = flat.anchors_xyz
-    h = flat.height_m
-    if v.classifier and models.los_model is None:
+def make_engine(v: Variant, models: Models, n_particles: int | None = None,
+                temperature: float | None = None) -> Engine:
+    """The library engine for one spec with the experiment's fitted parameters."""
+    p_los = float(models.los_model.p_los) if v.uses_classifier and models.los_model is not None else None
+    if v.uses_classifier and models.los_model is None:
         raise ValueError(f"{v.name} needs the classifier (train_classifier)")
+    return Engine(v, engine_params(models, temperature), Geometry.of_site(models.flat.site),
+                  n_particles=n_particles, p_los=p_los)
+
+
+def _curves_fn(models: Models, rssi: np.ndarray):
+    """Epoch m's LOS curves on the surface's distance grid, as the classifier service sends them."""
     lm = models.los_model
-    if v.measurement == "range" and v.base != "PFL-M" and not (v.base == "PFL" and v.tuned):
-        z_all = models.ranges(rssi, v.per_anchor)
+    grid = lm.surface.distance_grid
 
-        def factory(m):
-            mask = np.isfinite(z_all[m])[None]
-            z = np.where(mask, z_all[m][None], 1.0)
-            los = None
-            if v.classifier:
-                r = np.where(mask, rssi[m][None], -100.0)[:, None, :]
-
-                def los(dist, r=r):
-                    return lm.los_probability(r, dist)
-
-            def loglik(X, z=z, mask=mask, los=los):
-                T = X.shape[0]
-                return pf.make_range_loglik(A, np.broadcast_to(z, (T, z.shape[1])),
-                                            np.broadcast_to(mask, (T, z.shape[1])), cfg, los)(X)
-            return loglik
-        return factory
-
-    wl = models.wall_loss
-    if v.base == "PFL" and v.measurement == "range":  # tuned PFL: per-anchor spread, dB domain (same density)
-        fits = models.pl_anchor if v.per_anchor else [models.pl_global] * A.shape[0]
-        a = np.array([f.model.a_dbm for f in fits])
-        g = np.array([f.model.gamma for f in fits])
-        s = np.array([f.sigma_db for f in fits])
-
-        def mean_fn(X, d):
-            return a - 10.0 * g * np.log10(np.maximum(d, 1e-3) / D0_M)
-    elif v.measurement == "wall-loss":
-        s = wl.sigma_db
-
-        def mean_fn(X, d):
-            return wl.mean_dbm(d, models.count_map.lookup(X[..., 0], X[..., 2]))
-    elif v.measurement == "radio-map":
-        rm = models.radio_map
-        if rm is None:
-            raise ValueError(f"{v.name} needs the radio map (fit_radio_map)")
-        s = rm.sigma_db
-
-        def mean_fn(X, d):
-            walls_db = wl.mean_dbm(d, models.count_map.lookup(X[..., 0], X[..., 2]))
-            return walls_db + rm.residual_at(X[..., 0], X[..., 2])
-    else:  # PFL-M
-        return _mixture_factory(models, rssi)
-
-    def factory(m):
-        r = rssi[m]
-        ok = np.isfinite(r)
-
-        def loglik(X):
-            u = (r[ok] - mean_fn(X, pf.particle_distances(X, A, h))[..., ok]) / s[ok]
-            return -0.5 * np.sum(u * u, axis=-1)
-        return loglik
-    return factory
-
-
-def _mixture_factory(models: Models, rssi: np.ndarray):
-    """PFL-M: log[p_c N(r; mu_LOS(d), s^2) + (1 - p_c) EMG(r; mu_LOS(d), s, lam)] summed over readings.
-
-    EMG: r = mu_LOS - L + e with e ~ N(0, s^2), L ~ Exp(mean lam) (walls and
-    bodies only weaken the signal), density
-    f(r) = (1/lam) exp((r - mu)/lam + s^2/(2 lam^2)) Phi((mu - r)/s - s/lam).
-    mu_LOS, s from the wall-loss fit without its wall term, lam = the mean
-    extra loss of NLOS calibration links; p_c = classifier p(LOS | r, d(x)).
-    """
-    flat, wl, lm = models.flat, models.wall_loss, models.los_model
-    A, h = flat.anchors_xyz, flat.height_m
-    s = wl.sigma_db
-    lam = np.maximum(wl.nlos_extra_db, 1.0)
-    log_norm = -np.log(s) - 0.5 * math.log(2.0 * math.pi)
-
-    def factory(m):
-        r = rssi[m]
-        ok = np.isfinite(r)
-
-        def loglik(X):
-            d = pf.particle_distances(X, A, h)[..., ok]
-            mu = wl.los_mean_dbm(d)
-            sk, lk = s[ok], lam[ok]
-            u = (r[ok] - mu) / sk
-            l_los = -0.5 * u * u + log_norm[ok]
-            l_nlos = -np.log(lk) + (r[ok] - mu) / lk + sk**2 / (2 * lk**2) + log_ndtr((mu - r[ok]) / sk - sk / lk)
-            p = np.clip(lm.los_probability(np.broadcast_to(r[ok], d.shape), d), 1e-6, 1 - 1e-6)
-            return np.sum(np.logaddexp(np.log(p) + l_los, np.log1p(-p) + l_nlos), axis=-1)
-        return loglik
-    return factory
+    def curves(m, ok):
+        return lm.curves(rssi[m, ok]), grid
+    return curves
 
 
 def run_filter(v: Variant, models: Models, track: Track, n_runs: int, seed: int = 0,
                n_particles: int | None = None, temperature: float | None = None) -> np.ndarray:
-    """``n_runs`` independent runs of one variant over a track (batched as n_runs targets): (R, M, 2) m.
+    """``n_runs`` independent runs of one spec over a track through the library's Tracker: (R, M, 2) m.
 
     Estimates are the weighted particle means after each update (before
     resampling). The first epoch updates the initial cloud without prediction.
     """
-    flat = models.flat
-    rng = np.random.default_rng(seed)
-    cfg = _config(v, models, n_particles)
-    temp = (models.temperature if temperature is None else temperature) if v.tuned else 1.0
-    factory = _measurement(v, models, cfg, track.rssi_dbm)
-    predict_fn = make_dwna_predict(models.motion_q) if v.tuned else None
-    hook = WallConstraint(flat.walls) if v.walls else None
-    X, lw = _init_particles(n_runs, cfg.n_particles, flat, v.walls, rng)
-    est = np.empty((n_runs, len(track), 2))
-    t_prev = None
-    for m in range(len(track)):
-        ll_m = factory(m)
-
-        def loglik(P, ll_m=ll_m):
-            return ll_m(P) / temp + _bounds_loglik(P, flat.bounds_xy)
-        if t_prev is None:
-            X, lw, info = pf.correct(X, lw, loglik, cfg, rng)
-        else:
-            dt = max(float(track.t_s[m] - t_prev), 0.0)
-            X, lw, info = pf.sir_step(X, lw, dt, loglik, cfg, rng, motion_hook=hook, predict_fn=predict_fn)
-        t_prev = float(track.t_s[m])
-        est[:, m] = info.mean[:, [0, 2]]
+    v = parse_spec(v)
+    eng = make_engine(v, models, n_particles, temperature)
+    tr = Tracker.from_engine(eng, np.random.default_rng(seed))
+    curves = _curves_fn(models, track.rssi_dbm) if v.uses_classifier else None
+    est, _ = run_track(tr, track.t_s, track.rssi_dbm, n_runs, curves_fn=curves)
     return est
 
 
@@ -856,15 +433,21 @@ def classifier_diagnostics(models: Models, track: Track, n_random: int = 2000, s
     # rank of the truth among random positions, PFG vs PFG-C
     P = rng.uniform([flat.bounds_xy[0], flat.bounds_xy[2]], [flat.bounds_xy[1], flat.bounds_xy[3]], (n_random, 2))
     for name in ("PFG", "PFG-C", "PFL", "PFL-C"):
-        v = Variant(name)
-        cfg = _config(v, models, None)
-        fac = _measurement(v, models, cfg, track.rssi_dbm)
+        eng = make_engine(Variant(name), models)
         worse = []
         for m in range(0, len(track), 3):
+            ok = np.flatnonzero(np.isfinite(track.rssi_dbm[m]))
+            if ok.size == 0:
+                continue
             Xq = np.zeros((1, n_random + 1, 4))
             Xq[0, :n_random, 0], Xq[0, :n_random, 2] = P[:, 0], P[:, 1]
             Xq[0, -1, 0], Xq[0, -1, 2] = track.xy_m[m]
-            ll = fac(m)(Xq)[0]
+            r = track.rssi_dbm[m, ok][None]
+            los = None
+            if eng.spec.uses_classifier:
+                def los(dist, r=r):
+                    return lm.los_probability(r[:, None, :], dist)
+            ll = eng.loglik(ok[None], np.ones((1, ok.size)), r, np.ones((1, ok.size), bool), los)(Xq)[0]
             worse.append(np.mean(ll[:-1] > ll[-1]))
         out.setdefault("share_of_random_positions_beating_truth", {})[name] = round(float(np.mean(worse)), 4)
     return out
@@ -899,7 +482,7 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
     log(f"path loss (all readings, soft-L1): a = {models.pl_global.model.a_dbm:.2f} dBm, "
         f"gamma = {models.pl_global.model.gamma:.3f}, sigma = {models.pl_global.sigma_db:.2f} dB; "
         f"LOS readings only: gamma = {models.pl_global_los.model.gamma:.3f}")
-    need_c = any(v.classifier for v in variants)
+    need_c = any(v.uses_classifier for v in variants)
     if need_c:
         models.los_model, cinfo = train_classifier(flat, models, seed=seed)
         res["classifier"] = cinfo
