@@ -78,7 +78,7 @@ def test_acl_lets_the_pipeline_work_and_blocks_the_rest(tmp_path):
     try:
         assert wait_for(lambda: _accepting(endpoint, router), 30), service_output(router)
         common = ["--site", str(site_path), "--connect", endpoint, "--log-format", "text", "--stats-interval-s", "0"]
-        for name, extra in (("ingest", []), ("classifier", ["--model", str(model_path)]), ("localizer", [])):
+        for name, extra in (("ingest", []), ("classifier", ["--model", str(model_path)]), ("localizer", ["--variant", "PFG-C"])):
             procs[name] = start_cli([name, *common, *extra, "--zenoh-config", str(sec[f"client-{name}"])], name=name)
 
         # no password, or a wrong one: no session at all

@@ -100,12 +100,10 @@ def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature
 def candidate_specs(site, params: EngineParams) -> list[str]:
     """The specs cross-validation compares: dB-domain filters, with the site's walls when it has them."""
     walls = len(site.walls) > 0
-    out = ["PFL+tuned", "PFL+per-anchor+tuned", "PFL+per-anchor+relative+tuned"]
-    if walls:
-        out += ["PFL+per-anchor+walls+tuned", "PFL+wall-loss+tuned", "PFL+wall-loss+walls+tuned"]
+    bases = ["PFL+per-anchor"] + (["PFL+wall-loss+walls"] if walls else [])
     if params.radio_map is not None:
-        out += ["PFL+radio-map+tuned", "PFL+radio-map+relative+tuned"]
-        out += ["PFL+radio-map+walls+tuned"] if walls else []
+        bases += ["PFL+radio-map"] + (["PFL+radio-map+walls"] if walls else [])
+    out = [f"{b}{r}+tuned" for b in bases for r in ("", "+relative")]
     return out
 
 
@@ -162,7 +160,7 @@ def cross_validate(track: CalibTrack, site, specs: list[str], *, temperatures=TE
                    "rmse_m_mean": round(float(np.mean(rm)), 4)}
             held[(spec, T)] = np.concatenate(d2)
             table.append(row)
-            log(f"  {spec:30s} T={T:<4g} held-out RMSE {row['rmse_m_mean']:.3f} m  (per fold {row['rmse_m_per_fold']})")
+            log(f"  {spec:36s} T={T:<4g} held-out RMSE {row['rmse_m_mean']:.3f} m  (per fold {row['rmse_m_per_fold']})")
     best = min(table, key=lambda r: r["rmse_m_mean"])
     d2 = held[(best["spec"], best["temperature"])]
     cov_scale = float(np.clip(np.quantile(d2, TWO_SIGMA_COVERAGE) / 4.0, 0.25, 400.0)) if len(d2) else 1.0

@@ -68,7 +68,7 @@ def stage_costs(batch: int, rounds: int, n_scans: int, seed: int = 0,
     phones = Phones(site, n_phones, np.random.default_rng(seed))
     stages = {"ingest": IngestHandler(site, keys, IngestSettings(max_future_s=None)),
               "classifier": ClassifierHandler(LosModel.load(bundled("model")), site, keys, ClassifierSettings()),
-              "localizer": LocalizerHandler(site, keys, LocalizerSettings(seed=seed))}
+              "localizer": LocalizerHandler(site, keys, LocalizerSettings(seed=seed, variant="PFG-C"))}
     # a localizer that asks for its subscriptions gets the obs only when it wants them (never here)
     obs_twins = not hasattr(stages["localizer"], "wanted_subscriptions")
     try:

@@ -1,0 +1,146 @@
+"""`blepos train` learns the engine and chooses a spec by cross-validation; `blepos eval` uses the model's
+choice and prints the baselines; on a synthetic room whose path loss the test sets, so the fitted numbers
+have a known answer."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from blepos import pipeline, training
+from blepos.fit import CalibTrack, motion_noise_q, session_folds
+from blepos.learn import calib_track, learn_params
+from blepos.model import Model
+from blepos.recording import RecordingWriter, read_recording
+from blepos.schemas import ScanReading, ScanReport
+from blepos.site import load_site, save_site, parse_site
+
+ANCHORS = [("g1", 0.0, 0.0), ("g2", 12.0, 0.0), ("g3", 0.0, 9.0), ("g4", 12.0, 9.0), ("g5", 6.0, 4.5)]
+A_DBM = {"g1": -55.0, "g2": -60.0, "g3": -58.0, "g4": -52.0, "g5": -57.0}
+GAMMA = 2.2
+SIGMA_DB = 3.0
+HEIGHT_M = 1.2
+
+
+def _site(tmp_path, walls=()):
+    text = json.dumps({
+        "site_id": "synth", "mode": "gateway", "receiver_height_m": HEIGHT_M,
+        "bounds": {"xmin_m": -0.5, "xmax_m": 12.5, "ymin_m": -0.5, "ymax_m": 9.5},
+        "anchors": [{"id": a, "x_m": x, "y_m": y, "z_m": 2.5} for a, x, y in ANCHORS],
+        "walls": [{"x1_m": w[0], "y1_m": w[1], "x2_m": w[2], "y2_m": w[3]} for w in walls],
+    })
+    path = tmp_path / "site.json"
+    save_site(parse_site(text, "json"), path)
+    return path
+
+
+def _walk(rng, t0, seconds, hz=2.0):
+    """A tag moving between random waypoints at 0.6 m/s: times (M,) and positions (M, 2)."""
+    t = t0 + np.arange(0, seconds, 1.0 / hz)
+    pts = [rng.uniform([1, 1], [11, 8])]
+    while len(pts) < 40:
+        pts.append(rng.uniform([1, 1], [11, 8]))
+    seg = np.cumsum([0] + [np.linalg.norm(b - a) for a, b in zip(pts, pts[1:])])
+    s = 0.6 * (t - t0)
+    xy = np.column_stack([np.interp(s, seg, [p[0] for p in pts]), np.interp(s, seg, [p[1] for p in pts])])
+    return t, xy
+
+
+def _recording(path, rng, sessions=((0.0, 80.0), (500.0, 80.0))):
+    with RecordingWriter(path, site_id="synth") as w:
+        for t0, sec in sessions:
+            t, xy = _walk(rng, t0, sec)
+            for ti, p in zip(t, xy):
+                w.write_truth("tag", float(ti), float(p[0]), float(p[1]))
+                for a, x, y in ANCHORS:
+                    d = math.sqrt((p[0] - x) ** 2 + (p[1] - y) ** 2 + (2.5 - HEIGHT_M) ** 2)
+                    r = A_DBM[a] - 10 * GAMMA * math.log10(d / 1.78) + SIGMA_DB * rng.standard_normal()
+                    w.write_scan(ScanReport(source_id=a, kind="gateway", t_s=float(ti), seq=0,
+                                            readings=(ScanReading(id="tag", rssi_dbm=round(r, 2)),),
+                                            site_id="synth"))
+    return path
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("room")
+    rng = np.random.default_rng(7)
+    return {"site": _site(tmp), "calib": _recording(tmp / "calib.jsonl.gz", rng),
+            "test": _recording(tmp / "test.jsonl.gz", rng, ((2000.0, 60.0),)), "dir": tmp}
+
+
+def test_learned_path_loss_is_the_one_the_recording_was_made_with(room):
+    site = load_site(room["site"])
+    track = calib_track(read_recording(room["calib"]), site)
+    assert track is not None and int(track.session.max()) == 1  # the 420 s gap splits the sessions
+    p = learn_params(track, site, radio_map=False)
+    np.testing.assert_allclose(p.anchor_pl.a_dbm, [A_DBM[a] for a, _, _ in ANCHORS], atol=1.5)
+    np.testing.assert_allclose(p.anchor_pl.gamma, GAMMA, atol=0.35)
+    np.testing.assert_allclose(p.anchor_pl.sigma_db, SIGMA_DB, rtol=0.25)
+
+
+def test_train_without_walls_skips_the_classifier_in_one_line_and_eval_uses_its_choice(room, capsys):
+    out = room["dir"] / "model.npz"
+    assert training.main(["--data", str(room["calib"]), "--site", str(room["site"]), "--out", str(out),
+                          "--specs", "PFL+per-anchor+tuned,PFL+per-anchor+relative+tuned"]) == 0
+    text = capsys.readouterr().out
+    skipped = [ln for ln in text.splitlines() if ln.startswith("classifier:")]
+    assert len(skipped) == 1 and "not trained" in skipped[0] and "LOS" in skipped[0]
+    assert "Traceback" not in text and "chosen: PFL+per-anchor" in text
+    model = Model.load(out)
+    assert model.los is None and model.spec in ("PFL+per-anchor+tuned", "PFL+per-anchor+relative+tuned")
+    assert {r["spec"] for r in model.cv["table"]} == {"PFL+per-anchor+tuned", "PFL+per-anchor+relative+tuned"}
+    js = room["dir"] / "eval.json"
+    assert pipeline.main([str(room["test"]), "--site", str(room["site"]), "--model", str(out), "--seeds", "2",
+                          "--json", str(js)]) == 0
+    res = json.loads(js.read_text())
+    assert res["default"] == model.spec and list(res["variants"]) == [model.spec]
+    assert set(res["baselines"]) == {"multilateration", "nadaraya-watson", "nearest-anchor"}
+    for entry in (*res["variants"].values(), *res["baselines"].values()):
+        assert {"rmse_m_mean", "rmse_m_se", "median_m", "p90_m"} <= set(entry)
+    v = res["variants"][model.spec]
+    assert 0.0 <= v["coverage_2sigma"] <= 1.0
+    # 5 gateways with 3 dB shadowing and no NLOS: the tracked filter beats per-epoch multilateration
+    assert v["rmse_m_mean"] < res["baselines"]["multilateration"]["rmse_m_mean"]
+
+
+def test_a_filter_without_the_classifier_needs_no_los_and_logs_no_fallback(room, caplog):
+    """The plain specs filter each obs at once: no 'no los for target' warning, no waiting."""
+    from blepos.keys import Keys
+
+    site = load_site(room["site"])
+    rec = read_recording(room["test"])
+    keys = Keys(site.site_id)
+    obs, _ = pipeline.ingest_offline(rec, site, keys)
+    with caplog.at_level("INFO", logger="blepos.localizer"):
+        poses = pipeline.localize_offline(obs, site, keys, "PFL+per-anchor+relative+tuned", 0)
+    assert len(poses) == len(obs)
+    assert not [r for r in caplog.records if "no los" in r.getMessage()]
+
+
+def test_motion_noise_from_trajectories_and_none_for_a_tag_that_stood_still():
+    """q of a simulated white-noise-acceleration track (q = 0.05 m^2/s^3) comes back; static points give None."""
+    rng = np.random.default_rng(3)
+    q, dt, M = 0.05, 0.1, 20000
+    v = np.cumsum(rng.normal(0, math.sqrt(q * dt), (M, 2)), axis=0) + 0.5
+    xy = np.cumsum(v * dt, axis=0)
+    t = np.arange(M) * dt
+    track = CalibTrack(t, xy, np.zeros((M, 1)), np.zeros(M, int))
+    assert motion_noise_q(track) == pytest.approx(q, rel=0.1)
+    still = CalibTrack(t, np.repeat([[2.0, 3.0], [5.0, 1.0]], M // 2, axis=0), np.zeros((M, 1)),
+                       np.repeat([0, 1], M // 2))
+    assert motion_noise_q(still) is None
+
+
+def test_folds_are_sessions_when_there_are_few_and_blocks_of_them_otherwise():
+    def track(sessions):
+        s = np.asarray(sessions)
+        return CalibTrack(np.arange(len(s), dtype=float), np.zeros((len(s), 2)), np.zeros((len(s), 1)), s)
+
+    assert session_folds(track([0, 0, 1, 1, 2])).tolist() == [0, 0, 1, 1, 2]
+    f = session_folds(track(list(range(12))))
+    assert f.tolist() == [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
+    assert session_folds(track([0] * 8)).tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
