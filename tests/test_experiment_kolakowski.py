@@ -175,7 +175,13 @@ def test_motion_noise_q_of_a_simulated_white_acceleration_track(seed):
     """A CV track driven by white acceleration of density q = 0.05 m^2/s^3 at 1/3 s: q recovered within 8 %."""
     rng = np.random.default_rng(seed)
     q, dt, M = 0.05, 1 / 3, 30000
-    predict = exk.make_dwna_predict(q)
+    from blepos.engine import Engine, EngineParams, Geometry
+    from blepos.fit import PathLossTable
+
+    row = PathLossTable(np.full(1, -60.0), np.full(1, 2.0), np.full(1, 4.0))
+    eng = Engine("PFL+tuned", EngineParams(("a",), row, row, motion_q=q), Geometry(
+        ("a",), np.zeros((1, 3)), (-1e9, 1e9, -1e9, 1e9), np.zeros((0, 4)), 1.0))
+    predict = eng.predict_fn
     X = np.zeros((1, 1, 4))
     xy = np.empty((M, 2))
     for m in range(M):
@@ -233,13 +239,16 @@ def test_short_real_track_best_variant_beats_multilateration(tmp_path, seed):
     beats weighted least-squares multilateration (global and per-anchor path loss) run on the same rows."""
     variants = "PFL+wall-loss+walls+tuned,PFL+radio-map+walls+tuned"
     argv = ["--data", str(DATA_DIR), "--out", str(tmp_path), "--seeds", "2", "--epochs", "360", "--no-tune",
-            "--particles", "500", "--variants", variants, "--no-plots", "--seed", str(seed)]
+            "--particles", "500", "--variants", variants, "--no-plots", "--no-effort", "--seed", str(seed)]
     assert exk.main(argv) == 0
     res = json.loads((tmp_path / "results.json").read_text())
     m = res["methods"]
     for key in ("multilateration", "multilateration+per-anchor", "nearest-anchor", *variants.split(",")):
         assert set(m[key]) >= {"rmse_m_mean", "rmse_m_se", "median_m", "p90_m"}
         assert m[key]["n_epochs"] == 360
+        # issue 20's marks: every method says whether it uses the classifier and a map at run time
+        assert m[key]["uses_classifier"] is False and m[key]["uses_map"] is key.startswith("PFL+")
+    assert set(res["walk"]) >= set(m) and all(w["path_rmse_m_mean"] > 0 for w in res["walk"].values())
     best = min(m[v]["rmse_m_mean"] for v in variants.split(","))
     ml = min(m["multilateration"]["rmse_m_mean"], m["multilateration+per-anchor"]["rmse_m_mean"])
     assert best < ml, (best, ml)
@@ -273,7 +282,7 @@ def test_classifier_on_the_flat_and_the_classifier_variants_run(seed):
 def test_report_figures(tmp_path):
     pytest.importorskip("matplotlib")
     argv = ["--data", str(DATA_DIR), "--out", str(tmp_path), "--seeds", "1", "--epochs", "30", "--no-tune",
-            "--particles", "100", "--variants", "PFL,PFL+wall-loss+walls+tuned"]
+            "--particles", "100", "--variants", "PFL,PFL+wall-loss+walls+tuned", "--no-effort"]
     assert exk.main(argv) == 0
     for name in ("cdf.png", "trajectory.png"):
         data = (tmp_path / name).read_bytes()

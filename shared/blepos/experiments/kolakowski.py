@@ -17,7 +17,7 @@ Pipeline (one function each, called in this order by :func:`run_experiment`):
 3. :func:`train_classifier`: the GPC on calibration (RSSI, true distance,
    geometric label), ROC/AUC on a spatially held-out 30 % (whole 1.5 m blocks).
 4. :func:`motion_noise_q` (from the calibration trajectories) and
-   :func:`tune_temperature` (leave-one-session-out on the calibration set):
+   :func:`tune_temperatures` (leave-one-session-out on the calibration set):
    the only tuned numbers, none from the test track.
 5. Baselines (:func:`multilaterate`, :func:`nearest_anchor`) and the filters
    (:func:`run_filter`) on the robot track, ``n_runs`` independent runs each.
@@ -62,6 +62,7 @@ from ..datasets import kolakowski as kol
 from ..engine import WALKING_Q_M2PS3, Engine, EngineParams, FilterSpec, Geometry, parse_spec
 from ..fit import CalibTrack, PathLossTable, RadioMap, fit_wall_loss
 from ..fit import WallLoss as WallLossModel
+from ..learn import choose, cross_validate
 from ..tracker import Tracker, run_track
 from ..metrics import mean_se, percentiles, roc_auc, roc_curve
 from ..model import LosModel, train_los_model
@@ -92,14 +93,14 @@ __all__ = [
     "run_filter",
     "score",
     "train_classifier",
-    "tune_temperature",
+    "tune_temperatures",
 ]
 
 DEFAULT_DATA_REL = Path("..") / "shared" / "datasets" / "kolakowski_ble_calib2021"
 D0_M = 1.78  # Table I reference distance, kept for every fit
 BOUNDS_SIGMA_M = 0.5  # the localizer's soft floor constraint (blepos.tracker), for every filter
-TEMPERATURE_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
-# Chosen by tune_temperature (leave-one-session-out on the calibration set); used with --no-tune.
+TEMPERATURE_GRID = (2.0, 4.0, 8.0, 16.0)  # what `blepos train` searches (blepos.learn.TEMPERATURES)
+# The temperature of every tuned spec with --no-tune (otherwise each is chosen by tune_temperatures).
 DEFAULT_TEMPERATURE = 16.0
 TUNED_PARTICLES = 1000
 MOTION_LAG_S = 1.0  # velocity structure function lag for the motion noise q
@@ -298,7 +299,11 @@ def _default_variants() -> list[Variant]:
     out += [Variant("PFL", "wall-loss"), Variant("PFL", "wall-loss", tuned=True),
             Variant("PFL", "wall-loss", walls=True, tuned=True),
             Variant("PFL-M", walls=True, tuned=True),
-            Variant("PFL", "radio-map", walls=True, tuned=True)]
+            Variant("PFL", per_anchor=True, relative=True, tuned=True),
+            Variant("PFL", "wall-loss", walls=True, relative=True, tuned=True),
+            Variant("PFL", "radio-map", tuned=True),
+            Variant("PFL", "radio-map", walls=True, tuned=True),
+            Variant("PFL", "radio-map", walls=True, relative=True, tuned=True)]
     return out
 
 
@@ -372,29 +377,76 @@ def score(est: np.ndarray, truth_xy: np.ndarray) -> dict:
             "p90_m": round(pc[90], 4), "n_runs": int(e.shape[0]), "n_epochs": int(e.shape[1])}
 
 
-def tune_temperature(flat: Flat, *, grid=TEMPERATURE_GRID, n_runs: int = 4, n_particles: int = 500,
-                     variant: str = "PFL+wall-loss+walls+tuned", seed: int = 0, log=print) -> dict:
-    """Likelihood temperature by leave-one-session-out on the calibration set.
+def tune_temperatures(flat: Flat, specs: list[Variant], *, grid=TEMPERATURE_GRID, seed: int = 0,
+                      log=print) -> dict:
+    """Each tuned spec's likelihood temperature by leave-one-session-out on the calibration set.
 
-    For each calibration session s: all models are refitted on the other
-    sessions and ``variant`` tracks session s (its own ground truth). The
-    temperature with the lowest mean RMSE over sessions wins. The test track
-    is not used.
+    :func:`blepos.learn.cross_validate` (what `blepos train` runs): for each
+    calibration session, everything is refitted on the other sessions and the
+    spec tracks the held-out session with the library's Tracker. A spec with
+    the classifier takes its plain twin's temperature (the classifier is not
+    retrained per fold). The test track is not used.
     """
-    out: dict[str, list[float]] = {}
-    folds = []
-    for s in np.unique(flat.calib.session):
-        train = flat.calib.rows(flat.calib.session != s)
-        folds.append((fit_models(flat, train), flat.calib.rows(flat.calib.session == s)))
-    v = parse_variant(variant)
-    for T in grid:
-        rm = [score(run_filter(v, mdl, tr, n_runs, seed, n_particles, T), tr.xy_m)["rmse_m_mean"]
-              for mdl, tr in folds]
-        out[f"{T:g}"] = [round(float(x), 4) for x in rm]
-        log(f"  temperature {T:g}: LOSO RMSE per session {out[f'{T:g}']} -> mean {np.mean(rm):.3f} m")
-    best = min(out, key=lambda k: np.mean(out[k]))
-    return {"variant": variant, "n_runs": n_runs, "n_particles": n_particles,
-            "rmse_m_per_session": out, "chosen": float(best)}
+    plain = list(dict.fromkeys((v.plain if v.uses_classifier else v).name for v in specs if v.tuned))
+    out: dict[str, dict] = {}
+    for name in plain:
+        cv = cross_validate(flat.calib, flat.site, [name], temperatures=grid, seed=seed, log=log)
+        out[name] = {"chosen": float(cv["chosen"]["temperature"]),
+                     "rmse_m_per_temperature": {f"{r['temperature']:g}": r["rmse_m_mean"] for r in cv["table"]}}
+    for v in specs:
+        if v.tuned and v.uses_classifier:
+            out[v.name] = {"chosen": out[v.plain.name]["chosen"], "from": v.plain.name}
+    return out
+
+
+def point_to_path_m(xy: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """Distance of each point (M, 2) to the nearest of the segments (S, 4) = (x0, y0, x1, y1): (M,), m."""
+    p0, p1 = segments[:, :2], segments[:, 2:]
+    d = p1 - p0
+    L2 = np.maximum((d**2).sum(1), 1e-12)
+    u = np.clip(((xy[:, None, :] - p0[None]) * d[None]).sum(-1) / L2[None], 0.0, 1.0)
+    near = p0[None] + u[..., None] * d[None]
+    return np.sqrt(((xy[:, None, :] - near) ** 2).sum(-1)).min(1)
+
+
+def score_path(est: np.ndarray, segments: np.ndarray) -> dict:
+    """The walk: est (R, M, 2) against the reference path; RMSE per run of the distance to the path."""
+    est = np.asarray(est, float)
+    est = est[None] if est.ndim == 2 else est
+    e = np.stack([point_to_path_m(r, segments) for r in est])
+    rm = np.sqrt(np.nanmean(e**2, axis=1))
+    m, se = mean_se(rm) if len(rm) > 1 else (float(rm[0]), 0.0)
+    pc = percentiles(e[np.isfinite(e)], (50, 90))
+    return {"path_rmse_m_mean": round(m, 4), "path_rmse_m_se": round(se, 4), "median_m": round(pc[50], 4),
+            "p90_m": round(pc[90], 4), "n_runs": int(e.shape[0]), "n_epochs": int(e.shape[1])}
+
+
+def calibration_effort(flat: Flat, robot: Track, n_runs: int, seed: int = 0, log=print) -> dict:
+    """Accuracy against calibration effort, each row the user's flow (`blepos train`'s choice by
+    cross-validation on the calibration rows it is given, then the engine's filter on the robot track):
+    no calibration (the site file's path loss, the engine's default spec), one session, all four."""
+    from ..engine import DEFAULT_SPEC
+
+    rows = {}
+    site = flat.site
+    cases = [("none: site file's path loss", None), ("1 session (calibration session 1)", flat.calib.session == 0),
+             ("all 4 sessions", np.ones(len(flat.calib), bool))]
+    for label, keep in cases:
+        t0 = time.perf_counter()
+        if keep is None:
+            spec, params = DEFAULT_SPEC, EngineParams.from_site(site)
+            n_rows = 0
+        else:
+            calib = flat.calib.rows(keep)
+            spec, params, _ = choose(calib, site, seed=seed, log=lambda s: None)
+            n_rows = int(keep.sum())
+        params.n_particles = TUNED_PARTICLES
+        eng = Engine(spec, params, Geometry.of_site(site))
+        est, _ = run_track(Tracker.from_engine(eng, np.random.default_rng(seed)), robot.t_s, robot.rssi_dbm, n_runs)
+        rows[label] = {"calibration_rows": n_rows, "spec": spec, **score(est, robot.xy_m),
+                       "time_s": round(time.perf_counter() - t0, 1)}
+        log(f"calibration effort: {label:36s} {spec:36s} RMSE {rows[label]['rmse_m_mean']:.3f} m")
+    return rows
 
 
 def classifier_diagnostics(models: Models, track: Track, n_random: int = 2000, seed: int = 0) -> dict:
@@ -458,7 +510,7 @@ def classifier_diagnostics(models: Models, track: Track, n_random: int = 2000, s
 
 def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | None = None,
                    variants: list[Variant] | None = None, tune: bool = True, seed: int = 0,
-                   n_particles: int | None = None, log=print) -> dict:
+                   n_particles: int | None = None, effort: bool = True, log=print) -> dict:
     """The whole experiment; returns the results dict (see :func:`write_report`) with estimates in ``_est``."""
     t_start = time.perf_counter()
     flat = load_flat(data_dir)
@@ -498,13 +550,12 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
     res["motion"] = {"q_m2ps3": round(models.motion_q, 5), "lag_s": MOTION_LAG_S,
                      "source": "velocity structure function of the calibration trajectories"}
     if tune and any(v.tuned for v in variants):
-        log("tuning the likelihood temperature (leave-one-session-out on the calibration set):")
-        tinfo = tune_temperature(flat, log=log)
-        models.temperature = tinfo["chosen"]
-        res["tuning"] = tinfo
+        log("tuning each spec's likelihood temperature (leave-one-session-out on the calibration set):")
+        res["tuning"] = tune_temperatures(flat, variants, seed=seed, log=log)
     else:
-        res["tuning"] = {"chosen": models.temperature, "source": "DEFAULT_TEMPERATURE (--no-tune)"}
-    log(f"temperature {models.temperature:g}, motion q {models.motion_q:.4f} m^2/s^3")
+        res["tuning"] = {v.name: {"chosen": models.temperature, "from": "DEFAULT_TEMPERATURE (--no-tune)"}
+                         for v in variants if v.tuned}
+    log(f"motion q {models.motion_q:.4f} m^2/s^3")
     if need_c:
         res["classifier_diagnostics"] = classifier_diagnostics(models, robot)
 
@@ -521,11 +572,26 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
         methods[name] = {**score(est, robot.xy_m), "time_s": round(time.perf_counter() - t0, 2)}
         est_all[name] = est[None]
         log(f"{name:34s} RMSE {methods[name]['rmse_m_mean']:.3f} m (deterministic)")
+    for name in methods:
+        methods[name].update(uses_classifier=False, uses_map=False)
+    walk_t, _, walk_rssi = kol.load_track(Path(data_dir) / kol.WALK_CSV)
+    path = kol.load_reference_path(Path(data_dir))
+    walk: dict[str, dict] = {}
+    for name in BASELINES:
+        est = (nearest_anchor(walk_rssi, A) if name == "nearest-anchor" else
+               multilaterate(models.ranges(walk_rssi, name.endswith("per-anchor")), A, flat.height_m, flat.bounds_xy))
+        walk[name] = score_path(est, path)
     for v in variants:
         t0 = time.perf_counter()
-        est = run_filter(v, models, robot, n_runs, seed, n_particles)
-        methods[v.name] = {**score(est, robot.xy_m), "time_s": round(time.perf_counter() - t0, 2)}
+        T = res["tuning"].get(v.name, {}).get("chosen") if v.tuned else None
+        est = run_filter(v, models, robot, n_runs, seed, n_particles, T)
+        methods[v.name] = {**score(est, robot.xy_m), "time_s": round(time.perf_counter() - t0, 2),
+                           "uses_classifier": v.uses_classifier, "uses_map": v.uses_map,
+                           **({"temperature": T} if T is not None else {})}
         est_all[v.name] = est
+        walk[v.name] = score_path(run_filter(v, models, Track(walk_t, np.zeros((len(walk_t), 2)), walk_rssi,
+                                                               np.zeros(len(walk_t), int)), n_runs, seed,
+                                             n_particles, T), path)
         s = methods[v.name]
         log(f"{v.name:34s} RMSE {s['rmse_m_mean']:.3f} +/- {s['rmse_m_se']:.3f} m, median {s['median_m']:.2f}, "
             f"p90 {s['p90_m']:.2f} ({s['time_s']:.1f} s)")
@@ -536,9 +602,12 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
         b, mlr = methods[best]["rmse_m_mean"], methods[ml]["rmse_m_mean"]
         res["target"] = {"best_variant": best, "best_rmse_m": b, "multilateration_baseline": ml,
                          "multilateration_rmse_m": mlr, "reduction_pct": round(100 * (1 - b / mlr), 1),
-                         "met": bool(b <= 1.5 and b <= 0.7 * mlr),
-                         "rule": "best RMSE <= 1.5 m and >= 30% below the better multilateration"}
+                         "met": bool(b <= 1.3 and b <= 0.7 * mlr),
+                         "rule": "best RMSE <= 1.3 m and >= 30% below the better multilateration"}
     res["methods"] = methods
+    res["walk"] = walk
+    if effort:
+        res["calibration_effort"] = calibration_effort(flat, robot, n_runs, seed, log)
     res["settings"] = {"n_runs": n_runs, "n_epochs": len(robot), "seed": seed,
                        "temperature": models.temperature, "tuned_particles": n_particles or TUNED_PARTICLES}
     res["run_time_s"] = round(time.perf_counter() - t_start, 1)
@@ -584,7 +653,7 @@ def table_markdown(res: dict) -> str:
                      f"{_describe(name)} |")
     t = res.get("target")
     if t:
-        lines += ["", f"Target (best <= 1.5 m and >= 30 % below multilateration): best {t['best_variant']} "
+        lines += ["", f"Target (best <= 1.3 m and >= 30 % below multilateration): best {t['best_variant']} "
                       f"{t['best_rmse_m']:.3f} m vs {t['multilateration_baseline']} "
                       f"{t['multilateration_rmse_m']:.3f} m ({t['reduction_pct']:.1f} % lower): "
                       f"**{'met' if t['met'] else 'not met'}**."]
@@ -599,17 +668,34 @@ def table_markdown(res: dict) -> str:
         lines += [f"GPC: AUC {c['auc_held_out']:.3f} on {c['n_held_out']} spatially held-out calibration readings "
                   f"(robot track {c['auc_robot_track']:.3f}); p_los = {c['p_los']:.3f}."]
     tu = res["tuning"]
-    lines += [f"Tuned filters: motion q = {res['motion']['q_m2ps3']:.4f} m²/s³ (calibration trajectories), "
-              f"likelihood temperature {tu['chosen']:g} ("
-              + ("leave-one-session-out on the calibration set: mean RMSE "
-                 + ", ".join(f"T={k} {np.mean(v):.3f} m" for k, v in tu["rmse_m_per_session"].items())
-                 if "rmse_m_per_session" in tu else "stored default, --no-tune") + ")."]
+    temps = ", ".join(f"{k} T={v['chosen']:g}" for k, v in tu.items()
+                      if "from" not in v or v["from"].startswith("DEFAULT"))
+    lines += [f"Tuned filters: motion q = {res['motion']['q_m2ps3']:.4f} m²/s³ (calibration trajectories); "
+              f"likelihood temperature per spec by leave-one-session-out on the calibration set: {temps} "
+              "(a spec with the classifier takes its plain twin's)."]
+    if res.get("walk"):
+        lines += ["", "## The walk (tests/test_walk_df.csv)", "",
+                  "A person walking, scored as the distance of each estimate to the reference path "
+                  "(tests/path_reference.csv): a lower bound of the error, since the truth along the path is "
+                  "not known.", "", "| method | path distance RMSE ± s.e. (m) | median (m) | p90 (m) |",
+                  "|---|---|---|---|"]
+        for name, w in res["walk"].items():
+            se = f" ± {w['path_rmse_m_se']:.3f}" if w["n_runs"] > 1 else ""
+            lines.append(f"| {name} | {w['path_rmse_m_mean']:.3f}{se} | {w['median_m']:.2f} | {w['p90_m']:.2f} |")
+    if res.get("calibration_effort"):
+        lines += ["", "## Accuracy against calibration effort (robot track)", "",
+                  "Each row is the user's flow: `blepos train` on the calibration rows given (its cross-validation "
+                  "chooses the spec and temperature), then that filter.", "",
+                  "| calibration | rows | spec chosen | RMSE ± s.e. (m) | median (m) | p90 (m) |", "|---|---|---|---|---|---|"]
+        for label, r in res["calibration_effort"].items():
+            lines.append(f"| {label} | {r['calibration_rows']} | {r['spec']} | {r['rmse_m_mean']:.3f} ± "
+                         f"{r['rmse_m_se']:.3f} | {r['median_m']:.2f} | {r['p90_m']:.2f} |")
     dg = res.get("classifier_diagnostics")
     if dg:
         g, b = dg["PFG-C"], dg["share_of_random_positions_beating_truth"]
         rejected = 100 * g["share_rejected_at_truth"]
         below = 100 * g["share_accepted_weight_below_p_rand_at_truth"]
-        lines += [f"Why -C loses here (eq. 4 at the true positions of the track): {rejected:.0f} % of readings are "
+        lines += ["", f"Why -C loses here (eq. 4 at the true positions of the track): {rejected:.0f} % of readings are "
                   f"rejected (p(c|z,x) <= p_los); for {below:.0f} % the accepted weight p_c N(z; d, 3 m) is below "
                   f"p_rand = {g['p_rand']:g} (the Gaussian's peak is {g['gaussian_peak_density']:.3f}; PFL-C's "
                   f"p_rand {dg['PFL-C']['p_rand']:.3f}), so particles where a reading looks NLOS outscore the "
@@ -745,6 +831,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-tune", action="store_true",
                    help=f"skip the leave-one-session-out temperature search, use {DEFAULT_TEMPERATURE:g}")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-effort", action="store_true",
+                   help="skip the calibration-effort table (it runs `blepos train`'s cross-validation twice)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     data = args.data if args.data is not None else default_data_dir()
@@ -759,7 +847,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         variants = None if args.variants is None else [parse_variant(v) for v in args.variants.split(",") if v]
         res = run_experiment(data, n_runs=args.seeds, n_epochs=args.epochs, variants=variants,
-                             tune=not args.no_tune, seed=args.seed, n_particles=args.particles)
+                             tune=not args.no_tune, seed=args.seed, n_particles=args.particles,
+                             effort=not args.no_effort)
     except (kol.DatasetError, ValueError, OSError) as exc:
         print(f"blepos experiment kolakowski: error: {exc}", file=sys.stderr)
         return 2
