@@ -482,3 +482,49 @@ def test_a_bundle_of_los_is_filtered_as_the_same_los_one_by_one(site, seed):
     errs = [o.message for o in out if isinstance(o.message, ErrorReport)]
     assert len(errs) == 1 and errs[0].reason_code == "schema" and errs[0].key == KEYS.bundle("los", "c1")
     assert h.counters()["los_received"] == 6
+
+
+# --------------------------------------------------------------------------- engine specs, guards
+
+
+def test_two_model_versions_in_one_round_each_use_their_own_p_los(site, seed):
+    """During a model switch one round holds los of two versions: each is filtered with its p_los (the
+    threshold decides the NLOS set, so the set tells which was used)."""
+    h = _handler(site, seed)
+    h.model_p_los.update({"gpc-old": 0.99, "gpc-new": 0.01})
+    grid_p = np.full(GRID.n, 0.5)  # every reading p(LOS) = 0.5: NLOS under 0.99, LOS under 0.01
+    msgs = []
+    for target, version in (("t1", "gpc-old"), ("t2", "gpc-new")):
+        obs = _obs(site, target, 100.0)
+        msgs.append(LosObservations.from_observations(obs, np.tile(grid_p, (len(obs.readings), 1)), GRID, version))
+    poses = {p.target_id: p for p in _poses(h.handle([_in(m, 50.0) for m in msgs], now_s=50.01))}
+    assert set(poses["t1"].anchors_nlos) == set(site.anchor_ids())
+    assert poses["t2"].anchors_nlos == ()
+
+
+def test_an_exception_in_the_filter_is_reported_and_the_service_goes_on(site, seed, monkeypatch):
+    h = _handler(site, seed)
+    real = h.tracker.update
+    calls = []
+
+    def broken(epochs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise FloatingPointError("injected")
+        return real(epochs)
+
+    monkeypatch.setattr(h.tracker, "update", broken)
+    out = h.handle([_in(_los(site, "t1", 100.0), 50.0)], now_s=50.01)
+    errors = [o.message for o in out if isinstance(o.message, ErrorReport)]
+    assert len(errors) == 1 and errors[0].reason_code == "internal" and "injected" in errors[0].detail
+    assert h.counters()["internal_errors"] == 1
+    assert len(_poses(h.handle([_in(_los(site, "t1", 101.0), 51.0)], now_s=51.01))) == 1
+
+
+def test_a_plain_spec_filters_obs_at_once(site, seed):
+    """Without the classifier an obs is filtered on arrival (no wait for a los twin, no fallback)."""
+    h = _handler(site, seed, variant="PFL+per-anchor+relative+tuned")
+    assert h.wanted_subscriptions() == frozenset() and not h.uses_classifier
+    poses = _poses(h.handle([_in(_obs(site, "t1", 100.0), 50.0)], now_s=50.01))
+    assert len(poses) == 1 and poses[0].variant == "PFL+per-anchor+relative+tuned"
+    assert h.counters()["fallback_switches"] == 0
