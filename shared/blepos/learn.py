@@ -11,8 +11,8 @@ calibration recording alone.
    one fold (a session, or a run of them) out: learn on the rest, track the
    held-out fold with the same :class:`blepos.tracker.Tracker` the localizer
    runs, score the RMSE. The lowest mean RMSE wins; the covariance scale is
-   then set from its held-out errors so the 2-sigma ellipse holds about
-   86.5 % of the truths (its chi-square share).
+   then set from its held-out errors so the 2-sigma ellipse holds at least
+   86.5 % of the truths (its chi-square share); it only ever widens.
 """
 
 from __future__ import annotations
@@ -163,7 +163,9 @@ def cross_validate(track: CalibTrack, site, specs: list[str], *, temperatures=TE
             log(f"  {spec:36s} T={T:<4g} held-out RMSE {row['rmse_m_mean']:.3f} m  (per fold {row['rmse_m_per_fold']})")
     best = min(table, key=lambda r: r["rmse_m_mean"])
     d2 = held[(best["spec"], best["temperature"])]
-    cov_scale = float(np.clip(np.quantile(d2, TWO_SIGMA_COVERAGE) / 4.0, 0.25, 400.0)) if len(d2) else 1.0
+    # widen the cloud's covariance until the held-out truths fill its 2-sigma ellipse as a Gaussian's would,
+    # never narrow it: calibration is often mostly standing still, where the cloud is tighter than in motion
+    cov_scale = float(np.clip(np.quantile(d2, TWO_SIGMA_COVERAGE) / 4.0, 1.0, 400.0)) if len(d2) else 1.0
     return {"folds": nf, "fold_of": "session" if 2 <= len(np.unique(track.session)) <= 4 else "time block",
             "n_particles": n_particles, "n_runs": n_runs, "table": table, "chosen": best,
             "cov_scale": round(cov_scale, 4), "time_s": round(time.perf_counter() - t0, 1)}

@@ -95,9 +95,16 @@ def score(poses: list[PoseEstimate], rec: Recording) -> dict:
             **{f"p{int(q)}_m": v for q, v in percentiles(err, (50, 90, 95)).items()}}
 
 
-def score_baselines(obs: list[Observations], rec: Recording, site: Site, params) -> dict[str, dict]:
-    """The baselines of :mod:`blepos.baselines` on the same epochs (ingest's obs), ranges from the
-    engine's per-anchor path loss; scored against the truth at each epoch."""
+BASELINE_MAX_AGE_S = 2.0
+"""The baselines hold each anchor's latest reading this long, as ESPresense-companion keeps each node's
+latest distance: an ingest epoch of a gateway site holds only the gateways heard in its short window."""
+
+
+def score_baselines(obs: list[Observations], rec: Recording, site: Site, params,
+                    max_age_s: float = BASELINE_MAX_AGE_S) -> dict[str, dict]:
+    """The baselines of :mod:`blepos.baselines` at the same epochs (ingest's obs) with each anchor's latest
+    reading of the last ``max_age_s``, ranges from the engine's per-anchor path loss; scored against the
+    truth at each epoch."""
     from .baselines import BASELINES, multilaterate, nadaraya_watson, nearest_anchor
     from .engine import Geometry
 
@@ -108,10 +115,13 @@ def score_baselines(obs: list[Observations], rec: Recording, site: Site, params)
     for target in sorted({o.target_id for o in obs} & set(rec.truth)):
         mine = [o for o in obs if o.target_id == target]
         R = np.full((len(mine), len(index)), np.nan)
+        last = np.full(len(index), np.nan)
+        last_t = np.full(len(index), -np.inf)
         for m, o in enumerate(mine):
             for a, v in zip(o.anchor_ids, o.rssi_dbm):
                 if a in index:
-                    R[m, index[a]] = v
+                    last[index[a]], last_t[index[a]] = v, o.t_s
+            R[m] = np.where(o.t_s - last_t <= max_age_s, last, np.nan)
         truth = rec.truth_at(target, np.array([o.t_s for o in mine]))
         z = p.anchor_pl.range_m(R)
         ests = {"multilateration": multilaterate(z, g.anchors_xyz, g.height_m, g.bounds_xy),
@@ -192,7 +202,8 @@ def main(argv=None) -> int:
         print("        CDF: " + ", ".join(f"P(e<={t:g} m)={np.mean(err <= t):.2f}" for t in marks))
         result["variants"][variant] = {"rmse_m_mean": m, "rmse_m_se": se, "median_m": pc[50], "p90_m": pc[90],
                                        "coverage_2sigma": cover, "seeds": args.seeds}
-    print("baselines on the same epochs (ranges from the same path loss):")
+    print(f"baselines at the same epochs (each anchor's latest reading of the last {BASELINE_MAX_AGE_S:g} s, "
+          "ranges from the same path loss):")
     for name, b in score_baselines(obs, rec, site, params).items():
         print(f"  {name:28s} RMSE {b['rmse_m_mean']:.3f} m; median {b['median_m']:.2f} m, p90 {b['p90_m']:.2f} m")
         result["baselines"][name] = b

@@ -185,10 +185,53 @@ def bench_pf(seed: int = 0, log=print, n_anchors: int = 10, n_particles: int = 1
         rates[T] = T * steps / dt
         log(f"[pf] PFG-C, {T} target(s) x {n_particles} particles x {n_anchors} anchors: "
             f"{rates[T]:,.0f} target-updates/s ({dt / steps * 1e3:.3f} ms per step call)")
-    rows.append(Row("PFG-C updates, 1 target", rates[1], "-", None, "updates/s", "-"))
-    rows.append(Row("PFG-C updates, 1,000 targets batched", rates[1000], "1 target", rates[1], "updates/s",
-                    ">= 20,000 /s"))
+    rows.append(Row("PFG-C updates (pf.step), 1 target", rates[1], "-", None, "updates/s", "-"))
+    rows.append(Row("PFG-C updates (pf.step), 1,000 targets batched", rates[1000], "1 target", rates[1],
+                    "updates/s", "-"))
+    rows += bench_tracker(anchors, surf, model, seed, log, n_particles)
     return rows
+
+
+def bench_tracker(anchors, surf, model, seed: int, log, n_particles: int = 100) -> list[Row]:
+    """The localizer's own step: blepos.tracker.Tracker over the engine as the service builds it (float32
+    likelihood, at most Tracker.max_group targets a call, the NLOS pass at the estimate), 1,000 targets
+    with a new epoch each per update call; PFG-C with its LOS curves, and the default spec."""
+    from blepos.engine import DEFAULT_SPEC, Engine, EngineParams, Geometry
+    from blepos.fit import PathLossTable
+    from blepos.tracker import Epoch, Tracker
+
+    rng = np.random.default_rng(seed + 1)
+    K = len(anchors)
+    ids = tuple(f"a{k}" for k in range(K))
+    geo = Geometry(ids, anchors, (0.0, 20.0, 0.0, 20.0), np.zeros((0, 4)), 1.0)
+    row = PathLossTable(np.full(K, model.a_dbm), np.full(K, model.gamma), np.full(K, 4.0), model.d0_m)
+    T = 1000
+    truth = rng.uniform(0, 20, (T, 2))
+    d = np.sqrt(((truth[:, None, :] - anchors[None, :, :2]) ** 2).sum(-1) + (2.5 - 1.0) ** 2)
+    rssi = model.rssi_dbm(d) + rng.normal(0, 4, d.shape)
+    z = model.range_m(rssi)
+    curves = surf.slice_at(rssi.ravel()).reshape(T, K, -1).astype(np.float32)
+    idx = np.arange(K)
+    out = []
+    for spec, n in (("PFG-C", n_particles), (DEFAULT_SPEC, None)):
+        eng = Engine(spec, EngineParams(ids, row, row), geo, n_particles=n, likelihood_dtype="float32")
+        tr = Tracker.from_engine(eng, rng)
+        c = spec == "PFG-C"
+        steps = 5
+        rate = 0.0
+        for step in range(steps + 1):  # the first call creates the targets (not timed)
+            epochs = [Epoch(f"t{t}", 0.14 * step, idx, z[t], curves[t] if c else None,
+                            surf.distance_grid if c else None, rssi[t]) for t in range(T)]
+            t0 = time.perf_counter()
+            tr.update(epochs)
+            if step:
+                rate += time.perf_counter() - t0
+        rate = T * steps / rate
+        log(f"[pf] live tracker step, {spec}, {T} targets x {eng.cfg.n_particles} particles x {K} anchors: "
+            f"{rate:,.0f} target-updates/s")
+        out.append(Row(f"live tracker step, {spec} ({eng.cfg.n_particles} particles), 1,000 targets", rate, "-",
+                       None, "updates/s", ">= 20,000 /s" if c else "-"))
+    return out
 
 
 def format_rows(rows: list[Row]) -> str:
