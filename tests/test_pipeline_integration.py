@@ -41,7 +41,7 @@ from blepos.site import load_site
 
 pytestmark = pytest.mark.integration
 
-VARIANT = "PFG-C"  # the demo's default
+VARIANT = "PFG-C"  # the paper's classified filter: the live-versus-offline checks exercise the los path
 N_SEEDS = 5
 SETTLE_TIMEOUT_S = 120.0
 PHASE_TIMEOUT_S = 90.0
@@ -290,7 +290,9 @@ def _stop_demo(proc: subprocess.Popen) -> None:
 
 
 def test_demo_command():
-    """`blepos demo --speed 20` runs the whole system, exits 0 and reports no lost message."""
+    """`blepos demo --speed 20` runs the whole system, exits 0 and reports no lost message; with the bundled
+    model's spec (chosen by `blepos train`'s cross-validation on the calibration set alone) it ends at RMSE
+    <= 1.5 m on the robot track (the offline evaluator gives 1.40 +/- 0.02 m over seeds)."""
     # its own process group: whatever happens, the test can reach the demo's services
     proc = start_cli(["demo", "--speed", "20"], name="demo", new_session=True)
     try:
@@ -306,6 +308,12 @@ def test_demo_command():
     assert "messages lost: 0" in out, out[-4000:]
     assert "did not stop cleanly" not in out, out[-4000:]
     assert not orphans, f"the demo left processes behind\n{out[-4000:]}"
+    from blepos.model import Model
+
+    spec = Model.load(bundled("model")).spec
+    assert f"filter: {spec}" in out, out[-4000:]
+    rmse = float(re.search(r"RMSE against ground truth: ([0-9.]+) m", out).group(1))
+    assert rmse <= 1.5, out[-4000:]
     print("\n" + out[out.find("summary"):])
 
 
