@@ -4,7 +4,7 @@ For each reading the handler sends the slice of the decision surface at that
 reading's RSSI, resampled on a wire grid over distance (default 0.25 m steps
 up to the site's diagonal): the localizer interpolates it at every particle's
 distance, which keeps the paper's per-particle p(c | z, x^[i]) exact to the
-grid (see ARCHITECTURE.md) while the model stays in this process.
+grid (docs/architecture.md) while the model stays in this process.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ object such as::
      "rssi@1m": -69, "rssi": -68, "raw": 0.93, "distance": 0.85, "int": 628}
 
 There is no timestamp and no sequence number. This is the gateway set-up of
-ARCHITECTURE.md: the node is the anchor (it must be in the site), the device is
+docs/architecture.md: the node is the anchor (it must be in the site), the device is
 the target. One message becomes one :class:`~blepos.schemas.ScanReport` of kind
 ``gateway`` with a single reading: ``source_id`` = node, ``readings[0].id`` =
 device, ``rssi_dbm`` = the payload's ``rssi``, ``t_s`` = the arrival time the

@@ -1,6 +1,6 @@
 """Ingest: scans in, per-target observations out (no Zenoh here; unit-testable).
 
-Pipeline for each received scan (ARCHITECTURE.md, "ingest"):
+Pipeline for each received scan (docs/architecture.md, "Processes and data flow"):
 
 1. **validate**: :func:`blepos.codec.decode_scan_partial` keeps the valid
    readings of a scan and lists the bad ones (``out_of_range``, ``schema``);

@@ -1,6 +1,6 @@
 """The one Zenoh layer: session config, publishing, and the service runtime.
 
-Rules from measurement (ARCHITECTURE.md, "Zenoh notes"):
+Rules from measurement (docs/architecture.md, "Zenoh rules"):
 - sessions are always closed (``with``), never carried across fork;
 - samples wait in Zenoh's own FIFO channels, which the one worker empties into
   its bounded queue between handler calls (no second Python thread fighting

@@ -1,6 +1,6 @@
 """Zenoh key expressions of blepos, built in one place.
 
-Every key is ``{prefix}/{site}/{kind}/{chunk}[/{chunk}]`` (ARCHITECTURE.md, key table):
+Every key is ``{prefix}/{site}/{kind}/{chunk}[/{chunk}]`` (docs/architecture.md, keys table):
 
 =====================================  ==================  ====================
 key                                    builder             payload

@@ -8,7 +8,7 @@ message travels on is named beside it: ``msg.key_expr(keys)`` for publishing,
 
 Only :mod:`blepos.codec` turns these models into bytes and back.
 
-Which id is which (ARCHITECTURE.md, "Words"): in *receiver* mode the target is
+Which id is which (docs/architecture.md, "Words"): in *receiver* mode the target is
 a phone/robot that hears beacons, so a scan's ``source_id`` is the target and
 each reading's ``id`` is an anchor (beacon). In *gateway* mode the anchors are
 fixed gateways that hear tags, so ``source_id`` is an anchor (gateway) and each

@@ -84,7 +84,7 @@ class Wall(_Frozen):
 
 
 class Site(_Frozen):
-    """One site file. ``mode`` says who hears whom (ARCHITECTURE.md, "anchor"):
+    """One site file. ``mode`` says who hears whom (docs/architecture.md, "Words"):
 
     - ``receiver``: anchors are beacons, the moving target (phone/robot) hears them;
     - ``gateway``: anchors are fixed gateways that hear the moving tags.

@@ -18,7 +18,7 @@ nodes:
     floors: ["first"]
 ```
 
-What becomes what (blepos words, ARCHITECTURE.md): the site is in **gateway**
+What becomes what (blepos words, docs/architecture.md): the site is in **gateway**
 mode; every enabled, stationary node of the chosen floor is an anchor with the
 node id ESPresense puts in its topics, at (x, y) and a height ``z - z_floor``
 above the floor (``z_floor`` is the floor's lower bound, 0 without bounds);

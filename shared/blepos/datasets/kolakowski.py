@@ -6,7 +6,7 @@ paper: M. Kolakowski, "Automated Calibration of RSS Fingerprinting Based
 Systems Using a Mobile Robot and Machine Learning", Sensors 21, 6270 (2021),
 doi:10.3390/s21186270. Every file this module writes carries that attribution.
 
-What the data set is, in blepos words (ARCHITECTURE.md, "Words"): the six
+What the data set is, in blepos words (docs/architecture.md, "Words"): the six
 anchors are fixed receivers that hear the advertisements of one tag carried at
 1.3 m by a LiDAR robot, i.e. a **gateway** site. Each anchor is a gateway
 ``a1`` .. ``a6`` publishing scans that hear the target ``"tag"``.
