@@ -45,6 +45,7 @@ __all__ = [
     "EPResult",
     "GPClassifier",
     "ep_posterior",
+    "input_spacing",
     "probit_moments",
     "se_ard_kernel",
 ]
@@ -78,6 +79,21 @@ def _blas_limit(n_threads: int | None):
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=n_threads, user_api="blas")
+
+
+def input_spacing(X: np.ndarray) -> np.ndarray:
+    """Per input column, the median gap between consecutive distinct values: (D,).
+
+    Calibration readings often sit at a few marked points, so an input such
+    as the distance takes a few values only; the gaps between them are the
+    shortest scale the data can say anything about.
+    """
+    out = []
+    for col in np.asarray(X, float).T:
+        u = np.unique(col)
+        gaps = np.diff(u)
+        out.append(float(np.median(gaps)) if gaps.size else 0.0)
+    return np.array(out)
 
 
 def se_ard_kernel(
@@ -734,10 +750,13 @@ class GPClassifier:
         return f
 
     def _bounds(self, X):
+        """L-BFGS-B bounds of theta = [mean, log ell_1..D, log sf]: each lengthscale between the input's
+        :func:`input_spacing` (a shorter one cannot be learnt from these inputs: the marginal likelihood
+        is then free to fit each cluster of equal inputs alone) and 100 times its span."""
         span = np.ptp(X, axis=0)
         span = np.where(span > 0, span, 1.0)
         lo = [(-10.0, 10.0)]
-        lo += [(np.log(1e-3 * s), np.log(1e2 * s)) for s in span]
+        lo += [(np.log(max(1e-3 * s, min(g, 0.5 * s))), np.log(1e2 * s)) for s, g in zip(span, input_spacing(X))]
         lo += [(np.log(1e-2), np.log(1e2))]
         return lo
 
