@@ -11,8 +11,9 @@ calibration recording alone.
    one fold (a session, or a run of them) out: learn on the rest, track the
    held-out fold with the same :class:`blepos.tracker.Tracker` the localizer
    runs, score the RMSE. The lowest mean RMSE wins; the covariance scale is
-   then set from its held-out errors so the 2-sigma ellipse holds at least
-   86.5 % of the truths (its chi-square share); it only ever widens.
+   then set from its held-out errors so the 2-sigma ellipse holds 86.5 % of
+   the truths (its chi-square share) where the tag moved; a calibration
+   that stood still may only widen it.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ SESSION_GAP_S = 10.0
 TEMPERATURES = (2.0, 4.0, 8.0, 16.0)
 CV_PARTICLES = 300
 CV_RUNS = 2
+MIN_MOVING = 200  # held-out moving epochs (x runs) needed to narrow the covariance
 
 
 def calib_track(rec, site) -> CalibTrack | None:
@@ -107,8 +109,25 @@ def candidate_specs(site, params: EngineParams) -> list[str]:
     return out
 
 
-def score_track(est: np.ndarray, cov: np.ndarray, truth_xy: np.ndarray) -> dict:
-    """RMSE per run (mean, s.e.), median, p90 and the 2-sigma coverage of est (R, M, 2) against truth (M, 2)."""
+MOVING_MPS = 0.1  # a held-out epoch whose truth moves faster than this calibrates the covariance scale
+
+
+def moving(track: CalibTrack) -> np.ndarray:
+    """Epochs (M,) whose true speed (central differences within a session) exceeds MOVING_MPS."""
+    out = np.zeros(len(track), bool)
+    for s in np.unique(track.session):
+        i = np.flatnonzero(track.session == s)
+        if len(i) < 3:
+            continue
+        t, xy = track.t_s[i], track.xy_m[i]
+        v = np.linalg.norm(xy[2:] - xy[:-2], axis=1) / np.maximum(t[2:] - t[:-2], 1e-9)
+        out[i[1:-1]] = v > MOVING_MPS
+    return out
+
+
+def score_track(est: np.ndarray, cov: np.ndarray, truth_xy: np.ndarray, moving_mask: np.ndarray | None = None) -> dict:
+    """RMSE per run (mean, s.e.), median, p90 and the 2-sigma coverage of est (R, M, 2) against truth (M, 2);
+    ``_d2`` the squared Mahalanobis errors (of the ``moving_mask`` epochs in ``_d2_moving``)."""
     e = est - truth_xy[None]
     ok = np.all(np.isfinite(e), axis=-1)
     err = np.sqrt((e**2).sum(-1))
@@ -116,7 +135,9 @@ def score_track(est: np.ndarray, cov: np.ndarray, truth_xy: np.ndarray) -> dict:
     d2 = _mahalanobis2(e[ok], cov[ok])
     return {"rmse_m_mean": float(rm.mean()), "rmse_m_se": float(rm.std(ddof=1) / math.sqrt(len(rm))) if len(rm) > 1
             else 0.0, "median_m": float(np.median(err[ok])), "p90_m": float(np.percentile(err[ok], 90)),
-            "coverage_2sigma": float(np.mean(d2 <= 4.0)), "_d2": d2}
+            "coverage_2sigma": float(np.mean(d2 <= 4.0)), "_d2": d2,
+            "_d2_moving": _mahalanobis2(e[ok & moving_mask[None]], cov[ok & moving_mask[None]])
+            if moving_mask is not None else d2[:0]}
 
 
 def _mahalanobis2(e: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -147,25 +168,30 @@ def cross_validate(track: CalibTrack, site, specs: list[str], *, temperatures=TE
     held: dict[tuple, np.ndarray] = {}
     for spec in specs:
         for T in temperatures:
-            rm, d2 = [], []
+            rm, d2, d2m = [], [], []
             for f, (params, test) in enumerate(fitted):
                 params.temperature = T
                 eng = Engine(spec, params, g, n_particles=n_particles)
                 tr = Tracker.from_engine(eng, np.random.default_rng(seed + f))
                 est, cov = run_track(tr, test.t_s, test.rssi_dbm, n_runs, test.session)
-                s = score_track(est, cov, test.xy_m)
+                s = score_track(est, cov, test.xy_m, moving(test))
                 rm.append(s["rmse_m_mean"])
                 d2.append(s["_d2"])
+                d2m.append(s["_d2_moving"])
             row = {"spec": spec, "temperature": T, "rmse_m_per_fold": [round(x, 3) for x in rm],
                    "rmse_m_mean": round(float(np.mean(rm)), 4)}
-            held[(spec, T)] = np.concatenate(d2)
+            held[(spec, T)] = (np.concatenate(d2), np.concatenate(d2m))
             table.append(row)
             log(f"  {spec:36s} T={T:<4g} held-out RMSE {row['rmse_m_mean']:.3f} m  (per fold {row['rmse_m_per_fold']})")
     best = min(table, key=lambda r: r["rmse_m_mean"])
-    d2 = held[(best["spec"], best["temperature"])]
-    # widen the cloud's covariance until the held-out truths fill its 2-sigma ellipse as a Gaussian's would,
-    # never narrow it: calibration is often mostly standing still, where the cloud is tighter than in motion
-    cov_scale = float(np.clip(np.quantile(d2, TWO_SIGMA_COVERAGE) / 4.0, 1.0, 400.0)) if len(d2) else 1.0
+    d2, d2m = held[(best["spec"], best["temperature"])]
+    # scale the cloud's covariance until the held-out truths fill its 2-sigma ellipse as a Gaussian's
+    # would, measured where the tag moved; a calibration that stood still (static points, where the
+    # cloud is tighter than in motion) may only widen it
+    if len(d2m) >= MIN_MOVING:
+        cov_scale = float(np.clip(np.quantile(d2m, TWO_SIGMA_COVERAGE) / 4.0, 0.1, 400.0))
+    else:
+        cov_scale = float(np.clip(np.quantile(d2, TWO_SIGMA_COVERAGE) / 4.0, 1.0, 400.0)) if len(d2) else 1.0
     return {"folds": nf, "fold_of": "session" if 2 <= len(np.unique(track.session)) <= 4 else "time block",
             "n_particles": n_particles, "n_runs": n_runs, "table": table, "chosen": best,
             "cov_scale": round(cov_scale, 4), "time_s": round(time.perf_counter() - t0, 1)}
