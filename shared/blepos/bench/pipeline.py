@@ -18,7 +18,9 @@ one obs, one los and one pose carrying the scan's ``t_s``, so a pose is
 matched to its scan by (target, t_s) and scan-to-pose latency is the pose's
 arrival wall time minus ``t_s`` (one clock: everything runs on this machine).
 
-A rate is *sustained* when every scan produced a classified pose, no service
+A rate is *sustained* when every scan produced a pose (a classified one when the
+variant uses the classifier; the obs/los column then counts the obs the
+localizer of a plain variant did not get), no service
 overflowed or rejected anything, the publisher kept the offered rate, and the
 backlog drained within ``--max-drain-s`` of the last publish. Stage counts
 (obs, los) and overflow counters come from the services' own counters, which
@@ -540,7 +542,11 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
     res.counters = {n: {k: v for k, v in d.items() if isinstance(v, (int, float)) and k != "t"} for n, d in c.items()}
     ing, cls, loc = (res.counters.get(n, {}) for n in SERVICES)
     res.obs_lost = ing.get("obs_published", 0) - cls.get("obs_received", 0)
-    res.los_lost = cls.get("los_published", 0) - loc.get("los_received", 0)
+    from blepos.engine import parse_spec
+
+    plain = not parse_spec(args.variant).uses_classifier  # its localizer takes the obs, not the los
+    res.los_lost = (ing.get("obs_published", 0) - loc.get("obs_received", 0) if plain
+                    else cls.get("los_published", 0) - loc.get("los_received", 0))
     res.overflow = sum(d.get("queue_overflow", 0) for d in res.counters.values())
     res.rejected = (ing.get("scans_rejected", 0) + ing.get("readings_rejected", 0) + cls.get("rejected", 0)
                     + loc.get("rejected", 0))
@@ -550,7 +556,7 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
         why.append(f"{res.lost} scans without pose")
     if res.warm_lost:
         why.append(f"{res.warm_lost} warm-up scans without pose")
-    if res.unclassified:
+    if res.unclassified and not plain:
         why.append(f"{res.unclassified} poses unclassified (los later than the 0.5 s fallback)")
     if res.overflow:
         why.append(f"{res.overflow} queue overflows")
