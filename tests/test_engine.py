@@ -205,3 +205,51 @@ def test_parameters_follow_the_sites_anchor_order():
     glob = PathLossTable(np.full(3, -57.0), np.full(3, 2.2), np.ones(3), 1.78)
     eng = Engine("PFL+per-anchor+tuned", EngineParams(("d", "a", "b"), glob, per, fitted=True), _geometry())
     np.testing.assert_array_equal(eng.params.anchor_pl.a_dbm, [-50.0, -52.0, -57.0, -61.0])
+
+
+def test_nlos_density_is_the_convolution_of_gaussian_and_exponential_loss():
+    """log_emg against numerical integration of N(r + L; mu, s) Exp(L; lam) over L >= 0."""
+    from blepos.fit import log_emg
+
+    for r, mu, s, lam in ((-80.0, -70.0, 4.0, 6.0), (-60.0, -70.0, 5.0, 3.0), (-70.0, -70.0, 2.0, 10.0)):
+        val, _ = integrate.quad(lambda L: stats.norm.pdf(r + L, mu, s) * stats.expon.pdf(L, scale=lam), 0, 200,
+                                limit=200)
+        assert float(log_emg(np.array(r), mu, s, lam)) == pytest.approx(math.log(val), rel=1e-7)
+
+
+def test_classifier_mixture_weighs_each_reading_by_the_clouds_average_p_los(rng):
+    """PFL-NC, written out: per reading w_k = sum_i w_i p(LOS | r_k, d_k(x_i)) over the cloud's weights,
+    then log(w_k N(r_k; mu_k(d), s_k) + (1 - w_k) EMG(r_k; mu_k(d), s_k, lam_k)) at every particle, the
+    same w_k for all; PFL-N uses the anchor's LOS share instead. No particle can score a reading higher
+    by making it look NLOS: its weight does not depend on the particle."""
+    from blepos.fit import LosNlosModel
+
+    ln = LosNlosModel(np.array([-52.0, -55.0, -50.0, -58.0]), np.array([2.0, 1.8, 2.2, 2.0]),
+                      np.array([4.0, 5.0, 4.5, 3.5]), np.array([6.0, 8.0, 5.0, 7.0]),
+                      np.array([0.4, 0.6, 0.3, 0.5]), 1.78)
+    params = _params(los_nlos=ln, temperature=1.0, outlier_share=0.0)
+    X = _cloud(rng, 8)
+    lw = np.log(rng.dirichlet(np.ones(8)))[None]
+    idx = np.array([[0, 2, 3]])
+    r = np.array([[-68.0, -75.0, -62.0]])
+
+    def p_los(d):  # a made-up classifier: LOS likelier near the anchor
+        return 1.0 / (1.0 + np.exp(d - 5.0))
+
+    for spec in ("PFL-N+tuned", "PFL-NC+tuned"):
+        eng = Engine(spec, params, _geometry())
+        got = eng.loglik(idx, np.ones((1, 3)), r, np.ones((1, 3), bool), p_los, prior_lw=lw)(X)[0]
+        d = np.array([[math.dist((X[0, i, 0], X[0, i, 2], HEIGHT), ANCHORS[k]) for k in idx[0]] for i in range(8)])
+        if spec == "PFL-NC+tuned":
+            wk = (np.exp(lw[0])[:, None] * p_los(d)).sum(0)
+        else:
+            wk = ln.los_share[idx[0]]
+        want = np.zeros(8)
+        for i in range(8):
+            for j, k in enumerate(idx[0]):
+                mu = ln.a_dbm[k] - 10 * ln.gamma[k] * math.log10(d[i, j] / 1.78)
+                f_los = stats.norm.pdf(r[0, j], mu, ln.sigma_db[k])
+                f_nlos, _ = integrate.quad(lambda L: stats.norm.pdf(r[0, j] + L, mu, ln.sigma_db[k])
+                                           * stats.expon.pdf(L, scale=ln.nlos_db[k]), 0, 200, limit=200)
+                want[i] += math.log(wk[j] * f_los + (1 - wk[j]) * f_nlos)
+        np.testing.assert_allclose(got, want, rtol=1e-6)

@@ -6,7 +6,13 @@ A spec is a base filter with options, e.g. ``PFL+wall-loss+walls+tuned``:
 - bases: ``PFG``, ``PFG-C``, ``PFL``, ``PFL-C`` (Ghaffari Jadidi et al.,
   ICRA 2018, Sec. V; the -C variants are eqs. 3-4 exactly) and ``PFL-M``
   (per reading, a mixture of a LOS and an NLOS RSSI density weighted by the
-  classifier's p(LOS); NLOS readings are weaker only);
+  classifier's p(LOS) at each particle; NLOS readings are weaker only),
+  ``PFL-N`` (a proper likelihood of each reading: the mixture of a LOS and an
+  NLOS density fitted on the labelled calibration readings, weighted by the
+  anchor's LOS share) and ``PFL-NC`` (the same mixture weighted per reading by
+  the classifier's p(LOS) averaged over the predicted cloud, the same for
+  every particle, so no particle gains by standing where a reading looks
+  NLOS; docs/classifier.md derives it);
 - ``+per-anchor``: ranges (or dB means) from per-anchor path-loss fits;
 - ``+wall-loss``: the mean RSSI at a particle includes the fitted attenuation
   of the walls between it and the anchor (PFL only);
@@ -44,12 +50,12 @@ import numpy as np
 from scipy.special import log_ndtr
 
 from . import pf
-from .fit import PathLossTable, RadioMap, WallLoss
+from .fit import LosNlosModel, PathLossTable, RadioMap, WallLoss, log_emg
 from .walls import WallConstraint, WallCountMap, inside_outline
 
 __all__ = ["BASES", "DEFAULT_SPEC", "Engine", "EngineParams", "FilterSpec", "OPTIONS", "parse_spec"]
 
-BASES = ("PFG", "PFG-C", "PFL", "PFL-C", "PFL-M")
+BASES = ("PFG", "PFG-C", "PFL", "PFL-C", "PFL-M", "PFL-N", "PFL-NC")
 OPTIONS = ("per-anchor", "wall-loss", "radio-map", "walls", "relative", "tuned")
 DEFAULT_SPEC = "PFL+per-anchor+relative+tuned"
 """The spec used when no model names one: dB-domain log-normal ranging with the site's path loss, blind to
@@ -80,7 +86,7 @@ class FilterSpec:
     relative: bool = False
 
     def __post_init__(self) -> None:
-        if self.relative and (not self.db_domain or self.base == "PFL-M"):
+        if self.relative and (not self.db_domain or self.base in ("PFL-M", "PFL-N", "PFL-NC")):
             raise ValueError("+relative applies to the dB-domain filters: PFL+tuned, wall-loss, radio-map")
         if self.base not in BASES:
             raise ValueError(f"unknown base filter {self.base!r}; bases: {', '.join(BASES)}")
@@ -88,8 +94,9 @@ class FilterSpec:
             raise ValueError(f"unknown measurement model {self.measurement!r}")
         if self.measurement != "range" and self.base != "PFL":
             raise ValueError("wall-loss and radio-map are dB-domain models: use them with PFL")
-        if self.per_anchor and (self.measurement != "range" or self.base == "PFL-M"):
-            raise ValueError("wall-loss, radio-map and PFL-M are per-anchor fits already: drop +per-anchor")
+        if self.per_anchor and (self.measurement != "range" or self.base in ("PFL-M", "PFL-N", "PFL-NC")):
+            raise ValueError("wall-loss, radio-map, PFL-M, PFL-N and PFL-NC are per-anchor fits already: drop "
+                             "+per-anchor")
 
     @property
     def name(self) -> str:
@@ -103,7 +110,7 @@ class FilterSpec:
 
     @property
     def uses_classifier(self) -> bool:
-        return self.base in ("PFG-C", "PFL-C", "PFL-M")
+        return self.base in ("PFG-C", "PFL-C", "PFL-M", "PFL-NC")
 
     @property
     def uses_map(self) -> bool:
@@ -118,12 +125,13 @@ class FilterSpec:
     @property
     def db_domain(self) -> bool:
         """Whether the readings are scored in dB (RSSI against a mean at the particle), not as ranges."""
-        return self.measurement != "range" or self.base == "PFL-M" or (self.base == "PFL" and self.tuned)
+        return (self.measurement != "range" or self.base in ("PFL-M", "PFL-N", "PFL-NC")
+                or (self.base == "PFL" and self.tuned))
 
     @property
     def plain(self) -> "FilterSpec":
         """The same filter without the classifier (what an epoch without LOS curves is filtered with)."""
-        base = {"PFG-C": "PFG", "PFL-C": "PFL", "PFL-M": "PFL"}.get(self.base, self.base)
+        base = {"PFG-C": "PFG", "PFL-C": "PFL", "PFL-M": "PFL", "PFL-NC": "PFL-N"}.get(self.base, self.base)
         if self.base == "PFL-M":
             return dataclasses.replace(self, base=base, per_anchor=False, measurement="range")
         return dataclasses.replace(self, base=base, relative=self.relative and (base != "PFL" or self.tuned
@@ -178,6 +186,7 @@ class EngineParams:
     outlier_share: float = DEFAULT_OUTLIER_SHARE
     fitted: bool = False
     info: dict = field(default_factory=dict)
+    los_nlos: LosNlosModel | None = None
 
     @classmethod
     def from_site(cls, site) -> "EngineParams":
@@ -217,8 +226,15 @@ class EngineParams:
                     for a in ids]
             rm = dataclasses.replace(r, residual_dbm=np.stack(cols, -1),
                                      sigma_db=pick(r.sigma_db, defaults.anchor_pl.sigma_db))
+        ln = None
+        if self.los_nlos is not None:
+            m, dpl = self.los_nlos, defaults.anchor_pl
+            ln = LosNlosModel(pick(m.a_dbm, dpl.a_dbm), pick(m.gamma, dpl.gamma), pick(m.sigma_db, dpl.sigma_db),
+                              pick(m.nlos_db, np.full(len(defaults.anchor_ids), 6.0)),
+                              pick(m.los_share, np.full(len(defaults.anchor_ids), 0.5)), m.d0_m)
         return dataclasses.replace(self, anchor_ids=ids, global_pl=table(self.global_pl, defaults.global_pl),
-                                   anchor_pl=table(self.anchor_pl, defaults.anchor_pl), wall_loss=wl, radio_map=rm)
+                                   anchor_pl=table(self.anchor_pl, defaults.anchor_pl), wall_loss=wl, radio_map=rm,
+                                   los_nlos=ln)
 
     # ---- file form: JSON metadata and arrays (blepos.model writes them into the model file)
     def to_meta(self) -> tuple[dict, dict[str, np.ndarray]]:
@@ -227,7 +243,8 @@ class EngineParams:
                 "wall_loss": None if self.wall_loss is None else self.wall_loss.to_dict(),
                 "motion_q_m2ps3": self.motion_q, "temperature": self.temperature, "n_particles": self.n_particles,
                 "sigma_n_m": self.sigma_n_m, "cov_scale": self.cov_scale, "outlier_share": self.outlier_share,
-                "fitted": self.fitted, "info": self.info}
+                "fitted": self.fitted, "info": self.info,
+                "los_nlos": None if self.los_nlos is None else self.los_nlos.to_dict()}
         arrays = {}
         if self.radio_map is not None:
             r = self.radio_map
@@ -251,7 +268,8 @@ class EngineParams:
                    float(meta["motion_q_m2ps3"]), float(meta["temperature"]), int(meta["n_particles"]),
                    float(meta["sigma_n_m"]), float(meta.get("cov_scale", 1.0)),
                    float(meta.get("outlier_share", DEFAULT_OUTLIER_SHARE)), bool(meta.get("fitted", True)),
-                   dict(meta.get("info", {})))
+                   dict(meta.get("info", {})),
+                   None if meta.get("los_nlos") is None else LosNlosModel.from_dict(meta["los_nlos"]))
 
     def sigma_ln(self, per_anchor: bool) -> np.ndarray:
         """Log-normal shape of the range error the fit implies: sigma_db ln(10) / (10 gamma), (K,)."""
@@ -310,12 +328,16 @@ class Engine:
             kw["n_particles"] = n_particles
         if p_los is not None:
             kw["p_los"] = p_los
-        self.cfg = pf.make_config("PFL-C" if spec.base == "PFL-M" else spec.base, **kw)
+        cfg_base = {"PFL-M": "PFL-C", "PFL-NC": "PFL-C", "PFL-N": "PFL"}.get(spec.base, spec.base)
+        self.cfg = pf.make_config(cfg_base, **kw)
         walls = np.asarray(g.walls, float).reshape(-1, 4)
         if spec.measurement == "wall-loss" and p.wall_loss is None:
             raise ValueError(f"{spec}: the model has no wall-loss fit (train on a site with walls)")
         if spec.measurement == "radio-map" and (p.radio_map is None or p.wall_loss is None):
             raise ValueError(f"{spec}: the model has no radio map (train on a recording with true positions)")
+        if spec.base in ("PFL-N", "PFL-NC") and p.los_nlos is None:
+            raise ValueError(f"{spec}: the model has no LOS/NLOS densities (train on a site with walls, whose "
+                             "geometry labels the calibration readings)")
         if spec.walls and len(walls) == 0:
             raise ValueError(f"{spec}: the site has no walls")
         self.count_map = (_count_map(self.anchors, walls, self.bounds_xy)
@@ -383,7 +405,7 @@ class Engine:
         return -0.5 * (dx * dx + dy * dy) / self.bounds_sigma_m**2
 
     def loglik(self, idx: np.ndarray, z_m: np.ndarray, rssi_dbm: np.ndarray | None, mask: np.ndarray,
-               los_fn=None, spec: FilterSpec | None = None):
+               los_fn=None, spec: FilterSpec | None = None, prior_lw: np.ndarray | None = None):
         """The epochs' log-likelihood X (T, N, 4) -> (T, N), tempered, with the floor constraint.
 
         idx: (T, K) anchor indices; z_m: (T, K) the ingest's ranges (used by the
@@ -391,14 +413,15 @@ class Engine:
         dB models and the fitted ranges need it); mask: (T, K) bool; los_fn:
         distances (T, N, K) -> p(LOS) (T, N, K) for the classifier; spec: the
         filter to use (default: the engine's; its plain twin for epochs
-        without LOS curves).
+        without LOS curves); prior_lw: (T, N) the weights the predicted cloud
+        carries (PFL-NC averages the classifier over it; default: equal).
         """
         spec = self.spec if spec is None else spec
         A = self.anchors[idx]  # (T, K, 3)
         if spec.db_domain:
             if rssi_dbm is None:
                 raise ValueError(f"{spec} scores RSSI: the epochs need rssi_dbm")
-            inner = self._db_loglik(spec, idx, A, rssi_dbm, mask, los_fn)
+            inner = self._db_loglik(spec, idx, A, rssi_dbm, mask, los_fn, prior_lw)
         else:
             z = z_m
             if spec.per_anchor or self.params.fitted:
@@ -420,7 +443,7 @@ class Engine:
 
         return loglik_fn
 
-    def _db_loglik(self, spec: FilterSpec, idx, A, rssi, mask, los_fn):
+    def _db_loglik(self, spec: FilterSpec, idx, A, rssi, mask, los_fn, prior_lw=None):
         p = self.params
         h = self.cfg.receiver_height_m
         dtype = self.cfg.likelihood_dtype
@@ -461,6 +484,8 @@ class Engine:
             ll = -0.5 * u * u - np.log(s_k) - 0.5 * math.log(2.0 * math.pi)
             return ll if log_out is None else np.logaddexp(math.log1p(-eps) + ll, log_out)
 
+        if spec.base in ("PFL-N", "PFL-NC"):
+            return self._mixture_loglik(spec, idx, A, r, mask, los_fn, prior_lw, log_out, eps)
         if spec.base == "PFL-M":
             lam_k = np.maximum(NLOS_SCALE_DB if lam is None else lam[idx], 1.0)[:, None, :]
 
@@ -492,6 +517,39 @@ class Engine:
             if relative:  # the common offset's maximum-likelihood value (its flat-prior marginal up to a constant)
                 e = e - (wt_k * e).sum(-1, keepdims=True) / wt_sum
             return np.where(m, gaussian(e / s_k), 0.0).sum(-1, dtype=float)
+        return loglik
+
+    def _mixture_loglik(self, spec, idx, A, r, mask, los_fn, prior_lw, log_out, eps):
+        """PFL-N / PFL-NC: sum over readings of log[w_k N(r; mu_k(d), s_k) + (1 - w_k) EMG(r; mu_k(d), s_k,
+        lam_k)], w_k the anchor's LOS share (PFL-N) or the classifier's p(LOS | r_k, d_k(x)) averaged over
+        the predicted cloud with its weights (PFL-NC): one number per reading, not per particle."""
+        m = self.params.los_nlos
+        h = self.cfg.receiver_height_m
+        dtype = self.cfg.likelihood_dtype
+        a_k, g_k = m.a_dbm[idx][:, None, :], m.gamma[idx][:, None, :]
+        s_k, lam_k = m.sigma_db[idx][:, None, :], m.nlos_db[idx][:, None, :]
+        share = m.los_share[idx][:, None, :]
+        msk = mask[:, None, :]
+
+        def loglik(X):
+            d = pf.particle_distances(X, A, h, dtype)
+            mu = a_k - 10.0 * g_k * np.log10(np.maximum(d, 1e-3) / m.d0_m)
+            u = (r - mu) / s_k
+            l_los = -0.5 * u * u - np.log(s_k) - 0.5 * math.log(2.0 * math.pi)
+            l_nlos = log_emg(r, mu, s_k, lam_k)
+            w = share
+            if spec.base == "PFL-NC" and los_fn is not None:
+                pc = np.asarray(los_fn(d), float)  # (T, N, K) at each particle's distance
+                if prior_lw is None:
+                    wt = np.full(X.shape[:2], 1.0 / X.shape[1])
+                else:
+                    wt = np.exp(pf.normalise(prior_lw))
+                w = np.einsum("tn,tnk->tk", wt, pc)[:, None, :]
+            w = np.clip(w, 0.01, 0.99)
+            ll = np.logaddexp(np.log(w) + l_los, np.log1p(-w) + l_nlos)
+            if log_out is not None:
+                ll = np.logaddexp(math.log1p(-eps) + ll, log_out)
+            return np.where(msk, ll, 0.0).sum(-1, dtype=float)
         return loglik
 
     def report_cov(self, cov_xy: np.ndarray) -> np.ndarray:

@@ -332,3 +332,83 @@ def session_folds(track: CalibTrack, max_folds: int = 4) -> np.ndarray:
         rank = np.searchsorted(sessions, track.session)
         return (rank * max_folds) // len(sessions)
     return (np.arange(len(track)) * max_folds) // max(len(track), 1)
+
+
+@dataclass(frozen=True)
+class LosNlosModel:
+    """Per-anchor RSSI densities of the two classes (the filter engine's PFL-N and PFL-NC).
+
+    LOS: rssi = a_k - 10 gamma_k log10(d / d0) + e, e ~ N(0, sigma_k^2).
+    NLOS: the same minus an extra loss L ~ Exp(mean nlos_db_k) (walls and
+    bodies only weaken the signal): an exponentially modified Gaussian.
+    los_share_k: the LOS share of the calibration readings. (K,) each.
+    """
+
+    a_dbm: np.ndarray
+    gamma: np.ndarray
+    sigma_db: np.ndarray
+    nlos_db: np.ndarray
+    los_share: np.ndarray
+    d0_m: float = D0_M
+
+    def to_dict(self) -> dict:
+        return {k: np.round(getattr(self, k), 5).tolist() for k in ("a_dbm", "gamma", "sigma_db", "nlos_db",
+                                                                     "los_share")} | {"d0_m": self.d0_m}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LosNlosModel":
+        return cls(*(np.asarray(d[k], float) for k in ("a_dbm", "gamma", "sigma_db", "nlos_db", "los_share")),
+                   float(d["d0_m"]))
+
+
+def log_emg(r, mu, sigma, lam):
+    """log density of r = mu - L + e, e ~ N(0, sigma^2), L ~ Exp(mean lam) >= 0 (elementwise):
+    -log lam + (r - mu) / lam + sigma^2 / (2 lam^2) + log Phi((mu - r) / sigma - sigma / lam)."""
+    from scipy.special import log_ndtr
+
+    return (-np.log(lam) + (r - mu) / lam + sigma**2 / (2.0 * lam**2)
+            + log_ndtr((mu - r) / sigma - sigma / lam))
+
+
+def fit_los_nlos(rssi_dbm: np.ndarray, distance_m: np.ndarray, los: np.ndarray, d0_m: float = D0_M,
+                 fallback: PathLossTable | None = None) -> LosNlosModel:
+    """Maximum likelihood of :class:`LosNlosModel` per anchor, the labels known (walls' geometry or the
+    calibration's own): LOS readings score the Gaussian, NLOS ones the exponentially modified Gaussian.
+
+    rssi_dbm, distance_m, los: (M, K); NaN RSSI = not heard. An anchor with
+    fewer than MIN_READINGS readings of either class takes ``fallback`` with a
+    6 dB NLOS loss.
+    """
+    from scipy.optimize import minimize
+
+    K = rssi_dbm.shape[1]
+    out = {k: np.zeros(K) for k in ("a", "g", "s", "l", "p")}
+    for k in range(K):
+        ok = np.isfinite(rssi_dbm[:, k])
+        r, u, c = rssi_dbm[ok, k], -10.0 * np.log10(np.maximum(distance_m[ok, k], 1e-3) / d0_m), los[ok, k]
+        out["p"][k] = float(np.mean(c)) if ok.any() else 0.5
+        if c.sum() < MIN_READINGS or (~c).sum() < MIN_READINGS:
+            if fallback is None:
+                raise ValueError(f"anchor {k}: {int(c.sum())} LOS and {int((~c).sum())} NLOS readings, need "
+                                 f">= {MIN_READINGS} of each for the LOS/NLOS fit")
+            out["a"][k], out["g"][k], out["s"][k], out["l"][k] = (fallback.a_dbm[k], fallback.gamma[k],
+                                                                   fallback.sigma_db[k], 6.0)
+            continue
+        A = np.column_stack([np.ones_like(u), u])
+        th0, *_ = np.linalg.lstsq(A[c], r[c], rcond=None)
+        s0 = max(float(np.std(r[c] - A[c] @ th0)), 1.0)
+        l0 = max(float(np.mean(A[~c] @ th0 - r[~c])), 1.0)
+
+        def nll(x):
+            a, g, ls, ll = x
+            mu = a + g * u
+            s, lam = math.exp(ls), math.exp(ll)
+            lp = np.where(c, -0.5 * ((r - mu) / s) ** 2 - ls - 0.5 * math.log(2 * math.pi),
+                          log_emg(r, mu, s, lam))
+            return -float(lp.sum())
+
+        res = minimize(nll, [th0[0], th0[1], math.log(s0), math.log(l0)], method="L-BFGS-B",
+                       bounds=[(-120, 0), (0.1, 8.0), (math.log(0.5), math.log(30.0)), (math.log(0.5), math.log(40.0))])
+        a, g, ls, ll = res.x
+        out["a"][k], out["g"][k], out["s"][k], out["l"][k] = a, g, math.exp(ls), math.exp(ll)
+    return LosNlosModel(out["a"], out["g"], out["s"], out["l"], out["p"], float(d0_m))

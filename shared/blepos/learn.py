@@ -24,14 +24,15 @@ import time
 import numpy as np
 
 from .engine import TWO_SIGMA_COVERAGE, WALKING_Q_M2PS3, Engine, EngineParams, Geometry, parse_spec
-from .fit import (CalibTrack, distances, fit_anchor_pathloss, fit_radio_map, fit_wall_loss, motion_noise_q,
-                  session_folds)
+from .fit import (CalibTrack, distances, fit_anchor_pathloss, fit_los_nlos, fit_radio_map, fit_wall_loss,
+                  motion_noise_q, session_folds)
 from .tracker import Tracker, run_track
 
 __all__ = ["calib_track", "candidate_specs", "cross_validate", "learn_params", "score_track"]
 
 SESSION_GAP_S = 10.0
-TEMPERATURES = (2.0, 4.0, 8.0, 16.0)
+TEMPERATURES = (4.0, 8.0, 16.0)
+CV_CLASSIFIER_POINTS = 600  # GPC training points per fold (the model file's classifier takes 1,000)
 CV_PARTICLES = 300
 CV_RUNS = 2
 MIN_MOVING = 200  # held-out moving epochs (x runs) needed to narrow the covariance
@@ -80,6 +81,13 @@ def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature
     crossed = (np.stack([site.walls_crossed(track.xy_m, np.broadcast_to(A[k, :2], track.xy_m.shape))
                          for k in range(len(A))], -1) if len(walls) else np.zeros(d.shape, int))
     wl = fit_wall_loss(track.rssi_dbm, d, crossed, glob.d0_m, fallback=per)
+    los_nlos = None
+    heard = np.isfinite(track.rssi_dbm)
+    if len(walls) and 0 < int((crossed == 0)[heard].sum()) < int(heard.sum()):
+        try:
+            los_nlos = fit_los_nlos(track.rssi_dbm, d, crossed == 0, glob.d0_m, fallback=per)
+        except ValueError as exc:
+            notes.append(f"no LOS/NLOS densities: {exc}")
     rm = None
     if radio_map:
         mu = wl.mean_dbm(d, crossed)
@@ -96,7 +104,7 @@ def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature
             log(f"  note: {n}")
     return EngineParams(g.anchor_ids, glob, per, wl, rm, WALKING_Q_M2PS3 if q is None else float(q),
                         4.0 if temperature is None else temperature, sigma_n_m=max(sigma_n, 0.5), fitted=True,
-                        info=info)
+                        info=info, los_nlos=los_nlos)
 
 
 def candidate_specs(site, params: EngineParams) -> list[str]:
@@ -106,7 +114,32 @@ def candidate_specs(site, params: EngineParams) -> list[str]:
     if params.radio_map is not None:
         bases += ["PFL+radio-map"] + (["PFL+radio-map+walls"] if walls else [])
     out = [f"{b}{r}+tuned" for b in bases for r in ("", "+relative")]
+    if params.los_nlos is not None:  # LOS/NLOS densities, without and with the classifier
+        out += [f"{b}{w}+tuned" for w in ("", "+walls") for b in ("PFL-N", "PFL-NC")]
     return out
+
+
+def _labels(track: CalibTrack, site) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Classifier inputs of a track's heard readings: X (n, 2) [rssi, true distance], y (+1 LOS), from the
+    walls' geometry."""
+    g = Geometry.of_site(site)
+    d = distances(g.anchors_xyz, track.xy_m, g.height_m)
+    crossed = np.stack([site.walls_crossed(track.xy_m, np.broadcast_to(g.anchors_xyz[k, :2], track.xy_m.shape))
+                        for k in range(len(g.anchors_xyz))], -1)
+    heard = np.isfinite(track.rssi_dbm)
+    return np.column_stack([track.rssi_dbm[heard], d[heard]]), np.where(crossed[heard] == 0, 1.0, -1.0), heard
+
+
+def _fold_classifier(train: CalibTrack, site, params: EngineParams, seed: int):
+    """The GP classifier of one fold, trained on its training rows only (geometric labels)."""
+    from .model import train_los_model
+    from .pathloss import PathLossModel
+
+    X, y, _ = _labels(train, site)
+    if len(np.unique(y)) < 2:
+        return None
+    pl = PathLossModel(float(params.global_pl.a_dbm[0]), float(params.global_pl.gamma[0]), params.global_pl.d0_m)
+    return train_los_model(X, y, pl, max_train=CV_CLASSIFIER_POINTS, rng=np.random.default_rng(seed))
 
 
 MOVING_MPS = 0.1  # a held-out epoch whose truth moves faster than this calibrates the covariance scale
@@ -160,20 +193,30 @@ def cross_validate(track: CalibTrack, site, specs: list[str], *, temperatures=TE
     g = Geometry.of_site(site)
     t0 = time.perf_counter()
     fitted = []
+    need_c = any(parse_spec(s).uses_classifier for s in specs)
     for f in range(nf):
         train = track.rows(folds != f)
-        fitted.append((learn_params(train, site, radio_map=any("radio-map" in s for s in specs)),
-                       track.rows(folds == f)))
+        params = learn_params(train, site, radio_map=any("radio-map" in s for s in specs))
+        clf = _fold_classifier(train, site, params, seed + f) if need_c else None
+        fitted.append((params, track.rows(folds == f), clf))
+        if need_c:
+            log(f"  fold {f + 1}/{nf}: classifier trained on {len(train)} epochs"
+                + ("" if clf is None else f", AUC {clf.summary['auc']:.3f} on its training points"))
     table = []
     held: dict[tuple, np.ndarray] = {}
     for spec in specs:
         for T in temperatures:
             rm, d2, d2m = [], [], []
-            for f, (params, test) in enumerate(fitted):
+            for f, (params, test, clf) in enumerate(fitted):
                 params.temperature = T
-                eng = Engine(spec, params, g, n_particles=n_particles)
+                uses_c = parse_spec(spec).uses_classifier and clf is not None
+                eng = Engine(spec, params, g, n_particles=n_particles, p_los=clf.p_los if uses_c else None)
                 tr = Tracker.from_engine(eng, np.random.default_rng(seed + f))
-                est, cov = run_track(tr, test.t_s, test.rssi_dbm, n_runs, test.session)
+                curves = None
+                if uses_c:
+                    def curves(m, ok, clf=clf, rssi=test.rssi_dbm):
+                        return clf.curves(rssi[m, ok]), clf.surface.distance_grid
+                est, cov = run_track(tr, test.t_s, test.rssi_dbm, n_runs, test.session, curves_fn=curves)
                 s = score_track(est, cov, test.xy_m, moving(test))
                 rm.append(s["rmse_m_mean"])
                 d2.append(s["_d2"])
@@ -192,16 +235,27 @@ def cross_validate(track: CalibTrack, site, specs: list[str], *, temperatures=TE
         cov_scale = float(np.clip(np.quantile(d2m, TWO_SIGMA_COVERAGE) / 4.0, 0.1, 400.0))
     else:
         cov_scale = float(np.clip(np.quantile(d2, TWO_SIGMA_COVERAGE) / 4.0, 1.0, 400.0)) if len(d2) else 1.0
+    with_c = [r for r in table if parse_spec(r["spec"]).uses_classifier]
+    without = [r for r in table if not parse_spec(r["spec"]).uses_classifier]
+    pays = None
+    if with_c and without:
+        bc, bw = min(with_c, key=lambda r: r["rmse_m_mean"]), min(without, key=lambda r: r["rmse_m_mean"])
+        pays = {"best_with": bc["spec"], "rmse_with_m": bc["rmse_m_mean"], "best_without": bw["spec"],
+                "rmse_without_m": bw["rmse_m_mean"], "pays": bool(bc["rmse_m_mean"] < bw["rmse_m_mean"])}
     return {"folds": nf, "fold_of": "session" if 2 <= len(np.unique(track.session)) <= 4 else "time block",
-            "n_particles": n_particles, "n_runs": n_runs, "table": table, "chosen": best,
+            "n_particles": n_particles, "n_runs": n_runs, "table": table, "chosen": best, "classifier": pays,
             "cov_scale": round(cov_scale, 4), "time_s": round(time.perf_counter() - t0, 1)}
 
 
-def choose(track: CalibTrack, site, *, specs: list[str] | None = None, seed: int = 0,
+def choose(track: CalibTrack, site, *, specs: list[str] | None = None, seed: int = 0, classifier: bool = True,
            log=print) -> tuple[str, EngineParams, dict]:
-    """Learn everything on the whole track, cross-validate the candidates, return (spec, params, cv)."""
+    """Learn everything on the whole track, cross-validate the candidates (those with the classifier only
+    when ``classifier``: the model file will hold one), return (spec, params, cv)."""
     params = learn_params(track, site, log=log)
     specs = candidate_specs(site, params) if specs is None else [parse_spec(s).name for s in specs]
+    specs = [s for s in specs if classifier or not parse_spec(s).uses_classifier]
+    if not specs:
+        raise ValueError("no candidate spec left (the ones given need the classifier, which is not trained)")
     cv = cross_validate(track, site, specs, seed=seed, log=log)
     params.temperature = float(cv["chosen"]["temperature"])
     params.cov_scale = float(cv["cov_scale"])

@@ -221,7 +221,7 @@ class Tracker:
                 return interp_curves(curves, grid, distance_m)
 
         spec = eng.spec if classified else self.plain_spec
-        loglik = eng.loglik(idx, z, rssi, mask, los_fn, spec)
+        loglik = eng.loglik(idx, z, rssi, mask, los_fn, spec, prior_lw=lw)
         X, lw, info = pf.sir_step(X, lw, dt, loglik, cfg, self.rng, motion_hook=eng.motion_hook,
                                   predict_fn=eng.predict_fn)
         cov_xy = eng.report_cov(info.cov_xy)

@@ -277,6 +277,8 @@ def main(argv=None) -> int:
     except (OSError, ValueError) as exc:
         print(f"blepos train: {exc}", file=sys.stderr)
         return 2
+    n_los = int(data.los.sum())
+    can_classify = not args.no_classifier and 0 < n_los < len(data)
     track = calib_track(rec, site)
     if track is None:
         spec, params, cv = DEFAULT_SPEC, EngineParams.from_site(site), {}
@@ -286,16 +288,20 @@ def main(argv=None) -> int:
               "cross-validating the candidate specs (held-out RMSE):")
         try:
             spec, params, cv = choose(track, site, specs=args.specs.split(",") if args.specs else None,
-                                      seed=args.seed)
+                                      seed=args.seed, classifier=can_classify)
         except ValueError as exc:
             print(f"blepos train: {exc}", file=sys.stderr)
             return 2
         c = cv["chosen"]
+        if cv.get("classifier"):
+            k = cv["classifier"]
+            print(f"classifier in the filter: best with it {k['best_with']} {k['rmse_with_m']:.3f} m, best without "
+                  f"{k['best_without']} {k['rmse_without_m']:.3f} m: it {'pays' if k['pays'] else 'does not pay'} "
+                  "on this calibration")
         print(f"chosen: {spec} with temperature {c['temperature']:g} (held-out RMSE {c['rmse_m_mean']:.3f} m over "
               f"{cv['folds']} folds by {cv['fold_of']}); covariance scale {cv['cov_scale']:g}; motion q "
               f"{params.motion_q:.4f} m^2/s^3 ({params.info['motion_q_source']})")
     los = None
-    n_los = int(data.los.sum())
     if args.no_classifier:
         print("classifier: not trained (--no-classifier)")
     elif n_los == 0 or n_los == len(data):

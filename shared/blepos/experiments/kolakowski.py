@@ -185,6 +185,7 @@ class Models:
     temperature: float = DEFAULT_TEMPERATURE
     los_model: LosModel | None = None
     radio_map: RadioMap | None = None
+    los_nlos: fit.LosNlosModel | None = None
     info: dict = field(default_factory=dict)
 
     def ranges(self, rssi_dbm: np.ndarray, per_anchor: bool) -> np.ndarray:
@@ -220,7 +221,11 @@ def fit_models(flat: Flat, calib: Track | None = None) -> Models:
     z = glob.model.range_m(c.rssi_dbm[heard])
     err = z - d[heard]
     sigma_n = float(1.482602218505602 * np.median(np.abs(err - np.median(err))))
-    return Models(flat, glob, glob_los, [per[k] for k in range(d.shape[1])], wl, sigma_n, motion_noise_q(c))
+    pl = PathLossTable(np.array([p.model.a_dbm for p in per.values()]), np.array([p.model.gamma for p in per.values()]),
+                       np.array([p.sigma_db for p in per.values()]), D0_M)
+    ln = fit.fit_los_nlos(c.rssi_dbm, d, n == 0, D0_M, fallback=pl)
+    return Models(flat, glob, glob_los, [per[k] for k in range(d.shape[1])], wl, sigma_n, motion_noise_q(c),
+                  los_nlos=ln)
 
 
 def motion_noise_q(track: Track, lag_s: float = MOTION_LAG_S) -> float:
@@ -323,7 +328,7 @@ def engine_params(models: Models, temperature: float | None = None) -> EnginePar
                         np.array([p.sigma_db for p in models.pl_anchor]), D0_M)
     return EngineParams(ids, glob, per, models.wall_loss, models.radio_map, models.motion_q,
                         models.temperature if temperature is None else temperature, TUNED_PARTICLES,
-                        models.sigma_n_m, 1.0, fitted=True)
+                        models.sigma_n_m, 1.0, fitted=True, los_nlos=models.los_nlos)
 
 
 def make_engine(v: Variant, models: Models, n_particles: int | None = None,
