@@ -308,7 +308,9 @@ def _default_variants() -> list[Variant]:
             Variant("PFL", "wall-loss", walls=True, relative=True, tuned=True),
             Variant("PFL", "radio-map", tuned=True),
             Variant("PFL", "radio-map", walls=True, tuned=True),
-            Variant("PFL", "radio-map", walls=True, relative=True, tuned=True)]
+            Variant("PFL", "radio-map", walls=True, relative=True, tuned=True),
+            Variant("PFL-N", tuned=True), Variant("PFL-NC", tuned=True),
+            Variant("PFL-N", walls=True, tuned=True), Variant("PFL-NC", walls=True, tuned=True)]
     return out
 
 
@@ -424,6 +426,23 @@ def score_path(est: np.ndarray, segments: np.ndarray) -> dict:
     pc = percentiles(e[np.isfinite(e)], (50, 90))
     return {"path_rmse_m_mean": round(m, 4), "path_rmse_m_se": round(se, 4), "median_m": round(pc[50], 4),
             "p90_m": round(pc[90], 4), "n_runs": int(e.shape[0]), "n_epochs": int(e.shape[1])}
+
+
+def classifier_pays(methods: dict) -> dict:
+    """Best filter with and without the classifier, among those that use no map at run time (the paper's
+    setting) and overall: {setting: {best_with, rmse_with_m, best_without, rmse_without_m, reduction_pct}}."""
+    out = {}
+    for setting, keep in (("no_map", lambda m: not m["uses_map"]), ("overall", lambda m: True)):
+        filt = {n: m for n, m in methods.items() if n not in BASELINES and keep(m)}
+        w = {n: m for n, m in filt.items() if m["uses_classifier"]}
+        wo = {n: m for n, m in filt.items() if not m["uses_classifier"]}
+        if w and wo:
+            bw = min(w, key=lambda n: w[n]["rmse_m_mean"])
+            bo = min(wo, key=lambda n: wo[n]["rmse_m_mean"])
+            a, b = w[bw]["rmse_m_mean"], wo[bo]["rmse_m_mean"]
+            out[setting] = {"best_with": bw, "rmse_with_m": a, "best_without": bo, "rmse_without_m": b,
+                            "reduction_pct": round(100 * (1 - a / b), 1)}
+    return out
 
 
 def calibration_effort(flat: Flat, robot: Track, n_runs: int, seed: int = 0, log=print) -> dict:
@@ -610,6 +629,7 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
                          "met": bool(b <= 1.3 and b <= 0.7 * mlr),
                          "rule": "best RMSE <= 1.3 m and >= 30% below the better multilateration"}
     res["methods"] = methods
+    res["classifier_pays"] = classifier_pays(methods)
     res["walk"] = walk
     if effort:
         res["calibration_effort"] = calibration_effort(flat, robot, n_runs, seed, log)
@@ -641,6 +661,10 @@ def _describe(name: str) -> str:
         return "new: wall attenuation in the expected RSSI"
     if v.measurement == "radio-map":
         return "new: radio map of the calibration set (fingerprinting-like)"
+    if v.base == "PFL-N":
+        return "new: LOS/NLOS mixture densities, the anchor's LOS share"
+    if v.base == "PFL-NC":
+        return "new: LOS/NLOS mixture weighted by the classifier over the cloud (docs/classifier.md)"
     return "paper, Table I" if not (v.per_anchor or v.walls or v.tuned) else ""
 
 
@@ -662,6 +686,10 @@ def table_markdown(res: dict) -> str:
                       f"{t['best_rmse_m']:.3f} m vs {t['multilateration_baseline']} "
                       f"{t['multilateration_rmse_m']:.3f} m ({t['reduction_pct']:.1f} % lower): "
                       f"**{'met' if t['met'] else 'not met'}**."]
+    for setting, c in res.get("classifier_pays", {}).items():
+        label = "without a map at run time" if setting == "no_map" else "overall"
+        lines += ["", f"Classifier, {label}: best with it {c['best_with']} {c['rmse_with_m']:.3f} m, best without "
+                      f"{c['best_without']} {c['rmse_without_m']:.3f} m ({c['reduction_pct']:+.1f} % with it)."]
     pl = res["pathloss"]
     g, gl = pl["global_all_readings"], pl["global_los_readings"]
     lines += ["", "Path loss (d0 = 1.78 m, robust soft-L1): all readings a = "
