@@ -287,3 +287,14 @@ def test_report_figures(tmp_path):
     for name in ("cdf.png", "trajectory.png"):
         data = (tmp_path / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) < 300_000
+
+
+@needs_data
+def test_classifier_generalises_across_sessions_and_distance_bands(seed):
+    """Leave-one-session-out AUC >= 0.90 on the calibration readings; on a held-out distance band the
+    classifier (its training-domain surface, clamped outside) ranks as RSSI alone does, within 0.01 (it
+    measured 0.002 below: at one unseen band the surface is RSSI's ranking; 600 training points a fold)."""
+    flat = exk.load_flat(DATA_DIR)
+    g = exk.classifier_generalisation(flat, max_train=600, seed=seed)
+    assert g["session"]["auc_mean"] >= 0.90, g
+    assert g["distance"]["auc_mean"] >= g["distance"]["rssi_alone_auc_mean"] - 0.01, g

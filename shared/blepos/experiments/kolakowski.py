@@ -428,6 +428,40 @@ def score_path(est: np.ndarray, segments: np.ndarray) -> dict:
             "p90_m": round(pc[90], 4), "n_runs": int(e.shape[0]), "n_epochs": int(e.shape[1])}
 
 
+def classifier_generalisation(flat: Flat, *, max_train: int = 1000, n_distance_groups: int = 4,
+                              seed: int = 0) -> dict:
+    """Leave-one-group-out AUC of the GP classifier on the calibration readings (geometric labels):
+    groups are the calibration sessions, then distance bands (quantiles of the true distance). Each band
+    is also scored by RSSI alone (higher = LOS), the yardstick at a distance never trained on."""
+    c = flat.calib
+    d = flat.distances(c.xy_m)
+    heard = np.isfinite(c.rssi_dbm)
+    rows, cols = np.nonzero(heard)
+    X = np.column_stack([c.rssi_dbm[rows, cols], d[rows, cols]])
+    y = np.where(flat.crossed(c.xy_m)[rows, cols] == 0, 1.0, -1.0)
+    edges = np.quantile(X[:, 1], np.linspace(0, 1, n_distance_groups + 1)[1:-1])
+    groups = {"session": c.session[rows], "distance": np.searchsorted(edges, X[:, 1])}
+    out: dict = {}
+    rng = np.random.default_rng(seed)
+    for name, g in groups.items():
+        aucs, rssi_aucs = [], []
+        for k in np.unique(g):
+            tr, te = g != k, g == k
+            model = train_los_model(X[tr], y[tr], models_pathloss(), max_train=max_train, rng=rng)
+            aucs.append(round(float(roc_auc(y[te], model.los_probability(X[te, 0], X[te, 1]))), 4))
+            rssi_aucs.append(round(float(roc_auc(y[te], X[te, 0])), 4))
+        out[name] = {"auc_per_group": aucs, "auc_mean": round(float(np.mean(aucs)), 4),
+                     "rssi_alone_auc_per_group": rssi_aucs, "rssi_alone_auc_mean": round(float(np.mean(rssi_aucs)), 4)}
+    out["distance"]["band_edges_m"] = [round(float(e), 3) for e in edges]
+    return out
+
+
+def models_pathloss():
+    from ..pathloss import PathLossModel
+
+    return PathLossModel()
+
+
 def classifier_pays(methods: dict) -> dict:
     """Best filter with and without the classifier, among those that use no map at run time (the paper's
     setting) and overall: {setting: {best_with, rmse_with_m, best_without, rmse_without_m, reduction_pct}}."""
@@ -582,6 +616,10 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
     log(f"motion q {models.motion_q:.4f} m^2/s^3")
     if need_c:
         res["classifier_diagnostics"] = classifier_diagnostics(models, robot)
+        if tune:
+            res["classifier_generalisation"] = g = classifier_generalisation(flat, seed=seed)
+            log(f"GPC leave-one-session-out AUC {g['session']['auc_mean']:.3f}; leave-one-distance-band-out "
+                f"{g['distance']['auc_mean']:.3f} (RSSI alone {g['distance']['rssi_alone_auc_mean']:.3f})")
 
     methods: dict[str, dict] = {}
     est_all: dict[str, np.ndarray] = {}
@@ -686,6 +724,11 @@ def table_markdown(res: dict) -> str:
                       f"{t['best_rmse_m']:.3f} m vs {t['multilateration_baseline']} "
                       f"{t['multilateration_rmse_m']:.3f} m ({t['reduction_pct']:.1f} % lower): "
                       f"**{'met' if t['met'] else 'not met'}**."]
+    cg = res.get("classifier_generalisation")
+    if cg:
+        lines += ["", f"GPC leave-one-group-out AUC on the calibration readings: sessions {cg['session']['auc_per_group']} "
+                      f"(mean {cg['session']['auc_mean']:.3f}); distance bands split at {cg['distance']['band_edges_m']} m "
+                      f"{cg['distance']['auc_per_group']} against RSSI alone {cg['distance']['rssi_alone_auc_per_group']}."]
     for setting, c in res.get("classifier_pays", {}).items():
         label = "without a map at run time" if setting == "no_map" else "overall"
         lines += ["", f"Classifier, {label}: best with it {c['best_with']} {c['rmse_with_m']:.3f} m, best without "
