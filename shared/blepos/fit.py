@@ -59,6 +59,11 @@ def distances(anchors_xyz: np.ndarray, xy_m: np.ndarray, height_m: float) -> np.
     return np.sqrt(d2)
 
 
+def log_distance_dbm(a_dbm, gamma, d0_m: float, distance_m):
+    """a - 10 gamma log10(d / d0), dBm, with d floored at 1 mm (broadcasting)."""
+    return a_dbm - 10.0 * gamma * np.log10(np.maximum(distance_m, 1e-3) / d0_m)
+
+
 @dataclass(frozen=True)
 class PathLossTable:
     """Log-distance path loss per anchor: rssi = a_k - 10 gamma_k log10(d / d0) + N(0, sigma_k^2); (K,) each."""
@@ -70,7 +75,7 @@ class PathLossTable:
 
     def mean_dbm(self, distance_m: np.ndarray) -> np.ndarray:
         """Mean RSSI at distances (..., K), dBm."""
-        return self.a_dbm - 10.0 * self.gamma * np.log10(np.maximum(distance_m, 1e-3) / self.d0_m)
+        return log_distance_dbm(self.a_dbm, self.gamma, self.d0_m, distance_m)
 
     def range_m(self, rssi_dbm: np.ndarray) -> np.ndarray:
         """The path-loss inverse of RSSI (..., K), m (NaN stays NaN)."""
@@ -134,7 +139,7 @@ class WallLoss:
     d0_m: float = D0_M
 
     def los_mean_dbm(self, distance_m: np.ndarray) -> np.ndarray:
-        return self.a_dbm - 10.0 * self.gamma * np.log10(np.maximum(distance_m, 1e-3) / self.d0_m)
+        return log_distance_dbm(self.a_dbm, self.gamma, self.d0_m, distance_m)
 
     def mean_dbm(self, distance_m: np.ndarray, crossed: np.ndarray) -> np.ndarray:
         return self.los_mean_dbm(distance_m) - self.wall_db * crossed
