@@ -144,3 +144,41 @@ def test_folds_are_sessions_when_there_are_few_and_blocks_of_them_otherwise():
     f = session_folds(track(list(range(12))))
     assert f.tolist() == [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
     assert session_folds(track([0] * 8)).tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+
+
+def _calib_lines(path, rng, positions: bool):
+    """The synthetic room as calib lines: 40 static points, 6 readings of each gateway at each, with the
+    true position (or only the true distance)."""
+    from blepos.schemas import CalibBatch, CalibReading
+
+    with RecordingWriter(path, site_id="synth") as w:
+        for p_i in range(40):
+            p = rng.uniform([1, 1], [11, 8])
+            for rep in range(6):
+                t = 100.0 + 20.0 * p_i + rep
+                readings = []
+                for a, x, y in ANCHORS:
+                    d = math.sqrt((p[0] - x) ** 2 + (p[1] - y) ** 2 + (2.5 - HEIGHT_M) ** 2)
+                    r = round(A_DBM[a] - 10 * GAMMA * math.log10(d / 1.78) + SIGMA_DB * rng.standard_normal(), 2)
+                    readings.append(CalibReading(anchor_id=a, rssi_dbm=r, x_m=float(p[0]), y_m=float(p[1]))
+                                    if positions else CalibReading(anchor_id=a, rssi_dbm=r, distance_m=d))
+                w.write_calib(CalibBatch(target_id="tag", t_s=t, readings=tuple(readings)))
+    return path
+
+
+@pytest.mark.parametrize("positions", [True, False])
+def test_train_from_calib_lines_learns_the_path_loss(room, positions, capsys):
+    """Calib lines at static points: with positions they are epochs to cross-validate on; with distances
+    only, the path loss is still fitted per anchor (no track, the default spec)."""
+    rec = _calib_lines(room["dir"] / f"lines_{positions}.jsonl.gz", np.random.default_rng(11), positions)
+    out = room["dir"] / f"lines_{positions}.npz"
+    argv = ["--data", str(rec), "--site", str(room["site"]), "--out", str(out), "--specs", "PFL+per-anchor+tuned"]
+    assert training.main(argv) == 0
+    text = capsys.readouterr().out
+    model = Model.load(out)
+    np.testing.assert_allclose(model.params.anchor_pl.a_dbm, [A_DBM[a] for a, _, _ in ANCHORS], atol=1.5)
+    if positions:
+        assert "cross-validating" in text and model.spec == "PFL+per-anchor+tuned"
+        assert model.params.info["motion_q_source"].startswith("walking default")
+    else:
+        assert "no positions" in text and model.cv == {}

@@ -39,14 +39,16 @@ MIN_MOVING = 200  # held-out moving epochs (x runs) needed to narrow the covaria
 
 
 def calib_track(rec, site) -> CalibTrack | None:
-    """Epochs with truth from a recording's scans (the ingest handler's windows); None without truth."""
+    """Epochs with truth from a recording: its scans through the ingest handler (the live windows) paired
+    with the truth, else its calib lines that carry positions (one epoch per target and time); None when
+    neither gives a position."""
     from .keys import Keys
     from .pipeline import ingest_offline
 
-    if not rec.truth or not rec.scans:
-        return None
-    obs, _ = ingest_offline(rec, site, Keys(site.site_id))
     index = site.anchor_index()
+    if not rec.truth or not rec.scans:
+        return _calib_lines_track(rec, index)
+    obs, _ = ingest_offline(rec, site, Keys(site.site_id))
     rows_t, rows_xy, rows_r = [], [], []
     for o in obs:
         if o.target_id not in rec.truth:
@@ -62,12 +64,65 @@ def calib_track(rec, site) -> CalibTrack | None:
         rows_xy.append(xy)
         rows_r.append(r)
     if not rows_t:
+        return _calib_lines_track(rec, index)
+    return _track(rows_t, rows_xy, rows_r)
+
+
+def _calib_lines_track(rec, index: dict) -> CalibTrack | None:
+    """Calib lines with true positions as epochs: the readings of one target at one time (each reading's
+    t_s, else its line's) form one epoch; a repeated anchor keeps its median."""
+    epochs: dict[tuple[str, float], dict] = {}
+    for batch in rec.calib:
+        for r in batch.readings:
+            if r.x_m is None or r.anchor_id not in index:
+                continue
+            e = epochs.setdefault((batch.target_id, r.t_s if r.t_s is not None else batch.t_s), {"xy": [], "r": {}})
+            e["xy"].append((r.x_m, r.y_m))
+            e["r"].setdefault(index[r.anchor_id], []).append(r.rssi_dbm)
+    if not epochs:
         return None
+    rows_t, rows_xy, rows_r = [], [], []
+    for (_, t), e in epochs.items():
+        row = np.full(len(index), np.nan)
+        for k, v in e["r"].items():
+            row[k] = float(np.median(v))
+        rows_t.append(t)
+        rows_xy.append(np.mean(e["xy"], axis=0))
+        rows_r.append(row)
+    return _track(rows_t, rows_xy, rows_r)
+
+
+def _track(rows_t, rows_xy, rows_r) -> CalibTrack:
     t = np.asarray(rows_t, float)
     order = np.argsort(t, kind="stable")
     t, xy, R = t[order], np.asarray(rows_xy)[order], np.asarray(rows_r)[order]
     session = np.concatenate([[0], np.cumsum(np.diff(t) > SESSION_GAP_S)])
     return CalibTrack(t, xy, R, session.astype(int))
+
+
+def params_from_readings(anchor_id: np.ndarray, rssi_dbm: np.ndarray, distance_m: np.ndarray, site,
+                         log=None) -> EngineParams:
+    """Path loss (global and per anchor, all readings) from labelled readings without positions (calib
+    lines with true distances): what the engine can learn without a track; defaults elsewhere."""
+    index = site.anchor_index()
+    ids = site.anchor_ids()
+    R = np.full((len(rssi_dbm), len(ids)), np.nan)
+    D = np.ones_like(R)
+    rows = np.arange(len(rssi_dbm))
+    cols = np.array([index[a] for a in anchor_id], int)
+    R[rows, cols] = rssi_dbm
+    D[rows, cols] = distance_m
+    # fit_anchor_pathloss takes positions; with distances known, place each reading at its distance from
+    # an anchor moved to the origin at the tag's height
+    A = np.zeros((len(ids), 3))
+    A[:, 2] = site.receiver_height_m
+    xy = np.column_stack([D[rows, cols], np.zeros(len(rows))])
+    track = CalibTrack(np.zeros(len(rows)), xy, R, np.zeros(len(rows), int))
+    glob, per, notes = fit_anchor_pathloss(track, A, site.receiver_height_m)
+    if log:
+        for n in notes:
+            log(f"  note: {n}")
+    return EngineParams(ids, glob, per, fitted=True, info={"source": "calib lines with distances", "notes": notes})
 
 
 def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature: float | None = None,

@@ -110,6 +110,9 @@ def readings_from_recording(path, site: Site) -> LabelledReadings:
     if need_geom:
         g = np.asarray(need_geom)
         ok = np.all(np.isfinite(xy[g]), axis=1)
+        if not site.walls:  # no walls: every link is LOS, a known distance needs no position
+            no_pos = g[~ok & np.isfinite(dist[g])]
+            los[no_pos], label_known[no_pos] = True, True
         if not np.all(ok | (np.isfinite(dist[g]) & label_known[g])):
             raise ValueError(f"{path}: readings lack a distance/label and a true position to derive them")
         gg = g[ok]
@@ -281,8 +284,18 @@ def main(argv=None) -> int:
     can_classify = not args.no_classifier and 0 < n_los < len(data)
     track = calib_track(rec, site)
     if track is None:
-        spec, params, cv = DEFAULT_SPEC, EngineParams.from_site(site), {}
-        print(f"filter engine: the recording has no scans with truth; using {spec} with the site's path loss")
+        from .learn import params_from_readings
+
+        spec, cv = DEFAULT_SPEC, {}
+        known = np.isfinite(data.distance_m)
+        if known.sum() >= 10:
+            params = params_from_readings(data.anchor_id[known], data.rssi_dbm[known], data.distance_m[known], site,
+                                          log=print)
+            print(f"filter engine: no positions in the recording (no track to cross-validate); path loss fitted "
+                  f"on {int(known.sum())} readings with their distances; spec {spec}")
+        else:
+            params = EngineParams.from_site(site)
+            print(f"filter engine: the recording has no positions; using {spec} with the site's path loss")
     else:
         print(f"filter engine: {len(track)} epochs with truth in {int(track.session.max()) + 1} sessions; "
               "cross-validating the candidate specs (held-out RMSE):")
