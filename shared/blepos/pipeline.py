@@ -146,7 +146,6 @@ def main(argv=None) -> int:
         description="Run ingest -> classifier -> localizer offline (the services' handlers, no Zenoh) on a "
                     "recording with ground truth; print RMSE, percentiles, the error CDF and the baselines "
                     "a user would otherwise run (multilateration, Nadaraya-Watson, nearest anchor).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("recording", help="recording (.jsonl[.gz]) with scans and truth poses")
     p.add_argument("--site", help="site file (default: the bundled Kolakowski site)")
@@ -154,7 +153,7 @@ def main(argv=None) -> int:
     p.add_argument("--variant", default=None,
                    help="filter spec(s), comma-separated, e.g. PFL+wall-loss+walls+tuned,PFG-C "
                         "(default: the model's choice, else the engine's default spec)")
-    p.add_argument("--seeds", type=int, default=5, help="independent filter runs (seeds 0..N-1)")
+    p.add_argument("--seeds", type=int, default=5, help="independent filter runs, seeds 0..N-1 (default %(default)s)")
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON to this file")
     args = p.parse_args(argv)
     from .demo import bundled
