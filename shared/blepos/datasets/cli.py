@@ -16,6 +16,11 @@ IMPORTERS: dict[str, tuple[str, str, str]] = {
         "main",
         "an ESPresense-companion config.yaml (floors, rooms, nodes) as a gateway site: CONFIG --out site.json",
     ),
+    "espresense-capture": (
+        "blepos.datasets.espresense_capture",
+        "main",
+        "a captured ESPresense MQTT stream (mosquitto_sub -v -F %j) as a recording: CAPTURE --site S --out REC",
+    ),
 }
 
 
