@@ -123,6 +123,13 @@ def test_small_experiment_classifier_helps_both_likelihoods(small_report):
     assert res["auc_all_rounds"] == res["auc"]["all_rounds"]
     assert 0.0 < res["p_los"] < 1.0
     assert res["classifier"]["n_train"] == 120
+    # the harsh default, and its calibration walk measured against the real flat
+    assert res["config"]["scenario"] == "harsh" and res["scenario"]["name"] == "harsh"
+    cs = res["calibration_statistics"]
+    for key in ("los_share", "los_sigma_db", "nlos_extra_db_mean", "all_gamma", "all_sigma_db", "auc_held_out"):
+        assert cs["simulated"][key] is not None and key in cs["targets"], key
+    assert cs["simulated"]["los_share"] < 0.3  # the harsh office: about 0.23
+    assert 0.5 < cs["paper_classifier"]["auc"] <= 1.0
 
 
 def test_small_experiment_writes_the_report(small_report):
@@ -133,6 +140,7 @@ def test_small_experiment_writes_the_report(small_report):
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert [r["variant"] for r in rows] == list(paper.VARIANTS)
+    assert "Scenario: **harsh**" in table and "Simulated calibration against the real flat" in table
     res = json.loads((out / "results.json").read_text())
     assert sorted(res["figures"]) == sorted(paper.FIGURES.values())
     for name in res["figures"]:
@@ -163,3 +171,30 @@ def test_runs_do_not_depend_on_the_number_of_processes(seed):
         assert ra["index"] == rb["index"]
         assert ra["rmse_m"] == pytest.approx(rb["rmse_m"], rel=1e-9)
         assert ra["sqrt_crlb_m"] == pytest.approx(rb["sqrt_crlb_m"], rel=1e-9)
+
+
+def test_scenario_must_be_known():
+    assert paper.ExperimentConfig().scenario == "harsh"
+    with pytest.raises(ValueError):
+        paper.ExperimentConfig(scenario="mild")
+    assert paper.main(["--scenario", "realistic", "--runs", "0"]) == 2
+
+
+def test_realistic_scenario_end_to_end(seed):
+    # one short run on the realistic radio: the runs and the rounds use it, and its calibration walk is measured
+    # against the flat (the statistics' ranges are checked in tests/test_sim.py)
+    cfg = paper.ExperimentConfig(runs=1, seed=seed, length_m=8.0, max_train=150, figures=False, jobs=1,
+                                 scenario="realistic")
+    res = paper.run_experiment(cfg, log=lambda s: None, progress_stream=io.StringIO())
+    radio = res["shared"]["radio"]
+    assert radio.nlos_loss == "exponential" and radio.reception_width_db > 0
+    assert {f.beacon_id for f in radio.failures} == {"b12", "b17"}
+    sv = res["survey"]["simulated"]
+    assert 0.35 < sv["los_share"] < 0.5
+    assert 0.7 < sv["auc_held_out"] < 0.97 and sv["auc_n_train"] == 150
+    assert res["survey"]["targets"]["los_share"] == pytest.approx(0.409, abs=1e-3)
+    # the realistic office: fewer readings per scan, more of them LOS than the harsh one's 12 and 23 %
+    r = res["runs"][0]
+    assert r["readings_per_scan"] < 9.0 and r["los_share"] > 0.3
+    md = paper.calibration_markdown(paper.results_dict(res, "test", [], None)["calibration_statistics"])
+    assert "| LOS share of the readings |" in md and "0.409" in md

@@ -17,6 +17,7 @@ from blepos.recording import read_recording
 from blepos.site import Anchor, Bounds, Site, Wall, load_site
 from blepos.sim import (
     DEFAULT_FAILURES,
+    TARGET_RANGES,
     Failure,
     RadioModel,
     calibration_rounds,
@@ -28,12 +29,15 @@ from blepos.sim import (
     receiver_scan_times,
     rician_fading_db,
     rician_log_mean_db,
+    reading_statistics,
     robot_trajectory,
+    scenario_radio,
     shadowing_field,
     simulate_links,
     simulate_scans,
     write_scenario,
 )
+from blepos.sim.propagation import nlos_loss_db
 from blepos.sim.scenario import main as sim_main
 
 QUIET = RadioModel(shadow_sigma_db=0.0, fading=False, n_people=0, p_receive=1.0)
@@ -355,3 +359,89 @@ def test_training_reads_the_simulated_files(seed, tmp_path):
     np.testing.assert_array_equal(track.los, sc.truth.los)
     np.testing.assert_allclose(track.distance_m, sc.truth.distance_m, atol=1e-6)
     assert make_scenario(seed + 1, length_m=10.0).scans != sc.scans  # another seed, other scans
+
+
+# --------------------------------------------------------------------------- scenarios: harsh and realistic
+
+
+def test_harsh_is_the_unchanged_default():
+    assert scenario_radio("harsh") == scenario_radio() == RadioModel()
+    assert RadioModel().nlos_loss == "walls" and RadioModel().reception_width_db == 0.0
+    with pytest.raises(ValueError):
+        scenario_radio("mild")
+    # the numbers docs/simulator.md gives for seed 0, from before the scenario option existed
+    s = scenario(0).summary()
+    assert (s["scans"], s["readings"]) == (2478, 29524)
+    assert s["calibration_readings"] == {"round1_los": 1972, "round1_nlos": 1966, "round2_los": 1950}
+    assert s["los_share"] == pytest.approx(0.232, abs=5e-4)
+    h = make_scenario(0, scenario="harsh", length_m=10.0)
+    d = make_scenario(0, length_m=10.0)
+    np.testing.assert_array_equal(h.truth.rssi_dbm, d.truth.rssi_dbm)
+    assert "scenario" not in d.meta
+
+
+def test_exponential_nlos_loss_has_the_moments_of_its_walls(rng):
+    # one wall: exponential (mean = sd = 6 dB); two equal walls: Gamma(2); 200k draws: the mean's sd <= 0.02 dB
+    g = rng.standard_normal(200_000)
+    one = nlos_loss_db(np.full(g.shape, 6.0), np.full(g.shape, 36.0), g)
+    assert one.min() >= 0.0
+    assert one.mean() == pytest.approx(6.0, abs=0.08) and one.std() == pytest.approx(6.0, rel=0.03)
+    assert np.median(one) == pytest.approx(6.0 * np.log(2.0), abs=0.1)
+    two = nlos_loss_db(np.full(g.shape, 12.0), np.full(g.shape, 72.0), g)
+    assert two.mean() == pytest.approx(12.0, abs=0.12) and two.std() == pytest.approx(np.sqrt(72.0), rel=0.03)
+    # mixed means (3 + 12 dB): the moment-matched Gamma keeps mean and variance; no wall, no loss
+    mixed = nlos_loss_db(np.full(g.shape, 15.0), np.full(g.shape, 153.0), g)
+    assert mixed.mean() == pytest.approx(15.0, abs=0.15) and mixed.std() == pytest.approx(np.sqrt(153.0), rel=0.03)
+    assert np.all(nlos_loss_db(np.zeros(5), np.zeros(5), g[:5]) == 0.0)
+    # the copula is monotone in g: a larger field value, a larger loss
+    order = np.argsort(g[:1000])
+    assert np.all(np.diff(one[:1000][order]) >= 0.0)
+
+
+def test_exponential_model_on_hand_made_geometry(rng):
+    # a partition (mean 9 dB by kind) and a wall of no listed kind (its 5 dB attenuation is the mean);
+    # 400 independent days of one link each: the mean's sd is 9 / 20 = 0.45 dB
+    site = Site(site_id="t", anchors=(Anchor(id="a0", x_m=0.5, y_m=2.0, z_m=1.0),),
+                bounds=Bounds(xmin_m=0.0, xmax_m=10.0, ymin_m=0.0, ymax_m=4.0),
+                walls=(Wall(x1_m=2, y1_m=0, x2_m=2, y2_m=4, attenuation_db=3.0, kind="partition"),
+                       Wall(x1_m=6, y1_m=0, x2_m=6, y2_m=4, attenuation_db=5.0)),
+                receiver_height_m=1.0)
+    radio = QUIET.with_(nlos_loss="exponential", nlos_mean_db_by_kind={"partition": 9.0})
+    np.testing.assert_allclose(radio.wall_means_db(site), [9.0, 5.0])
+    rx = np.array([[1.5, 2.0], [4.0, 2.0], [8.0, 2.0]])  # LOS, one partition, both walls
+    loss = np.array([simulate_links(site, np.zeros(3), rx, radio, rng).wall_db[:, 0] for _ in range(400)])
+    assert np.all(loss[:, 0] == 0.0) and np.all(loss[:, 1:] > 0.0)
+    assert loss[:, 1].mean() == pytest.approx(9.0, abs=4 * 0.45)
+    assert loss[:, 2].mean() == pytest.approx(14.0, abs=4 * np.sqrt(81 + 25) / 20)
+    # the harsh model: exactly the summed attenuations
+    harsh = simulate_links(site, np.zeros(3), rx, QUIET, rng).wall_db[:, 0]
+    np.testing.assert_allclose(harsh, [0.0, 3.0, 8.0])
+
+
+def test_soft_reception_falls_off_around_its_midpoint():
+    r = RadioModel(reception_mid_dbm=-94.0, reception_width_db=2.0)
+    assert r.reception_prob(-94.0) == pytest.approx(0.95 / 2)
+    assert r.reception_prob(-84.0) == pytest.approx(0.95, rel=1e-5)
+    assert r.reception_prob(-100.0) < 0.002
+    assert RadioModel().reception_prob(-99.0) == 0.95  # harsh: only the hard cut at -100 dBm
+    assert RadioModel(**r.to_dict() | {"failures": ()}) == r  # to_dict reads back
+
+
+def test_realistic_calibration_walk_matches_the_real_flat(seed):
+    # the realistic scenario's calibration walk (the whole office route), measured with the flat's estimators,
+    # falls in the ranges of issue 20: LOS share 0.35-0.5, NLOS extra loss 4-8 dB, LOS sigma about 4-5 dB.
+    # Mean of two days: over 16 single days the statistics had means 0.435, 5.1 and 4.7 dB and sd 0.018, 0.40 and
+    # 0.31, so every bound is >= 3.3 sd of a two-day mean away from its expectation
+    site = office_site()
+    t, xy = robot_trajectory(site)
+    radio = scenario_radio("realistic", DEFAULT_FAILURES)
+    stats = []
+    for ss in np.random.SeedSequence(seed).spawn(2):
+        _, truth = simulate_scans(site, t, xy, radio, np.random.default_rng(ss))
+        stats.append(reading_statistics(truth.links))
+    for key, (lo, hi) in TARGET_RANGES.items():
+        value = np.mean([s[key] for s in stats])
+        assert lo < value < hi, (key, value)
+    # the realistic receiver hears about half as many readings as the harsh one, and far more of them in LOS
+    assert 5.0 < np.mean([s["readings_per_epoch"] for s in stats]) < 8.0
+    assert scenario(seed).truth.los_share() < 0.3

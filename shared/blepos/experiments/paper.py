@@ -23,6 +23,14 @@ Table II. Their data are not public; :mod:`blepos.sim` simulates the set-up
 5. the report folder: table.md, results.csv, results.json and, with the
    `plots` extra, Figs. 1-6 as PNG.
 
+``scenario`` picks the radio (:func:`blepos.sim.scenario_radio`): "harsh"
+(the default, the simulator's defaults) or "realistic" (calibrated to the
+NLOS statistics of the real Kolakowski flat). Either way a calibration walk
+(the whole office route on a day of its own, with its own seed stream, so the
+runs' numbers do not change) is measured like the flat's calibration set:
+LOS share, residual sigma by class, NLOS extra loss, a GPC's held-out AUC
+(:mod:`blepos.sim.statistics`), reported next to the flat's values.
+
 The decision surface is sampled only over the classifier's training domain
 (the calibration rounds' RSSI and distance span, 0.5-10.5 m) and is clamped
 outside it, which is what the paper's kd-tree of classifier outputs does for
@@ -60,13 +68,15 @@ from ..model import LosModel, train_los_model
 from ..pathloss import PathLossFit, PathLossModel, fit_pathloss
 from ..schemas import ScanReport
 from ..surface import DecisionSurface, interp_curves, training_domain
-from ..sim import DEFAULT_FAILURES, CalibRound, RadioModel, calibration_rounds, office_site, robot_trajectory
-from ..sim import simulate_scans
+from ..sim import DEFAULT_FAILURES, CalibRound, calibration_rounds, office_site, robot_trajectory
+from ..sim import SCENARIOS, scenario_radio, simulate_scans
+from ..sim.statistics import FLAT_TARGETS, TARGET_RANGES, classifier_auc, reading_statistics, survey_readings
 
 __all__ = [
     "PAPER_RMSE_M",
     "VARIANTS",
     "ExperimentConfig",
+    "calibration_survey",
     "co_timestamped_medians",
     "fit_calibration_pathloss",
     "main",
@@ -110,6 +120,7 @@ class ExperimentConfig:
     surface: str = "training"  # "training": the training domain, clamped outside; "wide": 0-30 m (ablation)
     jobs: int = 2
     figures: bool = True
+    scenario: str = "harsh"  # the radio: "harsh" (the simulator's defaults) or "realistic" (the flat's statistics)
 
     def __post_init__(self) -> None:
         if self.runs < 1:
@@ -124,6 +135,8 @@ class ExperimentConfig:
             raise ValueError(f"pathloss must be 'fit' or 'table1', got {self.pathloss!r}")
         if self.surface not in ("training", "wide"):
             raise ValueError(f"surface must be 'training' or 'wide', got {self.surface!r}")
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"scenario must be one of {SCENARIOS}, got {self.scenario!r}")
 
 
 # --------------------------------------------------------------------------- calibration -> classifier
@@ -415,21 +428,56 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 def _shared_state(cfg: ExperimentConfig, clf: Classifier, pathloss: PathLossModel) -> dict[str, Any]:
     site = office_site(n_beacons=cfg.n_beacons)
     ids = set(site.anchor_ids())
-    radio = RadioModel(failures=tuple(f for f in DEFAULT_FAILURES if f.beacon_id in ids))
+    radio = scenario_radio(cfg.scenario, tuple(f for f in DEFAULT_FAILURES if f.beacon_id in ids))
     t_s, xy = robot_trajectory(site, None, length_m=cfg.length_m, rate_hz=10.0)
     return {"site": site, "radio": radio, "traj_t_s": t_s, "traj_xy": xy, "pathloss": pathloss,
             "surface": clf.model.surface, "p_los": float(clf.model.p_los)}
 
 
-def run_experiment(cfg: ExperimentConfig, *, log=print, progress_stream=None) -> dict[str, Any]:
-    """The whole experiment (no files written): calibration, classifier, runs, Table II.
+def calibration_survey(cfg: ExperimentConfig, shared: dict[str, Any], clf: Classifier, pathloss: PathLossModel,
+                       seed_seq: np.random.SeedSequence) -> dict[str, Any]:
+    """The scenario's calibration walk measured like the real flat's calibration set (:data:`FLAT_TARGETS`).
 
-    Returns {"config", "rounds", "fit", "pathloss", "classifier", "shared", "runs", "table", "wall_s"}.
-    Streams from SeedSequence(cfg.seed): calibration, classifier training, runs (one child per run).
+    The whole default office route (70 m, whatever ``cfg.length_m``) on a
+    simulated day of its own, with the scenario's radio; all readings heard,
+    geometric labels. Returns {"simulated": :func:`reading_statistics` plus
+    "auc_held_out" (a GPC trained on the walk, scored on spatially held-out
+    readings, at most min(cfg.max_train, 1000) points), "paper_classifier":
+    the experiment's classifier (trained on the rounds) on the walk's readings
+    (AUC and the shares accepted at p_los), "targets", "target_ranges"}.
+    """
+    site = shared["site"]
+    sim_ss, gpc_ss = seed_seq.spawn(2)
+    t_s, xy = robot_trajectory(site, None, rate_hz=10.0)
+    _, truth = simulate_scans(site, t_s, xy, shared["radio"], np.random.default_rng(sim_ss))
+    links = truth.links
+    stats = reading_statistics(links)
+    auc = classifier_auc(links, pathloss, np.random.default_rng(gpc_ss), max_train=min(cfg.max_train, 1000))
+    stats["auc_held_out"] = auc["auc_held_out"]
+    stats["auc_n_train"] = auc["n_train"]
+    stats["auc_n_held_out"] = auc["n_held_out"]
+    r = survey_readings(links)
+    y = np.where(r["los"], 1.0, -1.0)
+    score = clf.model.surface.lookup(r["rssi_dbm"], r["distance_m"])
+    acc = score >= clf.model.p_los
+    paper_clf = {"auc": float(roc_auc(y, score)), "accepted_los": float(acc[y > 0].mean()),
+                 "accepted_nlos": float(acc[y < 0].mean()), "p_los": float(clf.model.p_los)}
+    return {"walk": "the default 70 m office route, a day of its own", "simulated": stats,
+            "paper_classifier": paper_clf, "targets": dict(FLAT_TARGETS),
+            "target_ranges": {k: list(v) for k, v in TARGET_RANGES.items()}}
+
+
+def run_experiment(cfg: ExperimentConfig, *, log=print, progress_stream=None) -> dict[str, Any]:
+    """The whole experiment (no files written): calibration, classifier, calibration walk, runs, Table II.
+
+    Returns {"config", "rounds", "fit", "pathloss", "classifier", "shared", "survey", "runs", "table", "wall_s"}.
+    Streams from SeedSequence(cfg.seed): calibration, classifier training, runs (one child per run), calibration
+    walk (the fourth child, so adding it left the first three, and the runs' numbers, as they were).
     """
     wall0 = time.perf_counter()
-    calib_ss, train_ss, runs_ss = np.random.SeedSequence(cfg.seed).spawn(3)
-    radio = RadioModel(failures=DEFAULT_FAILURES)
+    calib_ss, train_ss, runs_ss, survey_ss = np.random.SeedSequence(cfg.seed).spawn(4)
+    radio = scenario_radio(cfg.scenario, DEFAULT_FAILURES)
+    log(f"scenario: {cfg.scenario}")
     rounds = calibration_rounds(np.random.default_rng(calib_ss), radio)
     log("calibration rounds (Sec. IV-A): " + ", ".join(f"{k} {len(r)} readings" for k, r in rounds.items()))
     fit = fit_calibration_pathloss(rounds)
@@ -449,12 +497,18 @@ def run_experiment(cfg: ExperimentConfig, *, log=print, progress_stream=None) ->
         log(f"ROC AUC on {r['n']} raw readings, {name}: {r['auc']:.3f}")
     log(f"p_los (max Youden J on {list(clf.roc)[0]}): {clf.model.p_los:.3f}")
     shared = _shared_state(cfg, clf, pathloss)
+    survey = calibration_survey(cfg, shared, clf, pathloss, survey_ss)
+    sv = survey["simulated"]
+    log(f"calibration walk ({survey['walk']}): LOS share {sv['los_share']:.3f} (flat 0.409), LOS sigma "
+        f"{sv['los_sigma_db']:.2f} dB (4.82), NLOS extra loss {sv['nlos_extra_db_mean']:.2f} dB per anchor (5.76), "
+        f"GPC AUC {sv['auc_held_out']:.3f} (0.896); the rounds' classifier on it: AUC "
+        f"{survey['paper_classifier']['auc']:.3f}")
     seeds = runs_ss.spawn(cfg.runs)
     log(f"{cfg.runs} runs x {len(VARIANTS)} filters on the {cfg.length_m:g} m route, {cfg.jobs} process(es) ...")
     runs = run_all(shared, seeds, cfg.jobs, RunProgress(cfg.runs, progress_stream))
     table = summarise(runs)
     return {"config": cfg, "rounds": rounds, "fit": fit, "pathloss": pathloss, "classifier": clf, "shared": shared,
-            "runs": runs, "table": table, "t0": wall0, "wall_s": time.perf_counter() - wall0}
+            "survey": survey, "runs": runs, "table": table, "t0": wall0, "wall_s": time.perf_counter() - wall0}
 
 
 def _pm(m: float, se: float, nd: int = 2) -> str:
@@ -518,7 +572,9 @@ def results_dict(res: dict[str, Any], command: str, figures: list[str], figures_
                        "surface_rssi_dbm": [clf.model.surface.rssi_grid.start, clf.model.surface.rssi_grid.stop],
                        "surface_distance_m": [clf.model.surface.distance_grid.start,
                                               clf.model.surface.distance_grid.stop]},
-        "scenario": {"beacons": len(res["shared"]["site"].anchors), "route_length_m": cfg.length_m,
+        "calibration_statistics": res["survey"],
+        "scenario": {"name": cfg.scenario, "radio": res["shared"]["radio"].to_dict(),
+                     "beacons": len(res["shared"]["site"].anchors), "route_length_m": cfg.length_m,
                      "scans_per_run_mean": float(np.mean([r["n_scans"] for r in runs])),
                      "readings_per_scan_mean": float(np.mean([r["readings_per_scan"] for r in runs])),
                      "los_share_mean": float(np.mean([r["los_share"] for r in runs])),
@@ -572,14 +628,51 @@ def write_figures(res: dict[str, Any], out: Path) -> list[str]:
     return names
 
 
+def _f(x, nd: int = 2) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{nd}f}"
+
+
+def calibration_markdown(survey: dict[str, Any]) -> str:
+    """The calibration walk's statistics next to the real flat's, as a markdown table."""
+    s, t, rg = survey["simulated"], survey["targets"], survey["target_ranges"]
+
+    def rng_(k):
+        return f"{rg[k][0]:g}-{rg[k][1]:g}" if k in rg else ""
+
+    ext = s.get("nlos_extra_db_range")
+    ext_s = "n/a"
+    if ext:
+        ext_s = (f"{_f(s.get('nlos_extra_db_mean'))} (per anchor {_f(ext[0], 1)}-{_f(ext[1], 1)}, "
+                 f"{s['anchors_fitted']} anchors)")
+    t_ext = t["nlos_extra_db_per_anchor"]
+    rows = [
+        ("LOS share of the readings", _f(s.get("los_share"), 3), f"{t['los_share']:.3f}", rng_("los_share")),
+        ("residual sigma, LOS readings (dB)", _f(s.get("los_sigma_db")), f"{t['los_sigma_db']:.2f}",
+         rng_("los_sigma_db")),
+        ("NLOS extra loss, mean of the per-anchor exponential (dB)", ext_s,
+         f"{t['nlos_extra_db_mean']:.2f} (per anchor {min(t_ext):.1f}-{max(t_ext):.1f})", rng_("nlos_extra_db_mean")),
+        ("path loss on all readings: a (dBm) at d0 = 1.78 m", _f(s.get("all_a_dbm")), f"{t['all_a_dbm']:.2f}",
+         "hardware: Table I's a is -64.53"),
+        ("path loss on all readings: gamma", _f(s.get("all_gamma")), f"{t['all_gamma']:.3f}", ""),
+        ("path loss on all readings: residual sigma (dB)", _f(s.get("all_sigma_db")), f"{t['all_sigma_db']:.2f}", ""),
+        ("GPC AUC on spatially held-out readings", _f(s.get("auc_held_out"), 3), f"{t['auc_held_out']:.3f}", ""),
+    ]
+    lines = ["| statistic | simulated | real flat | range aimed at |", "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
+    return "\n".join(lines)
+
+
 def _report_markdown(res: dict[str, Any], results: dict[str, Any]) -> str:
     cfg, table = res["config"], res["table"]
     sc = results["scenario"]
     fit = results["pathloss"]["fit"]
+    survey = results["calibration_statistics"]
+    pc = survey["paper_classifier"]
+    sv = survey["simulated"]
     lines = [
         "# The ICRA 2018 experiment on simulated data (`blepos experiment paper`)",
         "",
-        f"Command: `{results['command']}` (wall time {res['wall_s']:.0f} s).",
+        f"Scenario: **{cfg.scenario}**. Command: `{results['command']}` (wall time {res['wall_s']:.0f} s).",
         "",
         f"Table II over {cfg.runs} runs (mean ± standard error over runs; sqrt(CRLB) is the mean over runs of the "
         "posterior Cramér-Rao bound along the true track; eta = 100 sqrt(CRLB) / RMSE):",
@@ -605,6 +698,20 @@ def _report_markdown(res: dict[str, Any], results: dict[str, Any]) -> str:
         f"{sc['scans_per_run_mean']:.0f} scans ({sc['readings_per_scan_mean']:.1f} readings per scan, "
         f"{100 * sc['los_share_mean']:.0f} % of them LOS), failures: {', '.join(sc['failures']) or 'none'}; a new "
         "simulated day (shadowing, fading, people, drops) and new filter seeds per run.",
+        "",
+        f"## Simulated calibration against the real flat ({cfg.scenario} scenario)",
+        "",
+        f"A calibration walk ({survey['walk']}, {sv.get('n_readings', 0)} readings, "
+        f"{_f(sv.get('readings_per_epoch'), 1)} per scan) measured as the Kolakowski flat's calibration set "
+        "(docs/results/kolakowski): geometric labels, robust soft-L1 path-loss fits at d0 = 1.78 m, the NLOS extra "
+        "loss per anchor from blepos.fit.fit_los_nlos, a GPC on (RSSI, distance) scored on 30 % of the readings held "
+        f"out in 1.5 m blocks ({sv.get('auc_n_train')} training points).",
+        "",
+        calibration_markdown(survey),
+        "",
+        f"The experiment's classifier (trained on the calibration rounds) on the walk's readings: AUC {pc['auc']:.3f}; "
+        f"at p_los = {pc['p_los']:.3f} it accepts {100 * pc['accepted_los']:.0f} % of the LOS readings and "
+        f"{100 * pc['accepted_nlos']:.0f} % of the NLOS ones.",
         "",
     ]
     if results["figures"]:
@@ -661,12 +768,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--surface", choices=["training", "wide"], default="training",
                     help="decision surface over the calibration data's domain, clamped outside (default), or "
                          "over 0-30 m with the GP extrapolating beyond the calibration distances (ablation)")
+    ap.add_argument("--scenario", choices=SCENARIOS, default="harsh",
+                    help="the simulated radio: harsh (default: walls cost their summed attenuation, readings down "
+                         "to -100 dBm) or realistic (NLOS statistics calibrated to the real Kolakowski flat)")
     ap.add_argument("--no-figures", action="store_true", help="write the tables only")
     args = ap.parse_args(argv)
     try:
         cfg = ExperimentConfig(runs=args.runs, seed=args.seed, length_m=args.length, max_train=args.max_train,
                                pathloss=args.pathloss, surface=args.surface, jobs=args.jobs,
-                               figures=not args.no_figures)
+                               figures=not args.no_figures, scenario=args.scenario)
     except ValueError as exc:
         print(f"blepos experiment paper: {exc}", file=sys.stderr)
         return 2
@@ -675,6 +785,7 @@ def main(argv: list[str] | None = None) -> int:
     res = run_experiment(cfg, log=lambda s: print(s, flush=True))
     results = write_report(res, args.out, command)
     print()
+    print(f"Table II, {cfg.scenario} scenario:")
     print(table_markdown(res["table"]))
     print(f"\ntime overhead of the classifier: PFG-C/PFG {results['time_ratio']['PFG-C/PFG']:.2f}x, "
           f"PFL-C/PFL {results['time_ratio']['PFL-C/PFL']:.2f}x")
@@ -682,5 +793,6 @@ def main(argv: list[str] | None = None) -> int:
         print(results["figures_note"])
     print(f"wrote {args.out}/table.md, results.csv, results.json" +
           (f" and {len(results['figures'])} figures" if results["figures"] else ""))
+    print(f"\ncalibration walk against the real flat:\n{calibration_markdown(results['calibration_statistics'])}")
     print(f"wall time {res['wall_s']:.1f} s")
     return 0

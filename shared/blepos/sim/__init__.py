@@ -24,12 +24,25 @@ from .propagation import (
     simulate_links,
     simulate_scans,
 )
-from .scenario import DEFAULT_FAILURES, Scenario, make_scenario, write_scenario
+from .scenario import (
+    DEFAULT_FAILURES,
+    REALISTIC_RADIO,
+    SCENARIOS,
+    Scenario,
+    make_scenario,
+    scenario_radio,
+    write_scenario,
+)
+from .statistics import FLAT_TARGETS, TARGET_RANGES, classifier_auc, reading_statistics
 from .trajectories import clearance_m, path_length_m, patrol, random_walk, random_walks, roadmap, robot_trajectory
 
 __all__ = [
     "DEFAULT_FAILURES",
+    "FLAT_TARGETS",
+    "REALISTIC_RADIO",
     "ROUNDS",
+    "SCENARIOS",
+    "TARGET_RANGES",
     "CalibRound",
     "Failure",
     "LinkSample",
@@ -40,6 +53,7 @@ __all__ = [
     "beacon_mounts",
     "calibration_rounds",
     "calibration_site",
+    "classifier_auc",
     "clearance_m",
     "make_scenario",
     "office_doors",
@@ -47,10 +61,12 @@ __all__ = [
     "path_length_m",
     "random_walk",
     "random_walks",
+    "reading_statistics",
     "receiver_scan_times",
     "rician_fading_db",
     "rician_log_mean_db",
     "roadmap",
+    "scenario_radio",
     "patrol",
     "robot_trajectory",
     "shadowing_field",

@@ -109,12 +109,14 @@ def calibration_site(
     )
 
 
-def _one_round(name, site, radio, rng, shadow, t0_s, start_m, line_length_m, speed_mps) -> CalibRound:
+def _one_round(name, site, radio, rng, shadow, t0_s, start_m, line_length_m, speed_mps,
+               nlos_field=None) -> CalibRound:
     duration = line_length_m / speed_mps
     t = receiver_scan_times(0.0, duration, radio, rng)
     along = start_m + speed_mps * t
     xy = np.column_stack([along, np.zeros_like(along)])
-    L = simulate_links(site, t0_s + t, xy, radio, rng, shadow=shadow, people_xy=np.zeros((len(t), 0, 2)))
+    L = simulate_links(site, t0_s + t, xy, radio, rng, shadow=shadow, nlos_field=nlos_field,
+                       people_xy=np.zeros((len(t), 0, 2)))
     m, k = np.nonzero(L.heard)
     return CalibRound(
         name=name, anchor_id=np.asarray(L.anchor_ids)[k], t_s=L.t_s[m], rssi_dbm=L.rssi_dbm[m, k],
@@ -144,6 +146,11 @@ def calibration_rounds(
       line once at ``speed_mps`` (10 m at 0.2 m/s: 50 s, about 350 scans).
     Round I NLOS starts ``gap_s`` after Round I LOS ends and shares its
     shadowing; Round II starts ``day_s`` after Round I with a new draw.
+    With ``radio.nlos_loss == "exponential"`` (the realistic scenario) the
+    furniture costs a random extra loss instead of ``furniture_db``: its mean
+    is ``radio.nlos_mean_db_by_kind["furniture"]`` (``furniture_db`` if not
+    listed), drawn from a field shared like the shadowing
+    (``colocated_shadow_frac``), after Round I LOS.
     """
     radio = (radio or RadioModel()).with_(n_people=0, failures=())
     kw = dict(n_beacons=n_beacons, beacon_ids=beacon_ids, line_length_m=line_length_m, start_m=start_m,
@@ -157,11 +164,13 @@ def calibration_rounds(
 
     duration = line_length_m / speed_mps
     day1 = day()
-    out = {
-        "round1_los": _one_round("round1_los", clear, radio, rng, day1, 0.0, start_m, line_length_m, speed_mps),
-        "round1_nlos": _one_round("round1_nlos", blocked, radio, rng, day1, duration + gap_s, start_m,
-                                  line_length_m, speed_mps),
-    }
+    out = {"round1_los": _one_round("round1_los", clear, radio, rng, day1, 0.0, start_m, line_length_m, speed_mps)}
+    nlos_field = None
+    if radio.nlos_loss == "exponential":
+        nlos_field = shadowing_field(rng, blocked.bounds, n_beacons, 1.0, radio.nlos_decorr_m, radio.shadow_step_m,
+                                     common_frac=colocated_shadow_frac)
+    out["round1_nlos"] = _one_round("round1_nlos", blocked, radio, rng, day1, duration + gap_s, start_m,
+                                    line_length_m, speed_mps, nlos_field=nlos_field)
     day2 = day()
     out["round2_los"] = _one_round("round2_los", clear, radio, rng, day2, day_s, start_m, line_length_m, speed_mps)
     return out

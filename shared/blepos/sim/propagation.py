@@ -3,7 +3,10 @@
 RSSI of beacon k heard at receiver position x (all in dB, one reading)::
 
     rssi = a - 10 gamma log10(d / d0)        log-distance path loss, Table I (Sec. IV-B)
-           - sum of walls crossed             2-D segment intersection (blepos.geometry)
+           - NLOS loss of the walls crossed   2-D segment intersection (blepos.geometry): the sum of
+                                              their attenuations ("walls", the harsh default) or a
+                                              random extra loss, exponential for one wall
+                                              ("exponential", the realistic scenario)
            - people crossing the link         a body per person within its radius of the link
            + S_k(x)                           log-normal shadowing, a Gaussian field in dB
                                               with corr exp(-|dx| / d_corr) (Gudmundson 1991)
@@ -12,7 +15,8 @@ RSSI of beacon k heard at receiver position x (all in dB, one reading)::
            + drift_k(t)                       failing beacon: power falling like a weak battery
 
 then quantised to an integer dBm and kept only above the receiver's
-sensitivity. d is the 3-D distance (beacon height vs receiver height), walls
+sensitivity (optionally with a reception probability that falls off over a
+few dB around ``reception_mid_dbm``). d is the 3-D distance (beacon height vs receiver height), walls
 and people act in the floor plane. The LOS label of a reading is geometric:
 no wall crossed (what ``blepos train`` derives from a site).
 
@@ -40,7 +44,7 @@ from typing import Any, Literal
 
 import numpy as np
 from scipy import fft as sfft
-from scipy.special import exp1
+from scipy.special import exp1, gammainccinv, ndtr
 
 from .. import geometry
 from ..pathloss import PathLossModel
@@ -51,11 +55,13 @@ from .trajectories import random_walks
 __all__ = [
     "Failure",
     "LinkSample",
+    "NLOS_LOSS_MODELS",
     "RadioModel",
     "ReadingTruth",
     "ShadowField",
     "rician_fading_db",
     "rician_log_mean_db",
+    "nlos_loss_db",
     "receiver_scan_times",
     "shadowing_field",
     "simulate_links",
@@ -63,6 +69,7 @@ __all__ = [
 ]
 
 _DB_PER_NEPER_POWER = 10.0 / np.log(10.0)
+NLOS_LOSS_MODELS = ("walls", "exponential")
 
 
 # --------------------------------------------------------------------------- model
@@ -114,6 +121,20 @@ class RadioModel:
     (:meth:`pathloss_model`; the blepos default ``sigma_db`` is 4.0 dB). Four people walk at 1 m/s, each a 0.25 m
     radius body costing 6 dB to a link through it (body shadowing at 2.4 GHz
     is reported from a few dB to over 10 dB).
+
+    NLOS loss (``nlos_loss``): "walls" (the default, the harsh scenario) takes
+    off the sum of the attenuations of the walls crossed. "exponential" (the
+    realistic scenario, :data:`blepos.sim.scenario.REALISTIC_RADIO`) draws an
+    extra loss instead: each wall crossed costs an exponentially distributed
+    loss with mean ``nlos_mean_db_by_kind[kind]`` (the wall's
+    ``attenuation_db`` for a kind not listed); a link's total is the
+    moment-matched Gamma of that sum (exact for equal means: Gamma(n walls)).
+    The draw is spatially correlated: a Gaussian copula field per beacon with
+    decorrelation ``nlos_decorr_m``, drawn with the day like the shadowing.
+    Reception: with ``reception_width_db`` > 0 a reading is heard with
+    probability p_receive Phi((rssi - reception_mid_dbm) / reception_width_db)
+    (a packet error rate rising near sensitivity); 0 keeps the hard cut at
+    ``sensitivity_dbm`` alone.
     """
 
     a_dbm: float = -64.53  # Table I (A_X): RSSI at d0_m
@@ -136,6 +157,11 @@ class RadioModel:
     p_receive: float = 0.95  # per beacon and scan: advertisement received
     sensitivity_dbm: float = -100.0  # weaker readings are not reported
     min_distance_m: float = 0.1  # path loss is evaluated at >= this distance
+    nlos_loss: str = "walls"  # "walls": sum of wall attenuations; "exponential": random extra loss per wall
+    nlos_mean_db_by_kind: tuple[tuple[str, float], ...] = ()  # exponential: mean loss of one wall by kind
+    nlos_decorr_m: float = 3.0  # exponential: decorrelation distance of the extra-loss draw
+    reception_mid_dbm: float = -94.0  # soft reception: 50 % heard here (with reception_width_db > 0)
+    reception_width_db: float = 0.0  # 0: hard cut at sensitivity_dbm only
 
     def __post_init__(self) -> None:
         if self.d0_m <= 0 or self.min_distance_m <= 0:
@@ -148,6 +174,13 @@ class RadioModel:
             raise ValueError("people parameters must be >= 0")
         if not (0.0 <= self.scan_drop_prob < 1.0 and 0.0 < self.p_receive <= 1.0 and self.nominal_rate_hz > 0):
             raise ValueError("need 0 <= scan_drop_prob < 1, 0 < p_receive <= 1, nominal_rate_hz > 0")
+        if self.nlos_loss not in NLOS_LOSS_MODELS:
+            raise ValueError(f"nlos_loss must be one of {NLOS_LOSS_MODELS}, got {self.nlos_loss!r}")
+        kinds = self.nlos_mean_db_by_kind
+        kinds = tuple(sorted((str(k), float(v)) for k, v in (kinds.items() if isinstance(kinds, dict) else kinds)))
+        if any(v <= 0 for _, v in kinds) or self.nlos_decorr_m <= 0 or self.reception_width_db < 0:
+            raise ValueError("need nlos_mean_db_by_kind > 0, nlos_decorr_m > 0, reception_width_db >= 0")
+        object.__setattr__(self, "nlos_mean_db_by_kind", kinds)
         object.__setattr__(self, "failures", tuple(self.failures))
 
     @property
@@ -175,10 +208,27 @@ class RadioModel:
         """A copy with some parameters changed."""
         return replace(self, **changes)
 
+    def wall_means_db(self, site: Site) -> np.ndarray:
+        """Mean NLOS loss of each wall of ``site`` (W,), dB: its attenuation ("walls"), or under "exponential"
+        the mean of its kind in ``nlos_mean_db_by_kind`` (its attenuation for a kind not listed)."""
+        att = site.wall_attenuations_db()
+        if self.nlos_loss != "exponential":
+            return att
+        by_kind = dict(self.nlos_mean_db_by_kind)
+        return np.array([by_kind.get(str(w.kind), a) for w, a in zip(site.walls, att)], dtype=float)
+
+    def reception_prob(self, rssi_true_dbm) -> np.ndarray | float:
+        """Probability that an advertisement at this (unquantised) RSSI is heard, before the sensitivity cut."""
+        if self.reception_width_db == 0.0:
+            return self.p_receive
+        return self.p_receive * ndtr((np.asarray(rssi_true_dbm, float) - self.reception_mid_dbm)
+                                     / self.reception_width_db)
+
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (failures as a list of dicts)."""
         d = asdict(self)
         d["failures"] = [asdict(f) for f in self.failures]
+        d["nlos_mean_db_by_kind"] = dict(self.nlos_mean_db_by_kind)
         return d
 
     def simulate_scans(self, site: Site, traj_t_s, traj_xy, rng: np.random.Generator, target_id: str = "phone", **kw):
@@ -309,6 +359,27 @@ def shadowing_field(
     return ShadowField(x0, y0, step_m, sigma_db * G)
 
 
+def nlos_loss_db(mean_db, sum_sq_db, g) -> np.ndarray:
+    """Extra loss of NLOS links, dB: a Gamma variable with the given mean and variance, drawn by copula.
+
+    mean_db: (...) sum of the means of the walls crossed (0: no wall, no loss);
+    sum_sq_db: (...) sum of their squares (the variance of a sum of independent
+    exponentials); g: (...) standard normal values (a field read at the
+    receiver). Shape = mean^2 / var, scale = var / mean: an exponential for one
+    wall, Gamma(n) for n walls of equal mean. The upper tail is read as
+    Q(shape, .)^-1 of Phi(-g), so large g gives large losses without rounding.
+    """
+    mean_db = np.asarray(mean_db, float)
+    sum_sq_db = np.asarray(sum_sq_db, float)
+    out = np.zeros(np.broadcast_shapes(mean_db.shape, np.shape(g)))
+    on = mean_db > 0
+    if on.any():
+        m, v = mean_db[on], sum_sq_db[on]
+        shape, scale = m * m / v, v / m
+        out[on] = scale * gammainccinv(shape, ndtr(-np.broadcast_to(g, out.shape)[on]))
+    return out
+
+
 # --------------------------------------------------------------------------- receiver
 
 
@@ -336,7 +407,8 @@ class LinkSample:
 
     t_s (M,), xy_m (M, 2), anchor_ids (K,); the rest (M, K):
     distance_m (3-D), walls_crossed, los (no wall crossed), people_blocking
-    (bodies on the link), wall_db, people_db, shadow_db, fading_db, failure_db
+    (bodies on the link), wall_db (the NLOS loss of the walls crossed, either model), people_db,
+    shadow_db, fading_db, failure_db
     (the terms of the module docstring's sum), rssi_true_dbm (the sum, not
     quantised), heard (reported), rssi_dbm (integer dBm where heard, NaN elsewhere).
     """
@@ -393,6 +465,7 @@ def simulate_links(
     rng: np.random.Generator,
     *,
     shadow: ShadowField | None = None,
+    nlos_field: ShadowField | None = None,
     people_xy=None,
     chunk: int = 512,
 ) -> LinkSample:
@@ -400,11 +473,15 @@ def simulate_links(
 
     t_s: (M,) s; xy: (M, 2) receiver positions, m (at the site's receiver height).
     shadow: the shadowing of the day (one field per site anchor); None draws a
-      new one over the site's bounds. people_xy: (M, P, 2) people positions;
+      new one over the site's bounds. nlos_field: with ``radio.nlos_loss ==
+      "exponential"``, the day's unit Gaussian field per anchor whose copula
+      draws the extra loss (:func:`nlos_loss_db`); None draws one (only if the
+      site has walls). people_xy: (M, P, 2) people positions;
       None walks ``radio.n_people`` random walkers over the time span.
     chunk: epochs per block of the wall-crossing computation (memory bound).
-    Random draws, in order: shadowing (if drawn), people (if walked), fading,
-    reception.
+    Random draws, in order: shadowing (if drawn), the NLOS field (if drawn),
+    people (if walked), fading, reception. The "walls" model draws no NLOS
+    field, so its draws are those of the simulator before the option existed.
     """
     t_s = np.asarray(t_s, dtype=float).reshape(-1)
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
@@ -424,19 +501,29 @@ def simulate_links(
         )
     elif shadow.values_db.shape[0] != K:
         raise ValueError(f"shadow has {shadow.values_db.shape[0]} fields for {K} anchors")
+    exponential = radio.nlos_loss == "exponential" and len(site.walls) > 0
+    if exponential and nlos_field is None:
+        nlos_field = shadowing_field(rng, site.bounds, K, 1.0, radio.nlos_decorr_m, radio.shadow_step_m)
+    elif exponential and nlos_field.values_db.shape[0] != K:
+        raise ValueError(f"nlos_field has {nlos_field.values_db.shape[0]} fields for {K} anchors")
     people = _people_at(site, t_s, radio, rng) if people_xy is None else np.asarray(people_xy, dtype=float)
 
     dz = A[:, 2] - site.receiver_height_m
     distance = np.sqrt(((xy[:, None, :] - A[None, :, :2]) ** 2).sum(-1) + dz[None, :] ** 2)
     walls = site.walls_array()
-    att = site.wall_attenuations_db()
+    att = radio.wall_means_db(site)
     crossed = np.zeros((M, K), dtype=int)
     wall_db = np.zeros((M, K))
+    wall_db2 = np.zeros((M, K)) if exponential else None
     if len(walls):
         for s in range(0, M, chunk):
             X = geometry.segments_cross(xy[s : s + chunk, None, :], A[None, :, :2], walls)  # (m, K, W)
             crossed[s : s + chunk] = X.sum(-1)
             wall_db[s : s + chunk] = X.astype(float) @ att
+            if exponential:
+                wall_db2[s : s + chunk] = X.astype(float) @ (att * att)
+    if exponential:
+        wall_db = nlos_loss_db(wall_db, wall_db2, nlos_field.at(xy))
     blocking = _people_blocking(xy, A[:, :2], people, radio.person_radius_m)
     people_db = radio.person_attenuation_db * blocking
     los = crossed == 0
@@ -455,7 +542,7 @@ def simulate_links(
 
     rssi_true = radio.mean_rssi_dbm(distance) - wall_db - people_db + shadow_db + fading_db + failure_db
     q = np.clip(np.round(rssi_true), RSSI_MIN_DBM, RSSI_MAX_DBM)
-    heard = (q >= radio.sensitivity_dbm) & ~dead & (rng.random((M, K)) < radio.p_receive)
+    heard = (q >= radio.sensitivity_dbm) & ~dead & (rng.random((M, K)) < radio.reception_prob(rssi_true))
     return LinkSample(
         t_s=t_s, xy_m=xy, anchor_ids=ids, distance_m=distance, walls_crossed=crossed, los=los,
         people_blocking=blocking, wall_db=wall_db, people_db=people_db, shadow_db=shadow_db,
@@ -505,6 +592,7 @@ def simulate_scans(
     target_id: str = "phone",
     *,
     shadow: ShadowField | None = None,
+    nlos_field: ShadowField | None = None,
 ) -> tuple[list[ScanReport], ReadingTruth]:
     """Scans a phone moving along a trajectory would report, with per-reading truth.
 
@@ -515,7 +603,8 @@ def simulate_scans(
     scans; a scan in which no beacon was heard is not reported) and a
     :class:`ReadingTruth`. shadow: the day's shadowing, as in
     :func:`simulate_links` (pass the same field to several runs for the same
-    day). Random draws, in order: scan times, then those of :func:`simulate_links`.
+    day; ``nlos_field`` likewise for the realistic NLOS loss). Random draws, in
+    order: scan times, then those of :func:`simulate_links`.
     """
     traj_t_s = np.asarray(traj_t_s, dtype=float).reshape(-1)
     traj_xy = np.asarray(traj_xy, dtype=float).reshape(-1, 2)
@@ -523,7 +612,7 @@ def simulate_scans(
         raise ValueError("traj_t_s must be increasing, with one (x, y) per time and at least two")
     t = receiver_scan_times(float(traj_t_s[0]), float(traj_t_s[-1]), radio, rng)
     xy = np.column_stack([np.interp(t, traj_t_s, traj_xy[:, 0]), np.interp(t, traj_t_s, traj_xy[:, 1])])
-    links = simulate_links(site, t, xy, radio, rng, shadow=shadow)
+    links = simulate_links(site, t, xy, radio, rng, shadow=shadow, nlos_field=nlos_field)
     ids = np.asarray(links.anchor_ids, dtype=object)
     scans: list[ScanReport] = []
     m_idx, k_idx = np.nonzero(links.heard)  # row-major: scan order, then anchor order

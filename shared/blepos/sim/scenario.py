@@ -12,7 +12,13 @@ rounds. :func:`write_scenario` writes them in blepos formats
 - ``calibration.jsonl.gz``: one ``calib`` batch per round (readings with
   distance and LOS label).
 
-``blepos sim --out DIR --seed S`` runs :func:`main`.
+Two scenarios share the office, the beacons and the route and differ in the
+radio (:func:`scenario_radio`): "harsh" (the default :class:`RadioModel`:
+walls cost their summed attenuation, the receiver hears down to -100 dBm)
+and "realistic" (:data:`REALISTIC_RADIO`, calibrated to the NLOS statistics
+measured on the real Kolakowski flat).
+
+``blepos sim --out DIR --seed S [--scenario realistic]`` runs :func:`main`.
 """
 
 from __future__ import annotations
@@ -34,7 +40,8 @@ from .office import office_site
 from .propagation import Failure, RadioModel, ReadingTruth, simulate_scans
 from .trajectories import path_length_m, patrol, robot_trajectory
 
-__all__ = ["DEFAULT_FAILURES", "Scenario", "main", "make_scenario", "write_scenario"]
+__all__ = ["DEFAULT_FAILURES", "REALISTIC_RADIO", "SCENARIOS", "Scenario", "main", "make_scenario", "scenario_radio",
+           "write_scenario"]
 
 TARGET_ID = "phone"
 DEFAULT_FAILURES = (
@@ -43,7 +50,42 @@ DEFAULT_FAILURES = (
     # b17 is the beacon of the north cabin at x 15-20 m, which the default route enters
     Failure("b17", "dead"),
 )
+SCENARIOS = ("harsh", "realistic")
+# The realistic scenario's radio: every parameter that differs from RadioModel's defaults (the harsh scenario).
+# Calibrated so that a calibration walk along the office route, measured with the flat's estimators
+# (blepos.sim.statistics.reading_statistics), gives what the real Kolakowski flat gave on all its calibration
+# readings with geometric labels (docs/results/kolakowski; blepos.sim.statistics.FLAT_TARGETS):
+#   LOS share 0.41 of readings; LOS-only residual sigma 4.82 dB; NLOS extra loss exponential with a mean of
+#   4.0-7.7 dB per anchor (mean 5.8; blepos.fit.fit_los_nlos); all readings a = -52.0 dBm, gamma 2.03,
+#   sigma 6.92 dB at d0 = 1.78 m; GPC AUC 0.896 on spatially held-out readings; no reading below -93 dBm.
+# Simulated, mean (min-max) over 16 seeds: LOS share 0.435 (0.41-0.48), LOS sigma 4.7 (4.3-5.3) dB, NLOS extra loss
+# 5.1 (4.3-5.8) dB per anchor on average, all readings gamma 2.03 and sigma 7.1 dB; AUC about 0.84
+# (docs/paper_experiment.md, "Two scenarios").
+REALISTIC_RADIO: dict[str, Any] = {
+    # NLOS: each wall crossed costs an exponential extra loss (on the flat "an exponential extra loss fits well"),
+    # mean 10 dB per partition (median 6.9 dB), 4x and 5x that for concrete and the exterior (the harsh 3/12/15 dB
+    # ratios); the calibration furniture keeps its 6 dB as the mean. The flat's links cross 1-2 walls, the office's
+    # 0-6, and the readings through the lossiest walls go unheard: with 10 dB the extra loss measured on the heard
+    # readings is 5.1 dB per anchor on average (the flat: 5.8)
+    "nlos_loss": "exponential",
+    "nlos_mean_db_by_kind": {"partition": 10.0, "concrete": 40.0, "exterior": 50.0, "furniture": 6.0},
+    "nlos_decorr_m": 3.0,  # spatially correlated like the shadowing (Gudmundson, 3 m)
+    # reception falls off around -94 dBm (50 % heard there, sd 2 dB; the flat's weakest reading is -93 dBm). With
+    # the NLOS loss it sets the LOS share of the readings (0.41 on the flat): far links through many walls go unheard
+    "reception_mid_dbm": -94.0,
+    "reception_width_db": 2.0,
+    # shadowing 3.5 dB with the Rician K = 4 fading (3.3 dB) and the people: LOS residual sigma 4.7 dB (flat 4.82)
+    "shadow_sigma_db": 3.5,
+}
 _PAPER = "Ghaffari Jadidi, Patel, Valls Miro, ICRA 2018 (set-up simulated; the paper's data are not public)"
+
+
+def scenario_radio(scenario: str = "harsh", failures: tuple[Failure, ...] = ()) -> RadioModel:
+    """The radio of a scenario: "harsh" (:class:`RadioModel`'s defaults) or "realistic" (:data:`REALISTIC_RADIO`)."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"scenario must be one of {SCENARIOS}, got {scenario!r}")
+    kw = REALISTIC_RADIO if scenario == "realistic" else {}
+    return RadioModel(failures=tuple(failures), **kw)
 
 
 @dataclass(frozen=True)
@@ -93,11 +135,13 @@ def make_scenario(
     route_seed: int | None = None,
     target_id: str = TARGET_ID,
     laps: int = 1,
+    scenario: str = "harsh",
 ) -> Scenario:
     """Simulate the experiment for ``seed`` (no I/O).
 
-    radio: default :class:`RadioModel` with :data:`DEFAULT_FAILURES` (those
-      naming beacons absent from the site, with fewer beacons, are dropped).
+    radio: default :func:`scenario_radio` of ``scenario`` with
+      :data:`DEFAULT_FAILURES` (those naming beacons absent from the site,
+      with fewer beacons, are dropped).
     route_seed: None keeps the default route (the same for every seed, like
       the paper's one route); an int draws another.
     laps: walk the route this many times, turning back at each end (a patrol,
@@ -107,7 +151,9 @@ def make_scenario(
     site = office_site(n_beacons=n_beacons)
     if radio is None:
         ids = set(site.anchor_ids())
-        radio = RadioModel(failures=tuple(f for f in DEFAULT_FAILURES if f.beacon_id in ids))
+        radio = scenario_radio(scenario, tuple(f for f in DEFAULT_FAILURES if f.beacon_id in ids))
+    elif scenario not in SCENARIOS:
+        raise ValueError(f"scenario must be one of {SCENARIOS}, got {scenario!r}")
     route_rng = None if route_seed is None else np.random.default_rng(route_seed)
     t_s, xy = robot_trajectory(site, route_rng, speed_mps=speed_mps, length_m=length_m, rate_hz=10.0)
     if laps != 1:
@@ -117,7 +163,8 @@ def make_scenario(
     calib = calibration_rounds(np.random.default_rng(calib_ss), radio)
     return Scenario(seed=seed, site=site, radio=radio, traj_t_s=t_s, traj_xy=xy, scans=scans, truth=truth,
                     calibration=calib, target_id=target_id,
-                    meta={"route_seed": route_seed, "length_m": length_m, "speed_mps": speed_mps, "laps": laps})
+                    meta={"route_seed": route_seed, "length_m": length_m, "speed_mps": speed_mps, "laps": laps,
+                          **({"scenario": scenario} if scenario != "harsh" else {})})
 
 
 def _header_meta(sc: Scenario) -> dict[str, Any]:
@@ -188,10 +235,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--route-seed", type=int, default=None, help="draw another route (default: the fixed one)")
     ap.add_argument("--laps", type=int, default=1,
                     help="walk the route this many times, turning back at each end (default 1)")
+    ap.add_argument("--scenario", choices=SCENARIOS, default="harsh",
+                    help="radio: harsh (default) or realistic (calibrated to the real Kolakowski flat)")
     args = ap.parse_args(argv)
     try:
         paths = write_scenario(args.out, args.seed, n_beacons=args.beacons, length_m=args.length,
-                               route_seed=args.route_seed, laps=args.laps)
+                               route_seed=args.route_seed, laps=args.laps, scenario=args.scenario)
     except ValueError as exc:
         print(f"blepos sim: {exc}", file=sys.stderr)
         return 2
