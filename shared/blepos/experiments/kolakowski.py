@@ -388,21 +388,19 @@ def tune_temperatures(flat: Flat, specs: list[Variant], *, grid=TEMPERATURE_GRID
                       log=print) -> dict:
     """Each tuned spec's likelihood temperature by leave-one-session-out on the calibration set.
 
-    :func:`blepos.learn.cross_validate` (what `blepos train` runs): for each
-    calibration session, everything is refitted on the other sessions and the
-    spec tracks the held-out session with the library's Tracker. A spec with
-    the classifier takes its plain twin's temperature (the classifier is not
-    retrained per fold). The test track is not used.
+    One :func:`blepos.learn.cross_validate` over every tuned spec (what `blepos train` runs): for each
+    calibration session, everything is refitted on the other sessions (the classifier too, for the specs
+    that use it) and each spec tracks the held-out session with the library's Tracker. The test track is
+    not used.
     """
-    plain = list(dict.fromkeys((v.plain if v.uses_classifier else v).name for v in specs if v.tuned))
+    names = list(dict.fromkeys(v.name for v in specs if v.tuned))
+    cv = cross_validate(flat.calib, flat.site, names, temperatures=grid, seed=seed, log=log)
     out: dict[str, dict] = {}
-    for name in plain:
-        cv = cross_validate(flat.calib, flat.site, [name], temperatures=grid, seed=seed, log=log)
-        out[name] = {"chosen": float(cv["chosen"]["temperature"]),
-                     "rmse_m_per_temperature": {f"{r['temperature']:g}": r["rmse_m_mean"] for r in cv["table"]}}
-    for v in specs:
-        if v.tuned and v.uses_classifier:
-            out[v.name] = {"chosen": out[v.plain.name]["chosen"], "from": v.plain.name}
+    for name in names:
+        rows = [r for r in cv["table"] if r["spec"] == name]
+        best = min(rows, key=lambda r: r["rmse_m_mean"])
+        out[name] = {"chosen": float(best["temperature"]), "cv_rmse_m": best["rmse_m_mean"],
+                     "rmse_m_per_temperature": {f"{r['temperature']:g}": r["rmse_m_mean"] for r in rows}}
     return out
 
 
@@ -744,11 +742,10 @@ def table_markdown(res: dict) -> str:
         lines += [f"GPC: AUC {c['auc_held_out']:.3f} on {c['n_held_out']} spatially held-out calibration readings "
                   f"(robot track {c['auc_robot_track']:.3f}); p_los = {c['p_los']:.3f}."]
     tu = res["tuning"]
-    temps = ", ".join(f"{k} T={v['chosen']:g}" for k, v in tu.items()
-                      if "from" not in v or v["from"].startswith("DEFAULT"))
+    temps = ", ".join(f"{k} T={v['chosen']:g}" for k, v in tu.items())
     lines += [f"Tuned filters: motion q = {res['motion']['q_m2ps3']:.4f} m²/s³ (calibration trajectories); "
-              f"likelihood temperature per spec by leave-one-session-out on the calibration set: {temps} "
-              "(a spec with the classifier takes its plain twin's)."]
+              f"likelihood temperature per spec by leave-one-session-out on the calibration set (the classifier "
+              f"retrained per fold for the specs that use it): {temps}."]
     if res.get("walk"):
         lines += ["", "## The walk (tests/test_walk_df.csv)", "",
                   "A person walking, scored as the distance of each estimate to the reference path "
