@@ -558,6 +558,7 @@ class Engine:
 
 
 _COUNT_MAPS: dict = {}
+COUNT_MAP_MAX_CELLS = 250_000
 
 
 def _count_map(anchors: np.ndarray, walls: np.ndarray, bounds_xy) -> WallCountMap:
@@ -567,7 +568,10 @@ def _count_map(anchors: np.ndarray, walls: np.ndarray, bounds_xy) -> WallCountMa
     if m is None:
         if len(_COUNT_MAPS) >= 8:
             _COUNT_MAPS.clear()
-        m = _COUNT_MAPS[key] = WallCountMap.build(anchors, walls, bounds_xy, step_m=0.05)
+        xmin, xmax, ymin, ymax = bounds_xy
+        # 5 cm cells, coarser on a large site so the raster stays within COUNT_MAP_MAX_CELLS
+        step = max(0.05, math.sqrt((xmax - xmin) * (ymax - ymin) / COUNT_MAP_MAX_CELLS))
+        m = _COUNT_MAPS[key] = WallCountMap.build(anchors, walls, bounds_xy, step_m=step)
     return m
 
 
