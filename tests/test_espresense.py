@@ -65,10 +65,21 @@ def test_message_to_scan():
     payload = (b'{"mac":"58b1294494d3","id":"watch:darrell","name":"Darrell\'s Watch","idType":250,'
                b'"rssi@1m":-69,"rssi":-68,"raw":0.93,"distance":0.85,"int":628}')
     r = espresense.parse_message(topic, payload)
-    assert r == ("kitchen", "watch:darrell", -68.0)
+    assert r == ("kitchen", "watch:darrell", -68.0, -69.0)
     scan = espresense.to_scan(r, t_s=1700000000.5, seq=3)
     assert (scan.source_id, scan.kind, scan.t_s, scan.seq) == ("kitchen", "gateway", 1700000000.5, 3)
     assert [(x.id, x.rssi_dbm) for x in scan.readings] == [("watch:darrell", -68.0)]
+    # referred to the node's calibration: 1 dB above what the node expects at 1 m, so 1 dB above the
+    # site model's 1 m value; Table I at 1 m: -64.53 + 17.2 log10(1.78) = -60.2227 dBm (by hand)
+    from blepos.schemas import PathLossParams
+
+    ref = espresense.reference_at_1m(PathLossParams())
+    assert ref == pytest.approx(-60.2227, abs=1e-4)
+    scan = espresense.to_scan(r, t_s=1700000000.5, seq=3, ref_1m_dbm=ref)
+    assert scan.readings[0].rssi_dbm == pytest.approx(-59.2227, abs=1e-4)
+    # no rssi@1m (or a broken one): the reading as sent
+    bare = espresense.parse_message(topic, b'{"rssi":-68,"rssi@1m":"x"}')
+    assert bare.rssi_1m_dbm is None and espresense.to_scan(bare, 0.0, 0, ref_1m_dbm=ref).readings[0].rssi_dbm == -68
 
 
 @pytest.mark.parametrize("topic, payload, reason", [

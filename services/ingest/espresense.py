@@ -11,11 +11,13 @@ There is no timestamp and no sequence number. This is the gateway set-up of
 docs/architecture.md: the node is the anchor (it must be in the site), the device is
 the target. One message becomes one :class:`~blepos.schemas.ScanReport` of kind
 ``gateway`` with a single reading: ``source_id`` = node, ``readings[0].id`` =
-device, ``rssi_dbm`` = the payload's ``rssi``, ``t_s`` = the arrival time the
-caller gives, ``seq`` = the caller's per-node counter. Only ``rssi`` is read
-from the payload; the ids come from the topic (ESPresense puts the payload's
-``id`` in the topic). Everything else (``distance``, ``rssi@1m``, ...) is the
-node's own estimate and ignored: blepos ranges with its own path-loss model.
+device, ``t_s`` = the arrival time the caller gives, ``seq`` = the caller's
+per-node counter. The ids come from the topic (ESPresense puts the payload's
+``id`` in the topic). ``rssi_dbm`` is the payload's ``rssi``, referred to the
+node's own calibration when the caller asks for it: ``rssi@1m`` is what that
+node expects to hear from that device at 1 m, so the reading becomes
+``rssi - rssi@1m + ref``, ``ref`` being blepos's path-loss model of the node at
+1 m (:func:`reference_at_1m`). The node's ``distance`` is not used.
 
 Bad input raises :class:`EspresenseError` with an ingest reason code:
 ``too_large``, ``malformed`` (not UTF-8 JSON), ``schema`` (wrong topic shape,
@@ -40,6 +42,7 @@ __all__ = [
     "EspresenseReading",
     "parse_message",
     "parse_topic",
+    "reference_at_1m",
     "to_scan",
 ]
 
@@ -60,11 +63,18 @@ class EspresenseError(ValueError):
 
 
 class EspresenseReading(NamedTuple):
-    """One parsed message: the node that heard, the device heard, the RSSI in dBm."""
+    """One parsed message: the node that heard, the device heard, the RSSI in dBm, and the node's
+    calibrated RSSI of that device at 1 m (``rssi@1m``; None when the message has none)."""
 
     node_id: str
     device_id: str
     rssi_dbm: float
+    rssi_1m_dbm: float | None = None
+
+
+def reference_at_1m(pathloss) -> float:
+    """A path-loss model's mean RSSI at 1 m, dBm: a - 10 gamma log10(1 m / d0)."""
+    return float(pathloss.a_dbm + 10.0 * pathloss.gamma * math.log10(pathloss.d0_m))
 
 
 def parse_topic(topic: str, base: str = DEFAULT_BASE) -> tuple[str, str]:
@@ -102,10 +112,22 @@ def parse_message(topic: str, payload: bytes, base: str = DEFAULT_BASE) -> Espre
     rssi = float(rssi)
     if not math.isfinite(rssi) or not RSSI_MIN_DBM <= rssi <= RSSI_MAX_DBM:
         raise EspresenseError("out_of_range", f"'rssi' {rssi} dBm is outside [{RSSI_MIN_DBM:g}, {RSSI_MAX_DBM:g}]")
-    return EspresenseReading(node_id, device_id, rssi)
+    ref = obj.get("rssi@1m")
+    ref = float(ref) if isinstance(ref, (int, float)) and not isinstance(ref, bool) else None
+    if ref is not None and not (math.isfinite(ref) and RSSI_MIN_DBM <= ref <= RSSI_MAX_DBM):
+        ref = None  # a broken calibration value: the reading is kept as sent
+    return EspresenseReading(node_id, device_id, rssi, ref)
 
 
-def to_scan(reading: EspresenseReading, t_s: float, seq: int, site_id: str | None = None) -> ScanReport:
-    """The gateway scan for one reading: node = source (anchor), device = the one reading's id (target)."""
+def to_scan(reading: EspresenseReading, t_s: float, seq: int, site_id: str | None = None,
+            ref_1m_dbm: float | None = None) -> ScanReport:
+    """The gateway scan for one reading: node = source (anchor), device = the one reading's id (target).
+
+    ref_1m_dbm: blepos's model of this node at 1 m; given, and the message carrying ``rssi@1m``, the
+    RSSI is referred to the node's calibration (``rssi - rssi@1m + ref_1m_dbm``, clipped to the valid
+    range)."""
+    rssi = reading.rssi_dbm
+    if ref_1m_dbm is not None and reading.rssi_1m_dbm is not None:
+        rssi = min(max(rssi - reading.rssi_1m_dbm + ref_1m_dbm, RSSI_MIN_DBM), RSSI_MAX_DBM)
     return ScanReport(source_id=reading.node_id, kind="gateway", t_s=t_s, seq=seq, site_id=site_id,
-                      readings=(ScanReading(id=reading.device_id, rssi_dbm=reading.rssi_dbm),))
+                      readings=(ScanReading(id=reading.device_id, rssi_dbm=rssi),))

@@ -135,6 +135,9 @@ class IngestSettings(BusSettings):
         None, description="also read ESPresense gateways from this MQTT broker, mqtt://[user:pass@]host[:port] "
         "or mqtts://... (needs the 'mqtt' extra and a gateway-mode site); null: Zenoh scans only",
     )
+    espresense_reference: Literal["rssi@1m", "none"] = Field(
+        "rssi@1m", description="ESPresense readings: refer each RSSI to the node's own rssi@1m calibration of "
+        "that device (rssi - rssi@1m + the site's path loss at 1 m), or take it as sent (none)")
     mqtt_base_topic: str = Field(
         espresense.DEFAULT_BASE, description="ESPresense topic base: messages on {base}/{device_id}/{node_id}"
     )
@@ -382,7 +385,10 @@ class IngestHandler:
         seq = self._mqtt_seq.get(r.node_id, 0)
         if r.node_id in self.anchors:  # bounded: unknown nodes are rejected, their counter never kept
             self._mqtt_seq[r.node_id] = seq + 1
-        scan = espresense.to_scan(r, t_s=max(float(inc.t_recv_s), 0.0), seq=seq)
+        ref = None
+        if self.settings.espresense_reference == "rssi@1m" and r.node_id in self.anchors:
+            ref = espresense.reference_at_1m(self.site.pathloss_for(r.node_id))
+        scan = espresense.to_scan(r, t_s=max(float(inc.t_recv_s), 0.0), seq=seq, ref_1m_dbm=ref)
         return scan, (), self.keys.scan(r.node_id)
 
     def _scan_problem(self, scan: ScanReport, key: str, now_s: float) -> tuple[str, str] | None:

@@ -10,7 +10,8 @@ the decoded JSON object with ``%J``)::
 
 Each device message becomes the gateway scan the live MQTT input makes of it
 (:func:`blepos.services.ingest.espresense.parse_message` and ``to_scan``:
-node = source, device = the reading's id, RSSI as sent), with ``t_s`` the
+node = source, device = the reading's id, the RSSI referred to the node's
+``rssi@1m`` as ingest refers it by default), with ``t_s`` the
 line's ``tst`` and ``seq`` counting per node. With ``--truth X,Y[,Z]`` the
 recording also holds a static truth pose for each device at its first and
 last message, so that `blepos eval` and `blepos replay` work on it.
@@ -71,7 +72,7 @@ def _payload_bytes(payload) -> bytes:
 
 
 def convert_capture(capture: Path, site, out: Path, *, truth_xyz=None, base: str | None = None,
-                    device: str | None = None) -> CaptureResult:
+                    device: str | None = None, reference: str = "rssi@1m") -> CaptureResult:
     """Convert ``capture`` (JSON lines, see the module docstring) into the recording ``out``."""
     from blepos.services.ingest import espresense
 
@@ -114,13 +115,14 @@ def convert_capture(capture: Path, site, out: Path, *, truth_xyz=None, base: str
             if r.node_id not in anchors:
                 res.reject("unknown_anchor", lineno, f"node {r.node_id!r} is not an anchor of site {site.site_id!r}")
                 continue
-            scans.append(espresense.to_scan(r, t_s, seq[r.node_id], site.site_id))
+            ref = espresense.reference_at_1m(site.pathloss_for(r.node_id)) if reference == "rssi@1m" else None
+            scans.append(espresense.to_scan(r, t_s, seq[r.node_id], site.site_id, ref_1m_dbm=ref))
             seq[r.node_id] += 1
             res.devices[r.device_id] += 1
             fl = first_last.setdefault(r.device_id, [t_s, t_s])
             fl[0], fl[1] = min(fl[0], t_s), max(fl[1], t_s)
     scans.sort(key=lambda s: s.t_s)
-    meta = {"source_file": capture.name, "format": "mosquitto_sub -F %j", "base_topic": base,
+    meta = {"source_file": capture.name, "format": "mosquitto_sub -F %j", "base_topic": base, "reference": reference,
             "rejected": dict(res.rejected)}
     with RecordingWriter(out, site_id=site.site_id, description="ESPresense MQTT capture", meta=meta) as w:
         if truth_xyz is not None:
@@ -146,6 +148,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--truth", help="x,y[,z] in m: a static truth pose of each device (it stood still)")
     p.add_argument("--device", help="keep only this device id (default: every device)")
     p.add_argument("--base-topic", default=None, help="the nodes' MQTT base topic (default espresense/devices)")
+    p.add_argument("--reference", choices=["rssi@1m", "none"], default="rssi@1m",
+                   help="refer each RSSI to the node's rssi@1m calibration, as ingest does by default "
+                        "(default %(default)s)")
     args = p.parse_args(argv)
     truth = None
     if args.truth:
@@ -160,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         site = load_site(args.site)
         res = convert_capture(args.capture, site, args.out, truth_xyz=truth, base=args.base_topic,
-                              device=args.device)
+                              device=args.device, reference=args.reference)
     except (SiteError, OSError) as exc:
         print(f"blepos import espresense-capture: error: {exc}", file=sys.stderr)
         return 2
