@@ -314,3 +314,19 @@ def test_mqtt_needs_a_gateway_site(tmp_path):
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
     assert "must be in gateway mode" in service_output(proc)
+
+
+def test_rooms_come_with_the_site_and_name_the_pose():
+    """The config's rooms become the site's; a pose inside one names it (the fixture's ground floor:
+    Kitchen [0, 4] x [0, 4], Hall [0, 4] x [4, 8], Living Room [4, 10] x [0, 8]; points chosen by hand)."""
+    from blepos.pipeline import localize_offline
+    from blepos.schemas import ObsReading, Observations
+
+    site = site_from_config(load_config(CONFIG))
+    assert [r.name for r in site.rooms] == ["Kitchen", "Hall", "Living Room"]
+    assert [site.room_at(x, y) for x, y in ((2, 2), (2, 6), (7, 3), (11, 3))] == ["Kitchen", "Hall", "Living Room",
+                                                                                None]
+    obs = Observations(target_id="watch", t_s=10.0, source_ids=tuple(site.anchor_ids()), readings=tuple(
+        ObsReading(anchor_id=a, rssi_dbm=-70.0, count=1, range_m=3.0) for a in site.anchor_ids()))
+    pose = localize_offline([obs], site, Keys(site.site_id), "PFL+per-anchor+relative+tuned", 0)[0]
+    assert pose.room == site.room_at(pose.x_m, pose.y_m)

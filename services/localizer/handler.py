@@ -646,6 +646,7 @@ class LocalizerHandler:
             classifier_version=version,
             variant=self.variant if classified else self.cfg_plain_name(),
             latency_ms=max(0.0, (now_s - t_recv) * 1e3),
+            room=self.site.room_at(x, y) if self.site.rooms else None,
         )
         self.n["poses_published"] += 1
         if version == UNCLASSIFIED:

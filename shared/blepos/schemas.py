@@ -495,6 +495,7 @@ class PoseEstimate(Message):
     classifier_version: Version = Field(description=f"model version used, or {UNCLASSIFIED!r} (obs fallback)")
     variant: KeyChunk = Field(description="filter variant, e.g. 'pf' or 'gpc-pf'")
     latency_ms: float | None = Field(default=None, ge=0.0, description="scan time to publish time, ms")
+    room: str | None = Field(default=None, max_length=128, description="the site's room holding (x, y), if any")
 
     @field_validator("cov_xy_m2")
     @classmethod

@@ -18,7 +18,8 @@ from . import geometry
 from .keys import KeyChunk
 from .schemas import PathLossParams
 
-__all__ = ["Anchor", "Bounds", "PathLossParams", "Site", "SiteError", "Wall", "load_site", "parse_site", "save_site"]
+__all__ = ["Anchor", "Bounds", "PathLossParams", "Room", "Site", "SiteError", "Wall", "load_site", "parse_site",
+           "save_site"]
 
 
 class _Frozen(BaseModel):
@@ -83,6 +84,22 @@ class Wall(_Frozen):
         return self
 
 
+class Room(_Frozen):
+    """A named area of the floor: a polygon (x, y) in m, closed implicitly; poses inside it name it."""
+
+    name: str = Field(min_length=1, max_length=128)
+    points: tuple[tuple[float, float], ...] = Field(min_length=3, description="polygon corners, m")
+
+    def contains(self, x_m: float, y_m: float) -> bool:
+        """Even-odd rule: whether (x, y) is inside the polygon."""
+        inside = False
+        pts = self.points
+        for (x1, y1), (x2, y2) in zip(pts, pts[1:] + pts[:1]):
+            if (y1 > y_m) != (y2 > y_m) and x_m < x1 + (y_m - y1) * (x2 - x1) / (y2 - y1):
+                inside = not inside
+        return inside
+
+
 class Site(_Frozen):
     """One site file. ``mode`` says who hears whom (docs/architecture.md, "Words"):
 
@@ -96,6 +113,7 @@ class Site(_Frozen):
     anchors: tuple[Anchor, ...] = Field(min_length=1)
     bounds: Bounds
     walls: tuple[Wall, ...] = ()
+    rooms: tuple[Room, ...] = Field(default=(), description="named areas; a pose names the first that holds it")
     receiver_height_m: float = Field(
         default=1.0,
         ge=0.0,
@@ -130,6 +148,13 @@ class Site(_Frozen):
 
     def anchor_ids(self) -> tuple[str, ...]:
         return tuple(a.id for a in self.anchors)
+
+    def room_at(self, x_m: float, y_m: float) -> str | None:
+        """The name of the first room holding (x, y), or None."""
+        for r in self.rooms:
+            if r.contains(x_m, y_m):
+                return r.name
+        return None
 
     def anchor_index(self) -> dict[str, int]:
         """Anchor id -> row in :meth:`anchor_positions`."""

@@ -23,7 +23,8 @@ mode; every enabled, stationary node of the chosen floor is an anchor with the
 node id ESPresense puts in its topics, at (x, y) and a height ``z - z_floor``
 above the floor (``z_floor`` is the floor's lower bound, 0 without bounds);
 every room polygon edge is a wall, edges shared by two rooms (same two ends,
-to the millimetre) only once. The floor's bounds are the site's bounds
+to the millimetre) only once, and every room is a room of the site (a pose
+inside it names it). The floor's bounds are the site's bounds
 (without them: the rooms' and nodes' extent grown by 0.5 m).
 
 Choices the file does not make: the wall attenuation (default 5 dB per wall,
@@ -45,7 +46,7 @@ from typing import Any
 import yaml
 
 from ..keys import chunk_problem
-from ..site import Anchor, Bounds, Site, SiteError, Wall, save_site
+from ..site import Anchor, Bounds, Room, Site, SiteError, Wall, save_site
 
 __all__ = ["DEFAULT_WALL_ATTENUATION_DB", "EspresenseConfigError", "load_config", "main", "site_from_config", "snake_id"]
 
@@ -182,6 +183,14 @@ def site_from_config(
 
     rooms = _list(fl, "rooms", where)
     walls = _walls(rooms, wall_attenuation_db, where)
+    room_polys = []
+    for i, room in enumerate(rooms):
+        pts = [tuple(_numbers(p, 2, f"{where}.rooms[{i}].points[{j}]")) for j, p in enumerate(room.get("points") or [])]
+        if len(pts) > 1 and pts[0] == pts[-1]:
+            pts = pts[:-1]
+        if len(pts) >= 3:
+            room_polys.append(Room(name=str(room.get("name") or room.get("id") or f"room {i + 1}")[:128],
+                                   points=tuple(pts)))
     if bounds is None:
         xs = [a.x_m for a in anchors] + [c for w in walls for c in (w.x1_m, w.x2_m)]
         ys = [a.y_m for a in anchors] + [c for w in walls for c in (w.y1_m, w.y2_m)]
@@ -193,7 +202,8 @@ def site_from_config(
     try:
         return Site(site_id=site_id, name=str(fl.get("name") or floor_id), mode="gateway", anchors=tuple(anchors),
                     bounds=Bounds(xmin_m=bounds[0], xmax_m=bounds[1], ymin_m=bounds[2], ymax_m=bounds[3]),
-                    walls=tuple(walls), receiver_height_m=receiver_height_m, description=desc)
+                    walls=tuple(walls), rooms=tuple(room_polys), receiver_height_m=receiver_height_m,
+                    description=desc)
     except ValueError as exc:  # pydantic ValidationError is a ValueError
         raise EspresenseConfigError(f"{source}: the imported site is invalid: {exc}") from exc
 
