@@ -1,0 +1,1 @@
+"""blepos homeassistant: poses to Home Assistant over MQTT, with MQTT discovery."""
