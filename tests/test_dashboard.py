@@ -321,3 +321,38 @@ def test_dashboard_refuses_a_taken_port(router):  # noqa: F811 - fixture
             stop_service(proc)
     assert rc == 2, service_output(proc)
     assert f"cannot serve on http://127.0.0.1:{port}/" in service_output(proc)
+
+
+@pytest.mark.integration
+def test_map_draws_the_sites_rooms_in_chromium(router, tmp_path):  # noqa: F811 - fixture
+    """A site with rooms (the ESPresense fixture's three): the page draws each as a named polygon."""
+    require_tool("chromium", CHROMIUM)
+    from playwright.sync_api import sync_playwright
+
+    from blepos.datasets import cli as datasets_cli
+
+    site_path = tmp_path / "site.json"
+    assert datasets_cli.main(["espresense", str(Path(__file__).parent / "data" / "espresense_config.yaml"),
+                              "--out", str(site_path)]) == 0
+    site = load_site(site_path)
+    port = free_port()
+    dash = start_cli(["dashboard", "--site", str(site_path), "--connect", router, "--http-port", str(port),
+                      "--log-format", "text", "--stats-interval-s", "0"], name="dashboard")
+    try:
+        with zenoh.open(client_config(router)) as session, sync_playwright() as pw:
+            wait_alive(session, Keys(site.site_id), "dashboard", proc=dash)
+            ctx = pw.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=CHROMIUM,
+                                                        headless=True, args=CHROMIUM_ARGS)
+            try:
+                page = ctx.new_page()
+                page.goto(f"http://127.0.0.1:{port}/")
+                page.wait_for_function("() => window.bleposDashboard.site !== null", timeout=30_000)
+                rooms = page.evaluate("() => [...document.querySelectorAll('#layer-rooms polygon')]"
+                                      ".map(p => [p.querySelector('title').textContent, p.getAttribute('points')])")
+            finally:
+                ctx.close()
+    finally:
+        stop_service(dash)
+    assert [name for name, _ in rooms] == [r.name for r in site.rooms]
+    for (_, pts), r in zip(rooms, site.rooms):
+        assert [tuple(map(float, p.split(","))) for p in pts.split()] == list(r.points)

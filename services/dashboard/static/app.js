@@ -46,6 +46,15 @@ function drawSite(site) {
   const gb = document.getElementById("layer-bounds");
   gb.replaceChildren();
   el("rect", { class: "bounds", x: b.xmin_m, y: b.ymin_m, width: b.xmax_m - b.xmin_m, height: b.ymax_m - b.ymin_m }, gb);
+  const gr = document.getElementById("layer-rooms");
+  gr.replaceChildren();
+  for (const r of site.rooms || []) {
+    const poly = el("polygon", { class: "room", points: r.points.map((p) => p.join(",")).join(" ") }, gr);
+    el("title", {}, poly).textContent = r.name;
+    const cx = r.points.reduce((s, p) => s + p[0], 0) / r.points.length;
+    const cy = r.points.reduce((s, p) => s + p[1], 0) / r.points.length;
+    label(r.name, cx, cy, gr).classList.add("room-label");
+  }
   const gw = document.getElementById("layer-walls");
   gw.replaceChildren();
   for (const w of site.walls) {
