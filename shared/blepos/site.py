@@ -263,6 +263,8 @@ def save_site(site: Site, path: str | Path) -> None:
     path = Path(path)
     fmt = _format_of(path)
     data = site.model_dump(mode="json", exclude_none=True)
+    if not data.get("rooms"):
+        data.pop("rooms", None)  # a site without rooms is written as before they existed
     if fmt == "yaml":
         text = yaml.safe_dump(data, sort_keys=False, allow_unicode=True)
     else:
