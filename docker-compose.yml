@@ -122,6 +122,22 @@ services:
       <<: *healthcheck
       test: ["CMD", "python", "-m", "blepos.services.healthcheck", "dashboard", "--http"]
 
+  # each target's room and x/y/z to Home Assistant: point BLEPOS_MQTT_URL at the broker HA listens to
+  homeassistant:
+    <<: *blepos
+    command: ["blepos", "homeassistant"]
+    environment:
+      <<: *env
+      BLEPOS_MQTT_URL: mqtt://mosquitto:1883
+    depends_on:
+      router:
+        condition: service_started
+      mosquitto:
+        condition: service_healthy
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "python", "-m", "blepos.services.healthcheck", "homeassistant"]
+
   # docker compose --profile demo up: the bundled robot track, looped in real time with live timestamps
   replay:
     <<: *blepos

@@ -36,6 +36,7 @@ from blepos.demo import bundled
 from blepos.keys import Keys
 from blepos.services.classifier.handler import ClassifierSettings
 from blepos.services.dashboard.settings import DashboardSettings
+from blepos.services.homeassistant.handler import HomeAssistantSettings
 from blepos.services.ingest.handler import IngestSettings
 from blepos.services.localizer.handler import LocalizerSettings
 from blepos.site import load_site
@@ -46,7 +47,7 @@ DOCKERFILE = ROOT / "deploy" / "Dockerfile"
 ROUTER_CONF = ROOT / "deploy" / "zenoh" / "router.json5"
 MOSQUITTO_CONF = ROOT / "deploy" / "mosquitto" / "mosquitto.conf"
 BLEPOS_SERVICES = {"ingest": IngestSettings, "classifier": ClassifierSettings, "localizer": LocalizerSettings,
-                   "dashboard": DashboardSettings, "replay": None}
+                   "dashboard": DashboardSettings, "homeassistant": HomeAssistantSettings, "replay": None}
 # what the Dockerfile copies into /data: file name -> blepos.demo.bundled() name
 DATA_FILES = {"site.json": "site", "model.npz": "model", "demo.jsonl.gz": "robot"}
 
@@ -72,7 +73,7 @@ def test_docker_compose_config_validates():
     assert r.returncode == 0, r.stderr
     resolved = yaml.safe_load(r.stdout)
     assert set(resolved["services"]) == {"router", "mosquitto", "ingest", "classifier", "localizer", "dashboard",
-                                         "replay"}
+                                         "homeassistant", "replay"}
     # the replay runs only with --profile demo
     assert resolved["services"]["replay"]["profiles"] == ["demo"]
     assert all("profiles" not in svc for name, svc in resolved["services"].items() if name != "replay")
@@ -195,10 +196,10 @@ def test_compose_services_run_natively(compose, tmp_path):
     codes: dict[str, int | None] = {}
     keys = Keys(load_site(data / "site.json").site_id)
     try:
-        for name in ("ingest", "classifier", "localizer", "dashboard"):
+        for name in ("ingest", "classifier", "localizer", "dashboard", "homeassistant"):
             envs[name] = _native_env(services[name], subs, overrides)
             procs[name] = start_process(_native_cmd(services[name]["command"], subs), name=name, env=envs[name])
-        for name in ("ingest", "classifier", "localizer", "dashboard"):
+        for name in ("ingest", "classifier", "localizer", "dashboard", "homeassistant"):
             last: list[subprocess.CompletedProcess] = []
 
             def healthy(name=name, last=last) -> bool:
