@@ -192,13 +192,10 @@ class EngineParams:
     def from_site(cls, site) -> "EngineParams":
         """No calibration: the site file's path loss (Table I unless it says otherwise), defaults elsewhere."""
         ids = site.anchor_ids()
-        pls = [site.pathloss_for(a) for a in ids]
-        g = site.pathloss
-        K = len(ids)
-        glob = PathLossTable(np.full(K, g.a_dbm), np.full(K, g.gamma), np.full(K, g.sigma_db), g.d0_m)
-        per = PathLossTable(np.array([p.a_dbm for p in pls]), np.array([p.gamma for p in pls]),
-                            np.array([p.sigma_db for p in pls]), g.d0_m)
-        return cls(ids, glob, per, info={"source": "site file (no calibration)"})
+        per = PathLossTable.from_params([site.pathloss_for(a) for a in ids])
+        per = dataclasses.replace(per, d0_m=site.pathloss.d0_m)
+        return cls(ids, PathLossTable.from_params(site.pathloss, len(ids)), per,
+                   info={"source": "site file (no calibration)"})
 
     def for_anchors(self, ids, defaults: "EngineParams") -> "EngineParams":
         """The same parameters in the order of ``ids``; anchors not learned take ``defaults``' rows."""

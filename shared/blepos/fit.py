@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .pathloss import fit_pathloss
+from .pathloss import fit_pathloss, fit_per_anchor
 
 __all__ = ["CalibTrack", "PathLossTable", "RadioMap", "WallLoss", "fit_anchor_pathloss", "fit_radio_map",
            "fit_wall_loss", "motion_noise_q", "session_folds", "spatial_blocks"]
@@ -86,6 +86,13 @@ class PathLossTable:
                 "sigma_db": np.round(self.sigma_db, 4).tolist(), "d0_m": self.d0_m}
 
     @classmethod
+    def from_params(cls, pls, K: int | None = None) -> "PathLossTable":
+        """A table of site path-loss models (``PathLossParams``): one per anchor, or one repeated K times."""
+        pls = [pls] * K if K is not None else list(pls)
+        return cls(np.array([p.a_dbm for p in pls], float), np.array([p.gamma for p in pls], float),
+                   np.array([p.sigma_db for p in pls], float), float(pls[0].d0_m))
+
+    @classmethod
     def from_dict(cls, d: dict) -> "PathLossTable":
         return cls(np.asarray(d["a_dbm"], float), np.asarray(d["gamma"], float), np.asarray(d["sigma_db"], float),
                    float(d["d0_m"]))
@@ -107,19 +114,20 @@ def fit_anchor_pathloss(track: CalibTrack, anchors_xyz: np.ndarray, height_m: fl
     g = fit_pathloss(R[heard], d[heard], d0_m=d0_m, loss="soft_l1")
     K = R.shape[1]
     glob = PathLossTable(np.full(K, g.model.a_dbm), np.full(K, g.model.gamma), np.full(K, g.sigma_db), d0_m)
+    ids = np.broadcast_to(np.arange(K), R.shape)
+    fits = fit_per_anchor(ids[heard], R[heard], d[heard], min_points=MIN_READINGS, fallback=g, d0_m=d0_m,
+                          loss="soft_l1")
     a, gam, s = glob.a_dbm.copy(), glob.gamma.copy(), glob.sigma_db.copy()
     notes = []
     for k in range(K):
-        ok = heard[:, k]
-        if ok.sum() < MIN_READINGS:
-            notes.append(f"anchor {k}: {int(ok.sum())} readings, uses the global path loss")
-            continue
-        f = fit_pathloss(R[ok, k], d[ok, k], d0_m=d0_m, loss="soft_l1")
-        if not 0.5 <= f.model.gamma <= 6.0 or np.ptp(d[ok, k]) < 1.0:
-            notes.append(f"anchor {k}: own fit gamma {f.model.gamma:.2f} over {np.ptp(d[ok, k]):.1f} m of "
-                         f"distances, uses the global path loss")
-            continue
-        a[k], gam[k], s[k] = f.model.a_dbm, f.model.gamma, f.sigma_db
+        f, span = fits.get(k), float(np.ptp(d[heard[:, k], k])) if heard[:, k].any() else 0.0
+        if f is None or f.is_fallback:
+            notes.append(f"anchor {k}: {int(heard[:, k].sum())} readings, uses the global path loss")
+        elif not 0.5 <= f.model.gamma <= 6.0 or span < 1.0:
+            notes.append(f"anchor {k}: own fit gamma {f.model.gamma:.2f} over {span:.1f} m of distances, uses the "
+                         "global path loss")
+        else:
+            a[k], gam[k], s[k] = f.model.a_dbm, f.model.gamma, f.sigma_db
     return glob, PathLossTable(a, gam, s, d0_m), notes
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from .engine import TWO_SIGMA_COVERAGE, WALKING_Q_M2PS3, Engine, EngineParams, Geometry, parse_spec
 from .fit import (CalibTrack, distances, fit_anchor_pathloss, fit_los_nlos, fit_radio_map, fit_wall_loss,
                   motion_noise_q, session_folds)
+from .metrics import mahalanobis2
 from .tracker import Tracker, run_track
 
 __all__ = ["calib_track", "candidate_specs", "cross_validate", "learn_params", "score_track"]
@@ -133,8 +134,7 @@ def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature
     glob, per, notes = fit_anchor_pathloss(track, A, h)
     d = distances(A, track.xy_m, h)
     walls = g.walls
-    crossed = (np.stack([site.walls_crossed(track.xy_m, np.broadcast_to(A[k, :2], track.xy_m.shape))
-                         for k in range(len(A))], -1) if len(walls) else np.zeros(d.shape, int))
+    crossed = crossed_walls(site, track)
     wl = fit_wall_loss(track.rssi_dbm, d, crossed, glob.d0_m, fallback=per)
     los_nlos = None
     heard = np.isfinite(track.rssi_dbm)
@@ -179,8 +179,7 @@ def _labels(track: CalibTrack, site) -> tuple[np.ndarray, np.ndarray, np.ndarray
     walls' geometry."""
     g = Geometry.of_site(site)
     d = distances(g.anchors_xyz, track.xy_m, g.height_m)
-    crossed = np.stack([site.walls_crossed(track.xy_m, np.broadcast_to(g.anchors_xyz[k, :2], track.xy_m.shape))
-                        for k in range(len(g.anchors_xyz))], -1)
+    crossed = crossed_walls(site, track)
     heard = np.isfinite(track.rssi_dbm)
     return np.column_stack([track.rssi_dbm[heard], d[heard]]), np.where(crossed[heard] == 0, 1.0, -1.0), heard
 
@@ -220,20 +219,21 @@ def score_track(est: np.ndarray, cov: np.ndarray, truth_xy: np.ndarray, moving_m
     ok = np.all(np.isfinite(e), axis=-1)
     err = np.sqrt((e**2).sum(-1))
     rm = np.array([math.sqrt(float(np.mean(err[r, ok[r]] ** 2))) for r in range(est.shape[0]) if ok[r].any()])
-    d2 = _mahalanobis2(e[ok], cov[ok])
+    d2 = mahalanobis2(e[ok], cov[ok])
     return {"rmse_m_mean": float(rm.mean()), "rmse_m_se": float(rm.std(ddof=1) / math.sqrt(len(rm))) if len(rm) > 1
             else 0.0, "median_m": float(np.median(err[ok])), "p90_m": float(np.percentile(err[ok], 90)),
             "coverage_2sigma": float(np.mean(d2 <= 4.0)), "_d2": d2,
-            "_d2_moving": _mahalanobis2(e[ok & moving_mask[None]], cov[ok & moving_mask[None]])
+            "_d2_moving": mahalanobis2(e[ok & moving_mask[None]], cov[ok & moving_mask[None]])
             if moving_mask is not None else d2[:0]}
 
 
-def _mahalanobis2(e: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """e^T C^-1 e for errors (n, 2) and covariances (n, 2, 2) (a singular C gets a 1 mm^2 floor)."""
-    C = C + 1e-6 * np.eye(2)
-    det = C[:, 0, 0] * C[:, 1, 1] - C[:, 0, 1] * C[:, 1, 0]
-    x, y = e[:, 0], e[:, 1]
-    return (C[:, 1, 1] * x * x - 2 * C[:, 0, 1] * x * y + C[:, 0, 0] * y * y) / det
+def crossed_walls(site, track: CalibTrack) -> np.ndarray:
+    """Walls crossed by each anchor-tag link of the track's epochs: int (M, K) (zeros without walls)."""
+    A = site.anchor_positions()
+    xy = track.xy_m
+    if not site.walls:
+        return np.zeros((len(xy), len(A)), int)
+    return np.stack([site.walls_crossed(xy, np.broadcast_to(A[k, :2], xy.shape)) for k in range(len(A))], -1)
 
 
 def cross_validate(track: CalibTrack, site, specs: list[str], *, temperatures=TEMPERATURES,

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "mahalanobis2",
     "position_errors",
     "rmse",
     "error_cdf",
@@ -171,3 +172,12 @@ def choose_threshold(
             raise ValueError(f"no ROC point has fpr <= {target_fpr} (curve should start at fpr = 0)")
         return float(thresholds[ok[int(np.argmax(tpr[ok]))]])
     raise ValueError(f"method must be 'youden' or 'target_fpr', got {method!r}")
+
+
+def mahalanobis2(e: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """e^T C^-1 e for errors (n, 2) and covariances (n, 2, 2) (a singular C gets a 1 mm^2 floor); <= 4
+    means inside the 2-sigma ellipse."""
+    C = np.asarray(C, float) + 1e-6 * np.eye(2)
+    det = C[:, 0, 0] * C[:, 1, 1] - C[:, 0, 1] * C[:, 1, 0]
+    x, y = e[:, 0], e[:, 1]
+    return (C[:, 1, 1] * x * x - 2 * C[:, 0, 1] * x * y + C[:, 0, 0] * y * y) / det

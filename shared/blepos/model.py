@@ -90,7 +90,11 @@ class LosModel:
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"model file {path} not found (write one with `blepos train`)")
-        clf, meta, arrays = load_classifier_with_extras(path)
+        return cls.from_parts(path, *load_classifier_with_extras(path))
+
+    @classmethod
+    def from_parts(cls, path, clf, meta: dict, arrays: dict) -> "LosModel":
+        """The model of a loaded classifier file's parts (:func:`load_classifier_with_extras`)."""
         if meta.get("kind") != "blepos-los-model":
             raise ValueError(f"{path}: a GPC file without the LOS-model parts (surface, path loss)")
         model = cls(
@@ -155,9 +159,9 @@ class Model:
                     meta, arrays, los = None, None, None
         except (OSError, ValueError, KeyError) as exc:
             raise ValueError(f"{path}: not a blepos model file ({exc})") from None
-        if meta is None:
-            los = LosModel.load(path)
-            _, meta, extra = load_classifier_with_extras(path)
+        if meta is None:  # a LOS-model file: the classifier is read (and its EP rebuilt) once
+            clf, meta, extra = load_classifier_with_extras(path)
+            los = LosModel.from_parts(path, clf, meta, extra)
             arrays = {k[7:]: v for k, v in extra.items() if k.startswith("engine_")}
         params = EngineParams.from_meta(meta["engine"], arrays) if meta.get("engine") else None
         return cls(meta.get("spec"), params, los, dict(meta.get("cv") or {}))

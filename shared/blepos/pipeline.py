@@ -19,7 +19,7 @@ import numpy as np
 from . import codec
 from .bus import Incoming
 from .keys import Keys
-from .metrics import mean_se, percentiles, rmse
+from .metrics import mahalanobis2, mean_se, percentiles, rmse
 from .model import LosModel
 from .recording import Recording, read_recording
 from .schemas import LosObservations, Observations, PoseEstimate
@@ -88,9 +88,7 @@ def score(poses: list[PoseEstimate], rec: Recording) -> dict:
         raise ValueError("no pose has ground truth at its time")
     est, true = np.asarray(est), np.asarray(true)
     err = np.linalg.norm(est - true, axis=1)
-    from .learn import _mahalanobis2
-
-    inside = _mahalanobis2(est - true, np.asarray(cov, float)) <= 4.0
+    inside = mahalanobis2(est - true, np.asarray(cov, float)) <= 4.0
     return {"n": int(len(err)), "rmse_m": rmse(est, true), "errors": err, "inside_2sigma": inside,
             **{f"p{int(q)}_m": v for q, v in percentiles(err, (50, 90, 95)).items()}}
 

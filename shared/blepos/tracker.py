@@ -17,7 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import pf
-from .engine import Engine, EngineParams, Geometry, parse_spec
+from .engine import Engine, EngineParams, Geometry
+from .fit import PathLossTable
+from .schemas import PathLossParams
 from .surface import Grid, interp_curves
 
 __all__ = ["Epoch", "TrackResult", "Tracker"]
@@ -80,14 +82,11 @@ class Tracker:
         self.bounds_xy = tuple(float(b) for b in bounds_xy)
         self.rng = rng
         self.bounds_sigma_m = bounds_sigma_m
-        if engine is None:
-            name = cfg.likelihood == "gaussian" and "PFG" or "PFL"
+        if engine is None:  # the paper's filter of cfg; its ranges come with the epochs (no path loss needed)
             ids = tuple(f"a{k}" for k in range(len(self.anchors)))
-            from .fit import PathLossTable
-
-            K = len(ids)
-            row = PathLossTable(np.full(K, -64.53), np.full(K, 1.72), np.full(K, 4.0), cfg.d0_m)
-            engine = Engine(name + ("-C" if cfg.use_classifier else ""), EngineParams(ids, row, row),
+            base = ("PFG" if cfg.likelihood == "gaussian" else "PFL") + ("-C" if cfg.use_classifier else "")
+            row = PathLossTable.from_params(PathLossParams(d0_m=cfg.d0_m), len(ids))
+            engine = Engine(base, EngineParams(ids, row, row),
                             Geometry(ids, self.anchors, self.bounds_xy, np.zeros((0, 4)), cfg.receiver_height_m),
                             bounds_sigma_m=bounds_sigma_m)
             engine.cfg = cfg
@@ -197,7 +196,6 @@ class Tracker:
             if all(e.rssi_dbm is not None for e in epochs):
                 rssi = np.full((T, K), -70.0)
                 rssi[mask] = np.concatenate([e.rssi_dbm for e in epochs])
-        anchors = self.anchors[idx]
         slots, new = self._slots(epochs)
         X = self._X[slots]
         lw = self._lw[slots]
@@ -229,6 +227,7 @@ class Tracker:
             # the readings judged NLOS at each target's estimate: p(LOS) at the mean's distances, all
             # targets in one lookup (T, 1, K)
             m = info.mean
+            anchors = self.anchors[idx]
             d = np.sqrt((anchors[..., 0] - m[:, 0:1]) ** 2 + (anchors[..., 1] - m[:, 2:3]) ** 2
                         + (anchors[..., 2] - cfg.receiver_height_m) ** 2)
             p_mean = interp_curves(curves, epochs[0].grid, d[:, None, :].astype(curves.dtype))[:, 0]

@@ -66,7 +66,7 @@ from ..learn import choose, cross_validate
 from ..tracker import Tracker, run_track
 from ..metrics import mean_se, percentiles, roc_auc, roc_curve
 from ..model import LosModel, train_los_model
-from ..pathloss import PathLossFit, fit_pathloss, fit_per_anchor
+from ..pathloss import PathLossFit, PathLossModel, fit_pathloss, fit_per_anchor
 from ..site import Site
 from ..training import spatial_holdout
 
@@ -126,9 +126,7 @@ class Flat:
 
     def distances(self, xy_m: np.ndarray) -> np.ndarray:
         """3-D anchor-tag distances (M, K), m, for tag positions (M, 2) at the tag height."""
-        A = self.anchors_xyz
-        d2 = ((xy_m[:, None, :] - A[None, :, :2]) ** 2).sum(-1) + (A[:, 2] - self.height_m) ** 2
-        return np.sqrt(d2)
+        return fit.distances(self.anchors_xyz, xy_m, self.height_m)
 
     def crossed(self, xy_m: np.ndarray) -> np.ndarray:
         """Wall faces crossed by each anchor-tag link (M, K), int (0 = LOS)."""
@@ -445,19 +443,13 @@ def classifier_generalisation(flat: Flat, *, max_train: int = 1000, n_distance_g
         aucs, rssi_aucs = [], []
         for k in np.unique(g):
             tr, te = g != k, g == k
-            model = train_los_model(X[tr], y[tr], models_pathloss(), max_train=max_train, rng=rng)
+            model = train_los_model(X[tr], y[tr], PathLossModel(), max_train=max_train, rng=rng)
             aucs.append(round(float(roc_auc(y[te], model.los_probability(X[te, 0], X[te, 1]))), 4))
             rssi_aucs.append(round(float(roc_auc(y[te], X[te, 0])), 4))
         out[name] = {"auc_per_group": aucs, "auc_mean": round(float(np.mean(aucs)), 4),
                      "rssi_alone_auc_per_group": rssi_aucs, "rssi_alone_auc_mean": round(float(np.mean(rssi_aucs)), 4)}
     out["distance"]["band_edges_m"] = [round(float(e), 3) for e in edges]
     return out
-
-
-def models_pathloss():
-    from ..pathloss import PathLossModel
-
-    return PathLossModel()
 
 
 def classifier_pays(methods: dict) -> dict:
