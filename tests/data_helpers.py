@@ -21,5 +21,6 @@ KOLAKOWSKI_DIR = Path(
 
 needs_kolakowski = pytest.mark.skipif(
     not (KOLAKOWSKI_DIR / "anchors.csv").is_file() and not os.environ.get("CI"),
-    reason=f"the raw Kolakowski data set is not at {KOLAKOWSKI_DIR} (set BLEPOS_KOLAKOWSKI_DIR)",
+    reason=f"the raw Kolakowski data set (doi:10.5281/zenodo.5457591, CC BY 4.0) is not at {KOLAKOWSKI_DIR}: "
+           "download it and set BLEPOS_KOLAKOWSKI_DIR to its folder (in CI it is always there, so this never skips)",
 )

@@ -216,6 +216,7 @@ def test_compose_services_run_natively(compose, tmp_path):
         with zenoh.open(client_config(endpoint)) as session:
             bus = BusRecorder(session, keys)
             envs["replay"] = _native_env(services["replay"], subs, overrides)
+            started = time.time()  # the recording's own times are of 2021; restamped ones are not earlier than this
             procs["replay"] = start_process(_native_cmd(services["replay"]["command"], subs), name="replay",
                                             env=envs["replay"])
             ok, counts = wait_settled(bus.counts, lambda c: c[2] >= 3, quiet_s=0.0, timeout=60)
@@ -224,7 +225,7 @@ def test_compose_services_run_natively(compose, tmp_path):
             poses = bus.poses()
             bus.close()
         assert {p.target_id for p in poses} == {"tag"}
-        assert all(abs(p.t_s - time.time()) < 120 for p in poses)  # --restamp: live timestamps
+        assert all(p.t_s >= started - 1.0 for p in poses)  # --restamp: live timestamps, not the recording's
 
         def dashboard_has_tag() -> bool:
             with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/api/poses", timeout=5) as r:
