@@ -18,6 +18,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 from tool_helpers import start_mosquitto
@@ -128,7 +129,7 @@ def test_snake_ids_like_companion():
 
 
 def test_import_ground_floor():
-    site = site_from_config(load_config(CONFIG), source=str(CONFIG))
+    site = site_from_config(load_config(CONFIG), floor="ground", source=str(CONFIG))
     assert site.mode == "gateway" and site.site_id == "espresense" and site.name == "Ground Floor"
     # the four ground-floor nodes (the upstairs-only node and the moving car are not anchors)
     assert {a.id: (a.x_m, a.y_m, a.z_m) for a in site.anchors} == GROUND_NODES
@@ -140,6 +141,26 @@ def test_import_ground_floor():
     segs = {frozenset({(w.x1_m, w.y1_m), (w.x2_m, w.y2_m)}) for w in site.walls}
     assert len(segs) == 11 and frozenset({(0.0, 4.0), (4.0, 4.0)}) in segs
     assert {w.attenuation_db for w in site.walls} == {5.0}
+
+
+def test_import_keeps_every_floor_of_a_house():
+    """Without --floor a config of two floors is one site: both floors with their z ranges, every enabled,
+    stationary node once at its height in the house (the hall node serves both floors), the rooms and
+    walls of each floor tagged with it (values from the fixture, by hand)."""
+    site = site_from_config(load_config(CONFIG))
+    assert [(f.id, f.name, f.z_min_m, f.z_max_m) for f in site.floors] == [
+        ("ground", "Ground Floor", 0.0, 2.7), ("upstairs", "Upstairs", 2.7, 5.4)]
+    assert {a.id: (a.x_m, a.y_m, a.z_m) for a in site.anchors} == {**GROUND_NODES, "bedroom": (5.0, 5.0, 3.9)}
+    assert [(r.name, r.floor) for r in site.rooms] == [("Kitchen", "ground"), ("Hall", "ground"),
+                                                       ("Living Room", "ground"), ("Bedroom", "upstairs")]
+    assert Counter(w.floor for w in site.walls) == {"ground": 11, "upstairs": 4}
+    assert site.room_at(5, 5, "upstairs") == "Bedroom" and site.room_at(5, 5, "ground") == "Living Room"
+    np.testing.assert_allclose(site.target_heights(), [1.0, 3.7])  # floor + receiver_height_m 1.0
+    assert site.floor_index([0.5, 2.69, 2.7, 4.0]).tolist() == [0, 0, 1, 1]
+    no_bounds = load_config(CONFIG)
+    del no_bounds["floors"][1]["bounds"]
+    with pytest.raises(EspresenseConfigError, match=r"floors\[1\] \('upstairs'\): no 'bounds'"):
+        site_from_config(no_bounds)
 
 
 def test_import_upstairs_heights_above_its_floor():
@@ -175,6 +196,8 @@ def test_import_command_writes_a_loadable_site(tmp_path, capsys):
     site = load_site(out)
     assert site.site_id == "home" and site == site_from_config(load_config(CONFIG), site_id="home",
                                                                source=str(CONFIG))
+    assert "2 floors, 5 anchors" in capsys.readouterr().out
+    assert datasets_cli.main(["espresense", str(CONFIG), "--out", str(out), "--floor", "ground"]) == 0
     assert "4 anchors" in capsys.readouterr().out
     assert datasets_cli.main(["espresense", str(CONFIG), "--out", str(out), "--floor", "nope"]) == 1
 
@@ -322,7 +345,7 @@ def test_rooms_come_with_the_site_and_name_the_pose():
     from blepos.pipeline import localize_offline
     from blepos.schemas import ObsReading, Observations
 
-    site = site_from_config(load_config(CONFIG))
+    site = site_from_config(load_config(CONFIG), floor="ground")
     assert [r.name for r in site.rooms] == ["Kitchen", "Hall", "Living Room"]
     assert [site.room_at(x, y) for x, y in ((2, 2), (2, 6), (7, 3), (11, 3))] == ["Kitchen", "Hall", "Living Room",
                                                                                 None]

@@ -254,6 +254,7 @@ class LocalizerHandler:
         # a filter without the classifier filters each obs at once (its los twin would bring nothing)
         self.uses_classifier = self.spec.uses_classifier
         self.anchor_ids = site.anchor_ids()
+        self._heights = site.target_heights().tolist()  # the pose's z on each floor
         self.anchor_index = site.anchor_index()
         self._rows: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray | None]] = {}  # see _anchor_rows
         self._grids: dict[Any, Grid] = {}  # (start_m, stop_m, n) of a DistanceGrid -> Grid
@@ -632,12 +633,14 @@ class LocalizerHandler:
     def _pose(self, res, msg, e: Epoch, now_s: float, t_recv: float) -> Outgoing:
         classified = isinstance(msg, LosObservations) and res.classified
         version = msg.model_version if isinstance(msg, LosObservations) else UNCLASSIFIED
-        x, vx, y, vy = res.mean.tolist()  # one conversion to floats, not one per element
+        x, vx, y, vy = res.mean[:4].tolist()  # one conversion to floats, not one per element
         (c00, c01), (c10, c11) = res.cov_xy.tolist()
         cxy = 0.5 * (c01 + c10)
+        f = res.floor if res.floor is not None else 0
+        floor = self.site.floors[f].id if self.site.floors else None
         pose = PoseEstimate(
-            target_id=e.target_id, t_s=e.t_s, x_m=x, y_m=y,
-            z_m=self.site.receiver_height_m, cov_xy_m2=((c00, cxy), (cxy, c11)), vx_mps=vx, vy_mps=vy,
+            target_id=e.target_id, t_s=e.t_s, x_m=x, y_m=y, z_m=self._heights[f], floor=floor,
+            cov_xy_m2=((c00, cxy), (cxy, c11)), vx_mps=vx, vy_mps=vy,
             n_eff=res.n_eff,
             # the epoch's anchors are the message's known ones, in its order: all of them, mostly
             anchors_used=(msg.anchor_ids if len(e.anchor_idx) == len(msg.anchor_ids)
@@ -646,7 +649,7 @@ class LocalizerHandler:
             classifier_version=version,
             variant=self.variant if classified else self.cfg_plain_name(),
             latency_ms=max(0.0, (now_s - t_recv) * 1e3),
-            room=self.site.room_at(x, y) if self.site.rooms else None,
+            room=self.site.room_at(x, y, floor) if self.site.rooms else None,
         )
         self.n["poses_published"] += 1
         if version == UNCLASSIFIED:

@@ -65,6 +65,8 @@ per second and the outlier share; it needs no calibration, no classifier and no 
 WALKING_Q_M2PS3 = 0.5
 """White-noise-acceleration density for a person walking: the velocity's standard deviation grows by
 sqrt(q) = 0.7 m/s per axis over a second, enough to turn at a corner."""
+FLOOR_DWELL_S = 60.0
+"""Mean time a particle stays on its floor before the prediction moves it to another (sites with floors)."""
 DEFAULT_TEMPERATURE = 4.0
 DEFAULT_PARTICLES = 500
 DEFAULT_OUTLIER_SHARE = 0.05
@@ -279,19 +281,39 @@ class EngineParams:
 
 @dataclass(frozen=True)
 class Geometry:
-    """What the engine needs of a site: anchors (A, 3), bounds (xmin, xmax, ymin, ymax), walls (W, 4), tag height."""
+    """What the engine needs of a site: anchors (A, 3), bounds (xmin, xmax, ymin, ymax), walls (W, 4), tag
+    height; with two or more floors, the tag's height on each (F,), where floors 1.. start (F - 1,) and the
+    loss per floor crossed, dB."""
 
     anchor_ids: tuple[str, ...]
     anchors_xyz: np.ndarray
     bounds_xy: tuple[float, float, float, float]
     walls: np.ndarray
     height_m: float
+    floor_z: tuple[float, ...] = ()
+    floor_starts: tuple[float, ...] = ()
+    floor_db: float = 0.0
 
     @classmethod
     def of_site(cls, site) -> "Geometry":
         b = site.bounds
+        heights = site.target_heights()
+        floors = {}
+        if len(heights) >= 2:
+            floors = {"floor_z": tuple(float(z) for z in heights),
+                      "floor_starts": tuple(float(f.z_min_m) for f in site.floors[1:]),
+                      "floor_db": float(site.floor_attenuation_db)}
         return cls(site.anchor_ids(), site.anchor_positions(), (b.xmin_m, b.xmax_m, b.ymin_m, b.ymax_m),
-                   site.walls_array(), float(site.receiver_height_m))
+                   site.walls_array(), float(heights[0]), **floors)
+
+    @property
+    def n_floors(self) -> int:
+        """Floors the filter chooses between (1 for a site without floors or with one)."""
+        return max(1, len(self.floor_z))
+
+    def floor_of(self, z_m) -> np.ndarray:
+        """The floor index holding each height: (...) -> int (...)."""
+        return np.searchsorted(np.asarray(self.floor_starts, float), np.asarray(z_m, float), side="right")
 
 
 class Engine:
@@ -327,6 +349,10 @@ class Engine:
             kw["p_los"] = p_los
         cfg_base = {"PFL-M": "PFL-C", "PFL-NC": "PFL-C", "PFL-N": "PFL"}.get(spec.base, spec.base)
         self.cfg = pf.make_config(cfg_base, **kw)
+        self.floors = g.n_floors > 1
+        if self.floors and (spec.walls or spec.measurement != "range"):
+            raise ValueError(f"{spec}: walls and radio maps are per floor plan, and the site has {g.n_floors} "
+                             "floors; use a spec without +walls, +wall-loss or +radio-map")
         walls = np.asarray(g.walls, float).reshape(-1, 4)
         if spec.measurement == "wall-loss" and p.wall_loss is None:
             raise ValueError(f"{spec}: the model has no wall-loss fit (train on a site with walls)")
@@ -337,6 +363,9 @@ class Engine:
                              "geometry labels the calibration readings)")
         if spec.walls and len(walls) == 0:
             raise ValueError(f"{spec}: the site has no walls")
+        self.state_dim = 5 if self.floors else 4
+        self._floor_z = np.asarray(g.floor_z, float)
+        self._anchor_floor = g.floor_of(self.anchors[:, 2]) if self.floors else None
         self.count_map = (_count_map(self.anchors, walls, self.bounds_xy)
                           if spec.measurement != "range" and len(walls) else None)
         self.hook = WallConstraint(walls) if spec.walls else None
@@ -348,7 +377,10 @@ class Engine:
     def init(self, T: int, N: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """First clouds: uniform over the bounds, or over the site's outline with +walls."""
         if self._outline is None:
-            return pf.init_uniform(T, N, self.bounds_xy, rng)
+            X, lw = pf.init_uniform(T, N, self.bounds_xy, rng)
+            if self.floors:  # each particle on a floor drawn uniformly
+                X = np.concatenate([X, self._floor_z[rng.integers(0, len(self._floor_z), (T, N, 1))]], axis=-1)
+            return X, lw
         X = np.empty((T, N, 4))
         for t in range(T):
             got = np.empty((0, 4))
@@ -360,7 +392,31 @@ class Engine:
 
     @property
     def predict_fn(self) -> pf.PredictFn | None:
+        if self.floors:
+            return self._predict_floors
         return None if self._q is None else self._predict_dwna
+
+    def _predict_floors(self, X: np.ndarray, dt_s, rng: np.random.Generator) -> np.ndarray:
+        """The plane's motion, then each particle moves to another floor (uniformly chosen) with probability
+        1 - exp(-dt / FLOOR_DWELL_S): a target changes floors rarely, and a wrong first floor recovers."""
+        out = self._predict_dwna(X, dt_s, rng) if self._q is not None else pf.predict(X, dt_s, self.cfg, rng)
+        T, N = X.shape[:2]
+        dt = np.broadcast_to(np.asarray(dt_s, float), (T,))[:, None]
+        move = rng.random((T, N)) < -np.expm1(-dt / FLOOR_DWELL_S)
+        if move.any():
+            F = len(self._floor_z)
+            cur = self.geometry.floor_of(out[..., 4][move])
+            new = (cur + rng.integers(1, F, cur.shape)) % F
+            out[..., 4][move] = self._floor_z[new]
+        return out
+
+    def floor_probs(self, X: np.ndarray, lw: np.ndarray) -> np.ndarray | None:
+        """Each target's probability of each floor: X (T, N, 5), lw (T, N) -> (T, F); None without floors."""
+        if not self.floors:
+            return None
+        w = np.exp(pf.normalise(lw))
+        f = self.geometry.floor_of(X[..., 4])
+        return np.stack([(w * (f == k)).sum(-1) for k in range(len(self._floor_z))], axis=-1)
 
     @property
     def motion_hook(self) -> pf.MotionHook | None:
@@ -377,7 +433,7 @@ class Engine:
         l11 = np.sqrt(c11)
         l21 = np.divide(c12, l11, out=np.zeros_like(c12), where=l11 > 0)
         l22 = np.sqrt(np.maximum(c22 - l21**2, 0.0))
-        e = rng.standard_normal(X.shape)
+        e = rng.standard_normal(X.shape[:-1] + (4,))
         out = X.copy()
         out[..., 0] += dt * X[..., 1] + l11 * e[..., 0]
         out[..., 1] += l21 * e[..., 0] + l22 * e[..., 1]
@@ -466,8 +522,12 @@ class Engine:
         m = mask[:, None, :]
         idx_b = idx[:, None, :]
 
+        floor_loss = self._floor_loss(idx)
+
         def mean_dbm(X, d):
             mu = a_k - 10.0 * g_k * np.log10(np.maximum(d, 1e-3) / d0)
+            if floor_loss is not None:
+                mu = mu - floor_loss(X)
             if spec.measurement != "range":
                 if cm is not None:
                     n = np.take_along_axis(cm.lookup(X[..., 0], X[..., 2]), np.broadcast_to(idx_b, d.shape), -1)
@@ -489,6 +549,8 @@ class Engine:
             def loglik(X):
                 d = pf.particle_distances(X, A, h, dtype)
                 mu = a_k - 10.0 * g_k * np.log10(np.maximum(d, 1e-3) / d0)
+                if floor_loss is not None:
+                    mu = mu - floor_loss(X)
                 u = (r - mu) / s_k
                 l_los = -0.5 * u * u - np.log(s_k) - 0.5 * math.log(2.0 * math.pi)
                 l_nlos = (-np.log(lam_k) + (r - mu) / lam_k + s_k**2 / (2 * lam_k**2)
@@ -516,6 +578,18 @@ class Engine:
             return np.where(m, gaussian(e / s_k), 0.0).sum(-1, dtype=float)
         return loglik
 
+    def _floor_loss(self, idx: np.ndarray):
+        """X (T, N, 5) -> the floors' loss between each particle and each reading's anchor, dB (T, N, K); None
+        on a site without floors or without a floor loss."""
+        g = self.geometry
+        if not self.floors or g.floor_db == 0.0:
+            return None
+        fa = self._anchor_floor[idx][:, None, :]
+
+        def loss(X):
+            return g.floor_db * np.abs(g.floor_of(X[..., 4])[..., None] - fa)
+        return loss
+
     def _mixture_loglik(self, spec, idx, A, r, mask, los_fn, prior_lw, log_out, eps):
         """PFL-N / PFL-NC: sum over readings of log[w_k N(r; mu_k(d), s_k) + (1 - w_k) EMG(r; mu_k(d), s_k,
         lam_k)], w_k the anchor's LOS share (PFL-N) or the classifier's p(LOS | r_k, d_k(x)) averaged over
@@ -527,10 +601,13 @@ class Engine:
         s_k, lam_k = m.sigma_db[idx][:, None, :], m.nlos_db[idx][:, None, :]
         share = m.los_share[idx][:, None, :]
         msk = mask[:, None, :]
+        floor_loss = self._floor_loss(idx)
 
         def loglik(X):
             d = pf.particle_distances(X, A, h, dtype)
             mu = a_k - 10.0 * g_k * np.log10(np.maximum(d, 1e-3) / m.d0_m)
+            if floor_loss is not None:
+                mu = mu - floor_loss(X)
             u = (r - mu) / s_k
             l_los = -0.5 * u * u - np.log(s_k) - 0.5 * math.log(2.0 * math.pi)
             l_nlos = log_emg(r, mu, s_k, lam_k)

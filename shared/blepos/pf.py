@@ -1,11 +1,13 @@
 """SIR particle filters of Ghaffari Jadidi et al. (ICRA 2018), Sec. V.
 
-State per particle: [x, vx, y, vy] (m, m/s), constant-velocity motion.
+State per particle: [x, vx, y, vy] (m, m/s), constant-velocity motion; on a
+site with floors a fifth column holds the particle's height z (m), which
+:mod:`blepos.engine` moves between the floors.
 
 Everything is batched over ``T`` independent targets, ``N`` particles per
 target and ``K`` readings (one per anchor) per epoch:
 
-- particles ``X``: (T, N, 4), log-weights ``lw``: (T, N);
+- particles ``X``: (T, N, 4) (or (T, N, 5) with z), log-weights ``lw``: (T, N);
 - anchors ``anchors_xyz``: (K, 3) shared by all targets, or (T, K, 3);
 - ranges ``z_m`` from the path-loss inverse and validity ``mask``: (T, K);
 - particle-anchor distances ``distance_m`` and classifier probabilities
@@ -351,16 +353,18 @@ def predict(
     out = np.take(rng.standard_normal((T * N, 4)), cols, axis=1)
     out *= scale
     out = out.reshape(T, N, 4)
-    out += X
+    out += X[..., :4]
     out[..., 0] += dt[:, None] * X[..., 1]
     out[..., 2] += dt[:, None] * X[..., 3]
+    if X.shape[-1] == 5:  # the height column is the engine's to move (floor changes)
+        out = np.concatenate([out, X[..., 4:]], axis=-1)
     return out
 
 
 def _check_particles(X: np.ndarray) -> np.ndarray:
     X = np.asarray(X, dtype=float)
-    if X.ndim != 3 or X.shape[-1] != 4:
-        raise ValueError(f"X must have shape (T, N, 4), got {X.shape}")
+    if X.ndim != 3 or X.shape[-1] not in (4, 5):
+        raise ValueError(f"X must have shape (T, N, 4), or (T, N, 5) with the target's height z, got {X.shape}")
     return X
 
 
@@ -374,8 +378,9 @@ def particle_distances(
 ) -> np.ndarray:
     """3-D particle-anchor distances d = sqrt((x-ax)^2 + (y-ay)^2 + (h-az)^2).
 
-    X: (T, N, 4); anchors_xyz: (K, 3) or (T, K, 3) in m; receiver_height_m: h,
-    the fixed height of the target; dtype: of the arithmetic and the result
+    X: (T, N, 4), or (T, N, 5) whose last column is each particle's height h
+    (sites with floors); anchors_xyz: (K, 3) or (T, K, 3) in m;
+    receiver_height_m: h of 4-column particles; dtype: of the arithmetic and the result
     (float64 or float32, :attr:`FilterConfig.likelihood_dtype`). Returns
     distance_m: (T, N, K).
     """
@@ -387,7 +392,12 @@ def particle_distances(
     dy = np.subtract(X[:, :, 2].astype(dtype)[:, :, None], A[:, None, :, 1])
     dy *= dy
     d += dy
-    d += (A.dtype.type(receiver_height_m) - A[:, None, :, 2]) ** 2
+    if X.shape[-1] == 5:
+        dz = np.subtract(X[:, :, 4].astype(dtype)[:, :, None], A[:, None, :, 2])
+        dz *= dz
+        d += dz
+    else:
+        d += (A.dtype.type(receiver_height_m) - A[:, None, :, 2]) ** 2
     return np.sqrt(d, out=d)
 
 

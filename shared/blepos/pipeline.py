@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,10 +74,13 @@ def localize_offline(msgs: list, site: Site, keys: Keys, variant: str | None, se
     return poses
 
 
-def score(poses: list[PoseEstimate], rec: Recording) -> dict:
+def score(poses: list[PoseEstimate], rec: Recording, site: Site | None = None) -> dict:
     """Position errors of the poses against the recording's ground truth (interpolated at pose t_s), and
-    whether each truth lies inside the pose's 2-sigma ellipse."""
-    est, true, cov = [], [], []
+    whether each truth lies inside the pose's 2-sigma ellipse. On a ``site`` with floors the errors are 3-D
+    (the pose's z is its floor's target height) where the truth has z, and ``floor_hit`` is the share of
+    poses on the truth's floor."""
+    floors = site is not None and len(site.floors) >= 2
+    est, true, cov, dz, hit = [], [], [], [], []
     for p in poses:
         if p.target_id in rec.truth:
             xy = rec.truth_at(p.target_id, p.t_s)
@@ -84,13 +88,23 @@ def score(poses: list[PoseEstimate], rec: Recording) -> dict:
                 est.append((p.x_m, p.y_m))
                 true.append(xy)
                 cov.append(p.cov_xy_m2)
+                if floors:
+                    tz = float(rec.truth[p.target_id].z_at(p.t_s))
+                    ok = math.isfinite(tz) and p.z_m is not None
+                    dz.append(p.z_m - tz if ok else 0.0)
+                    if ok:
+                        hit.append(p.floor == site.floors[int(site.floor_index(tz))].id)
     if not est:
         raise ValueError("no pose has ground truth at its time")
     est, true = np.asarray(est), np.asarray(true)
-    err = np.linalg.norm(est - true, axis=1)
-    inside = mahalanobis2(est - true, np.asarray(cov, float)) <= 4.0
-    return {"n": int(len(err)), "rmse_m": rmse(est, true), "errors": err, "inside_2sigma": inside,
-            **{f"p{int(q)}_m": v for q, v in percentiles(err, (50, 90, 95)).items()}}
+    d = est - true
+    err = np.sqrt((d * d).sum(1) + (np.asarray(dz) ** 2 if floors else 0.0))
+    inside = mahalanobis2(d, np.asarray(cov, float)) <= 4.0
+    out = {"n": int(len(err)), "rmse_m": float(np.sqrt(np.mean(err**2))), "errors": err, "inside_2sigma": inside,
+           **{f"p{int(q)}_m": v for q, v in percentiles(err, (50, 90, 95)).items()}}
+    if hit:
+        out["floor_hit"] = float(np.mean(hit))
+    return out
 
 
 BASELINE_MAX_AGE_S = 2.0
@@ -120,11 +134,20 @@ def score_baselines(obs: list[Observations], rec: Recording, site: Site, params,
                 if a in index:
                     last[index[a]], last_t[index[a]] = v, o.t_s
             R[m] = np.where(o.t_s - last_t <= max_age_s, last, np.nan)
-        truth = rec.truth_at(target, np.array([o.t_s for o in mine]))
+        ts = np.array([o.t_s for o in mine])
+        truth = rec.truth_at(target, ts)
         z = p.anchor_pl.range_m(R)
-        ests = {"multilateration": multilaterate(z, g.anchors_xyz, g.height_m, g.bounds_xy),
-                "nadaraya-watson": nadaraya_watson(z, g.anchors_xyz),
-                "nearest-anchor": nearest_anchor(R, g.anchors_xyz)}
+        if g.n_floors > 1:  # 3-D: the height solved for (multilateration) or averaged, against the truth's
+            tz = rec.truth[target].z_at(ts)
+            truth = np.column_stack([truth, np.where(np.isfinite(tz), tz, g.floor_z[0])])
+            z_range = (site.floors[0].z_min_m, site.floors[-1].z_max_m)
+            ests = {"multilateration": multilaterate(z, g.anchors_xyz, g.height_m, g.bounds_xy, z_range_m=z_range),
+                    "nadaraya-watson": nadaraya_watson(z, g.anchors_xyz, dims=3),
+                    "nearest-anchor": nearest_anchor(R, g.anchors_xyz, dims=3)}
+        else:
+            ests = {"multilateration": multilaterate(z, g.anchors_xyz, g.height_m, g.bounds_xy),
+                    "nadaraya-watson": nadaraya_watson(z, g.anchors_xyz),
+                    "nearest-anchor": nearest_anchor(R, g.anchors_xyz)}
         ok = np.all(np.isfinite(truth), axis=1)
         for b, e in ests.items():
             errs[b].append(np.linalg.norm(e[ok] - truth[ok], axis=1))
@@ -170,6 +193,8 @@ def main(argv=None) -> int:
     los_model = model.los if model is not None else None
     params = model.params if model is not None and model.params is not None else EngineParams.from_site(site)
     keys = Keys(site.site_id)
+    if len(site.floors) >= 2:
+        print(f"{len(site.floors)} floors: errors are 3-D (x, y and the height of the pose's floor)")
     obs, rejected = ingest_offline(rec, site, keys)
     print(f"{len(rec.scans)} scans -> {len(obs)} obs ({rejected} readings rejected); default spec {default}"
           + ("" if model is not None else " (no model: the site's path loss)"))
@@ -183,13 +208,15 @@ def main(argv=None) -> int:
         if use_c and los is None:
             print(f"blepos eval: {variant} needs a model with a classifier (--model)", file=sys.stderr)
             return 2
-        rm, allerr, inside = [], [], []
+        rm, allerr, inside, hits = [], [], [], []
         for seed in range(args.seeds):
             poses = localize_offline(los if use_c else obs, site, keys, variant, seed, model=model, **loc_kw)
-            s = score(poses, rec)
+            s = score(poses, rec, site)
             rm.append(s["rmse_m"])
             allerr.append(s["errors"])
             inside.append(s["inside_2sigma"])
+            if "floor_hit" in s:
+                hits.append(s["floor_hit"])
         m, se = mean_se(rm) if len(rm) > 1 else (rm[0], float("nan"))
         err = np.concatenate(allerr)
         pc = percentiles(err, (50, 90, 95))
@@ -199,6 +226,9 @@ def main(argv=None) -> int:
         print("        CDF: " + ", ".join(f"P(e<={t:g} m)={np.mean(err <= t):.2f}" for t in marks))
         result["variants"][variant] = {"rmse_m_mean": m, "rmse_m_se": se, "median_m": pc[50], "p90_m": pc[90],
                                        "coverage_2sigma": cover, "seeds": args.seeds}
+        if hits:
+            print(f"        on the truth's floor {np.mean(hits):.0%} of the poses")
+            result["variants"][variant]["floor_hit"] = float(np.mean(hits))
     print(f"baselines at the same epochs (each anchor's latest reading of the last {BASELINE_MAX_AGE_S:g} s, "
           "ranges from the same path loss):")
     for name, b in score_baselines(obs, rec, site, params).items():

@@ -113,6 +113,12 @@ class TruthTrack:
         out[outside] = np.nan
         return out
 
+    def z_at(self, t_s) -> np.ndarray:
+        """Linearly interpolated height z, m: t_s (...) -> (...); NaN outside the span or where z is absent."""
+        t = np.asarray(t_s, dtype=float)
+        out = np.interp(t, self.t_s, self.z_m)
+        return np.where((t < self.t_s[0]) | (t > self.t_s[-1]), np.nan, out)
+
 
 @dataclass(frozen=True)
 class Recording:

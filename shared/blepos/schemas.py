@@ -496,6 +496,7 @@ class PoseEstimate(Message):
     variant: KeyChunk = Field(description="filter variant, e.g. 'pf' or 'gpc-pf'")
     latency_ms: float | None = Field(default=None, ge=0.0, description="scan time to publish time, ms")
     room: str | None = Field(default=None, max_length=128, description="the site's room holding (x, y), if any")
+    floor: str | None = Field(default=None, max_length=128, description="the site's floor id (sites with floors)")
 
     @field_validator("cov_xy_m2")
     @classmethod

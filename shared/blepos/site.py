@@ -2,6 +2,8 @@
 
 See docs/formats.md for the file format and docs/examples/site-example.yaml.
 Coordinates are metres in one right-handed site frame (x, y on the floor, z up).
+A site without ``floors`` is one floor at z = 0; a site with floors gives each
+its height range, and its anchors' z and the rooms' floor refer to them.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from . import geometry
 from .keys import KeyChunk
 from .schemas import PathLossParams
 
-__all__ = ["Anchor", "Bounds", "PathLossParams", "Room", "Site", "SiteError", "Wall", "load_site", "parse_site",
+__all__ = ["Anchor", "Bounds", "Floor", "PathLossParams", "Room", "Site", "SiteError", "Wall", "load_site", "parse_site",
            "save_site"]
 
 
@@ -32,7 +34,7 @@ class Anchor(_Frozen):
     id: KeyChunk
     x_m: float
     y_m: float
-    z_m: float = Field(description="height above the floor, m")
+    z_m: float = Field(description="height, m: above the floor, or in the site frame when the site has floors")
     role: Literal["beacon", "gateway"] | None = Field(
         default=None, description="beacon or gateway; defaults from the site mode and must agree with it"
     )
@@ -76,6 +78,7 @@ class Wall(_Frozen):
     y2_m: float
     attenuation_db: float = Field(ge=0.0, le=200.0)
     kind: str | None = Field(default=None, max_length=64, description="free label, e.g. 'concrete', 'glass'")
+    floor: str | None = Field(default=None, max_length=128, description="the floor id it is on (sites with floors)")
 
     @model_validator(mode="after")
     def _not_a_point(self) -> Wall:
@@ -89,6 +92,7 @@ class Room(_Frozen):
 
     name: str = Field(min_length=1, max_length=128)
     points: tuple[tuple[float, float], ...] = Field(min_length=3, description="polygon corners, m")
+    floor: str | None = Field(default=None, max_length=128, description="the floor id it is on (sites with floors)")
 
     def contains(self, x_m: float, y_m: float) -> bool:
         """Even-odd rule: whether (x, y) is inside the polygon."""
@@ -98,6 +102,21 @@ class Room(_Frozen):
             if (y1 > y_m) != (y2 > y_m) and x_m < x1 + (y_m - y1) * (x2 - x1) / (y2 - y1):
                 inside = not inside
         return inside
+
+
+class Floor(_Frozen):
+    """One storey: the heights it spans in the site frame, m (its floor at ``z_min_m``)."""
+
+    id: str = Field(min_length=1, max_length=128)
+    name: str = ""
+    z_min_m: float
+    z_max_m: float
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Floor:
+        if not self.z_min_m < self.z_max_m:
+            raise ValueError(f"floor {self.id!r}: z_min_m ({self.z_min_m}) must be less than z_max_m ({self.z_max_m})")
+        return self
 
 
 class Site(_Frozen):
@@ -114,6 +133,10 @@ class Site(_Frozen):
     bounds: Bounds
     walls: tuple[Wall, ...] = ()
     rooms: tuple[Room, ...] = Field(default=(), description="named areas; a pose names the first that holds it")
+    floors: tuple[Floor, ...] = Field(
+        default=(), description="storeys, lowest first; with two or more the filter also estimates the floor")
+    floor_attenuation_db: float = Field(
+        default=0.0, ge=0.0, le=100.0, description="loss per floor between a target and an anchor, dB (0: none)")
     receiver_height_m: float = Field(
         default=1.0,
         ge=0.0,
@@ -144,15 +167,48 @@ class Site(_Frozen):
             out.append(a if a.role is not None else a.model_copy(update={"role": want}))
         return tuple(out)
 
+    @model_validator(mode="after")
+    def _floors_consistent(self) -> Site:
+        fl = self.floors
+        ids = [f.id for f in fl]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"duplicate floor ids in {ids}")
+        for a, b in zip(fl, fl[1:]):
+            if b.z_min_m < a.z_max_m - 1e-9:
+                raise ValueError(f"floors must be listed lowest first without overlap: {a.id!r} spans up to "
+                                 f"{a.z_max_m} m, {b.id!r} starts at {b.z_min_m} m")
+        for i, w in enumerate(self.walls):
+            if w.floor is not None and w.floor not in ids:
+                raise ValueError(f"walls.{i} is on floor {w.floor!r}, which the site does not have (floors: {ids})")
+        for i, r in enumerate(self.rooms):
+            if r.floor is not None and r.floor not in ids:
+                raise ValueError(f"rooms.{i} ({r.name!r}) is on floor {r.floor!r}, which the site does not have "
+                                 f"(floors: {ids})")
+        return self
+
     # ------------------------------------------------------------------ lookups
+
+    def target_heights(self) -> np.ndarray:
+        """The target's height on each floor in the site frame, m: z_min + receiver_height_m, (F,);
+        a site without floors: (receiver_height_m,)."""
+        if not self.floors:
+            return np.array([self.receiver_height_m])
+        return np.array([f.z_min_m + self.receiver_height_m for f in self.floors])
+
+    def floor_index(self, z_m) -> np.ndarray:
+        """The floor holding each height (the lowest below the first, the highest above the last): (...) -> int."""
+        if not self.floors:
+            return np.zeros(np.shape(z_m), int)
+        starts = np.array([f.z_min_m for f in self.floors[1:]])
+        return np.searchsorted(starts, np.asarray(z_m, float), side="right")
 
     def anchor_ids(self) -> tuple[str, ...]:
         return tuple(a.id for a in self.anchors)
 
-    def room_at(self, x_m: float, y_m: float) -> str | None:
-        """The name of the first room holding (x, y), or None."""
+    def room_at(self, x_m: float, y_m: float, floor: str | None = None) -> str | None:
+        """The name of the first room holding (x, y) (on ``floor``, for rooms that name one), or None."""
         for r in self.rooms:
-            if r.contains(x_m, y_m):
+            if (floor is None or r.floor is None or r.floor == floor) and r.contains(x_m, y_m):
                 return r.name
         return None
 
@@ -263,8 +319,11 @@ def save_site(site: Site, path: str | Path) -> None:
     path = Path(path)
     fmt = _format_of(path)
     data = site.model_dump(mode="json", exclude_none=True)
-    if not data.get("rooms"):
-        data.pop("rooms", None)  # a site without rooms is written as before they existed
+    for key in ("rooms", "floors"):  # a one-floor site without rooms is written as before either existed
+        if not data.get(key):
+            data.pop(key, None)
+    if not data.get("floors") and data.get("floor_attenuation_db") == 0.0:
+        data.pop("floor_attenuation_db", None)
     if fmt == "yaml":
         text = yaml.safe_dump(data, sort_keys=False, allow_unicode=True)
     else:

@@ -6,7 +6,8 @@ through the same numbers. Targets are created at their first epoch (global
 localisation: particles uniform over the site bounds) and evicted by the
 caller. The targets given to one :meth:`Tracker.update` call are filtered
 in batched :func:`blepos.pf.sir_step` calls per group (classified / plain),
-with arrays (T, N, 4), at most :attr:`Tracker.max_group` targets a call.
+with arrays (T, N, 4) ((T, N, 5) with the height on a site with floors), at
+most :attr:`Tracker.max_group` targets a call.
 """
 
 from __future__ import annotations
@@ -52,11 +53,17 @@ class Epoch:
 class TrackResult:
     target_id: str
     t_s: float
-    mean: np.ndarray  # (4,) [x, vx, y, vy]
+    mean: np.ndarray  # (4,) [x, vx, y, vy], or (5,) with the mean height z
     cov_xy: np.ndarray  # (2, 2)
     n_eff: float
     nlos_idx: np.ndarray  # anchors judged NLOS at the estimate (classified epochs)
     classified: bool
+    floor_probs: np.ndarray | None = None  # (F,) on a site with floors: each floor's probability
+
+    @property
+    def floor(self) -> int | None:
+        """The most probable floor's index (sites with floors), else None."""
+        return None if self.floor_probs is None else int(np.argmax(self.floor_probs))
 
 
 class Tracker:
@@ -99,7 +106,7 @@ class Tracker:
         n = cfg.n_particles
         self._slot: dict[str, int] = {}
         self._free: list[int] = []
-        self._X = np.empty((0, n, 4))
+        self._X = np.empty((0, n, engine.state_dim))
         self._lw = np.empty((0, n))
         self._t = np.empty(0)
 
@@ -132,7 +139,7 @@ class Tracker:
         return None if slot is None else float(self._t[slot])
 
     def particles(self, target_id: str) -> tuple[np.ndarray, np.ndarray]:
-        """A copy of one target's particles (N, 4) and log-weights (N,)."""
+        """A copy of one target's particles (N, 4) or (N, 5) and log-weights (N,)."""
         slot = self._slot[target_id]
         return self._X[slot].copy(), self._lw[slot].copy()
 
@@ -228,12 +235,14 @@ class Tracker:
             # targets in one lookup (T, 1, K)
             m = info.mean
             anchors = self.anchors[idx]
+            h = m[:, 4:5] if m.shape[-1] == 5 else cfg.receiver_height_m
             d = np.sqrt((anchors[..., 0] - m[:, 0:1]) ** 2 + (anchors[..., 1] - m[:, 2:3]) ** 2
-                        + (anchors[..., 2] - cfg.receiver_height_m) ** 2)
+                        + (anchors[..., 2] - h) ** 2)
             p_mean = interp_curves(curves, epochs[0].grid, d[:, None, :].astype(curves.dtype))[:, 0]
         self._X[slots] = X
         self._lw[slots] = lw
         self._t[slots] = np.where(new, t_s, np.maximum(t_s, t_prev))
+        floors = eng.floor_probs(X, lw)
         out = []
         no_nlos = np.zeros(0, int)
         judged = p_mean <= cfg.p_los if classified else None  # (T, K), one comparison for all
@@ -242,7 +251,7 @@ class Tracker:
             if classified:
                 nlos = np.asarray(e.anchor_idx)[judged[t, : len(e.anchor_idx)]]
             out.append(TrackResult(e.target_id, e.t_s, info.mean[t], cov_xy[t], float(info.n_eff[t]),
-                                   nlos, classified))
+                                   nlos, classified, None if floors is None else floors[t]))
         return out
 
 

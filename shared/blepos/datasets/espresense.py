@@ -46,7 +46,7 @@ from typing import Any
 import yaml
 
 from ..keys import chunk_problem
-from ..site import Anchor, Bounds, Room, Site, SiteError, Wall, save_site
+from ..site import Anchor, Bounds, Floor, Room, Site, SiteError, Wall, save_site
 
 __all__ = ["DEFAULT_WALL_ATTENUATION_DB", "EspresenseConfigError", "load_config", "main", "site_from_config", "snake_id"]
 
@@ -130,44 +130,40 @@ def _walls(rooms: list[dict], attenuation_db: float, where: str) -> list[Wall]:
     return walls
 
 
-def site_from_config(
-    cfg: dict,
-    *,
-    floor: str | None = None,
-    site_id: str = "espresense",
-    wall_attenuation_db: float = DEFAULT_WALL_ATTENUATION_DB,
-    receiver_height_m: float = 1.0,
-    source: str = "config.yaml",
-) -> Site:
-    """The gateway-mode site of one floor of a companion config (the first floor by default)."""
-    floors = _list(cfg, "floors", source)
-    if not floors:
-        raise EspresenseConfigError(f"{source}: no 'floors'")
-    ids = [_entry_id(f, f"{source}: floors[{i}]") for i, f in enumerate(floors)]
-    if floor is None:
-        k = 0
-    elif floor in ids:
-        k = ids.index(floor)
-    else:
-        raise EspresenseConfigError(f"{source}: no floor {floor!r}; floors: {ids}")
-    fl, floor_id, where = floors[k], ids[k], f"{source}: floors[{k}] ({ids[k]!r})"
+def _bounds_of(fl: dict, where: str) -> tuple[tuple[float, float, float, float], float, float] | None:
+    """A floor's (xmin, xmax, ymin, ymax) and its z range, or None without bounds."""
+    if fl.get("bounds") is None:
+        return None
+    b = fl["bounds"]
+    if not isinstance(b, list) or len(b) != 2:
+        raise EspresenseConfigError(f"{where}.bounds: expected [[x, y, z], [x, y, z]], got {b!r}")
+    lo, hi = _numbers(b[0], 3, f"{where}.bounds[0]"), _numbers(b[1], 3, f"{where}.bounds[1]")
+    return ((min(lo[0], hi[0]), max(lo[0], hi[0]), min(lo[1], hi[1]), max(lo[1], hi[1])),
+            min(lo[2], hi[2]), max(lo[2], hi[2]))
 
-    z_floor, bounds = 0.0, None
-    if fl.get("bounds") is not None:
-        b = fl["bounds"]
-        if not isinstance(b, list) or len(b) != 2:
-            raise EspresenseConfigError(f"{where}.bounds: expected [[x, y, z], [x, y, z]], got {b!r}")
-        lo, hi = _numbers(b[0], 3, f"{where}.bounds[0]"), _numbers(b[1], 3, f"{where}.bounds[1]")
-        z_floor = min(lo[2], hi[2])
-        bounds = (min(lo[0], hi[0]), max(lo[0], hi[0]), min(lo[1], hi[1]), max(lo[1], hi[1]))
 
+def _rooms(rooms: list[dict], where: str, floor: str | None) -> list[Room]:
+    out = []
+    for i, room in enumerate(rooms):
+        pts = [tuple(_numbers(p, 2, f"{where}.rooms[{i}].points[{j}]")) for j, p in enumerate(room.get("points") or [])]
+        if len(pts) > 1 and pts[0] == pts[-1]:
+            pts = pts[:-1]
+        if len(pts) >= 3:
+            out.append(Room(name=str(room.get("name") or room.get("id") or f"room {i + 1}")[:128],
+                            points=tuple(pts), floor=floor))
+    return out
+
+
+def _nodes(cfg: dict, source: str, floor_ids: list[str], z_floor: float) -> tuple[list[Anchor], list[str]]:
+    """The enabled, stationary nodes on any of ``floor_ids`` (a node without ``floors`` is on all), at
+    z - z_floor; the skipped ones' ids."""
     anchors: list[Anchor] = []
     skipped: list[str] = []
     for i, node in enumerate(_list(cfg, "nodes", source)):
         nw = f"{source}: nodes[{i}]"
         nid = _entry_id(node, nw)
         node_floors = node.get("floors")
-        if node_floors is not None and floor_id not in [str(f) for f in node_floors]:
+        if node_floors is not None and not set(floor_ids) & {str(f) for f in node_floors}:
             continue
         if node.get("enabled", True) is False or node.get("stationary", True) is False:
             skipped.append(nid)
@@ -176,34 +172,97 @@ def site_from_config(
             raise EspresenseConfigError(f"{nw} ({nid!r}): no 'point' [x, y, z]")
         x, y, z = _numbers(node["point"], 3, f"{nw}.point")
         if any(a.id == nid for a in anchors):
-            raise EspresenseConfigError(f"{nw}: node id {nid!r} appears twice on floor {floor_id!r}")
+            raise EspresenseConfigError(f"{nw}: node id {nid!r} appears twice")
         anchors.append(Anchor(id=nid, x_m=x, y_m=y, z_m=z - z_floor, role="gateway"))
+    return anchors, skipped
+
+
+def _extent(anchors: list[Anchor], walls: list[Wall]) -> tuple[float, float, float, float]:
+    xs = [a.x_m for a in anchors] + [c for w in walls for c in (w.x1_m, w.x2_m)]
+    ys = [a.y_m for a in anchors] + [c for w in walls for c in (w.y1_m, w.y2_m)]
+    return min(xs) - _MARGIN_M, max(xs) + _MARGIN_M, min(ys) - _MARGIN_M, max(ys) + _MARGIN_M
+
+
+def site_from_config(
+    cfg: dict,
+    *,
+    floor: str | None = None,
+    site_id: str = "espresense",
+    wall_attenuation_db: float = DEFAULT_WALL_ATTENUATION_DB,
+    receiver_height_m: float = 1.0,
+    floor_attenuation_db: float = 0.0,
+    source: str = "config.yaml",
+) -> Site:
+    """The gateway-mode site of a companion config: every floor (a site with floors, anchors at their z in
+    the house) when it has two or more and ``floor`` is None, else the one floor (the first by default)."""
+    floors = _list(cfg, "floors", source)
+    if not floors:
+        raise EspresenseConfigError(f"{source}: no 'floors'")
+    ids = [_entry_id(f, f"{source}: floors[{i}]") for i, f in enumerate(floors)]
+    if len(set(ids)) != len(ids):
+        raise EspresenseConfigError(f"{source}: floor ids repeat: {ids}")
+    if floor is None and len(floors) >= 2:
+        return _house(cfg, floors, ids, site_id, wall_attenuation_db, receiver_height_m, floor_attenuation_db,
+                      source)
+    if floor is None:
+        k = 0
+    elif floor in ids:
+        k = ids.index(floor)
+    else:
+        raise EspresenseConfigError(f"{source}: no floor {floor!r}; floors: {ids}")
+    fl, floor_id, where = floors[k], ids[k], f"{source}: floors[{k}] ({ids[k]!r})"
+    fb = _bounds_of(fl, where)
+    z_floor = fb[1] if fb is not None else 0.0
+    anchors, skipped = _nodes(cfg, source, [floor_id], z_floor)
     if not anchors:
         raise EspresenseConfigError(f"{source}: no enabled, stationary node on floor {floor_id!r}")
-
     rooms = _list(fl, "rooms", where)
     walls = _walls(rooms, wall_attenuation_db, where)
-    room_polys = []
-    for i, room in enumerate(rooms):
-        pts = [tuple(_numbers(p, 2, f"{where}.rooms[{i}].points[{j}]")) for j, p in enumerate(room.get("points") or [])]
-        if len(pts) > 1 and pts[0] == pts[-1]:
-            pts = pts[:-1]
-        if len(pts) >= 3:
-            room_polys.append(Room(name=str(room.get("name") or room.get("id") or f"room {i + 1}")[:128],
-                                   points=tuple(pts)))
-    if bounds is None:
-        xs = [a.x_m for a in anchors] + [c for w in walls for c in (w.x1_m, w.x2_m)]
-        ys = [a.y_m for a in anchors] + [c for w in walls for c in (w.y1_m, w.y2_m)]
-        bounds = (min(xs) - _MARGIN_M, max(xs) + _MARGIN_M, min(ys) - _MARGIN_M, max(ys) + _MARGIN_M)
+    bounds = fb[0] if fb is not None else _extent(anchors, walls)
     desc = (f"imported from ESPresense-companion {source}, floor {floor_id!r}: {len(anchors)} nodes as gateways, "
             f"{len(walls)} walls from {len(rooms)} rooms at {wall_attenuation_db:g} dB each (assumed)")
     if skipped:
         desc += f"; skipped disabled or moving nodes {skipped}"
+    return _site(site_id, str(fl.get("name") or floor_id), anchors, bounds, walls, _rooms(rooms, where, None),
+                 (), receiver_height_m, 0.0, desc, source)
+
+
+def _house(cfg, floors, ids, site_id, wall_attenuation_db, receiver_height_m, floor_attenuation_db, source):
+    """Every floor of the config: floors with their z ranges, nodes at their z, rooms and walls per floor."""
+    fls, walls, rooms = [], [], []
+    boxes = []
+    for k, (fl, fid) in enumerate(zip(floors, ids)):
+        where = f"{source}: floors[{k}] ({fid!r})"
+        fb = _bounds_of(fl, where)
+        if fb is None:
+            raise EspresenseConfigError(f"{where}: no 'bounds'; a house of several floors needs each floor's "
+                                        "height range (or import one floor with --floor)")
+        boxes.append(fb[0])
+        fls.append(Floor(id=fid, name=str(fl.get("name") or fid), z_min_m=fb[1], z_max_m=fb[2]))
+        raw = _list(fl, "rooms", where)
+        walls += [w.model_copy(update={"floor": fid}) for w in _walls(raw, wall_attenuation_db, where)]
+        rooms += _rooms(raw, where, fid)
+    order = sorted(range(len(fls)), key=lambda i: fls[i].z_min_m)
+    fls = [fls[i] for i in order]
+    anchors, skipped = _nodes(cfg, source, ids, 0.0)
+    if not anchors:
+        raise EspresenseConfigError(f"{source}: no enabled, stationary node")
+    bounds = (min(b[0] for b in boxes), max(b[1] for b in boxes), min(b[2] for b in boxes), max(b[3] for b in boxes))
+    desc = (f"imported from ESPresense-companion {source}: {len(fls)} floors ({', '.join(f.id for f in fls)}), "
+            f"{len(anchors)} nodes as gateways at their height in the house, {len(walls)} walls from "
+            f"{len(rooms)} rooms at {wall_attenuation_db:g} dB each (assumed), {floor_attenuation_db:g} dB per floor")
+    if skipped:
+        desc += f"; skipped disabled or moving nodes {skipped}"
+    return _site(site_id, str(cfg.get("name") or site_id), anchors, bounds, walls, rooms, tuple(fls),
+                 receiver_height_m, floor_attenuation_db, desc, source)
+
+
+def _site(site_id, name, anchors, bounds, walls, rooms, floors, receiver_height_m, floor_db, desc, source) -> Site:
     try:
-        return Site(site_id=site_id, name=str(fl.get("name") or floor_id), mode="gateway", anchors=tuple(anchors),
+        return Site(site_id=site_id, name=name, mode="gateway", anchors=tuple(anchors),
                     bounds=Bounds(xmin_m=bounds[0], xmax_m=bounds[1], ymin_m=bounds[2], ymax_m=bounds[3]),
-                    walls=tuple(walls), rooms=tuple(room_polys), receiver_height_m=receiver_height_m,
-                    description=desc)
+                    walls=tuple(walls), rooms=tuple(rooms), floors=floors, floor_attenuation_db=floor_db,
+                    receiver_height_m=receiver_height_m, description=desc)
     except ValueError as exc:  # pydantic ValidationError is a ValueError
         raise EspresenseConfigError(f"{source}: the imported site is invalid: {exc}") from exc
 
@@ -216,7 +275,11 @@ def main(argv: list[str] | None = None) -> int:
                     "blepos site file: nodes become anchors, room edges walls. See docs/espresense.md.")
     p.add_argument("config", type=Path, help="ESPresense-companion config.yaml")
     p.add_argument("--out", type=Path, required=True, help="site file to write (.json, .yaml or .yml)")
-    p.add_argument("--floor", help="floor id (default: the first floor)")
+    p.add_argument("--floor", help="import this floor only, as a one-floor site (default: every floor; a "
+                                   "config with one floor gives a one-floor site)")
+    p.add_argument("--floor-attenuation-db", type=float, default=0.0,
+                   help="loss per floor between a device and a node, dB, for a site of several floors "
+                        "(default %(default)s: none; ranges are 3-D distances)")
     p.add_argument("--site-id", default="espresense", help="site id for the keys (default %(default)s)")
     p.add_argument("--wall-attenuation-db", type=float, default=DEFAULT_WALL_ATTENUATION_DB,
                    help="assumed loss per wall, dB (default %(default)s; the config gives none)")
@@ -226,11 +289,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         site = site_from_config(load_config(args.config), floor=args.floor, site_id=args.site_id,
                                 wall_attenuation_db=args.wall_attenuation_db,
-                                receiver_height_m=args.receiver_height_m, source=str(args.config))
+                                receiver_height_m=args.receiver_height_m,
+                                floor_attenuation_db=args.floor_attenuation_db, source=str(args.config))
         save_site(site, args.out)
     except (EspresenseConfigError, SiteError, OSError) as exc:
         print(f"blepos import espresense: error: {exc}", file=sys.stderr)
         return 1
-    print(f"wrote {args.out}: site {site.site_id!r} (gateway mode), {len(site.anchors)} anchors "
+    floors = f"{len(site.floors)} floors, " if site.floors else ""
+    print(f"wrote {args.out}: site {site.site_id!r} (gateway mode), {floors}{len(site.anchors)} anchors "
           f"({', '.join(site.anchor_ids())}), {len(site.walls)} walls")
     return 0

@@ -1,0 +1,123 @@
+"""Sites with floors: the site model, the engine's fifth state column (the particle's height, moved between
+floors by the prediction), the floor in the pose, and the ESPresense user's flow on a simulated two-floor
+house (blepos.sim.house) from config.yaml to `blepos eval`, the commands a user runs."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from blepos import pf
+from blepos.engine import FLOOR_DWELL_S, Engine, EngineParams, Geometry
+from blepos.site import Anchor, Bounds, Floor, Room, Site, load_site, save_site
+from blepos.sim.house import HouseRadio, house_capture, house_config
+
+
+def _house(**kw) -> Site:
+    return Site(site_id="h", mode="gateway", bounds=Bounds(xmin_m=0, xmax_m=10, ymin_m=0, ymax_m=8),
+                anchors=(Anchor(id="g1", x_m=1, y_m=1, z_m=1.5), Anchor(id="g2", x_m=9, y_m=1, z_m=2.0),
+                         Anchor(id="u1", x_m=5, y_m=5, z_m=4.0)),
+                floors=(Floor(id="ground", z_min_m=0.0, z_max_m=3.0), Floor(id="up", z_min_m=3.0, z_max_m=6.0)),
+                **kw)
+
+
+def test_site_floors_are_validated_and_round_trip(tmp_path):
+    site = _house(floor_attenuation_db=8.0, rooms=(Room(name="Attic", points=((0, 0), (1, 0), (1, 1)), floor="up"),))
+    for suffix in (".json", ".yaml"):
+        save_site(site, tmp_path / f"s{suffix}")
+        assert load_site(tmp_path / f"s{suffix}") == site
+    with pytest.raises(ValueError, match="lowest first without overlap"):
+        _house().model_validate({**_house().model_dump(), "floors": [
+            {"id": "a", "z_min_m": 0, "z_max_m": 3}, {"id": "b", "z_min_m": 2, "z_max_m": 5}]})
+    with pytest.raises(ValueError, match="which the site does not have"):
+        _house(rooms=(Room(name="x", points=((0, 0), (1, 0), (1, 1)), floor="cellar"),))
+    # a site without floors is written without the new keys
+    flat = Site(site_id="f", anchors=(Anchor(id="a", x_m=0, y_m=0, z_m=1),),
+                bounds=Bounds(xmin_m=0, xmax_m=1, ymin_m=0, ymax_m=1))
+    save_site(flat, tmp_path / "f.json")
+    assert not {"floors", "floor_attenuation_db"} & json.loads((tmp_path / "f.json").read_text()).keys()
+
+
+def test_distances_use_each_particle_height():
+    """Five-column particles: the 3-D distance to each anchor from the particle's own z (by hand)."""
+    A = np.array([[0.0, 0.0, 1.0], [3.0, 4.0, 5.0]])
+    X = np.array([[[0.0, 0, 0.0, 0, 1.0], [3.0, 0, 4.0, 0, 1.0], [0.0, 0, 0.0, 0, 4.0]]])
+    d = pf.particle_distances(X, A, receiver_height_m=99.0)
+    np.testing.assert_allclose(d[0], [[0.0, math.sqrt(9 + 16 + 16)], [5.0, 4.0], [3.0, math.sqrt(9 + 16 + 1)]])
+
+
+def test_prediction_moves_particles_between_floors_at_the_dwell_rate():
+    """A particle leaves its floor with probability 1 - exp(-dt / FLOOR_DWELL_S) per prediction and lands on
+    a floor of the site (the other one, with two floors); x, y move as without floors."""
+    site = _house()
+    eng = Engine("PFL+per-anchor+relative+tuned", EngineParams.from_site(site), Geometry.of_site(site))
+    assert eng.state_dim == 5
+    rng = np.random.default_rng(1)
+    X, _ = eng.init(4, 20_000, rng)
+    assert set(np.unique(X[..., 4])) == {1.0, 4.0}  # floor + receiver height 1.0
+    X[..., 4] = 1.0
+    dt = np.array([0.0, 1.0, 10.0, 60.0])
+    Y = eng.predict_fn(X, dt, rng)
+    moved = (Y[..., 4] == 4.0).mean(axis=1)
+    want = -np.expm1(-dt / FLOOR_DWELL_S)
+    se = np.sqrt(want * (1 - want) / X.shape[1])
+    assert np.all(np.abs(moved - want) <= 4 * se + 1e-12), (moved, want)
+    assert set(np.unique(Y[..., 4])) <= {1.0, 4.0}
+    probs = eng.floor_probs(Y, np.zeros(Y.shape[:2]))
+    np.testing.assert_allclose(probs[:, 1], moved)
+
+
+def test_floor_loss_weighs_anchors_on_other_floors():
+    """With a floor loss the expected RSSI of an anchor one floor away is that much lower: a particle on the
+    wrong floor scores readings worse by the loss's square over 2 sigma^2 (one reading, no offset term)."""
+    site = _house(floor_attenuation_db=10.0)
+    params = EngineParams.from_site(site)
+    eng = Engine("PFL+per-anchor+tuned", params, Geometry.of_site(site))
+    flat = Engine("PFL+per-anchor+tuned", params, Geometry.of_site(_house()))
+    X = np.array([[[5.0, 0, 5.0, 0, 1.0], [5.0, 0, 5.0, 0, 4.0]]])
+    idx, mask = np.array([[2]]), np.array([[True]])
+    rssi = np.array([[-60.0]])
+    ll_loss = eng.loglik(idx, np.ones((1, 1)), rssi, mask)(X)
+    ll_flat = flat.loglik(idx, np.ones((1, 1)), rssi, mask)(X)
+    assert ll_loss[0, 1] == pytest.approx(ll_flat[0, 1])  # same floor as u1: no loss
+    assert ll_loss[0, 0] != pytest.approx(ll_flat[0, 0])
+
+
+def test_wall_specs_refuse_a_site_with_floors():
+    site = _house(walls=())
+    with pytest.raises(ValueError, match="2 floors"):
+        Engine("PFL+radio-map+tuned", EngineParams.from_site(site), Geometry.of_site(site))
+
+
+def _run(args, **kw):
+    return subprocess.run([sys.executable, "-m", "blepos.cli", *args], capture_output=True, text=True, **kw)
+
+
+@pytest.mark.parametrize("truth", [(5.0, 3.0, 1.0), (2.5, 5.0, 3.8)], ids=["ground", "upstairs"])
+def test_espresense_house_flow_finds_the_floor(tmp_path, truth):
+    """The issue's flow on a simulated house: import config.yaml (both floors), import the capture with the
+    truth, `blepos eval` with defaults. The poses sit on the truth's floor and the 3-D RMSE is <= 3 m (the
+    issue's bar for the real capture); a device standing still, nodes on both floors."""
+    cfg = house_config()
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(cfg))
+    lines = house_capture(cfg, {"watch:w": truth}, 120.0, np.random.default_rng(7), HouseRadio())
+    (tmp_path / "cap.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    site, rec, res = tmp_path / "site.json", tmp_path / "rec.jsonl.gz", tmp_path / "res.json"
+    r = _run(["import", "espresense", str(tmp_path / "config.yaml"), "--out", str(site)])
+    assert r.returncode == 0 and "2 floors, 8 anchors" in r.stdout, r.stdout + r.stderr
+    r = _run(["import", "espresense-capture", str(tmp_path / "cap.jsonl"), "--site", str(site), "--truth",
+              ",".join(map(str, truth)), "--out", str(rec)])
+    assert r.returncode == 0, r.stderr
+    r = _run(["eval", str(rec), "--site", str(site), "--seeds", "3", "--json", str(res)])
+    assert r.returncode == 0, r.stderr
+    out = json.loads(res.read_text())
+    v = out["variants"][out["default"]]
+    print(f"\n{truth}: RMSE {v['rmse_m_mean']:.2f} m, floor {v['floor_hit']:.0%}; baselines "
+          + ", ".join(f"{k} {b['rmse_m_mean']:.2f}" for k, b in out["baselines"].items()))
+    assert v["floor_hit"] >= 0.9 and v["rmse_m_mean"] <= 3.0, v
