@@ -143,8 +143,8 @@ def test_range_clipped_at_1000_m():
 
 def test_gateway_window_merges_gateways_per_tag():
     site = gateway_site()
-    h = make(site)
-    assert h.window_s == GATEWAY_WINDOW_S
+    assert make(site).window_s == GATEWAY_WINDOW_S == 1.0
+    h = make(site, window_s=0.25, window_expect_s=0.0)  # fixed windows
     msgs = [
         scan_msg(h, "g1", 0, 100.00, [("tagA", -70), ("tagB", -80)]),
         scan_msg(h, "g2", 0, 100.05, [("tagA", -75)]),
@@ -167,6 +167,36 @@ def test_gateway_window_merges_gateways_per_tag():
     assert_balanced(h, obs)
 
 
+def test_gateway_window_closes_once_every_recent_gateway_is_in():
+    """A tag's first window lasts window_s (nothing known yet); later windows close at the reading that
+    completes the set of gateways heard in the window_expect_s before, and a gateway silent for longer is
+    no longer waited for. Times by hand: window 1 s, expect 3 s."""
+    h = make(gateway_site(), reorder_s=0.0)
+    t = 200.0
+    msgs = [scan_msg(h, "g1", 0, t, [("tag", -70)]), scan_msg(h, "g2", 0, t + 0.3, [("tag", -71)]),
+            scan_msg(h, "g3", 0, t + 0.6, [("tag", -72)]),
+            # first window [200, 201): closed by the next reading past its end
+            scan_msg(h, "g2", 1, t + 1.1, [("tag", -73)]), scan_msg(h, "g1", 1, t + 1.2, [("tag", -74)]),
+            scan_msg(h, "g3", 1, t + 1.4, [("tag", -75)]),  # complete: closes here, at 201.4
+            scan_msg(h, "g1", 2, t + 1.5, [("tag", -76)]),  # a new window, waits for g2 and g3
+            scan_msg(h, "g2", 2, t + 1.6, [("tag", -77)]), scan_msg(h, "g3", 2, t + 1.7, [("tag", -78)]),
+            # g3 falls silent: the window opened at 202.5 still waits for it (heard 0.8 s before) and
+            # ends at 203.5; the one opened at 204.8 no longer does (3.1 s since) and closes with g2
+            scan_msg(h, "g1", 3, t + 2.5, [("tag", -79)]), scan_msg(h, "g2", 3, t + 2.6, [("tag", -80)]),
+            scan_msg(h, "g1", 4, t + 4.8, [("tag", -81)]), scan_msg(h, "g2", 4, t + 4.9, [("tag", -82)])]
+    out = []
+    for m in msgs:
+        out += h.handle([m], NOW)
+    obs, errs = split(out)
+    assert errs == []
+    assert [(o.t_s, o.anchor_ids) for o in obs] == [
+        (200.6, ("g1", "g2", "g3")), (201.4, ("g1", "g2", "g3")), (201.7, ("g1", "g2", "g3")),
+        (202.6, ("g1", "g2")), (204.9, ("g1", "g2"))]
+    more, _ = split(h.tick(math.inf))
+    assert more == []
+    assert_balanced(h, obs)
+
+
 def test_receiver_window_and_watermark_close():
     h = make(receiver_site(), window_s=0.1, reorder_s=0.0)
     out = []
@@ -183,7 +213,7 @@ def test_receiver_window_and_watermark_close():
 def test_silent_tag_is_not_held_by_a_busy_stream():
     h = make(gateway_site(), reorder_s=0.1)
     out = h.handle([scan_msg(h, "g1", 0, 50.0, [("gone", -70), ("here", -70)])], NOW)
-    for k in range(1, 10):
+    for k in range(1, 20):  # 1.9 s of data time: past the default window plus the re-order hold
         out += h.handle([scan_msg(h, "g1", k, 50.0 + 0.1 * k, [("here", -70)])], NOW)
     obs, _ = split(out)
     assert "gone" in {o.target_id for o in obs}  # closed by the watermark, no idle flush needed

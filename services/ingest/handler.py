@@ -16,8 +16,10 @@ Pipeline for each received scan (docs/architecture.md, "Processes and data flow"
 5. **aggregate** per target over a window of ``window_s`` (data time) opened
    by its first released reading; per anchor: the median RSSI, the count, and
    the range from the anchor's path-loss model. A window is emitted once the
-   watermark passes its end (so a tag that stops being heard is not held), or
-   when a later reading of the same target opens the next window;
+   watermark passes its end (so a tag that stops being heard is not held),
+   when a later reading of the same target opens the next window, or (gateway
+   mode) as soon as it holds every gateway that heard the target in the
+   ``window_expect_s`` before (so a complete epoch waits for nothing);
 6. **flush**: with no accepted scan for ``idle_flush_s`` of wall time, or on
    ``tick(inf)`` (shutdown), everything pending is released and emitted.
 
@@ -76,10 +78,12 @@ __all__ = [
 log = logging.getLogger("blepos.ingest")
 
 SERVICE = "ingest"
-GATEWAY_WINDOW_S = 0.25
-"""Default window in gateway mode: each gateway reports a tag on its own, so
-readings of one tag from several gateways are gathered over a longer window
-than the paper's 10 ms median of co-located beacons."""
+GATEWAY_WINDOW_S = 1.0
+"""Default window in gateway mode: each gateway reports a tag on its own (ESPresense
+nodes about once a second), so readings of one tag from several gateways are
+gathered for up to a second; a window closes sooner once every gateway that
+heard the tag lately is in it (``window_expect_s``)."""
+WINDOW_EXPECT_S = 3.0
 RANGE_MIN_M = 0.05
 RANGE_MAX_M = 1000.0
 RANGE_CACHE_MAX = 65_536  # (anchor, rssi) ranges kept (about 10 MB at most); cleared when full
@@ -104,9 +108,13 @@ class IngestSettings(BusSettings):
     window_s: float | None = Field(
         None, ge=0.0,
         description="aggregation window in data time, s; default by site mode: 0 in receiver mode "
-        "(one obs per scan, a beacon heard several times in it medianed), 0.25 in gateway mode "
-        "(gateways report a tag separately); 0 in gateway mode gives one obs per gateway scan",
+        "(one obs per scan, a beacon heard several times in it medianed), 1 in gateway mode "
+        "(gateways report a tag separately; see window_expect_s); 0 in gateway mode gives one obs per gateway scan",
     )
+    window_expect_s: float = Field(
+        WINDOW_EXPECT_S, ge=0.0,
+        description="gateway mode: a window closes as soon as it holds every gateway that heard its target in "
+        "this many seconds of data time before (0: every window lasts window_s)")
     reorder_s: float = Field(0.1, ge=0.0, description="hold scans this long in data time to re-order them, s")
     idle_flush_s: float = Field(
         0.5, gt=0.0, description="wall clock: flush everything pending when no scan was accepted for this long, s"
@@ -135,9 +143,10 @@ class IngestSettings(BusSettings):
         None, description="also read ESPresense gateways from this MQTT broker, mqtt://[user:pass@]host[:port] "
         "or mqtts://... (needs the 'mqtt' extra and a gateway-mode site); null: Zenoh scans only",
     )
-    espresense_reference: Literal["rssi@1m", "none"] = Field(
+    espresense_reference: Literal["rssi@1m", "distance", "none"] = Field(
         "rssi@1m", description="ESPresense readings: refer each RSSI to the node's own rssi@1m calibration of "
-        "that device (rssi - rssi@1m + the site's path loss at 1 m), or take it as sent (none)")
+        "that device (rssi - rssi@1m + the site's path loss at 1 m), use the node's distance (as the RSSI the "
+        "site's path loss gives there), or take the RSSI as sent (none); docs/espresense.md")
     mqtt_base_topic: str = Field(
         espresense.DEFAULT_BASE, description="ESPresense topic base: messages on {base}/{device_id}/{node_id}"
     )
@@ -246,6 +255,9 @@ class IngestHandler:
         self.mode: Literal["receiver", "gateway"] = site.mode
         self.window_s = float(s.window_s if s.window_s is not None else
                               (0.0 if self.mode == "receiver" else GATEWAY_WINDOW_S))
+        # gateway windows gather different gateways and can be complete; a receiver window gathers
+        # repeats of one phone's scans, for their median
+        self._expect_s = s.window_expect_s if self.mode == "gateway" else 0.0
         self.anchors = frozenset(site.anchor_ids())
         self.site_ids = frozenset({site.site_id, keys.site})
         self.targets = frozenset(s.targets) if s.targets is not None else None
@@ -267,6 +279,7 @@ class IngestHandler:
         self._windows: dict[str, _Window] = {}
         self._window_ends: list[tuple[float, int, str]] = []  # (t_end, window id, target); stale ones skipped
         self._last_emitted: OrderedDict[str, float] = OrderedDict()  # LRU by target: t_s of its last obs
+        self._heard: OrderedDict[str, dict[str, float]] = OrderedDict()  # LRU by target: anchor -> t_s last heard
 
         self.scans_received = 0
         self.scans_accepted = 0
@@ -385,10 +398,8 @@ class IngestHandler:
         seq = self._mqtt_seq.get(r.node_id, 0)
         if r.node_id in self.anchors:  # bounded: unknown nodes are rejected, their counter never kept
             self._mqtt_seq[r.node_id] = seq + 1
-        ref = None
-        if self.settings.espresense_reference == "rssi@1m" and r.node_id in self.anchors:
-            ref = espresense.reference_at_1m(self.site.pathloss_for(r.node_id))
-        scan = espresense.to_scan(r, t_s=max(float(inc.t_recv_s), 0.0), seq=seq, ref_1m_dbm=ref)
+        reference = self.settings.espresense_reference if r.node_id in self.anchors else "none"
+        scan = espresense.site_scan(r, max(float(inc.t_recv_s), 0.0), seq, self.site, reference)
         return scan, (), self.keys.scan(r.node_id)
 
     def _scan_problem(self, scan: ScanReport, key: str, now_s: float) -> tuple[str, str] | None:
@@ -485,6 +496,7 @@ class IngestHandler:
         # data time restarts: a replay after a pause is windowed and re-ordered afresh
         self._max_t_seen = -math.inf
         self._last_emitted.clear()
+        self._heard.clear()
         self._last_input_s = None
         return out
 
@@ -531,11 +543,30 @@ class IngestHandler:
             heapq.heappush(self._window_ends, (w.t_end, w.wid, target))
         w.add(t_s, source, items)
         self._pending_windows += len(items)
+        if self._complete(target, w):
+            out += self._close(target)
         return out
+
+    def _complete(self, target: str, w: _Window) -> bool:
+        """Whether the window holds every anchor that heard ``target`` within window_expect_s before it."""
+        expect = self._expect_s
+        heard = self._heard.get(target)
+        if expect <= 0.0 or not heard:
+            return False
+        since = w.t_open - expect
+        expected = [a for a, t in heard.items() if t >= since]
+        return bool(expected) and all(a in w.rssi for a in expected)
 
     def _close(self, target: str) -> list[Outgoing]:
         w = self._windows.pop(target)
         self._pending_windows -= w.n
+        if self._expect_s > 0.0:
+            heard = self._heard.setdefault(target, {})
+            for a in w.rssi:
+                heard[a] = w.t_last
+            self._heard.move_to_end(target)
+            while len(self._heard) > self.settings.max_sources:
+                self._heard.popitem(last=False)
         return self._emit(target, w)
 
     def _ranges(self, anchors: list[str], rssi_dbm: list[float]) -> list[float]:
