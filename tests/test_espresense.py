@@ -66,7 +66,7 @@ def test_message_to_scan():
     payload = (b'{"mac":"58b1294494d3","id":"watch:darrell","name":"Darrell\'s Watch","idType":250,'
                b'"rssi@1m":-69,"rssi":-68,"raw":0.93,"distance":0.85,"int":628}')
     r = espresense.parse_message(topic, payload)
-    assert r == ("kitchen", "watch:darrell", -68.0, -69.0)
+    assert r == ("kitchen", "watch:darrell", -68.0, -69.0, 0.85)
     scan = espresense.to_scan(r, t_s=1700000000.5, seq=3)
     assert (scan.source_id, scan.kind, scan.t_s, scan.seq) == ("kitchen", "gateway", 1700000000.5, 3)
     assert [(x.id, x.rssi_dbm) for x in scan.readings] == [("watch:darrell", -68.0)]
@@ -79,8 +79,13 @@ def test_message_to_scan():
     scan = espresense.to_scan(r, t_s=1700000000.5, seq=3, ref_1m_dbm=ref)
     assert scan.readings[0].rssi_dbm == pytest.approx(-59.2227, abs=1e-4)
     # no rssi@1m (or a broken one): the reading as sent
-    bare = espresense.parse_message(topic, b'{"rssi":-68,"rssi@1m":"x"}')
+    bare = espresense.parse_message(topic, b'{"rssi":-68,"rssi@1m":"x","distance":-1}')
     assert bare.rssi_1m_dbm is None and espresense.to_scan(bare, 0.0, 0, ref_1m_dbm=ref).readings[0].rssi_dbm == -68
+    # the node's distance as the measurement: Table I's mean RSSI at 0.85 m,
+    # -64.53 - 17.2 log10(0.85 / 1.78) = -59.0088 dBm (by hand); no (or a broken) distance: as sent
+    scan = espresense.to_scan(r, 0.0, 0, pathloss=PathLossParams())
+    assert scan.readings[0].rssi_dbm == pytest.approx(-59.0088, abs=1e-4)
+    assert bare.distance_m is None and espresense.to_scan(bare, 0.0, 0, pathloss=PathLossParams()).readings[0].rssi_dbm == -68
 
 
 @pytest.mark.parametrize("topic, payload, reason", [

@@ -25,7 +25,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "tail": ("blepos.replay", "tail_main", "print live messages: `blepos tail pose|obs|los|errors|model|alive`"),
     "sim": ("blepos.sim.scenario", "main", "simulate the ICRA 2018 office set-up: `blepos sim --out DIR [--seed S]`"),
     "import": ("blepos.datasets.cli", "main", "convert a public data set: `blepos import kolakowski DIR --out OUT`"),
-    "experiment": ("blepos.experiments", "main", "reproduce a study: `blepos experiment paper|kolakowski [--out DIR]`"),
+    "experiment": ("blepos.experiments", "main", "reproduce a study: `blepos experiment paper|kolakowski|espresense [--out DIR]`"),
     "credentials": ("blepos.security", "main", "access control: a password per role, the router's ACL config: "
                     "`blepos credentials --out DIR`"),
     "bench": ("blepos.bench", "main", "benchmarks: `blepos bench core` (and more, see --help)"),

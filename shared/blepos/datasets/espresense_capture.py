@@ -115,8 +115,7 @@ def convert_capture(capture: Path, site, out: Path, *, truth_xyz=None, base: str
             if r.node_id not in anchors:
                 res.reject("unknown_anchor", lineno, f"node {r.node_id!r} is not an anchor of site {site.site_id!r}")
                 continue
-            ref = espresense.reference_at_1m(site.pathloss_for(r.node_id)) if reference == "rssi@1m" else None
-            scans.append(espresense.to_scan(r, t_s, seq[r.node_id], site.site_id, ref_1m_dbm=ref))
+            scans.append(espresense.site_scan(r, t_s, seq[r.node_id], site, reference, site.site_id))
             seq[r.node_id] += 1
             res.devices[r.device_id] += 1
             fl = first_last.setdefault(r.device_id, [t_s, t_s])
@@ -137,6 +136,8 @@ def convert_capture(capture: Path, site, out: Path, *, truth_xyz=None, base: str
 
 def main(argv: list[str] | None = None) -> int:
     """``blepos import espresense-capture CAPTURE --site SITE --out REC [--truth X,Y,Z]``."""
+    from blepos.services.ingest import espresense
+
     p = argparse.ArgumentParser(
         prog="blepos import espresense-capture",
         description="Convert a captured ESPresense MQTT stream (JSON lines of `mosquitto_sub -v -F %j`) into a "
@@ -148,9 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--truth", help="x,y[,z] in m: a static truth pose of each device (it stood still)")
     p.add_argument("--device", help="keep only this device id (default: every device)")
     p.add_argument("--base-topic", default=None, help="the nodes' MQTT base topic (default espresense/devices)")
-    p.add_argument("--reference", choices=["rssi@1m", "none"], default="rssi@1m",
-                   help="refer each RSSI to the node's rssi@1m calibration, as ingest does by default "
-                        "(default %(default)s)")
+    p.add_argument("--reference", choices=espresense.REFERENCES, default="rssi@1m",
+                   help="refer each RSSI to the node's rssi@1m calibration, use the node's distance, or take the "
+                        "RSSI as sent: as ingest's --espresense-reference (default %(default)s)")
     args = p.parse_args(argv)
     truth = None
     if args.truth:

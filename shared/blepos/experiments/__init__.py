@@ -15,6 +15,8 @@ EXPERIMENTS: dict[str, tuple[str, str, str]] = {
               "the ICRA 2018 experiment on simulated data: Table II, ROC, figures"),
     "kolakowski": ("blepos.experiments.kolakowski", "main",
                    "the Kolakowski 2021 flat: four filters vs multilateration and nearest-anchor"),
+    "espresense": ("blepos.experiments.espresense", "main",
+                   "ESPresense readings on a simulated two-floor house: rssi@1m, the nodes' distance or raw RSSI"),
 }
 
 
