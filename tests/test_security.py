@@ -4,9 +4,9 @@
 router.json5 (user/password against credentials.txt, default deny, one
 policy per role) and every service with its own client config. Checked:
 - the pipeline works under the ACL: a gateway's scans become poses that a
-  dashboard receives;
-- what a role may not do is not delivered: a gateway forging obs/**, a
-  dashboard publishing scan/**, a gateway subscribing pose/**;
+  dashboard and the Home Assistant bridge receive;
+- what a role may not do is not delivered: a gateway or the bridge forging
+  obs/**, a dashboard publishing scan/**, a gateway subscribing pose/**;
 - a wrong password, or none, cannot connect at all.
 """
 
@@ -91,14 +91,16 @@ def test_acl_lets_the_pipeline_work_and_blocks_the_rest(tmp_path):
 
         with _session(endpoint, sec["client-ops"]) as ops, \
                 _session(endpoint, sec["client-dashboard"]) as dash, \
-                _session(endpoint, sec["client-gateway"]) as gw:
+                _session(endpoint, sec["client-gateway"]) as gw, \
+                _session(endpoint, sec["client-homeassistant"]) as ha:
             for name, p in procs.items():
                 wait_alive(ops, keys, name, proc=p)
-            seen_obs, dash_poses, gw_poses = [], [], []
+            seen_obs, dash_poses, gw_poses, ha_poses = [], [], [], []
             ops.declare_subscriber(keys.obs_all(), lambda s: seen_obs.extend(
                 messages(Observations, str(s.key_expr), s.payload.to_bytes())))
             dash.declare_subscriber(keys.pose_all(), lambda s: dash_poses.append(s.payload.to_bytes()))
             gw.declare_subscriber(keys.pose_all(), lambda s: gw_poses.append(s.payload.to_bytes()))
+            ha.declare_subscriber(keys.pose_all(), lambda s: ha_poses.append(s.payload.to_bytes()))
             time.sleep(0.5)  # the subscriptions reach the router
 
             # forbidden: a gateway forging an obs, a dashboard publishing a scan
@@ -106,6 +108,7 @@ def test_acl_lets_the_pipeline_work_and_blocks_the_rest(tmp_path):
                 anchor_id="a1", rssi_dbm=-60.0, count=1, range_m=2.0),))
             gw.put(forged.key_expr(keys), codec.encode(forged))
             gw.put(keys.bundle("obs", "gw"), codec.encode(Bundle(items=(("forged", codec.encode(forged)),))))
+            ha.put(forged.key_expr(keys), codec.encode(forged))  # the Home Assistant bridge only reads poses
             sneaky = ScanReport(source_id="a1", kind="gateway", t_s=rec.scans[0].t_s, seq=10**9,
                                 readings=(ScanReading(id="intruder", rssi_dbm=-60.0),))
             dash.put(sneaky.key_expr(keys), codec.encode(sneaky))
@@ -131,6 +134,7 @@ def test_acl_lets_the_pipeline_work_and_blocks_the_rest(tmp_path):
         assert loc["classifiers"] == 1, loc
         assert any(p.classifier_version != "unclassified" for p in poses)
         assert gw_poses == []  # a gateway may not subscribe pose/**
+        assert len(ha_poses) >= 50  # the Home Assistant bridge may
         assert stats["scans_received"] == len(rec.scans)  # the dashboard's scan never reached ingest
         assert all(p.poll() is None for p in procs.values()), {n: service_output(p) for n, p in procs.items()}
     finally:

@@ -4,19 +4,20 @@ One Zenoh router enforces it (Zenoh 1.x access control with user/password
 authentication; a client with a wrong or no password cannot even connect).
 Every role below is a Zenoh user; everything not allowed is denied:
 
-==========  =============================================================
-role        may
-==========  =============================================================
-gateway     put ``scan/**`` (phones, robots, BLE gateways)
-ingest      subscribe ``scan/**``; put ``obs/**``, ``errors/ingest``
-classifier  subscribe ``obs/**``, ``calib/**``; put ``los/**``,
-            ``model/**``, ``errors/classifier``; answer ``model/**``
-localizer   subscribe ``los/**``, ``obs/**``, ``model/**``; put
-            ``pose/**``, ``health/**``, ``errors/localizer``; ask ``model/**``
-dashboard   subscribe ``pose/**``, ``model/**``, ``errors/**``, ``health/**``; read the
-            liveliness tokens and the services' ``stats``
-ops         subscribe and ask everything, publish nothing (`blepos tail`)
-==========  =============================================================
+=============  ==========================================================
+role           may
+=============  ==========================================================
+gateway        put ``scan/**`` (phones, robots, BLE gateways)
+ingest         subscribe ``scan/**``; put ``obs/**``, ``errors/ingest``
+classifier     subscribe ``obs/**``, ``calib/**``; put ``los/**``,
+               ``model/**``, ``errors/classifier``; answer ``model/**``
+localizer      subscribe ``los/**``, ``obs/**``, ``model/**``; put
+               ``pose/**``, ``health/**``, ``errors/localizer``; ask ``model/**``
+dashboard      subscribe ``pose/**``, ``model/**``, ``errors/**``, ``health/**``;
+               read the liveliness tokens and the services' ``stats``
+homeassistant  subscribe ``pose/**``; put ``errors/homeassistant`` (the MQTT bridge)
+ops            subscribe and ask everything, publish nothing (`blepos tail`)
+=============  ==========================================================
 
 Each service also holds its liveliness token ``alive/{service}/*`` and
 answers ``stats/{service}/*``; localizers watch each other's tokens (to
@@ -40,7 +41,7 @@ from pathlib import Path
 
 __all__ = ["ROLES", "acl_rules", "main", "router_config", "write_credentials"]
 
-ROLES = ("gateway", "ingest", "classifier", "localizer", "dashboard", "ops")
+ROLES = ("gateway", "ingest", "classifier", "localizer", "dashboard", "homeassistant", "ops")
 
 # messages a client sends (ingress at the router) and receives (egress)
 _SUB = "declare_subscriber"
@@ -95,6 +96,8 @@ def _role_rules(role: str, prefix: str) -> list[dict]:
     if role == "dashboard":
         return [*subscribe("pose/**", "model/**", "errors/**", "health/**"), *ask("model/**", "stats/**"),
                 *watch_alive("alive/**"), *alive("dashboard")]
+    if role == "homeassistant":
+        return [*subscribe("pose/**"), *publish("errors/homeassistant"), *alive("homeassistant")]
     if role == "ops":
         return [*subscribe("**"), *ask("**"), *watch_alive("alive/**")]
     raise ValueError(f"unknown role {role!r}; roles: {', '.join(ROLES)}")
