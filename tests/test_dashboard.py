@@ -325,7 +325,9 @@ def test_dashboard_refuses_a_taken_port(router):  # noqa: F811 - fixture
 
 @pytest.mark.integration
 def test_map_draws_the_sites_rooms_in_chromium(router, tmp_path):  # noqa: F811 - fixture
-    """A site with rooms (the ESPresense fixture's three): the page draws each as a named polygon."""
+    """A site with rooms and floors (the ESPresense fixture: three rooms on the ground floor, one upstairs):
+    the page draws each room as a named polygon and shows one floor plan at a time: the other floor's rooms
+    hidden, its nodes and targets faded, a target's room and floor in the table."""
     require_tool("chromium", CHROMIUM)
     from playwright.sync_api import sync_playwright
 
@@ -349,10 +351,29 @@ def test_map_draws_the_sites_rooms_in_chromium(router, tmp_path):  # noqa: F811 
                 page.wait_for_function("() => window.bleposDashboard.site !== null", timeout=30_000)
                 rooms = page.evaluate("() => [...document.querySelectorAll('#layer-rooms polygon')]"
                                       ".map(p => [p.querySelector('title').textContent, p.getAttribute('points')])")
+                shown = ("() => ({rooms: [...document.querySelectorAll('#layer-rooms polygon')].filter("
+                         "p => getComputedStyle(p).display !== 'none').map(p => p.querySelector('title').textContent),"
+                         " faded: [...document.querySelectorAll('#layer-anchors g.other-floor')].map(g => g.dataset.anchor),"
+                         " targets: [...document.querySelectorAll('#layer-targets g.other-floor')].map(g => g.dataset.target),"
+                         " where: [...document.querySelectorAll('#targets td.where')].map(td => td.textContent)})")
+                options = page.evaluate("() => [...document.querySelectorAll('#floor option')].map(o => o.value)")
+                pose = _pose("watch:ann", 5.0, 5.0, 5.0).model_copy(update={"floor": "upstairs", "room": "Bedroom"})
+                session.put(pose.key_expr(Keys(site.site_id)), codec.encode(pose), encoding=codec.ENCODING_MSGPACK)
+                page.wait_for_function("() => document.querySelectorAll('#targets td.where').length > 0",
+                                       timeout=30_000)
+                ground = page.evaluate(shown)
+                page.select_option("#floor", "upstairs")
+                upstairs = page.evaluate(shown)
             finally:
                 ctx.close()
     finally:
         stop_service(dash)
+    assert options == ["ground", "upstairs"]
+    assert ground["rooms"] == ["Kitchen", "Hall", "Living Room"] and ground["faded"] == ["bedroom"]
+    assert ground["targets"] == ["watch:ann"] and ground["where"] == ["Bedroom, upstairs"]
+    # the hall node is at z = 2.0 m, on the ground floor (upstairs starts at 2.7 m)
+    assert upstairs["rooms"] == ["Bedroom"] and upstairs["targets"] == []
+    assert sorted(upstairs["faded"]) == ["hall", "kitchen", "living_room", "porch"]
     assert [name for name, _ in rooms] == [r.name for r in site.rooms]
     for (_, pts), r in zip(rooms, site.rooms):
         assert [tuple(map(float, p.split(","))) for p in pts.split()] == list(r.points)

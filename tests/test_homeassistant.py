@@ -94,7 +94,8 @@ def test_service_publishes_discovery_and_states_to_a_real_broker(router, tmp_pat
         with zenoh.open(client_config(router)) as session:
             wait_alive(session, keys, "homeassistant", proc=proc)
             for k, (x, y) in enumerate(((2.0, 2.0), (2.0, 6.0))):
-                p = _pose("watch:darrell", 100.0 + k, x, y).model_copy(update={"room": site.room_at(x, y)})
+                p = _pose("watch:darrell", 100.0 + k, x, y).model_copy(
+                    update={"room": site.room_at(x, y, "ground"), "floor": "ground"})
                 session.put(p.key_expr(keys), codec.encode(p), encoding=codec.ENCODING_MSGPACK)
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline:
@@ -131,4 +132,4 @@ def test_service_publishes_discovery_and_states_to_a_real_broker(router, tmp_pat
     rooms = [p.decode() for p, _ in got.get(f"{base}/room", [])]
     assert rooms[-2:] == ["Kitchen", "Hall"], got
     attrs = json.loads(got[f"{base}/attributes"][-1][0])
-    assert (attrs["x"], attrs["y"], attrs["room"]) == (2.0, 6.0, "Hall")
+    assert (attrs["x"], attrs["y"], attrs["room"], attrs["floor"]) == (2.0, 6.0, "Hall", "ground")

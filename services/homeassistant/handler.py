@@ -7,7 +7,7 @@ MQTT discovery, ``{prefix}/{component}/{object_id}/config``):
   room the pose falls in (Home Assistant shows a state other than ``home`` /
   ``not_home`` as that zone's name), ``home`` inside the site but in no room,
   ``not_home`` outside its bounds; its attributes (``json_attributes_topic``)
-  carry x, y, z, the room, the 2-sigma accuracy and the time;
+  carry x, y, z, the floor, the room, the 2-sigma accuracy and the time;
 - a ``sensor`` with the room name (``none`` outside every room).
 
 Then on every pose (at most one per ``min_interval_s`` of data time per
@@ -111,7 +111,8 @@ class HomeAssistantHandler:
         base = self._base(t)
         self._send(f"{base}/state", state, False)
         self._send(f"{base}/attributes", {"x": round(pose.x_m, 3), "y": round(pose.y_m, 3),
-                                          "z": None if pose.z_m is None else round(pose.z_m, 3), "room": room,
+                                          "z": None if pose.z_m is None else round(pose.z_m, 3),
+                                          "floor": pose.floor, "room": room,
                                           "gps_accuracy": round(2.0 * math.sqrt(max(a + d, 0.0) / 2.0), 3),
                                           "t_s": pose.t_s, "site": self.site.site_id}, False)
         self._send(f"{base}/room", room or "none", False)

@@ -7,7 +7,7 @@ const SVG_NS = "http://www.w3.org/2000/svg";
 const STALE_S = 10;  // a target without a pose for this long is drawn faded
 
 const S = (window.bleposDashboard = {
-  site: null, targets: {}, health: null, model: null, events: 0, connected: false, lastRender: 0,
+  site: null, targets: {}, health: null, model: null, events: 0, connected: false, lastRender: 0, floor: null,
 });
 
 function el(name, attrs, parent) {
@@ -35,8 +35,38 @@ function anchorXY(id) {
   return a ? [a.x_m, a.y_m] : null;
 }
 
+function floorOfZ(z) {
+  // the floor holding a height (as blepos.site.Site.floor_index): the last one starting at or below it
+  const fl = S.site.floors || [];
+  let k = 0;
+  for (let i = 1; i < fl.length; i++) if (z >= fl[i].z_min_m) k = i;
+  return fl.length ? fl[k].id : null;
+}
+
+function showFloor(id) {
+  // a site with floors shows one floor plan at a time: its rooms, walls and anchors; the rest is hidden
+  // (rooms, walls) or faded (anchors, targets)
+  S.floor = id;
+  for (const e of document.querySelectorAll("[data-floor]")) e.classList.toggle("other-floor", e.dataset.floor !== id);
+}
+
+function floorPicker(site) {
+  const pick = document.getElementById("floor");
+  pick.replaceChildren();
+  const floors = site.floors || [];
+  pick.hidden = floors.length < 2;
+  for (const f of floors) {
+    const o = document.createElement("option");
+    o.value = f.id;
+    o.textContent = f.name || f.id;
+    pick.appendChild(o);
+  }
+  pick.onchange = () => showFloor(pick.value);
+}
+
 function drawSite(site) {
   S.site = site;
+  floorPicker(site);
   document.getElementById("site-name").textContent = `${site.name || site.site_id} (${site.mode} mode)`;
   const b = site.bounds;
   const pad = 0.05 * Math.max(b.xmax_m - b.xmin_m, b.ymax_m - b.ymin_m) + 0.5;
@@ -50,26 +80,33 @@ function drawSite(site) {
   gr.replaceChildren();
   for (const r of site.rooms || []) {
     const poly = el("polygon", { class: "room", points: r.points.map((p) => p.join(",")).join(" ") }, gr);
+    if (r.floor) poly.dataset.floor = r.floor;
     el("title", {}, poly).textContent = r.name;
     const cx = r.points.reduce((s, p) => s + p[0], 0) / r.points.length;
     const cy = r.points.reduce((s, p) => s + p[1], 0) / r.points.length;
-    label(r.name, cx, cy, gr).classList.add("room-label");
+    const t = label(r.name, cx, cy, gr);
+    t.classList.add("room-label");
+    if (r.floor) t.dataset.floor = r.floor;
   }
   const gw = document.getElementById("layer-walls");
   gw.replaceChildren();
   for (const w of site.walls) {
     const line = el("line", { class: "wall", x1: w.x1_m, y1: w.y1_m, x2: w.x2_m, y2: w.y2_m }, gw);
+    if (w.floor) line.dataset.floor = w.floor;
     el("title", {}, line).textContent = `${w.kind || "wall"}: ${w.attenuation_db} dB`;
   }
   const ga = document.getElementById("layer-anchors");
   ga.replaceChildren();
   for (const a of site.anchors) {
     const g = el("g", { class: "anchor", "data-anchor": a.id }, ga);
+    const f = floorOfZ(a.z_m);
+    if (f) g.dataset.floor = f;
     el("circle", { class: "ring", cx: a.x_m, cy: a.y_m, r: 0.3 }, g);
     el("circle", { class: "core", cx: a.x_m, cy: a.y_m, r: 0.12 }, g);
     el("title", {}, g).textContent = `${a.id} (${a.role}) at ${a.x_m}, ${a.y_m}, ${a.z_m} m`;
     label(a.id, a.x_m + 0.18, a.y_m + 0.18, g);
   }
+  if ((site.floors || []).length > 1) showFloor(site.floors[0].id);
 }
 
 function targetGroup(id) {
@@ -95,6 +132,8 @@ function render() {
     const g = targetGroup(id);
     const age = t.age_s + (now - t.seen_s);
     g.classList.toggle("stale", age > STALE_S);
+    if (t.floor) g.dataset.floor = t.floor;
+    g.classList.toggle("other-floor", Boolean(S.floor && t.floor && t.floor !== S.floor));
     g.querySelector(".trail").setAttribute("points", t.trail.map((p) => p.join(",")).join(" "));
     const e = t.ellipse;
     const ell = g.querySelector(".ellipse");
@@ -155,6 +194,7 @@ function renderTables(now) {
     tr.dataset.target = id;
     cell(tr, id);
     cell(tr, `${t.x_m.toFixed(2)}, ${t.y_m.toFixed(2)}`);
+    cell(tr, [t.room, t.floor].filter(Boolean).join(", ") || "-", "where");
     cell(tr, t.ellipse.a_m.toFixed(2));
     cell(tr, t.n_eff.toFixed(0));
     cell(tr, t.anchors_nlos.join(", ") || "-", "nlos");
