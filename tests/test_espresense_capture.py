@@ -89,13 +89,15 @@ def test_capture_becomes_a_recording_and_counts_every_bad_line(files, tmp_path, 
     assert np.allclose(rec.truth_at("watch:darrell", rec.scans[0].t_s + 0.05), [2.0, 3.0])
 
 
-def test_live_mqtt_path_and_capture_give_the_same_readings(files, tmp_path):
+@pytest.mark.parametrize("reference", espresense.REFERENCES)
+def test_live_mqtt_path_and_capture_give_the_same_readings(files, tmp_path, reference):
     site, site_path, cap = files
     out = tmp_path / "rec.jsonl.gz"
-    assert datasets_cli.main(["espresense-capture", str(cap), "--site", str(site_path), "--out", str(out)]) == 0
+    assert datasets_cli.main(["espresense-capture", str(cap), "--site", str(site_path), "--out", str(out),
+                              "--reference", reference]) == 0
     keys = Keys(site.site_id)
     offline, _ = ingest_offline(read_recording(out), site, keys)
-    live = IngestHandler(site, keys, IngestSettings(max_future_s=None))
+    live = IngestHandler(site, keys, IngestSettings(max_future_s=None, espresense_reference=reference))
     outs = []
     for _, t, topic, payload, _ in _lines():  # what the MQTT input hands ingest, at the capture's times
         outs += live.handle([Incoming(topic, payload, espresense.ENCODING, t)], t)
