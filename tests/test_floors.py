@@ -1,6 +1,7 @@
 """Sites with floors: the site model, the engine's fifth state column (the particle's height, moved between
 floors by the prediction), the floor in the pose, and the ESPresense user's flow on a simulated two-floor
-house (blepos.sim.house) from config.yaml to `blepos eval`, the commands a user runs."""
+house (blepos.sim.house): from config.yaml to `blepos eval`, the commands a user runs, and live through a
+real mosquitto, ingest and localizer."""
 
 from __future__ import annotations
 
@@ -8,12 +9,19 @@ import json
 import math
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 import yaml
+import zenoh
+from tool_helpers import start_mosquitto
+from zenoh_helpers import BusRecorder, client_config, free_port, service_output, start_cli, stop_service
+from zenoh_helpers import router, wait_alive, wait_for  # noqa: F401 - router: fixture
 
 from blepos import pf
+from blepos.datasets.espresense_capture import parse_tst
+from blepos.keys import Keys
 from blepos.engine import FLOOR_DWELL_S, Engine, EngineParams, Geometry
 from blepos.site import Anchor, Bounds, Floor, Room, Site, load_site, save_site
 from blepos.sim.house import HouseRadio, house_capture, house_config
@@ -121,3 +129,58 @@ def test_espresense_house_flow_finds_the_floor(tmp_path, truth):
     print(f"\n{truth}: RMSE {v['rmse_m_mean']:.2f} m, floor {v['floor_hit']:.0%}; baselines "
           + ", ".join(f"{k} {b['rmse_m_mean']:.2f}" for k, b in out["baselines"].items()))
     assert v["floor_hit"] >= 0.9 and v["rmse_m_mean"] <= 3.0, v
+
+
+@pytest.mark.integration
+def test_live_services_name_the_floor_of_each_device(router, tmp_path):  # noqa: F811 - fixture
+    """The simulated house's MQTT messages, two devices (one a floor) published to a real mosquitto
+    at 5x their pace; `blepos ingest --mqtt-url` and `blepos localizer` as processes on a real Zenoh
+    router; every device's last poses name its floor and the room of that floor holding them."""
+    import paho.mqtt.client as mqtt  # the 'mqtt' extra
+
+    cfg = house_config()
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(cfg))
+    site_path = tmp_path / "site.json"
+    assert _run(["import", "espresense", str(tmp_path / "config.yaml"), "--out", str(site_path)]).returncode == 0
+    site = load_site(site_path)
+    keys = Keys(site.site_id)
+    truth = {"watch:down": (7.0, 4.0, 1.0), "watch:up": (2.5, 5.0, 3.8)}
+    lines = house_capture(cfg, truth, 40.0, np.random.default_rng(3), HouseRadio())
+    t_first = parse_tst(lines[0]["tst"])
+    port = free_port()
+    broker = start_mosquitto(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n", port, tmp_path)
+    procs = []
+    try:
+        common = ["--site", str(site_path), "--connect", router, "--log-format", "text", "--stats-interval-s", "0"]
+        procs.append(start_cli(["ingest", *common, "--mqtt-url", f"mqtt://127.0.0.1:{port}"], name="ingest"))
+        procs.append(start_cli(["localizer", *common], name="localizer"))
+        with zenoh.open(client_config(router)) as session:
+            bus = BusRecorder(session, keys)
+            for name, p in zip(("ingest", "localizer"), procs):
+                wait_alive(session, keys, name, proc=p)
+            pub = mqtt.Client(callback_api_version=mqtt.CallbackAPIVersion.VERSION2, client_id="house")
+            pub.connect("127.0.0.1", port)
+            pub.loop_start()
+            try:
+                start = time.monotonic()
+                for x in lines:  # the capture's pacing, 5x faster
+                    time.sleep(max(0.0, (parse_tst(x["tst"]) - t_first) / 5.0 - (time.monotonic() - start)))
+                    pub.publish(x["topic"], x["payload"], qos=1).wait_for_publish(10)
+            finally:
+                pub.disconnect()
+                pub.loop_stop()
+            assert wait_for(lambda: {p.target_id for p in bus.poses()} == set(truth), 30), \
+                service_output(procs[0])[-2000:] + service_output(procs[1])[-2000:]
+            time.sleep(2.0)
+            poses = bus.poses()
+            bus.close()
+    finally:
+        for p in procs:
+            stop_service(p)
+        stop_service(broker)
+    for dev, (x, y, z) in truth.items():
+        last = [p for p in poses if p.target_id == dev][-10:]
+        want = site.floors[int(site.floor_index(z))].id
+        assert [p.floor for p in last] == [want] * len(last), (dev, [(p.floor, p.x_m, p.y_m) for p in last])
+        assert all(p.room == site.room_at(p.x_m, p.y_m, want) for p in last)
+        assert all(p.z_m == pytest.approx(site.target_heights()[int(site.floor_index(z))]) for p in last)
