@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from blepos.gpc import GPClassifier
-from blepos.surface import DecisionSurface, Grid, interp_curves
+from blepos.surface import DecisionSurface, Grid, interp_curves, interp_rows
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +68,21 @@ def test_float32_interpolation_agrees_and_clamps_at_the_last_node(rng):
     assert p32.dtype == np.float32
     np.testing.assert_allclose(p32, p64, atol=2e-5)
     np.testing.assert_allclose(p32[:, :2, :], 0.25, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_rows_of_one_table_give_the_curves_interpolation_bit_for_bit(fitted, rng, dtype):
+    """A run's readings sliced once into a table of distinct RSSI levels (the paper experiment's
+    -C filters): picking each epoch's rows gives exactly the numbers of slicing per epoch."""
+    _, surf = fitted
+    T, N, K = 2, 60, 5
+    levels = np.arange(-105.0, -40.0)  # whole dBm, as BLE reports
+    rows = rng.integers(0, len(levels), (T, K))
+    d = rng.uniform(-1.0, 35.0, (T, N, K)).astype(dtype)
+    p = interp_rows(surf.slice_at(levels).astype(dtype), surf.distance_grid, rows, d)
+    per_epoch = surf.slice_at(levels[rows].ravel()).reshape(T, K, -1).astype(dtype)
+    assert p.dtype == dtype
+    np.testing.assert_array_equal(p, interp_curves(per_epoch, surf.distance_grid, d))
 
 
 @settings(max_examples=50, deadline=None)

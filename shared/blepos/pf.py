@@ -495,10 +495,13 @@ def log_likelihood(
             raise ValueError(
                 "cfg.use_classifier is True: p_los_particles (T, N, K) is required"
             )
-        p_c = np.broadcast_to(np.asarray(p_los_particles, dtype=dtype), (T, N, K))
+        p_c = np.asarray(p_los_particles, dtype=dtype)
+        if p_c.shape != (T, N, K):  # only when needed: broadcast_to's overhead is that of two ufunc passes
+            p_c = np.broadcast_to(p_c, (T, N, K))
         # eq. 4: accept the reading only if the classifier finds it LOS enough
         # (NaN probabilities compare False, i.e. are treated as rejected).
-        rejected = np.logical_not(np.greater(p_c, cfg.p_los))
+        rejected = np.greater(p_c, cfg.p_los)
+        np.logical_not(rejected, out=rejected)
         # eq. 3: joint weight p(c | z, x) p(z | x) of an accepted reading
         # (log of p_c where accepted, in place; rejected slots get log p_rand).
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -11,6 +11,8 @@ fixed per reading and only the particle-anchor distance varies. So the
 classifier sends, per reading, the *slice* of the surface at that RSSI (a
 vector over the distance grid, :meth:`DecisionSurface.slice_at`) and the
 filter interpolates it at each particle's distance (:func:`interp_curves`).
+An offline run can slice all its readings' curves at once into a table and
+let each epoch pick its rows (:func:`interp_rows`).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DecisionSurface", "Grid", "interp_curves", "interp_regular", "training_domain"]
+__all__ = ["DecisionSurface", "Grid", "interp_curves", "interp_regular", "interp_rows", "training_domain"]
 
 # Defaults cover BLE: receivers report down to about -105 dBm; indoor links are < 30 m.
 DEFAULT_RSSI_RANGE_DBM = (-110.0, -30.0)
@@ -86,9 +88,33 @@ def interp_curves(curves: np.ndarray, grid: Grid, distance_m: np.ndarray) -> np.
 
     curves: (T, K, G) LOS curves on ``grid`` (one per target and reading);
     distance_m: (T, N, K) particle-anchor distances -> (T, N, K), linear in
-    distance, clamped at the grid ends.
+    distance, clamped at the grid ends. :func:`interp_rows` with curve (t, k)
+    as row t K + k of the table.
     """
     T, K, G = curves.shape
+    return interp_rows(curves.reshape(T * K, G), grid, _row_index(T, K), distance_m)
+
+
+@functools.lru_cache(maxsize=64)
+def _row_index(T: int, K: int) -> np.ndarray:
+    """Row t K + k of (T, K) curves stacked as a (T K, G) table: (T, K), read-only."""
+    rows = np.arange(T * K).reshape(T, K)
+    rows.setflags(write=False)
+    return rows
+
+
+def interp_rows(table: np.ndarray, grid: Grid, rows: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
+    """p(LOS) per particle from rows of a table of LOS curves.
+
+    table: (R, G) LOS curves on ``grid``; rows: (T, K) integer row of the
+    curve of target t's reading k; distance_m: (T, N, K) particle-anchor
+    distances -> (T, N, K), row rows[t, k] linear in distance at
+    distance_m[t, n, k], clamped at the grid ends. The table of a whole
+    offline run can be sliced off the surface at once and each epoch only
+    picks its rows (no per-epoch slice). Pass the table in the distances'
+    dtype: another one is converted on every call.
+    """
+    _, G = table.shape
     if G != grid.n:
         raise ValueError(f"curves have {G} points but the grid has {grid.n}")
     # hot path of the -C filters (T * N * K values per step): in-place arithmetic, in float32 when
@@ -103,11 +129,13 @@ def interp_curves(curves: np.ndarray, grid: Grid, distance_m: np.ndarray) -> np.
     cell = np.floor(u)
     i0 = cell.astype(np.intp)
     u -= cell
-    i0 += ((np.arange(T)[:, None, None] * K + np.arange(K)[None, None, :]) * G)
-    flat = curves.reshape(-1).astype(ftype, copy=False)
-    v0 = flat[i0]
+    # flat index of the lower node: row offset (broadcast over the particles) plus the cell
+    i0 += (np.asarray(rows, dtype=np.intp) * G)[:, None, :]
+    flat = table.reshape(-1).astype(ftype, copy=False)
+    # take: the same gather as flat[i0] without the indexing machinery's overhead
+    v0 = flat.take(i0)
     i0 += 1
-    v1 = flat[i0]
+    v1 = flat.take(i0)
     v1 -= v0
     v1 *= u
     v1 += v0

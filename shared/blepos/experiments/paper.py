@@ -67,7 +67,7 @@ from ..metrics import mean_se, percentiles, roc_auc, roc_curve
 from ..model import LosModel, train_los_model
 from ..pathloss import PathLossFit, PathLossModel, fit_pathloss
 from ..schemas import ScanReport
-from ..surface import DecisionSurface, interp_curves, training_domain
+from ..surface import DecisionSurface, interp_rows, training_domain
 from ..sim import DEFAULT_FAILURES, CalibRound, calibration_rounds, office_site, robot_trajectory
 from ..sim import SCENARIOS, scenario_radio, simulate_scans
 from ..sim.statistics import FLAT_TARGETS, TARGET_RANGES, classifier_auc, reading_statistics, survey_readings
@@ -258,12 +258,19 @@ def filter_run(variant: str, t_s: np.ndarray, rssi_dbm: np.ndarray, anchors_xyz:
     z = pathloss.range_m(np.where(mask, rssi_dbm, pathloss.a_dbm))
     factory = None
     if cfg.use_classifier:
+        # the LOS curves of the whole run in one slice of the surface, one row per distinct RSSI (BLE
+        # reports whole dBm: a few dozen rows, cache-resident) and a last row at the grid's lowest RSSI
+        # for the anchors not heard (their slots are masked out): each epoch only picks its rows,
+        # instead of slicing the surface once per scan. The same curves, so the same numbers.
+        levels, level_of = np.unique(rssi_dbm[mask], return_inverse=True)
+        table = surface.slice_at(np.append(levels, surface.rssi_grid.start))  # (n_levels + 1, G)
+        rows = np.full(mask.shape, len(levels))
+        rows[mask] = level_of.ravel()
         grid = surface.distance_grid
-        fill = surface.rssi_grid.start
 
         def factory(m: int):
-            curves = surface.slice_at(np.where(mask[m], rssi_dbm[m], fill))[None]  # (1, K, G)
-            return lambda distance_m: interp_curves(curves, grid, distance_m)
+            rows_m = rows[m : m + 1]  # (1, K)
+            return lambda distance_m: interp_rows(table, grid, rows_m, distance_m)
 
     run = pf.run_filter(cfg, t_s, anchors_xyz, z, mask, rng, bounds_xy=bounds_xy, los_fn_factory=factory,
                         speed_std_mps=INIT_SPEED_STD_MPS)
