@@ -84,6 +84,42 @@ def test_inbox_latest_wins_per_key():
     assert (box.put_count, box.replaced) == (5, 2) and box.take(0.0) == []
 
 
+def test_inbox_keeps_every_truth_sample_up_to_a_bound():
+    box = Inbox(max_kept=3)
+    for i in range(5):
+        box.put(RawSample("truth", "k/truth/a", bytes([i]), "", float(i)))
+    assert [s.payload for s in box.take(0.0)] == [b"\x02", b"\x03", b"\x04"]
+    assert (box.put_count, box.replaced) == (5, 2)
+
+
+def test_state_scores_poses_against_the_interpolated_truth(site):
+    """Truth at t = 100, 101, 102 s along x: a pose at 100.5 s, x = 101 is 0.5 m off (by hand); a pose
+    after the last truth waits until the truth passes it; a pose before the truth, or across a gap over
+    2 s, is not scored; the truth going back in time (a replay loop) starts afresh."""
+    from blepos.schemas import TruthPosition
+
+    st = DashboardState(site, Keys(site.site_id))
+
+    def truth(t, x):
+        st.apply_truth(TruthPosition(target_id="tag", t_s=t, x_m=x, y_m=2.0))
+
+    st.apply_pose(_pose(t_s=99.0, x=0.0, y=2.0), 0.0)  # before any truth
+    for t in (100.0, 101.0, 102.0):
+        truth(t, t)
+    st.apply_pose(_pose(t_s=100.5, x=101.0, y=2.0), 1.0)
+    st.apply_pose(_pose(t_s=102.5, x=102.5, y=3.0), 2.0)  # beyond the truth: pending
+    (t,) = st.poses(0)["targets"]
+    assert t["errors"] == [[100.5, 0.5]] and t["truth"] == {"t_s": 102.0, "x_m": 102.0, "y_m": 2.0}
+    truth(103.0, 103.0)
+    (t,) = st.poses(0)["targets"]
+    assert t["errors"] == [[100.5, 0.5], [102.5, 1.0]]
+    truth(110.0, 110.0)
+    st.apply_pose(_pose(t_s=106.0, x=106.0, y=2.0), 3.0)  # inside a 7 s gap of the truth
+    assert len(st.poses(0)["targets"][0]["errors"]) == 2
+    truth(100.0, 5.0)  # back in time: a new pass
+    assert st.poses(0)["targets"][0]["truth"]["x_m"] == 5.0
+
+
 def test_state_trail_versions_and_late_poses(site):
     keys = Keys(site.site_id)
     st = DashboardState(site, keys, trail_points=5)
@@ -179,6 +215,15 @@ _FINAL_JS = """() => {
 }"""
 
 
+_TRUTH_JS = """() => {
+  const m = document.querySelector('#layer-targets g.target .truth');
+  const plot = document.getElementById('error-plot');
+  return {visibility: m ? m.getAttribute('visibility') : null, x: m ? +m.dataset.xM : null,
+          y: m ? +m.dataset.yM : null, points: +(plot.dataset.points || 0),
+          caption: document.getElementById('error-caption').textContent};
+}"""
+
+
 def _get_json(url: str):
     with urllib.request.urlopen(url, timeout=10) as r:
         return json.loads(r.read())
@@ -239,6 +284,9 @@ def test_live_map_in_chromium(site, tmp_path):
                         f"page shows {page.evaluate(_MARKER_JS)}, last pose t_s {last.t_s}"
                     seen.append(tuple(page.evaluate(_MARKER_JS)))
                     final = page.evaluate(_FINAL_JS)
+                    assert wait_for(lambda: page.evaluate(_TRUTH_JS)["points"] > 0, timeout=20), \
+                        page.evaluate(_TRUTH_JS)
+                    truth_drawn = page.evaluate(_TRUTH_JS)
                     api_poses = _get_json(url + "api/poses")
                     api_site = _get_json(url + "api/site")
                     health = _get_json(url + "api/health")
@@ -292,8 +340,21 @@ def test_live_map_in_chromium(site, tmp_path):
     assert int(final["counts"].split("poses received ")[1].split(";")[0]) > 0, final["counts"]
     assert final["walls"] == len(site.walls) and final["anchors"] == sorted(site.anchor_ids())
     assert final["services"] == {"classifier": "alive", "dashboard": "alive", "ingest": "alive", "localizer": "alive"}
-    # the JSON API says the same
+    # the replayed truth: the cross at the last truth line of the replayed span, and every error the
+    # page plots is the distance from a published pose to the recording's truth at that pose's time
+    target = last.target_id
+    tr = rec.truth[target]
+    last_truth = int(np.searchsorted(tr.t_s, part.scans[-1].t_s, "left"))
+    assert truth_drawn["visibility"] == "visible"
+    assert (truth_drawn["x"], truth_drawn["y"]) == (tr.x_m[last_truth], tr.y_m[last_truth])
     (t_api,) = api_poses["targets"]
+    errors = t_api["errors"]
+    assert len(errors) >= 10 and truth_drawn["points"] > 0, (len(errors), truth_drawn)
+    for t, e in errors:
+        want = rec.truth_at(target, t)
+        assert math.isclose(e, math.hypot(by_t[t].x_m - want[0], by_t[t].y_m - want[1]), rel_tol=1e-9, abs_tol=1e-9)
+    assert truth_drawn["caption"].startswith(f"{target}: error now {errors[-1][1]:.2f} m"), truth_drawn
+    # the JSON API says the same
     assert (t_api["t_s"], t_api["x_m"], t_api["y_m"]) == (last.t_s, last.x_m, last.y_m)
     assert api_site == site_json(site, Keys(site.site_id))
     assert {s["service"]: s["alive"] for s in health["services"]} == {

@@ -18,7 +18,7 @@ EXAMPLES = re.findall(r"<!-- schema: (\w+) -->\n```json\n(.*?)\n```", DOC.read_t
 def test_examples_found():
     names = {n for n, _ in EXAMPLES}
     assert names == {"ScanReport", "PoseEstimate", "Observations", "LosObservations", "ClassifierModelInfo",
-                     "CalibBatch", "ErrorReport", "ServiceStats", "BeaconHealth"}
+                     "CalibBatch", "ErrorReport", "ServiceStats", "BeaconHealth", "TruthPosition"}
 
 
 @pytest.mark.parametrize("name, text", EXAMPLES, ids=[f"{n}-{i}" for i, (n, _) in enumerate(EXAMPLES)])
@@ -31,5 +31,4 @@ def test_example_is_a_valid_message(name, text):
 def test_key_table_names_every_kind():
     text = DOC.read_text()
     for kind in KINDS:
-        if kind != "health":  # reserved, not published
-            assert f"blepos/{{site}}/{kind}/" in text, kind
+        assert f"blepos/{{site}}/{kind}/" in text, kind

@@ -119,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         # not the main thread: uvicorn then installs no signal handlers, and main stays in charge
         web = threading.Thread(target=server.run, name="http", daemon=True)
         subs = [session.declare_subscriber(keys.pose_all(), _on_data(inbox, "pose")),
+                session.declare_subscriber(keys.truth_all(), _on_data(inbox, "truth")),
                 session.declare_subscriber(keys.model_classifier(), _on_data(inbox, "model")),
                 session.declare_subscriber(keys.errors_all(), _on_data(inbox, "errors")),
                 session.declare_subscriber(keys.health_all(), _on_data(inbox, "health")),

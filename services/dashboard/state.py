@@ -4,7 +4,9 @@
   (a pose that is replaced before it was decoded is only counted), and never
   block: one dict assignment under a lock.
 - :class:`DashboardState`: the decoded view: per target the latest pose, its
-  2-sigma ellipse and a short trail; the classifier model's metadata; service
+  2-sigma ellipse and a short trail, the truth when someone publishes it
+  (``truth/{target}``: a replayed recording, marked waypoints) and the
+  estimate's error against it over time; the classifier model's metadata; service
   health from liveliness tokens; the latest rejection report of each service.
   Readers (HTTP handlers) get plain JSON-ready dicts.
 - :func:`apply_samples`: decode a batch taken from the inbox into the state;
@@ -21,7 +23,7 @@ from typing import Any
 
 from blepos import codec
 from blepos.keys import KeyParseError, Keys
-from blepos.schemas import BeaconHealth, ClassifierModelInfo, ErrorReport, PoseEstimate
+from blepos.schemas import BeaconHealth, ClassifierModelInfo, ErrorReport, PoseEstimate, TruthPosition
 from blepos.site import Site
 
 __all__ = ["DashboardState", "Inbox", "RawSample", "apply_samples", "ellipse_2sigma", "site_json"]
@@ -63,12 +65,18 @@ class Inbox:
 
     ``put`` replaces a not-yet-taken sample of the same (kind, key) and counts
     it in ``replaced``; ``take`` returns everything in arrival order of keys.
+    Samples of the kinds in ``keep_every`` (the truth, which the error plot
+    interpolates) are all kept, up to ``max_kept`` waiting (beyond, the oldest
+    go, counted in ``replaced``).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, keep_every=("truth",), max_kept: int = 10_000) -> None:
         self._lock = threading.Lock()
-        self._items: OrderedDict[tuple[str, str], RawSample] = OrderedDict()
+        self._items: OrderedDict[tuple, RawSample] = OrderedDict()
         self._ready = threading.Event()
+        self.keep_every = frozenset(keep_every)
+        self.max_kept = max_kept
+        self._kept = 0
         self.put_count = 0
         self.replaced = 0
 
@@ -76,6 +84,16 @@ class Inbox:
         k = (sample.kind, sample.key)
         with self._lock:
             self.put_count += 1
+            if sample.kind in self.keep_every:
+                self._items[(*k, self.put_count)] = sample
+                self._kept += 1
+                if self._kept > self.max_kept:
+                    old = next(key for key in self._items if len(key) == 3)
+                    del self._items[old]
+                    self._kept -= 1
+                    self.replaced += 1
+                self._ready.set()
+                return
             if k in self._items:
                 self.replaced += 1
                 # liveliness changes keep their order; for data the newest simply wins
@@ -89,6 +107,7 @@ class Inbox:
         with self._lock:
             items = list(self._items.values())
             self._items.clear()
+            self._kept = 0
             self._ready.clear()
         return items
 
@@ -99,7 +118,18 @@ class _Target:
     trail: deque
     version: int
     t_recv_s: float
+    pending: deque = None  # (t_s, x, y) of poses whose truth is not known yet
+    errors: deque = None  # (t_s, error_m) against the truth
 
+    def __post_init__(self) -> None:
+        self.pending = deque(maxlen=ERROR_POINTS)
+        self.errors = deque(maxlen=ERROR_POINTS)
+
+
+ERROR_POINTS = 600
+"""Error points kept per target (a minute at 10 poses a second)."""
+TRUTH_POINTS = 2000
+"""Truth positions kept per target to interpolate the truth at a pose's time."""
 
 class DashboardState:
     """The dashboard's view of one site. All methods take the lock; reads return copies.
@@ -127,9 +157,10 @@ class DashboardState:
         self._last_seen: dict[str, float] = {}  # service -> wall time its last token went away
         self._errors: dict[str, dict] = {}  # service -> latest report summary
         self._beacons: dict[str, dict] = {}  # anchor -> latest BeaconHealth (localizer)
+        self._truth: OrderedDict[str, deque] = OrderedDict()  # target -> (t_s, x, y), time order; LRU
         self._health_version = 0
         self.counts = {"poses": 0, "models": 0, "alive_events": 0, "error_reports": 0, "rejected": 0,
-                       "beacon_health": 0}
+                       "beacon_health": 0, "truth": 0}
         self.rejected_by_reason: dict[str, int] = {}
 
     # ------------------------------------------------------------ updates
@@ -155,7 +186,48 @@ class DashboardState:
                 return  # an older epoch arriving late: the latest stays
             t.pose, t.version, t.t_recv_s = d, v, t_recv_s
             t.trail.append((pose.x_m, pose.y_m))
+            t.pending.append((pose.t_s, pose.x_m, pose.y_m))
+            self._resolve(pose.target_id, t)
             self._targets.move_to_end(pose.target_id)
+
+    def apply_truth(self, truth: TruthPosition) -> None:
+        """Where a target really is: kept to draw it and to score the poses around its time."""
+        with self._lock:
+            self.counts["truth"] += 1
+            tr = self._truth.get(truth.target_id)
+            if tr is None or (tr and truth.t_s < tr[-1][0] - 1.0):  # new, or time went back (a replay loop)
+                tr = self._truth[truth.target_id] = deque(maxlen=TRUTH_POINTS)
+            elif tr and truth.t_s < tr[-1][0]:
+                return  # slightly out of order: the newer one stays
+            tr.append((truth.t_s, truth.x_m, truth.y_m))
+            self._truth.move_to_end(truth.target_id)
+            while len(self._truth) > self.max_targets:
+                self._truth.popitem(last=False)
+            t = self._targets.get(truth.target_id)
+            if t is not None:
+                self._resolve(truth.target_id, t)
+                t.version = self._bump()
+
+    def _resolve(self, target: str, t: _Target) -> None:
+        """Score the target's pending poses that the truth now covers (linear interpolation in time); a
+        pose before the truth's span, or after a gap over 2 s in it, is dropped unscored."""
+        tr = self._truth.get(target)
+        if not tr:
+            return
+        while t.pending:
+            ts, x, y = t.pending[0]
+            if ts > tr[-1][0]:
+                break
+            t.pending.popleft()
+            if ts < tr[0][0]:
+                continue
+            i = _bisect_t(tr, ts)
+            t0, x0, y0 = tr[i]
+            t1, x1, y1 = tr[min(i + 1, len(tr) - 1)]
+            if t1 - t0 > 2.0:
+                continue
+            w = 0.0 if t1 <= t0 else (ts - t0) / (t1 - t0)
+            t.errors.append((ts, math.hypot(x - (x0 + w * (x1 - x0)), y - (y0 + w * (y1 - y0)))))
 
     def apply_model(self, info: ClassifierModelInfo) -> None:
         d = info.model_dump(mode="json", exclude={"surface"})
@@ -223,7 +295,9 @@ class DashboardState:
 
         Each target: the PoseEstimate fields, ``ellipse`` {a_m, b_m, angle_rad, sigma},
         ``trail`` [[x_m, y_m], ...] (oldest first, the latest pose last), ``age_s``
-        (wall time since it arrived, when ``now_s`` is given).
+        (wall time since it arrived, when ``now_s`` is given); with truth: ``truth``
+        {t_s, x_m, y_m} (the latest), ``truth_trail`` [[x_m, y_m], ...] over the
+        pose trail's time span, and ``errors`` [[t_s, error_m], ...].
         """
         with self._lock:
             out = []
@@ -232,6 +306,15 @@ class DashboardState:
                     d = dict(t.pose)
                     d["trail"] = [list(p) for p in t.trail]
                     d["version"] = t.version
+                    tr = self._truth.get(tid)
+                    if tr:
+                        ts, x, y = tr[-1]
+                        d["truth"] = {"t_s": ts, "x_m": x, "y_m": y}
+                        since_t = t.pending[0][0] if t.pending else (t.errors[-self.trail_points][0]
+                                                                     if len(t.errors) >= self.trail_points
+                                                                     else tr[0][0])
+                        d["truth_trail"] = [[px, py] for pt, px, py in list(tr)[-TRUTH_POINTS:] if pt >= since_t]
+                        d["errors"] = [list(e) for e in t.errors]
                     if now_s is not None:
                         d["age_s"] = max(0.0, now_s - t.t_recv_s)
                     out.append(d)
@@ -269,7 +352,20 @@ class DashboardState:
                     "counts": dict(self.counts), "rejected_by_reason": dict(self.rejected_by_reason)}
 
 
-_DECODERS = {"pose": PoseEstimate, "model": ClassifierModelInfo, "errors": ErrorReport, "health": BeaconHealth}
+_DECODERS = {"pose": PoseEstimate, "model": ClassifierModelInfo, "errors": ErrorReport, "health": BeaconHealth,
+             "truth": TruthPosition}
+
+
+def _bisect_t(tr: deque, t_s: float) -> int:
+    """The index of the last truth point at or before t_s (tr sorted by time, tr[0] at or before t_s)."""
+    lo, hi = 0, len(tr) - 1
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if tr[mid][0] <= t_s:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
 
 
 def apply_samples(state: DashboardState, samples: list[RawSample]) -> list[tuple[RawSample, codec.DecodeError]]:
@@ -297,6 +393,8 @@ def apply_samples(state: DashboardState, samples: list[RawSample]) -> list[tuple
             state.apply_model(msg)
         elif isinstance(msg, BeaconHealth):
             state.apply_beacon(msg)
+        elif isinstance(msg, TruthPosition):
+            state.apply_truth(msg)
         else:
             state.apply_error(msg)
     return failed

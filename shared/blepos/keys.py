@@ -71,6 +71,7 @@ KINDS: dict[str, int] = {
     "obs": 1,
     "los": 1,
     "pose": 1,
+    "truth": 1,
     "model": 1,
     "calib": 1,
     "errors": 1,
@@ -274,6 +275,9 @@ class Keys:
     def pose(self, target: str = "*") -> str:
         return self.key("pose", target)
 
+    def truth(self, target: str = "*") -> str:
+        return self.key("truth", target)
+
     def model(self, name: str = "classifier") -> str:
         return self.key("model", name)
 
@@ -317,6 +321,9 @@ class Keys:
 
     def pose_all(self) -> str:
         return self.all("pose")
+
+    def truth_all(self) -> str:
+        return self.all("truth")
 
     def model_all(self) -> str:
         return self.all("model")

@@ -55,6 +55,7 @@ __all__ = [
     "RssiGrid",
     "ScanReading",
     "ScanReport",
+    "TruthPosition",
     "quantise_curves",
     "trusted",
 ]
@@ -516,6 +517,24 @@ class PoseEstimate(Message):
     def cov_array(self) -> np.ndarray:
         """Covariance as an array: (2, 2)."""
         return np.asarray(self.cov_xy_m2, dtype=float)
+
+
+class TruthPosition(Message):
+    """Where a target really is at a time, on ``truth/{target}``: a recording's ground truth replayed
+    (`blepos replay`), or a waypoint a person marks while walking (`blepos mark`). Maps draw it next to
+    the estimate; `blepos record` keeps it as the recording's truth."""
+
+    key_kind: ClassVar[str] = "truth"
+
+    target_id: KeyChunk
+    t_s: TimeS
+    x_m: float
+    y_m: float
+    z_m: float | None = None
+    source: str = Field(default="", max_length=64, description="who says so, e.g. 'replay' or 'mark'")
+
+    def key_id(self) -> tuple[str, ...]:
+        return (self.target_id,)
 
 
 # --------------------------------------------------------------------------- model

@@ -7,14 +7,14 @@ Every role below is a Zenoh user; everything not allowed is denied:
 =============  ==========================================================
 role           may
 =============  ==========================================================
-gateway        put ``scan/**`` (phones, robots, BLE gateways)
+gateway        put ``scan/**``, ``truth/**`` (phones, robots, BLE gateways; replay, mark)
 ingest         subscribe ``scan/**``; put ``obs/**``, ``errors/ingest``
 classifier     subscribe ``obs/**``, ``calib/**``; put ``los/**``,
                ``model/**``, ``errors/classifier``; answer ``model/**``
 localizer      subscribe ``los/**``, ``obs/**``, ``model/**``; put
                ``pose/**``, ``health/**``, ``errors/localizer``; ask ``model/**``
-dashboard      subscribe ``pose/**``, ``model/**``, ``errors/**``, ``health/**``;
-               read the liveliness tokens and the services' ``stats``
+dashboard      subscribe ``pose/**``, ``truth/**``, ``model/**``, ``errors/**``,
+               ``health/**``; read the liveliness tokens and the services' ``stats``
 homeassistant  subscribe ``pose/**``; put ``errors/homeassistant`` (the MQTT bridge)
 ops            subscribe and ask everything, publish nothing (`blepos tail`)
 =============  ==========================================================
@@ -83,7 +83,7 @@ def _role_rules(role: str, prefix: str) -> list[dict]:
                 _rule(f"{role}-watch-in", ["egress"], ["liveliness_token", "reply"], list(patterns), prefix)]
 
     if role == "gateway":
-        return publish("scan/**")
+        return publish("scan/**", "truth/**")
     if role == "ingest":
         return [*subscribe("scan/**"), *publish("obs/**", "errors/ingest"), *alive("ingest")]
     if role == "classifier":
@@ -94,7 +94,7 @@ def _role_rules(role: str, prefix: str) -> list[dict]:
                 *ask("model/**"), *alive("localizer"),
                 *watch_alive("alive/localizer/*", "alive/classifier/*")]
     if role == "dashboard":
-        return [*subscribe("pose/**", "model/**", "errors/**", "health/**"), *ask("model/**", "stats/**"),
+        return [*subscribe("pose/**", "truth/**", "model/**", "errors/**", "health/**"), *ask("model/**", "stats/**"),
                 *watch_alive("alive/**"), *alive("dashboard")]
     if role == "homeassistant":
         return [*subscribe("pose/**"), *publish("errors/homeassistant"), *alive("homeassistant")]

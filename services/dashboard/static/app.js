@@ -5,6 +5,7 @@
 
 const SVG_NS = "http://www.w3.org/2000/svg";
 const STALE_S = 10;  // a target without a pose for this long is drawn faded
+const ERROR_WINDOW_S = 120;  // data time shown in the error plot
 
 const S = (window.bleposDashboard = {
   site: null, targets: {}, health: null, model: null, events: 0, connected: false, lastRender: 0, floor: null,
@@ -115,6 +116,11 @@ function targetGroup(id) {
   if (!g) {
     const c = colour(id);
     g = el("g", { class: "target", "data-target": id }, layer);
+    el("polyline", { class: "truth-trail" }, g);
+    const tm = el("g", { class: "truth", visibility: "hidden" }, g);
+    el("line", { x1: -0.2, y1: -0.2, x2: 0.2, y2: 0.2 }, tm);
+    el("line", { x1: -0.2, y1: 0.2, x2: 0.2, y2: -0.2 }, tm);
+    el("title", {}, tm).textContent = `${id}: truth`;
     el("polyline", { class: "trail", stroke: c }, g);
     el("ellipse", { class: "ellipse", fill: c, stroke: c }, g);
     el("circle", { class: "marker", r: 0.15, fill: c }, g);
@@ -147,6 +153,16 @@ function render() {
     m.setAttribute("data-y-m", String(t.y_m));
     m.setAttribute("data-t-s", String(t.t_s));
     g.setAttribute("data-nlos", t.anchors_nlos.join(","));
+    const tm = g.querySelector(".truth");
+    if (t.truth) {
+      tm.setAttribute("visibility", "visible");
+      tm.setAttribute("transform", `translate(${t.truth.x_m},${t.truth.y_m})`);
+      tm.dataset.xM = String(t.truth.x_m);
+      tm.dataset.yM = String(t.truth.y_m);
+      g.querySelector(".truth-trail").setAttribute("points", (t.truth_trail || []).map((p) => p.join(",")).join(" "));
+    } else {
+      tm.setAttribute("visibility", "hidden");
+    }
     g.querySelector(".target-label").setAttribute("transform", `translate(${t.x_m + 0.2},${t.y_m - 0.45}) scale(1,-1)`);
     if (age <= STALE_S) {
       const nlos = new Set(t.anchors_nlos);
@@ -175,7 +191,37 @@ function render() {
     }
   }
   renderTables(now);
+  renderErrors();
   S.lastRender = now;
+}
+
+function renderErrors() {
+  // the error against the truth over time, for the first target (by id) that has one: a small plot
+  // of the last ERROR_WINDOW_S seconds of data time with the current error and the RMSE over them
+  const box = document.getElementById("errors-pane");
+  const id = Object.keys(S.targets).sort().find((k) => (S.targets[k].errors || []).length > 0);
+  box.hidden = id === undefined;
+  if (id === undefined) return;
+  const errs = S.targets[id].errors;
+  const tEnd = errs[errs.length - 1][0];
+  const pts = errs.filter((e) => e[0] >= tEnd - ERROR_WINDOW_S);
+  const eMax = Math.max(1, ...pts.map((e) => e[1]));
+  const W = 300, H = 90;
+  const svg = document.getElementById("error-plot");
+  svg.replaceChildren();
+  el("rect", { class: "plot-frame", x: 0, y: 0, width: W, height: H }, svg);
+  el("polyline", {
+    class: "error-line",
+    points: pts.map((e) => [(W * (e[0] - tEnd + ERROR_WINDOW_S)) / ERROR_WINDOW_S, H - (H * e[1]) / eMax].join(",")).join(" "),
+  }, svg);
+  const ax = el("text", { class: "plot-label", x: 3, y: 11 }, svg);
+  ax.textContent = `${eMax.toFixed(1)} m`;
+  const rmse = Math.sqrt(pts.reduce((s, e) => s + e[1] * e[1], 0) / pts.length);
+  const cap = document.getElementById("error-caption");
+  cap.textContent = `${id}: error now ${errs[errs.length - 1][1].toFixed(2)} m; RMSE ${rmse.toFixed(2)} m over the ` +
+    `last ${Math.min(ERROR_WINDOW_S, tEnd - pts[0][0]).toFixed(0)} s (${pts.length} poses)`;
+  svg.dataset.points = String(pts.length);
+  svg.dataset.rmse = rmse.toFixed(4);
 }
 
 function cell(tr, text, cls) {
