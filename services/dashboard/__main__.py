@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
 
         from .app import build_app
     except ImportError as exc:
-        return fail(SERVICE, f"needs the 'dashboard' extra: pip install 'blepos[dashboard]' ({exc})")
+        return fail(SERVICE, f"starlette and uvicorn are missing (a broken install?): pip install blepos ({exc})")
     if settings.site is None:
         return fail(SERVICE, "no site file: give --site FILE (or BLEPOS_SITE)")
     try:
@@ -104,7 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     state = DashboardState(site, keys, trail_points=settings.trail_points, forget_after_s=settings.forget_after_s,
                            expected_services=settings.expected_services)
     inbox = Inbox()
-    with open_session(settings) as session:
+    session = open_session(settings, stop)  # waits for the router, but not past a stop
+    if session is None:
+        log.info("service stopped while connecting", extra={"event": "stop", "service": SERVICE})
+        return 0
+    with session:
         client = settings.mode == "client"
 
         def connected() -> bool:

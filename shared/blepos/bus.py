@@ -65,12 +65,61 @@ def zenoh_config(
     return cfg
 
 
-def open_session(settings: BusSettings) -> zenoh.Session:
-    """Open a session from bus settings; use it as a context manager."""
-    return zenoh.open(
-        zenoh_config(settings.mode, settings.connect, settings.listen,
-                     str(settings.zenoh_config) if settings.zenoh_config else None)
-    )
+def open_session(settings: BusSettings, stop: threading.Event | None = None) -> zenoh.Session | None:
+    """Open a session from bus settings; use it as a context manager.
+
+    With ``stop``: given up (None) once it is set while waiting for the router (:func:`open_until`).
+    """
+    cfg = zenoh_config(settings.mode, settings.connect, settings.listen,
+                       str(settings.zenoh_config) if settings.zenoh_config else None)
+    return zenoh.open(cfg) if stop is None else open_until(cfg, stop)
+
+
+def open_until(config: zenoh.Config, stop: threading.Event, timeout_s: float | None = None,
+               poll_s: float = 0.05) -> zenoh.Session | None:
+    """``zenoh.open(config)``, or None when ``stop`` is set before it returns.
+
+    zenoh.open waits in native code while it connects (with ``connect/timeout_ms`` -1 until a
+    router answers) and no signal interrupts it, so it runs in a daemon thread, left behind
+    when stopped (a session it opens after that is closed at once). Raises what zenoh.open
+    raised, or TimeoutError after ``timeout_s`` (a bound on top of zenoh's own timeout).
+    """
+    lock = threading.Lock()
+    box: dict[str, Any] = {}
+
+    def work() -> None:
+        try:
+            session = zenoh.open(config)
+        except BaseException as exc:  # noqa: BLE001 - raised in the caller's thread
+            with lock:
+                box["error"] = exc
+            return
+        with lock:
+            keep = not box.get("abandoned")
+            if keep:
+                box["session"] = session
+        if not keep:
+            session.close()
+
+    threading.Thread(target=work, name="zenoh-open", daemon=True).start()
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    while True:
+        stopped = stop.wait(poll_s)
+        with lock:
+            if "session" in box or "error" in box:
+                break
+            timed_out = deadline is not None and time.monotonic() >= deadline
+            if stopped or timed_out:
+                box["abandoned"] = True
+                if stopped:
+                    return None
+                raise TimeoutError(f"zenoh.open did not return within {timeout_s:g} s")
+    if "error" in box:
+        raise box["error"]
+    if stop.is_set():
+        box["session"].close()
+        return None
+    return box["session"]
 
 
 def encoding_of(sample: zenoh.Sample) -> str:
@@ -566,7 +615,13 @@ class ServiceRuntime:
     def run(self) -> int:
         self.install_signal_handlers()
         alive_key = self.keys.alive(self.service, self.settings.instance_id)
-        with open_session(self.settings) as session:
+        # waits for the router as long as it takes (docker-compose starts everything at once),
+        # but not past a SIGTERM/SIGINT
+        session = open_session(self.settings, stop=self._stop)
+        if session is None:
+            log.info("service stopped while connecting", extra={"event": "stop", "service": self.service})
+            return 0
+        with session:
             pub = Publisher(session)
             # subscribe first, then announce: whoever waits for the liveliness token
             # may publish right away

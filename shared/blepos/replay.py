@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from . import codec
-from .bus import Publisher, sample_items, zenoh_config
+from .bus import Publisher, open_until, sample_items, zenoh_config
 from .keys import Keys
 from .recording import Recording, read_recording
 from .schemas import (
@@ -24,6 +26,7 @@ from .schemas import (
     Observations,
     PoseEstimate,
     ScanReport,
+    TruthPosition,
 )
 from .settings import DEFAULT_ROUTER_ENDPOINT
 from .signals import on_signals
@@ -38,47 +41,129 @@ def replay(
     stop: threading.Event | None = None,
     on_publish: Callable[[ScanReport, float], None] | None = None,
     t_offset_s: float = 0.0,
+    truth: bool = True,
 ) -> int:
-    """Publish the recording's scans paced by their t_s / speed (speed <= 0: as fast as possible).
+    """Publish the recording's scans paced by their t_s / speed (speed <= 0: as fast as possible), and
+    with ``truth`` its ground truth on ``truth/{target}`` (each truth line at its time, source "replay").
 
-    t_offset_s is added to every scan's t_s (``--restamp`` uses it to make a
-    recording look live). on_publish(scan, wall_time) is called after each put.
-    Returns the number of scans published.
+    t_offset_s is added to every t_s (``--restamp`` uses it to make a recording look live).
+    on_publish(scan, wall_time) is called after each scan's put. Returns the number of scans published.
     """
     pub = Publisher(session)
     scans = rec.scans
     if not scans:
         return 0
-    t0 = scans[0].t_s
+    events: list[tuple[float, int, object]] = [(s.t_s, 1, s) for s in scans]
+    t0, t_end = scans[0].t_s, max(s.t_s for s in scans)
+    if truth:  # the truth over the scans' span (the lines either side of it too, for interpolation)
+        for target, tr in rec.truth.items():
+            ts = tr.t_s.tolist()
+            lo = max(0, int(np.searchsorted(tr.t_s, t0, "right")) - 1)
+            hi = min(len(ts), int(np.searchsorted(tr.t_s, t_end, "left")) + 1)
+            for i in range(lo, hi):
+                z = float(tr.z_m[i])
+                events.append((ts[i], 0, TruthPosition(target_id=target, t_s=ts[i], x_m=float(tr.x_m[i]),
+                                                       y_m=float(tr.y_m[i]), z_m=None if z != z else z,
+                                                       source="replay")))
+        events.sort(key=lambda e: (e[0], e[1]))  # stable: scans keep their file order
     start = time.perf_counter()
     n = 0
     try:
-        for scan in scans:
+        for t, is_scan, msg in events:
             if stop is not None and stop.is_set():
                 break
+            t = min(max(t, t0), t_end)  # truth just outside the scans' span: published at its edge
             if speed > 0:
-                delay = (scan.t_s - t0) / speed - (time.perf_counter() - start)
+                delay = (t - t0) / speed - (time.perf_counter() - start)
                 if delay > 0:
-                    time.sleep(delay)
+                    if stop is None:
+                        time.sleep(delay)
+                    elif stop.wait(delay):  # a gap in the recording must not delay a stop
+                        break
             if t_offset_s:
-                scan = scan.model_copy(update={"t_s": scan.t_s + t_offset_s})
-            pub.put(keys.scan(scan.source_id), scan)
-            n += 1
-            if on_publish is not None:
-                on_publish(scan, time.time())
+                msg = msg.model_copy(update={"t_s": msg.t_s + t_offset_s})
+            if is_scan:
+                pub.put(keys.scan(msg.source_id), msg)
+                n += 1
+                if on_publish is not None:
+                    on_publish(msg, time.time())
+            else:
+                pub.put(keys.truth(msg.target_id), msg)
     finally:
         pub.close()
     return n
 
 
-def _client(connect: list[str]) -> zenoh.Session:
-    return zenoh.open(zenoh_config("client", connect))
+CONNECT_TIMEOUT_S = 5.0
+STOP_GRACE_S = 1.5
+
+_EXIT_STATUS = ("Exit status: 0 {done} or stopped by Ctrl-C or SIGTERM (at any time, while connecting too); "
+                "1 when no router answers within --connect-timeout-s; 2 on bad arguments.")
+
+
+class ConnectFailed(Exception):
+    """No session: the message is for stderr, ``code`` the exit status."""
+
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+def _timeout_s(text: str) -> float:
+    value = float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more seconds, not {text}")
+    return value
+
+
+def _add_connect_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", action="append", default=None,
+                   help=f"router endpoint, repeatable (default {DEFAULT_ROUTER_ENDPOINT})")
+    p.add_argument("--connect-timeout-s", type=_timeout_s, default=CONNECT_TIMEOUT_S, metavar="S",
+                   help=f"give up when no router answers within S s (default {CONNECT_TIMEOUT_S:g}; 0: try once)")
+
+
+def _stop_on_signals(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop``; a tool still running STOP_GRACE_S later exits 0 at once
+    (a put or a print that blocks must not keep it alive)."""
+    armed: list[threading.Timer] = []
+
+    def on_stop() -> None:
+        stop.set()
+        if not armed:
+            armed.append(threading.Timer(STOP_GRACE_S, os._exit, (0,)))
+            armed[0].daemon = True
+            armed[0].start()
+
+    on_signals(on_stop)
+
+
+def _connect(prog: str, endpoints: list[str], timeout_s: float, stop: threading.Event) -> zenoh.Session | None:
+    """A client session, or None when ``stop`` is set first. Raises ConnectFailed when no router
+    answers within ``timeout_s`` (zenoh's ``connect/timeout_ms``: it retries until then, then fails)."""
+    where = ", ".join(endpoints)
+    try:
+        cfg = zenoh_config("client", endpoints)
+    except zenoh.ZError as exc:
+        raise ConnectFailed(f"{prog}: bad --connect endpoint in {where} (the form is PROTOCOL/ADDRESS, "
+                            f"e.g. {DEFAULT_ROUTER_ENDPOINT})", 2) from exc
+    cfg.insert_json5("connect/timeout_ms", json.dumps(round(timeout_s * 1000)))
+    try:
+        # zenoh gives up by itself; the bound here only guards against it not doing so
+        return open_until(cfg, stop, timeout_s + 5.0)
+    except (zenoh.ZError, TimeoutError) as exc:
+        if isinstance(exc, TimeoutError) or "Unable to connect" in str(exc):
+            raise ConnectFailed(f"{prog}: no Zenoh router at {where} after {timeout_s:g} s; "
+                                "start one with `blepos router` or pass --connect", 1) from exc
+        raise ConnectFailed(f"{prog}: cannot open a Zenoh session to {where}: {exc}", 1) from exc
 
 
 def replay_main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="blepos replay",
-                                description="Publish a recording's scans on {prefix}/{site}/scan/{source}, "
-                                            "paced by their timestamps (real time, or --speed X faster).")
+                                description="Publish a recording's scans on {prefix}/{site}/scan/{source} and its "
+                                            "ground truth on {prefix}/{site}/truth/{target}, paced by their "
+                                            "timestamps (real time, or --speed X faster).",
+                                epilog=_EXIT_STATUS.format(done="when done"))
     p.add_argument("recording", type=Path)
     p.add_argument("--speed", type=float, default=1.0, help="time factor; 0 = as fast as possible")
     p.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
@@ -86,8 +171,10 @@ def replay_main(argv=None) -> int:
                    help="shift timestamps so the first scan is 'now' (live-looking t_s); each loop again")
     p.add_argument("--site-id", help="site id for the keys (default: the recording's)")
     p.add_argument("--prefix", default="blepos")
-    p.add_argument("--connect", action="append", default=None, help=f"router endpoint (default {DEFAULT_ROUTER_ENDPOINT})")
+    _add_connect_args(p)
     args = p.parse_args(argv)
+    stop = threading.Event()
+    _stop_on_signals(stop)
     try:
         rec = read_recording(args.recording)
     except (OSError, ValueError) as exc:
@@ -98,10 +185,15 @@ def replay_main(argv=None) -> int:
         print("blepos replay: the recording names no site; give --site-id", file=sys.stderr)
         return 2
     keys = Keys(site_id, args.prefix)
-    stop = threading.Event()
-    on_signals(stop.set)
+    try:
+        session = _connect("blepos replay", args.connect or [DEFAULT_ROUTER_ENDPOINT], args.connect_timeout_s, stop)
+    except ConnectFailed as exc:
+        print(exc, file=sys.stderr)
+        return exc.code
+    if session is None:  # stopped while connecting
+        return 0
     total = 0
-    with _client(args.connect or [DEFAULT_ROUTER_ENDPOINT]) as session:
+    with session:
         while not stop.is_set():
             offset = (time.time() - rec.scans[0].t_s) if args.restamp and rec.scans else 0.0
             n = replay(session, keys, rec, speed=args.speed, stop=stop, t_offset_s=offset)
@@ -115,34 +207,52 @@ def replay_main(argv=None) -> int:
 
 TAIL_KINDS = {
     "scan": ScanReport, "obs": Observations, "los": LosObservations, "pose": PoseEstimate,
-    "errors": ErrorReport, "model": ClassifierModelInfo, "calib": CalibBatch,
+    "errors": ErrorReport, "model": ClassifierModelInfo, "calib": CalibBatch, "truth": TruthPosition,
 }
 
 
 def tail_main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="blepos tail",
-                                description="Print live messages of one kind as JSON lines (decoded and validated).")
+                                description="Print live messages of one kind as JSON lines (decoded and validated).",
+                                epilog=_EXIT_STATUS.format(done="after --count messages"))
     p.add_argument("kind", choices=sorted(TAIL_KINDS) + ["alive"])
     p.add_argument("--site-id", default="*", help="site id (default: every site)")
     p.add_argument("--prefix", default="blepos")
-    p.add_argument("--connect", action="append", default=None, help=f"router endpoint (default {DEFAULT_ROUTER_ENDPOINT})")
-    p.add_argument("--count", type=int, default=0, help="exit after N messages (0: run until Ctrl-C)")
+    _add_connect_args(p)
+    p.add_argument("--count", type=int, default=0, metavar="N",
+                   help="exit after N messages, each message of a bundle counted (0: run until Ctrl-C)")
     p.add_argument("--brief", action="store_true", help="shorten LOS curves and surfaces")
     args = p.parse_args(argv)
     stop = threading.Event()
-    on_signals(stop.set)
+    _stop_on_signals(stop)
     lock = threading.Lock()
     seen = [0]
 
-    def emit(obj: dict) -> None:
+    def emit(obj: dict) -> bool:
+        """Print one message; False once no more are wanted (--count reached, stdout closed)."""
         with lock:
-            print(json.dumps(obj), flush=True)
+            if stop.is_set():
+                return False
+            try:
+                print(json.dumps(obj), flush=True)
+            except (BrokenPipeError, ValueError):  # the reader went away (`blepos tail pose | head`)
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                stop.set()
+                return False
             seen[0] += 1
             if args.count and seen[0] >= args.count:
                 stop.set()
+            return not stop.is_set()
 
     base = f"{args.prefix}/{args.site_id}"
-    with _client(args.connect or [DEFAULT_ROUTER_ENDPOINT]) as session:
+    try:
+        session = _connect("blepos tail", args.connect or [DEFAULT_ROUTER_ENDPOINT], args.connect_timeout_s, stop)
+    except ConnectFailed as exc:
+        print(exc, file=sys.stderr)
+        return exc.code
+    if session is None:  # stopped while connecting
+        return 0
+    with session:
         if args.kind == "alive":
             def on_alive(s: zenoh.Sample) -> None:
                 emit({"key": str(s.key_expr), "alive": s.kind == zenoh.SampleKind.PUT})
@@ -158,18 +268,23 @@ def tail_main(argv=None) -> int:
                 except codec.DecodeError as exc:
                     emit({"key": key, "error": exc.reason_code, "detail": f"bundle: {exc.detail}"})
                     return
-                for k, payload in items:
+                for k, payload in items:  # each counts for --count: stop in the middle of a bundle
+                    if stop.is_set():
+                        return
                     try:
                         msg = codec.decode(tp, payload, enc if k == key else codec.ENCODING_MSGPACK)
+                    except codec.DecodeError as exc:
+                        out = {"key": k, "error": exc.reason_code, "detail": exc.detail}
+                    else:
                         d = msg.model_dump(mode="json")
                         if args.brief:
                             if "los_curves" in d:
                                 d["los_curves"] = f"<{len(msg.anchor_ids)} curves of {msg.distance_grid.n}>"
                             if "surface" in d:
                                 d["surface"] = f"<{len(d['surface'])} rows>"
-                        emit({"key": k, "msg": d})
-                    except codec.DecodeError as exc:
-                        emit({"key": k, "error": exc.reason_code, "detail": exc.detail})
+                        out = {"key": k, "msg": d}
+                    if not emit(out):
+                        return
 
             sub = session.declare_subscriber(f"{base}/{args.kind}/**", on_sample)
         while not stop.wait(0.2):
