@@ -495,8 +495,7 @@ class IngestHandler:
         self._window_ends.clear()
         # data time restarts: a replay after a pause is windowed and re-ordered afresh
         self._max_t_seen = -math.inf
-        self._last_emitted.clear()
-        self._heard.clear()
+        self._last_emitted.clear()  # (which gateways hear a tag, _heard, is kept: a pause changes nothing there)
         self._last_input_s = None
         return out
 
