@@ -241,7 +241,8 @@ def test_an_epoch_is_never_filtered_twice(site, seed):
 def test_twins_later_than_the_epochs_remembered_are_not_filtered_again(site, seed):
     """150 obs filtered unclassified (no los came in time), then their 150 los twins: still 150
     poses. A target remembers its last 64 epoch times; the 86 los older than all of them are
-    skipped as too old, the other 64 as duplicates (before, the 86 were filtered a second time)."""
+    skipped as too old, each reported on errors/ (reason "stale"), the other 64 as duplicates (before,
+    the 86 were filtered a second time)."""
     h = _handler(site, seed)
     n, now = 0, 100.0
     for k in range(150):
@@ -249,12 +250,16 @@ def test_twins_later_than_the_epochs_remembered_are_not_filtered_again(site, see
         n += len(_poses(h.tick(now + 1.0)))  # the los is late: the obs is used unclassified
         now += 0.01
     assert n == h.counters()["poses_unclassified"] == 150
+    reports = []
     for k in range(150):
-        n += len(_poses(h.handle([_in(_los(site, "t1", 1.0 + 0.1 * k), now + 2.0)], now + 2.0)))
+        out = h.handle([_in(_los(site, "t1", 1.0 + 0.1 * k), now + 2.0)], now + 2.0)
+        n += len(_poses(out))
+        reports += [o.message for o in out if isinstance(o.message, ErrorReport)]
         now += 0.01
     c = h.counters()
     assert n == c["poses_published"] == 150
     assert (c["too_old_skipped"], c["duplicates_skipped"]) == (86, 64)
+    assert [r.reason_code for r in reports] == ["stale"] * 86 and "older than the last 64" in reports[0].detail
 
 
 def test_tick_inf_flushes_pending_obs(site, seed):

@@ -305,8 +305,13 @@ class LocalizerHandler:
             return None
         if st.recent_t.forgotten(msg.t_s):
             # older than the last 64 epochs filtered: maybe the late twin of one of them, and in any
-            # case too late for a filter that has moved on
+            # case too late for a filter that has moved on; reported, as every input not used
             self.n["too_old_skipped"] += 1
+            self._late_rejections.append(self.rejections.reject(
+                "stale", f"epoch of {msg.target_id!r} at t_s {msg.t_s:.3f} not filtered: older than the last "
+                f"{len(st.recent_t.ts)} the filter used (a twin filtered long ago, or data time went back: a "
+                "recording replayed again without --restamp)",
+                msg.key_expr(self.keys), self._now_s, source_id=msg.target_id))
             return None
         idx, keep = self._anchor_rows(msg.anchor_ids)
         z = np.array(msg.range_m, float)
