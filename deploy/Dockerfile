@@ -12,7 +12,7 @@ WORKDIR /src
 COPY pyproject.toml README.md LICENSE ./
 COPY shared/blepos ./shared/blepos
 COPY services ./services
-RUN pip install ".[dashboard,mqtt]" \
+RUN pip install ".[mqtt]" \
  && cd / && rm -rf /src \
  && python -c "import blepos.services.dashboard.app, blepos.services.ingest.mqtt"
 

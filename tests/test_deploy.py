@@ -122,7 +122,7 @@ def test_dockerfile():
     for src in re.findall(r"^COPY (.+) \S+$", text, re.M):
         for item in src.split():
             assert (ROOT / item).exists(), item
-    assert 'pip install ".[dashboard,mqtt]"' in text
+    assert 'pip install ".[mqtt]"' in text
     for name, key in DATA_FILES.items():
         assert f"('{key}', '{name}')" in text and bundled(key).is_file()
     ignore = (ROOT / ".dockerignore").read_text().split()

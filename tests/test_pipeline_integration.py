@@ -289,37 +289,9 @@ def _stop_demo(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
-def test_demo_command():
-    """`blepos demo --speed 20` runs the whole system, exits 0 and reports no lost message; with the bundled
-    model's spec (chosen by `blepos train`'s cross-validation on the calibration set alone) it ends at RMSE
-    <= 1.5 m on the robot track (the offline evaluator gives 1.40 +/- 0.02 m over seeds)."""
-    # its own process group: whatever happens, the test can reach the demo's services
-    proc = start_cli(["demo", "--speed", "20"], name="demo", new_session=True)
-    try:
-        try:
-            proc.wait(240)
-        except subprocess.TimeoutExpired:
-            pass
-    finally:
-        _stop_demo(proc)
-        orphans = _group_left(proc.pid)
-    out = service_output(proc)
-    assert proc.returncode == 0, out[-4000:]
-    assert "messages lost: 0" in out, out[-4000:]
-    assert "did not stop cleanly" not in out, out[-4000:]
-    assert not orphans, f"the demo left processes behind\n{out[-4000:]}"
-    from blepos.model import Model
-
-    spec = Model.load(bundled("model")).spec
-    assert f"filter: {spec}" in out, out[-4000:]
-    rmse = float(re.search(r"RMSE against ground truth: ([0-9.]+) m", out).group(1))
-    assert rmse <= 1.5, out[-4000:]
-    print("\n" + out[out.find("summary"):])
-
-
 def test_demo_sigterm_stops_its_services():
     """SIGTERM to `blepos demo` mid-run stops its router and services cleanly (none orphaned)."""
-    proc = start_cli(["demo", "--speed", "1"], name="demo", new_session=True)
+    proc = start_cli(["demo", "--speed", "1", "--keep-logs"], name="demo", new_session=True)
     try:
         assert wait_for(lambda: "services alive" in service_output(proc) or proc.poll() is not None, timeout=120), \
             service_output(proc)

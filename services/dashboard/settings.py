@@ -13,13 +13,13 @@ class DashboardSettings(BusSettings):
     """
     blepos dashboard: a live map of the site in the browser.
 
-    Subscribes to {prefix}/{site}/pose/** (latest wins per target), model/classifier,
-    errors/** and the liveliness tokens alive/**, and serves on http://HOST:PORT/ a page
-    drawing the site's walls and anchors, each target's pose with its 2-sigma
-    uncertainty ellipse and a short trail, the anchors judged NLOS, the model version
-    and which services are alive. JSON: /api/site, /api/poses, /api/health, /api/model;
-    Server-Sent Events: /api/stream; /healthz answers 200 while connected to a router.
-    Needs the 'dashboard' extra (pip install 'blepos[dashboard]'). Every flag is also a
+    Subscribes to {prefix}/{site}/pose/** (latest wins per target), truth/**, model/classifier,
+    errors/**, health/** and the liveliness tokens alive/**, and serves on http://HOST:PORT/ a
+    page drawing the site's rooms, walls and anchors (one floor at a time), each target's pose
+    with its 2-sigma uncertainty ellipse and a short trail, its truth and error over time when
+    the truth is published, the anchors judged NLOS, the model version and which services are
+    alive. JSON: /api/site, /api/poses, /api/health, /api/model; Server-Sent Events:
+    /api/stream; /healthz answers 200 while connected to a router. Every flag is also a
     BLEPOS_* environment variable (BLEPOS_HTTP_HOST=0.0.0.0, BLEPOS_HTTP_PORT=8080).
     """
 

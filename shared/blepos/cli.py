@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "localizer": ("blepos.services.localizer.__main__", "main", "service: los/obs in, poses out (one particle filter per target)"),
     "homeassistant": ("blepos.services.homeassistant.__main__", "main",
                       "service: each target's room and x/y/z to Home Assistant over MQTT, with discovery (extra 'mqtt')"),
-    "dashboard": ("blepos.services.dashboard.__main__", "main", "service: live map in the browser, http://127.0.0.1:8080/ (extra 'dashboard')"),
+    "dashboard": ("blepos.services.dashboard.__main__", "main", "service: live map in the browser, http://127.0.0.1:8080/"),
     "train": ("blepos.training", "main", "learn a site's filter and classifier, spec by cross-validation: `blepos train --data F --site S --out M`"),
     "eval": ("blepos.pipeline", "main", "score a recording offline against the baselines: `blepos eval REC [--model M] [--seeds 5]`"),
     "replay": ("blepos.replay", "replay_main", "publish a recording's scans: `blepos replay REC [--speed X] [--loop]`"),

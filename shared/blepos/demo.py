@@ -20,8 +20,10 @@ def bundled(name: str) -> Path:
 
 import argparse
 import bisect
+import math
 import os
 import signal
+import shutil
 import socket
 import subprocess
 import sys
@@ -43,6 +45,7 @@ from .site import load_site
 
 SERVICES = ("ingest", "classifier", "localizer")
 DASHBOARD_PORT = 8080
+LOOP_GAP_S = 1.0  # data time between the end of one looped pass and the start of the next
 
 
 def free_port() -> int:
@@ -52,7 +55,7 @@ def free_port() -> int:
 
 
 def dashboard_available() -> bool:
-    """Whether the 'dashboard' extra (starlette, uvicorn) is installed."""
+    """Whether the map's web server (starlette, uvicorn, core dependencies) can be imported."""
     import importlib.util
 
     try:
@@ -77,13 +80,19 @@ class Processes:
     def __init__(self, log_dir: Path):
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: list = []
 
     def start(self, name: str, args: list[str]) -> subprocess.Popen:
         log = open(self.log_dir / f"{name}.log", "wb")
+        self.logs.append(log)
         p = subprocess.Popen([sys.executable, "-m", "blepos.cli", *args], stdout=log, stderr=subprocess.STDOUT,
                              stdin=subprocess.DEVNULL)
         self.procs[name] = p
         return p
+
+    def close(self) -> None:
+        for log in self.logs:
+            log.close()
 
     def check(self) -> None:
         for name, p in self.procs.items():
@@ -153,9 +162,10 @@ class Collector:
 def run_demo(speed: float = 10.0, loop: bool = False, variant: str | None = None, recording: Path | None = None,
              site_path: Path | None = None, model_path: Path | None = None, quiet: bool = False,
              out=sys.stdout, dashboard: bool = True, dashboard_port: int = DASHBOARD_PORT,
-             open_browser: bool = False) -> dict:
-    """Run router + ingest + classifier + localizer (+ the dashboard when its extra is installed),
-    replay a recording, return the summary."""
+             open_browser: bool = False, keep_logs: bool = False) -> dict:
+    """Run router + ingest + classifier + localizer (+ the dashboard), replay a recording (again and
+    again with ``loop``, each pass restamped to follow the last), return the summary. The service logs
+    are in a temporary folder, removed at the end unless a service failed or ``keep_logs``."""
     rec_path = recording or bundled("robot")
     site_path = site_path or bundled("site")
     model_path = model_path or bundled("model")
@@ -167,7 +177,7 @@ def run_demo(speed: float = 10.0, loop: bool = False, variant: str | None = None
     log_dir = Path(tempfile.mkdtemp(prefix="blepos-demo-"))
     procs = Processes(log_dir)
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=out, flush=True))
-    say(f"blepos demo: router on {endpoint}; service logs in {log_dir}")
+    say(f"blepos demo: router on {endpoint}; service logs in {log_dir} (removed at a clean end)")
     common = ["--site", str(site_path), "--connect", endpoint, "--log-format", "text", "--stats-interval-s", "0"]
     procs.start("router", ["router", "--listen", endpoint, "--log-format", "text"])
     procs.start("ingest", ["ingest", *common])
@@ -182,7 +192,7 @@ def run_demo(speed: float = 10.0, loop: bool = False, variant: str | None = None
         procs.start("dashboard", ["dashboard", *common, "--http-port", str(port)])
         services = (*SERVICES, "dashboard")
     elif dashboard:
-        say("live map: not available; pip install -e '.[dashboard]' (or 'blepos[dashboard]') and run the demo again")
+        say("live map: not available (starlette or uvicorn cannot be imported; reinstall blepos)")
     col = Collector()
     published: list[tuple[float, float]] = []  # (t_s, wall) per scan
     try:
@@ -205,6 +215,8 @@ def run_demo(speed: float = 10.0, loop: bool = False, variant: str | None = None
             stop = threading.Event()
             truth_target = next(iter(rec.truth), None)
             last_print = [time.monotonic()]
+            t0 = rec.scans[0].t_s
+            period = rec.scans[-1].t_s - t0 + LOOP_GAP_S  # pass k is restamped by k periods
 
             def on_publish(scan, wall):
                 published.append((scan.t_s, wall))
@@ -212,9 +224,9 @@ def run_demo(speed: float = 10.0, loop: bool = False, variant: str | None = None
                     last_print[0] = time.monotonic()
                     with col.lock:
                         _, p = col.poses[-1]
-                    msg = f"  t={p.t_s - rec.scans[0].t_s:6.1f} s  {p.target_id}: ({p.x_m:5.2f}, {p.y_m:5.2f}) m"
+                    msg = f"  t={p.t_s - t0:6.1f} s  {p.target_id}: ({p.x_m:5.2f}, {p.y_m:5.2f}) m"
                     if truth_target is not None and p.target_id in rec.truth:
-                        xy = rec.truth_at(p.target_id, p.t_s)
+                        xy = rec.truth_at(p.target_id, t0 + (p.t_s - t0) % period)
                         if np.all(np.isfinite(xy)):
                             msg += (f"  truth ({xy[0]:5.2f}, {xy[1]:5.2f})  error "
                                     f"{float(np.hypot(p.x_m - xy[0], p.y_m - xy[1])):4.2f} m")
@@ -223,11 +235,19 @@ def run_demo(speed: float = 10.0, loop: bool = False, variant: str | None = None
                     msg += f"  [{p.variant}]"
                     say(msg)
 
-            while True:
-                replay(session, keys, rec, speed=speed, stop=stop, on_publish=on_publish)
-                procs.check()
+            k = 0
+            try:
+                while True:
+                    replay(session, keys, rec, speed=speed, stop=stop, on_publish=on_publish,
+                           t_offset_s=k * period)
+                    procs.check()
+                    if not loop:
+                        break
+                    k += 1
+            except KeyboardInterrupt:
                 if not loop:
-                    break
+                    raise
+                say(f"stopping after {k} full pass(es)")  # Ctrl-C ends a looped demo: summary as usual
             # let the pipeline drain: ingest flushes after its idle time, then los and poses follow
             deadline = time.monotonic() + 15.0
             last = -1
@@ -242,16 +262,21 @@ def run_demo(speed: float = 10.0, loop: bool = False, variant: str | None = None
                 s.undeclare()
     finally:
         codes = procs.stop()
-    summary = summarize(col, published, rec, len(rec.scans))
+        procs.close()
+        if not keep_logs and all(c == 0 for c in codes.values()):
+            shutil.rmtree(log_dir, ignore_errors=True)
+    summary = summarize(col, published, rec, len(rec.scans), rec.scans[-1].t_s - rec.scans[0].t_s + LOOP_GAP_S)
     summary["exit_codes"] = codes
-    summary["log_dir"] = str(log_dir)
+    summary["log_dir"] = str(log_dir) if log_dir.exists() else None
     if not quiet:
         print_summary(summary, out)
     return summary
 
 
-def summarize(col: Collector, published, rec, n_scans) -> dict:
+def summarize(col: Collector, published, rec, n_scans, period_s: float = math.inf) -> dict:
+    """The run's numbers; ``period_s``: the restamping of a looped replay (pass k shifted by k periods)."""
     pub_t = [t for t, _ in published]
+    t0 = rec.scans[0].t_s if rec.scans else 0.0
     pub_w = [w for _, w in published]
     lat, est, true = [], [], []
     for wall, p in col.poses:
@@ -259,7 +284,7 @@ def summarize(col: Collector, published, rec, n_scans) -> dict:
         if i >= 0:
             lat.append((wall - pub_w[i]) * 1e3)
         if p.target_id in rec.truth:
-            xy = rec.truth_at(p.target_id, p.t_s)
+            xy = rec.truth_at(p.target_id, t0 + (p.t_s - t0) % period_s if math.isfinite(period_s) else p.t_s)
             if np.all(np.isfinite(xy)):
                 est.append((p.x_m, p.y_m))
                 true.append(xy)
@@ -286,7 +311,7 @@ def print_summary(s: dict, out=sys.stdout) -> None:
     print(f"  messages lost: {s['lost']}", file=out)
     bad = {k: v for k, v in s["exit_codes"].items() if v != 0}
     if bad:
-        print(f"  services that did not stop cleanly: {bad} (logs in {s['log_dir']})", file=out)
+        print(f"  services that did not stop cleanly: {bad} (logs kept in {s['log_dir']})", file=out)
 
 
 def _interrupt(*_args) -> None:
@@ -301,7 +326,8 @@ def main(argv=None) -> int:
                     "against ground truth and end with RMSE, latency and lost messages.",
     )
     p.add_argument("--speed", type=float, default=10.0, help="replay speed factor (1 = real time, 352 s)")
-    p.add_argument("--loop", action="store_true", help="replay again and again until Ctrl-C")
+    p.add_argument("--loop", action="store_true",
+                   help="replay again and again until Ctrl-C, each pass restamped to follow the last")
     p.add_argument("--variant", default=None,
                    help="filter spec, e.g. PFG-C or PFL+wall-loss+walls+tuned (default: the model's choice)")
     p.add_argument("--recording", type=Path, help="another recording (with --site and --model)")
@@ -311,12 +337,15 @@ def main(argv=None) -> int:
                    help="port of the live map page (default %(default)s; a free one if taken)")
     p.add_argument("--no-dashboard", action="store_true", help="do not start the live map page")
     p.add_argument("--open", action="store_true", help="open the live map page in a browser")
+    p.add_argument("--keep-logs", action="store_true",
+                   help="keep the services' log folder (default: removed at a clean end, kept when one fails)")
     args = p.parse_args(argv)
     # SIGTERM stops the services as Ctrl-C does (run_demo's finally) instead of orphaning them
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         s = run_demo(args.speed, args.loop, args.variant, args.recording, args.site, args.model,
-                     dashboard=not args.no_dashboard, dashboard_port=args.dashboard_port, open_browser=args.open)
+                     dashboard=not args.no_dashboard, dashboard_port=args.dashboard_port, open_browser=args.open,
+                     keep_logs=args.keep_logs)
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: run_demo has stopped the services already
         print("blepos demo: interrupted; router and services stopped", file=sys.stderr)
         return 130

@@ -1,0 +1,129 @@
+"""`blepos demo`, the README's first command, as a user runs it: the whole system on this machine, the
+live map (headless Chromium) with the truth and the estimate, the summary, no temporary folder left;
+and `--loop`, whose passes are restamped so that the filter keeps going."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from test_dashboard import CHROMIUM, CHROMIUM_ARGS
+from test_pipeline_integration import _group_left, _stop_demo
+from tool_helpers import require_tool
+from zenoh_helpers import free_port, service_output, start_cli, wait_for
+
+from blepos.demo import bundled
+from blepos.keys import Keys
+from blepos.pipeline import ingest_offline
+from blepos.recording import RecordingWriter, read_recording
+from blepos.site import load_site
+
+_PAGE_JS = """() => {
+  const m = document.querySelector('#layer-targets g.target .marker');
+  const t = document.querySelector('#layer-targets g.target .truth');
+  const plot = document.getElementById('error-plot');
+  return {marker: m ? [+m.dataset.xM, +m.dataset.yM] : null,
+          truth: t && t.getAttribute('visibility') === 'visible' ? [+t.dataset.xM, +t.dataset.yM] : null,
+          errorPoints: +(plot.dataset.points || 0), caption: document.getElementById('error-caption').textContent};
+}"""
+
+
+@pytest.mark.integration
+def test_demo_command_shows_the_map_with_truth_and_estimate(tmp_path):
+    """`blepos demo --speed 20` prints the map's URL; the page shows the estimate, the truth (a cross) and
+    the error plot while the demo runs; the demo exits 0 with no lost message and RMSE <= 1.5 m (the
+    offline evaluator gives 1.38 +/- 0.01 m over seeds with the bundled model's spec, chosen by `blepos
+    train`'s cross-validation on the calibration set alone) and removes its log folder."""
+    require_tool("chromium", CHROMIUM)
+    from playwright.sync_api import sync_playwright
+
+    from blepos.model import Model
+
+    port = free_port()
+    proc = start_cli(["demo", "--speed", "20", "--dashboard-port", str(port)], name="demo", new_session=True)
+    seen = []
+    try:
+        assert wait_for(lambda: "live map: http" in service_output(proc) or proc.poll() is not None, 120), \
+            service_output(proc)
+        url = re.search(r"live map: (http://\S+)", service_output(proc)).group(1)
+        assert url == f"http://127.0.0.1:{port}/"
+        with sync_playwright() as pw:
+            ctx = pw.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=CHROMIUM,
+                                                        headless=True, args=CHROMIUM_ARGS)
+            try:
+                page = ctx.new_page()
+                page.goto(url)
+
+                def shown():
+                    s = page.evaluate(_PAGE_JS)
+                    seen.append(s)
+                    return s["marker"] is not None and s["truth"] is not None and s["errorPoints"] > 5
+
+                assert wait_for(shown, 60), seen[-1:]
+            finally:
+                ctx.close()
+        proc.wait(240)
+    finally:
+        _stop_demo(proc)
+        orphans = _group_left(proc.pid)
+    out = service_output(proc)
+    assert proc.returncode == 0, out[-4000:]
+    assert "messages lost: 0" in out and "did not stop cleanly" not in out, out[-4000:]
+    assert not orphans, f"the demo left processes behind\n{out[-4000:]}"
+    assert f"filter: {Model.load(bundled('model')).spec}" in out, out[-4000:]
+    rmse = float(re.search(r"RMSE against ground truth: ([0-9.]+) m", out).group(1))
+    assert rmse <= 1.5, out[-4000:]
+    log_dir = Path(re.search(r"service logs in (\S+)", out).group(1))
+    assert not log_dir.exists(), f"{log_dir} left behind"
+    assert seen[-1]["caption"].startswith("tag: error now "), seen[-1]
+    print("\n" + out[out.find("summary"):])
+
+
+@pytest.mark.integration
+def test_demo_loop_restamps_each_pass(tmp_path):
+    """`blepos demo --loop` on a 20 s slice at 10x: the passes follow each other in data time, so the
+    localizer filters every one (before, from the second pass on every epoch was skipped as too old).
+    Stopped with Ctrl-C after several passes, it prints the summary: every obs became a pose, no error
+    report, and the errors are measured against the truth of the same pass."""
+    rec = read_recording(bundled("robot"))
+    t0 = rec.scans[0].t_s
+    part = dataclasses.replace(rec, scans=[s for s in rec.scans if s.t_s - t0 <= 20.0])
+    path = tmp_path / "slice.jsonl.gz"
+    with RecordingWriter(path, site_id=rec.header.site_id, description="20 s of the bundled robot track") as w:
+        for target, tr in rec.truth.items():
+            for t, x, y in zip(tr.t_s, tr.x_m, tr.y_m):
+                if t - t0 <= 25.0:
+                    w.write_truth(target, float(t), float(x), float(y))
+        for s in part.scans:
+            w.write_scan(s)
+    site = load_site(bundled("site"))
+    one_pass, _ = ingest_offline(read_recording(path), site, Keys(site.site_id))
+    proc = start_cli(["demo", "--loop", "--speed", "10", "--no-dashboard", "--recording", str(path),
+                      "--site", str(bundled("site")), "--model", str(bundled("model"))], name="demo",
+                     new_session=True)
+    try:
+        assert wait_for(lambda: "services alive" in service_output(proc) or proc.poll() is not None, 120), \
+            service_output(proc)
+        time.sleep(9.0)  # about four passes of 2 s each
+        proc.send_signal(signal.SIGINT)
+        proc.wait(60)
+    except subprocess.TimeoutExpired:
+        pass
+    finally:
+        _stop_demo(proc)
+        orphans = _group_left(proc.pid)
+    out = service_output(proc)
+    assert proc.returncode == 0 and not orphans, out[-4000:]
+    passes = int(re.search(r"stopping after (\d+) full pass", out).group(1))
+    m = re.search(r"obs (\d+), los (\d+), poses (\d+) .*; error reports (\d+)", out)
+    n_obs, n_los, n_poses, n_err = map(int, m.groups())
+    assert passes >= 2, out[-3000:]
+    assert n_poses == n_obs and n_err == 0 and "messages lost: 0" in out, out[-3000:]
+    assert n_poses >= passes * len(one_pass) * 0.8, (passes, n_poses, len(one_pass))
+    rmse = float(re.search(r"RMSE against ground truth: ([0-9.]+) m", out).group(1))
+    assert rmse <= 3.0, out[-3000:]
