@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "eval": ("blepos.pipeline", "main", "score a recording offline against the baselines: `blepos eval REC [--model M] [--seeds 5]`"),
     "replay": ("blepos.replay", "replay_main", "publish a recording's scans: `blepos replay REC [--speed X] [--loop]`"),
     "tail": ("blepos.replay", "tail_main", "print live messages: `blepos tail pose|obs|los|errors|model|alive`"),
+    "record": ("blepos.record", "record_main", "the live bus into a recording: `blepos record --site S --out REC`"),
+    "mark": ("blepos.record", "mark_main", "publish where a target is now: `blepos mark X,Y --target T --site S`"),
     "sim": ("blepos.sim.scenario", "main", "simulate the ICRA 2018 office set-up: `blepos sim --out DIR [--seed S]`"),
     "import": ("blepos.datasets.cli", "main", "convert a public data set: `blepos import kolakowski DIR --out OUT`"),
     "experiment": ("blepos.experiments", "main", "reproduce a study: `blepos experiment paper|kolakowski|espresense [--out DIR]`"),

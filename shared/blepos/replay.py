@@ -158,6 +158,27 @@ def _connect(prog: str, endpoints: list[str], timeout_s: float, stop: threading.
         raise ConnectFailed(f"{prog}: cannot open a Zenoh session to {where}: {exc}", 1) from exc
 
 
+MATCH_WAIT_S = 2.0
+"""How long a tool that publishes waits for a subscriber of its first key after connecting: a client
+only sends to subscribers it knows of, and it learns them from the router just after it connects."""
+
+
+def wait_for_subscriber(session: zenoh.Session, key: str, stop: threading.Event,
+                        timeout_s: float = MATCH_WAIT_S) -> bool:
+    """Whether a subscriber of ``key`` became known to ``session`` within ``timeout_s`` (or a stop)."""
+    probe = session.declare_publisher(key)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            status = probe.matching_status  # a MatchingStatus (zenoh-python 1.x)
+            if bool(getattr(status, "matching", status)):
+                return True
+            if time.monotonic() >= deadline or stop.wait(0.05):
+                return False
+    finally:
+        probe.undeclare()
+
+
 def replay_main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="blepos replay",
                                 description="Publish a recording's scans on {prefix}/{site}/scan/{source} and its "
@@ -194,6 +215,9 @@ def replay_main(argv=None) -> int:
         return 0
     total = 0
     with session:
+        if rec.scans and not wait_for_subscriber(session, keys.scan(rec.scans[0].source_id), stop):
+            print(f"blepos replay: nobody subscribes {keys.scan_all()} (is ingest running?); replaying anyway",
+                  file=sys.stderr)
         while not stop.is_set():
             offset = (time.time() - rec.scans[0].t_s) if args.restamp and rec.scans else 0.0
             n = replay(session, keys, rec, speed=args.speed, stop=stop, t_offset_s=offset)
