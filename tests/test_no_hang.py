@@ -91,6 +91,15 @@ def test_tail_without_router_gives_up_by_default():
     _assert_no_router(proc, "blepos tail", ep, "5")
 
 
+@pytest.mark.parametrize("tool", ["record", "mark"])
+def test_record_and_mark_without_router_exit_1(tool, tmp_path):
+    ep = _no_router()
+    args = (["record", "--out", str(tmp_path / "r.jsonl")] if tool == "record"
+            else ["mark", "1,2", "--target", "phone"])
+    proc = start_cli([*args, "--site", str(bundled("site")), "--connect", ep, "--connect-timeout-s", "0.5"], name=tool)
+    _assert_no_router(proc, f"blepos {tool}", ep, "0.5")
+
+
 def test_replay_without_router_exits_1_naming_every_address():
     ep1, ep2 = _no_router(), _no_router()
     proc = start_cli(["replay", str(bundled("robot")), "--connect", ep1, "--connect", ep2,
@@ -102,9 +111,10 @@ def test_replay_without_router_exits_1_naming_every_address():
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-@pytest.mark.parametrize("tool", ["tail", "replay"])
-def test_a_tool_stops_on_a_signal_while_connecting(tool, sig):
-    args = ["tail", "pose"] if tool == "tail" else ["replay", str(bundled("robot"))]
+@pytest.mark.parametrize("tool", ["tail", "replay", "record"])
+def test_a_tool_stops_on_a_signal_while_connecting(tool, sig, tmp_path):
+    args = {"tail": ["tail", "pose"], "replay": ["replay", str(bundled("robot"))],
+            "record": ["record", "--site", str(bundled("site")), "--out", str(tmp_path / "r.jsonl")]}[tool]
     proc = start_cli([*args, "--connect", _no_router(), "--connect-timeout-s", "600"], name=tool)
     rc = _signal_while_connecting(proc, sig)
     out = service_output(proc)
