@@ -23,8 +23,10 @@ class DashboardSettings(BusSettings):
     BLEPOS_* environment variable (BLEPOS_HTTP_HOST=0.0.0.0, BLEPOS_HTTP_PORT=8080).
     """
 
-    http_host: str = Field("127.0.0.1", description="address the web server binds (0.0.0.0: every interface)")
-    http_port: int = Field(8080, ge=1, le=65535, description="web server port")
+    http_host: str = Field("127.0.0.1", description="address the web server binds (0.0.0.0: every interface)",
+                           json_schema_extra={"cli": "main", "metavar": "HOST"})
+    http_port: int = Field(8080, ge=1, le=65535, description="web server port",
+                           json_schema_extra={"cli": "main", "metavar": "PORT"})
     trail_points: int = Field(40, ge=1, le=10_000, description="poses kept per target for its trail")
     stream_interval_s: float = Field(0.1, gt=0.0, le=10.0, description="how often the event stream sends updates, s")
     forget_after_s: float = Field(300.0, gt=0.0, description="drop a target without a pose for this long (wall), s")

@@ -42,8 +42,10 @@ class HomeAssistantSettings(BusSettings):
     with Home Assistant's MQTT discovery (docs/espresense.md). Every flag is also a BLEPOS_* variable.
     """
 
-    mqtt_url: str = Field("mqtt://127.0.0.1:1883", description="MQTT broker: mqtt://[user[:pass]@]host[:port]")
-    discovery_prefix: str = Field("homeassistant", description="Home Assistant's MQTT discovery prefix")
+    mqtt_url: str = Field("mqtt://127.0.0.1:1883", description="MQTT broker: mqtt://[user[:pass]@]host[:port]",
+                          json_schema_extra={"cli": "main", "metavar": "URL"})
+    discovery_prefix: str = Field("homeassistant", description="Home Assistant's MQTT discovery prefix",
+                                  json_schema_extra={"cli": "main", "metavar": "PREFIX"})
     state_base: str = Field("blepos", description="topics of the states: {state_base}/{site}/{target}/...")
     min_interval_s: float = Field(1.0, ge=0.0, description="publish a target's state at most this often, s of data time")
 

@@ -6,7 +6,9 @@ Each sub-command lives in its own module and is imported only when used, so
 
 from __future__ import annotations
 
+import argparse
 import importlib
+import re
 import sys
 
 # name -> (module, function taking argv, one-line help)
@@ -32,6 +34,25 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
                     "`blepos credentials --out DIR`"),
     "bench": ("blepos.bench", "main", "benchmarks: `blepos bench core` (and more, see --help)"),
 }
+
+
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """argparse's help with "(required)" after each required option and "(default: X)" after each other one.
+
+    An option whose help names its default already (``default``/``%(default)s``) or
+    whose default means "not given" (None, False) is left as it is.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if text == argparse.SUPPRESS or not action.option_strings:
+            return text
+        if action.required:
+            return f"{text} (required)" if text else "(required)"
+        if (re.search(r"default|%\(default\)", text) or action.nargs == 0
+                or any(action.default is v for v in (None, False, argparse.SUPPRESS))):
+            return text
+        return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
 
 
 def usage(head: list[str], table: dict[str, tuple[str, str, str]], title: str, more: str) -> str:

@@ -162,20 +162,25 @@ def score_baselines(obs: list[Observations], rec: Recording, site: Site, params,
 
 
 def main(argv=None) -> int:
+    from .cli import DefaultsHelpFormatter
+
     p = argparse.ArgumentParser(
         prog="blepos eval",
         description="Run ingest -> classifier -> localizer offline (the services' handlers, no Zenoh) on a "
                     "recording with ground truth; print RMSE, percentiles, the error CDF and the baselines "
                     "a user would otherwise run (multilateration, Nadaraya-Watson, nearest anchor).",
+        formatter_class=DefaultsHelpFormatter,
     )
-    p.add_argument("recording", help="recording (.jsonl[.gz]) with scans and truth poses")
-    p.add_argument("--site", help="site file (default: the bundled Kolakowski site)")
-    p.add_argument("--model", help="model file from `blepos train` (default: none, the site's path loss)")
-    p.add_argument("--variant", default=None,
+    p.add_argument("recording", help="recording (.jsonl[.gz]) with scans and truth poses (required)")
+    p.add_argument("--site", metavar="FILE", help="site file (default: the bundled Kolakowski site)")
+    p.add_argument("--model", metavar="FILE",
+                   help="model file from `blepos train` (default: none, the site's path loss)")
+    p.add_argument("--variant", default=None, metavar="SPEC,...",
                    help="filter spec(s), comma-separated, e.g. PFL+wall-loss+walls+tuned,PFG-C "
                         "(default: the model's choice, else the engine's default spec)")
-    p.add_argument("--seeds", type=int, default=5, help="independent filter runs, seeds 0..N-1 (default %(default)s)")
-    p.add_argument("--json", type=Path, default=None, help="also write the results as JSON to this file")
+    p.add_argument("--seeds", type=int, default=5, metavar="N", help="independent filter runs, seeds 0..N-1")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE",
+                   help="also write the results as JSON to this file (default: none)")
     args = p.parse_args(argv)
     from .demo import bundled
     from .engine import DEFAULT_SPEC, EngineParams, parse_spec

@@ -238,35 +238,40 @@ def site_with_pathloss(site: Site, model: LosModel) -> Site:
 
 
 def main(argv=None) -> int:
+    from .cli import DefaultsHelpFormatter
+
     p = argparse.ArgumentParser(
         prog="blepos train",
         description="Learn everything the filter engine needs from a calibration recording (path loss, wall "
                     "loss, radio map, motion noise, temperature) and the GP LOS/NLOS classifier; choose the "
                     "filter spec by cross-validation on the calibration data alone and print that table; "
                     "save one model file that the localizer, the classifier, eval and the demo use.",
+        formatter_class=DefaultsHelpFormatter,
     )
-    p.add_argument("--data", required=True, type=Path,
+    p.add_argument("--data", required=True, type=Path, metavar="REC",
                    help="recording (.jsonl[.gz]) with scans + truth poses (or calib lines: classifier only)")
-    p.add_argument("--site", required=True, type=Path, help="site file (anchors, bounds, walls)")
-    p.add_argument("--out", required=True, type=Path, help="model file to write (.npz)")
-    p.add_argument("--specs", default=None,
+    p.add_argument("--site", required=True, type=Path, metavar="FILE", help="site file (anchors, bounds, walls)")
+    p.add_argument("--out", required=True, type=Path, metavar="FILE", help="model file to write (.npz)")
+    p.add_argument("--specs", default=None, metavar="SPEC,...",
                    help="comma-separated candidate specs for the cross-validation (default: every dB-domain "
                         "spec the site and the data allow)")
     p.add_argument("--no-classifier", action="store_true", help="do not train the GP classifier")
     g = p.add_argument_group("classifier")
-    g.add_argument("--max-train", type=int, default=1000, help="GPC training points, a subsample (paper ~1,000; default %(default)s)")
-    g.add_argument("--holdout", type=float, default=0.3, help="fraction held out for the ROC, whole spatial blocks (default %(default)s)")
-    g.add_argument("--threshold", choices=["youden", "target_fpr"], default="youden", help="how p_los is chosen (default %(default)s)")
-    g.add_argument("--site-out", type=Path, default=None,
+    g.add_argument("--max-train", type=int, default=1000, metavar="N",
+                   help="GPC training points, a subsample (the paper's ~1,000)")
+    g.add_argument("--holdout", type=float, default=0.3, metavar="FRACTION",
+                   help="fraction held out for the ROC, whole spatial blocks")
+    g.add_argument("--threshold", choices=["youden", "target_fpr"], default="youden", help="how p_los is chosen")
+    g.add_argument("--site-out", type=Path, default=None, metavar="FILE",
                    help="also write the site with the classifier's LOS path loss (global + per anchor)")
     g.add_argument("--global-pathloss", action="store_true", help="do not fit per-anchor LOS path loss")
     g.add_argument("--sparse", action="store_true",
                    help="train the sparse FITC-EP classifier on every training reading (--max-train ignored)")
-    g.add_argument("--inducing", type=int, default=200, help="inducing inputs of the sparse classifier (default %(default)s)")
+    g.add_argument("--inducing", type=int, default=200, metavar="N", help="inducing inputs of the sparse classifier")
     g.add_argument("--surface-domain", choices=["training", "full"], default="training",
                    help="sample the decision surface over the training readings only, clamped outside, or "
-                        "over the full 0-30 m box, where the GP extrapolates (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+                        "over the full 0-30 m box, where the GP extrapolates")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed")
     args = p.parse_args(argv)
     from .engine import DEFAULT_SPEC, EngineParams
     from .learn import calib_track, choose
