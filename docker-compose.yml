@@ -1,11 +1,15 @@
 # blepos with Docker Compose (docs/deploy.md):
-#   docker compose up -d                  router, mosquitto, ingest, classifier, localizer, dashboard
-#   docker compose --profile demo up -d   ... plus a replay of the bundled recording: live map on :8080
+#   docker compose up -d      your site: router, mosquitto, ingest, classifier, localizer, dashboard,
+#                             homeassistant
+#   docker compose -f docker-compose.yml -f docker-compose.demo.yml up -d
+#                             the bundled demo instead (the Kolakowski flat, its model, a looped replay)
 # Ports: 7447 Zenoh, 8000 Zenoh REST, 8080 dashboard, 1883 MQTT (ESPresense).
 # Configuration is by BLEPOS_* environment variables (every service flag has one: `blepos ingest --help`).
-# Site and model live in the volume blepos-data (/data), which starts with the bundled Kolakowski flat.
-# No Docker engine runs in CI: tests/test_deploy.py checks this file with `docker-compose config` and runs
-# every blepos service's command natively with the environment set here.
+# Your site and model live in the volume blepos-data (/data), which starts empty: site.json is needed;
+# model.npz (`blepos train` on your site) is optional. Without it the localizer runs its default filter
+# and the classifier waits for the file. The bundled model is never used for your site.
+# No Docker engine runs in CI: tests/test_deploy.py checks this file, alone and with docker-compose.demo.yml,
+# with `docker-compose config` and runs every blepos service's command natively with the environment set here.
 
 x-blepos: &blepos
   image: blepos:latest
@@ -81,7 +85,9 @@ services:
     command: ["blepos", "classifier"]
     environment:
       <<: *env
+      # your site's model; while the file is missing the classifier waits for it (logged, unhealthy)
       BLEPOS_MODEL: /data/model.npz
+      BLEPOS_WAIT_FOR_MODEL: "true"
     depends_on:
       router:
         condition: service_started
@@ -97,8 +103,10 @@ services:
     command: ["blepos", "localizer"]
     environment:
       <<: *env
-      # the learned filter parameters and the spec `blepos train` chose (BLEPOS_VARIANT overrides it)
+      # the learned filter parameters and the spec `blepos train` chose (BLEPOS_VARIANT overrides it);
+      # without the file: the default spec and the site's path loss, logged (restart once it is there)
       BLEPOS_MODEL: /data/model.npz
+      BLEPOS_MODEL_OPTIONAL: "true"
     depends_on:
       router:
         condition: service_started
@@ -137,20 +145,6 @@ services:
     healthcheck:
       <<: *healthcheck
       test: ["CMD", "python", "-m", "blepos.services.healthcheck", "homeassistant"]
-
-  # docker compose --profile demo up: the bundled robot track, looped in real time with live timestamps
-  replay:
-    <<: *blepos
-    profiles: ["demo"]
-    command: ["blepos", "replay", "/data/demo.jsonl.gz", "--loop", "--restamp", "--speed", "1",
-              "--connect", "tcp/router:7447"]
-    depends_on:
-      ingest:
-        condition: service_healthy
-      classifier:
-        condition: service_healthy
-      localizer:
-        condition: service_healthy
 
 volumes:
   blepos-data:

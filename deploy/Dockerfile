@@ -1,5 +1,6 @@
-# One image for every blepos service in docker-compose.yml (ingest, classifier, localizer,
-# dashboard, the demo's replay). Debian slim, not Alpine: zenoh has no musl wheel.
+# One image for every blepos service in docker-compose.yml and docker-compose.demo.yml (ingest,
+# classifier, localizer, dashboard, homeassistant, the demo's replay). Debian slim, not Alpine:
+# zenoh has no musl wheel.
 # Build from the repository root: docker compose build (or docker build -f deploy/Dockerfile .)
 FROM python:3.11-slim-bookworm
 
@@ -16,10 +17,11 @@ RUN pip install ".[mqtt]" \
  && cd / && rm -rf /src \
  && python -c "import blepos.services.dashboard.app, blepos.services.ingest.mqtt"
 
-# The site, the model and a demo recording. A named volume mounted on /data starts as a copy of
-# this directory; replace site.json and model.npz there with your own (docs/deploy.md).
-RUN mkdir -p /data \
- && python -c "import shutil; from blepos.demo import bundled; [shutil.copy(bundled(k), '/data/' + n) for k, n in (('site', 'site.json'), ('model', 'model.npz'), ('robot', 'demo.jsonl.gz'))]" \
+# The bundled demo (the Kolakowski flat's site and model, its robot recording) in /opt/blepos/demo,
+# read only by docker-compose.demo.yml. /data, the volume, starts empty: your site.json and, once
+# `blepos train` made one for your site, model.npz (docs/deploy.md).
+RUN mkdir -p /opt/blepos/demo /data \
+ && python -c "import shutil; from blepos.demo import bundled; [shutil.copy(bundled(k), '/opt/blepos/demo/' + n) for k, n in (('site', 'site.json'), ('model', 'model.npz'), ('robot', 'demo.jsonl.gz'))]" \
  && useradd --system --uid 10001 --home-dir /data blepos \
  && chown -R blepos /data
 

@@ -58,13 +58,18 @@ class ClassifierSettings(BusSettings):
     environment variable (BLEPOS_MODEL=/models/site.npz).
     """
 
-    model: Path | None = Field(None, description="model file (.npz) written by `blepos train`")
+    model: Path | None = Field(None, description="model file (.npz) written by `blepos train`",
+                               json_schema_extra={"cli": "main", "required": True, "metavar": "FILE"})
+    wait_for_model: bool = Field(
+        False, description="a --model file that does not exist yet is waited for (logged, checked every few "
+        "seconds) instead of failing: for a deployment whose site has no model yet")
     wire_step_m: float = Field(0.25, gt=0.0, description="distance step of the LOS curves sent per reading, m")
     wire_max_m: float | None = Field(
         None, gt=0.0, description="largest distance of the LOS curves, m (default: site diagonal + 2 m)"
     )
     retrain_min_new: int = Field(
-        2000, ge=0, description="retrain once this many new calib readings arrived (0: never retrain)")
+        2000, ge=0, description="retrain once this many new calib readings arrived (0: never retrain)",
+        json_schema_extra={"cli": "main", "metavar": "N"})
     calib_buffer_max: int = Field(100_000, ge=1, description="calib readings kept for retraining (oldest dropped)")
     max_auc_drop: float = Field(
         0.02, ge=0.0, le=1.0, description="a candidate whose held-out AUC is lower than the current model's "
@@ -74,7 +79,8 @@ class ClassifierSettings(BusSettings):
     dense_max: int = Field(1500, ge=1, description="training sets above this size use the sparse FITC-EP classifier")
     n_inducing: int = Field(200, ge=1, description="inducing inputs of the sparse classifier")
     models_dir: Path | None = Field(
-        None, description="directory for every model in use (npz + json metadata) and history.jsonl")
+        None, description="directory for every model in use (npz + json metadata) and history.jsonl",
+        json_schema_extra={"cli": "main", "metavar": "DIR"})
     retrain_seed: int = Field(0, description="seed of the retraining's random choices")
 
 
@@ -311,7 +317,7 @@ class ClassifierHandler:
         curves = self._curves(obs.rssi_dbm, model, cache)
         # not validated again: the obs was (on receipt), the curves are the model's on the wire grid,
         # checked finite and clipped to [0, 1], and the version is a key chunk. The localizer validates
-        # the los it receives (~20 us a los; here 2 against 16)
+        # the los it receives
         return trusted(LosObservations, {**obs.__dict__, "los_curves": b"".join(curves),
                                          "distance_grid": self.wire, "model_version": version})
 

@@ -12,6 +12,11 @@ log = logging.getLogger("blepos.localizer")
 
 
 def _build(settings: LocalizerSettings, site, keys):
+    if settings.model is not None and settings.model_optional and not settings.model.exists():
+        log.warning(f"no model file {settings.model}: filtering without a model (the default spec and the "
+                    f"site's path loss); restart the localizer once `blepos train` wrote one",
+                    extra={"event": "no_model", "model": str(settings.model)})
+        settings = settings.model_copy(update={"model": None})
     handler = LocalizerHandler(site, keys, settings)
     log.info(f"localizer configured: {handler.variant}, {handler.cfg.n_particles} particles",
              extra={"event": "config", "variant": handler.variant, "n_particles": handler.cfg.n_particles,

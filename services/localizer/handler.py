@@ -20,8 +20,7 @@ no classifier holds a liveliness token, while no los came for ``obs_watch_s``
 after an epoch was filtered unclassified (:meth:`LocalizerHandler.wanted_subscriptions`;
 ``obs_always`` subscribes all the time). While the classifier keeps up, every
 obs would only be the twin of a los: not receiving them spares one message per
-scan (a Zenoh delivery and a callback, ~50 us of CPU live, about a tenth of the
-localizer's). What a classifier's death loses is then what was in flight to it
+scan (a Zenoh delivery and a callback, a sizeable share of the localizer's CPU). What a classifier's death loses is then what was in flight to it
 (its queue), as for any process killed. Each obs that does come waits up to
 ``fallback_timeout_s`` for its los twin (same target and t_s), measured on
 the arrival times of the inputs handled since (the wall clock once inputs stop
@@ -89,16 +88,21 @@ class LocalizerSettings(BusSettings):
 
     model: Path | None = Field(
         None, description="model file from `blepos train`: the learned filter parameters and the spec its "
-        "cross-validation chose (default: none, the site file's path loss and general defaults)")
+        "cross-validation chose (default: none, the site file's path loss and general defaults)",
+        json_schema_extra={"cli": "main", "metavar": "FILE"})
+    model_optional: bool = Field(
+        False, description="a --model file that does not exist is no error: the localizer logs it and runs "
+        "without a model (the default spec, the site's path loss), as without --model")
     variant: str | None = Field(
         None, description="filter spec, e.g. PFL+wall-loss+walls+tuned or the paper's PFG, PFG-C, PFL, PFL-C "
-        f"(default: the model's choice, else {DEFAULT_SPEC})")
+        f"(default: the model's choice, else {DEFAULT_SPEC})", json_schema_extra={"cli": "main", "metavar": "SPEC"})
     n_particles: int | None = Field(
         None, ge=1, description="particles per target (default: 100 for the paper's filters (Table I), the "
-        "model's number for +tuned specs)")
+        "model's number for +tuned specs)", json_schema_extra={"cli": "main", "metavar": "N"})
     likelihood_dtype: Literal["float32", "float64"] = Field(
-        "float32", description="precision of the range likelihood's per-reading arithmetic; particles, "
-        "weights and sums stay float64 (float32 changes a log-likelihood by ~1e-6 of its value)")
+        "float32", description="precision of the range likelihood's per-reading arithmetic: float32 is cheaper "
+        "and moves a log-likelihood by ~1e-6 of its value, float64 is the paper experiments'; particles, "
+        "weights and sums stay float64")
     p_los: float | None = Field(
         None, ge=0.0, le=1.0, description="LOS threshold; default: the model's p_los, else 0.4 (Table I)"
     )
@@ -127,8 +131,8 @@ class LocalizerSettings(BusSettings):
     batch_linger_s: float = Field(
         0.003, ge=0.0,
         description="wall clock: woken from idle by one input, wait this long for more before filtering, s; "
-        "targets that arrive together share one filter update, whose fixed cost (about 0.6 ms) would "
-        "otherwise be paid per scan (blepos bench pipeline)",
+        "targets that arrive together share one filter update, whose fixed cost would otherwise be paid "
+        "per scan",
     )
 
 
@@ -340,7 +344,7 @@ class LocalizerHandler:
     def _anchor_rows(self, anchor_ids: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray | None]:
         """The site's indices of the known anchors among ``anchor_ids``, and which readings they are
         (None: all). Cached by the tuple (read-only arrays): the same few anchor sets come again and
-        again, and building the arrays took about a quarter of an epoch's preparation (31 -> 23 us)."""
+        again, and building the arrays is a good part of an epoch's preparation."""
         hit = self._rows.get(anchor_ids)
         if hit is None:
             rows = [(k, self.anchor_index[a]) for k, a in enumerate(anchor_ids) if a in self.anchor_index]
@@ -568,9 +572,8 @@ class LocalizerHandler:
         """The time an obs's wait for its los is measured against: the arrival time of the newest
         input handled while inputs keep coming, the wall clock once none has been handled for
         ``fallback_timeout_s``. A los that arrived right behind its obs is then never late because
-        the localizer itself is behind: under a backlog, a wall-clock wait expired obs whose los sat
-        in the queue, the los came as duplicates and targets flapped in and out of fallback (82,028
-        switches and 83,863 unclassified poses in one 60 s soak at 2,000 scans/s)."""
+        the localizer itself is behind: under a backlog, a wall-clock wait would expire obs whose los
+        sit in the queue, the los would come as duplicates and targets flap in and out of fallback."""
         if now_s - self._last_handle_s >= self.settings.fallback_timeout_s:
             return now_s
         return min(now_s, self._recv_clock)
@@ -667,8 +670,8 @@ class LocalizerHandler:
 
     def _update_health(self, pose: PoseEstimate, msg) -> None:
         # at most health_max_epochs_per_s epochs per second of data time feed the health numbers: a
-        # few hundred readings a second per site are plenty for 30 s averages, and at 2,000 scans/s
-        # over 1,000 targets the tracker would otherwise cost ~25 % of the localizer's CPU
+        # few hundred readings a second per site are plenty for 30 s averages, and tracking every
+        # epoch of a busy site would cost a large share of the localizer's CPU
         sec = int(pose.t_s)
         if sec != self._health_sec:
             self._health_sec, self._health_n = sec, 0
