@@ -1,7 +1,7 @@
-"""Path-loss model, fits and range likelihoods (Sec. IV-B, Table I).
+"""Path-loss model and fits (Sec. IV-B, Table I); the range likelihoods are tested in test_pf.py.
 
 References: the simulated truth (fits), the empirical spread over repeated
-fits (standard errors), scipy.stats (likelihoods), algebra (inverse, d0).
+fits (standard errors), algebra (inverse, d0).
 """
 
 from __future__ import annotations
@@ -10,17 +10,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy import stats
 
 from blepos.pathloss import (
     PathLossFit,
     PathLossModel,
     fit_pathloss,
     fit_per_anchor,
-    loglik_gaussian_range,
-    loglik_lognormal_range,
-    p_rand_gaussian,
-    p_rand_lognormal,
 )
 
 TRUE = PathLossModel(a_dbm=-64.53, gamma=1.72, d0_m=1.78, sigma_db=4.0)
@@ -248,40 +243,3 @@ def test_fit_per_anchor_with_fallback(rng):
     fits2 = fit_per_anchor(ids, rs, ds, min_points=10, fallback=given_fallback)
     assert fits2["C"].is_fallback and fits2["C"].model == given_fallback.model
     assert not fits2["A"].is_fallback
-
-
-# --- likelihoods ------------------------------------------------------------------------
-
-
-def test_loglik_gaussian_matches_scipy(rng):
-    z = rng.uniform(0.1, 20.0, size=(7,))
-    d = rng.uniform(0.1, 20.0, size=(50, 7))
-    for sigma in (3.0, 0.7):
-        got = loglik_gaussian_range(z, d, sigma)
-        assert got.shape == (50, 7)
-        np.testing.assert_allclose(got, stats.norm.logpdf(z, loc=d, scale=sigma), rtol=1e-12)
-    np.testing.assert_allclose(loglik_gaussian_range(z, d), stats.norm.logpdf(z, loc=d, scale=3.0), rtol=1e-12)
-
-
-def test_loglik_lognormal_matches_scipy(rng):
-    z = rng.uniform(0.1, 20.0, size=(7,))
-    d = rng.uniform(0.1, 20.0, size=(50, 7))
-    for sigma in (0.4, 1.3):
-        got = loglik_lognormal_range(z, d, sigma)
-        assert got.shape == (50, 7)
-        # scipy: lognorm(s, scale=exp(mu)) has median exp(mu) = d
-        np.testing.assert_allclose(got, stats.lognorm.logpdf(z, s=sigma, scale=d), rtol=1e-12)
-    np.testing.assert_allclose(loglik_lognormal_range(z, d), stats.lognorm.logpdf(z, s=0.4, scale=d), rtol=1e-12)
-
-
-def test_loglik_lognormal_outside_support():
-    out = loglik_lognormal_range(np.array([0.0, -1.0, 2.0]), np.array([1.0, 1.0, 0.0]))
-    assert np.all(np.isneginf(out))
-
-
-def test_p_rand_constants():
-    assert p_rand_gaussian == 0.1
-    expected = 1.0 / (1.78 * 0.4 * np.sqrt(2 * np.pi))
-    assert p_rand_lognormal() == pytest.approx(expected, rel=1e-15)
-    # the log-normal normaliser at z = d0: equals the pdf of lognorm(0.4, scale=d0) at d0
-    assert p_rand_lognormal(2.5, 0.3) == pytest.approx(stats.lognorm.pdf(2.5, s=0.3, scale=2.5), rel=1e-12)

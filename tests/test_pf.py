@@ -223,6 +223,34 @@ def test_log_likelihood_plain_direct_formula(variant):
     np.testing.assert_allclose(ll, expected, rtol=1e-12)
 
 
+@pytest.mark.parametrize("variant, sigma", [("PFG", 3.0), ("PFG", 0.7), ("PFL", 0.4), ("PFL", 1.3)])
+def test_range_densities_match_scipy(variant, sigma):
+    """Each reading's log-density: N(z; d, sigma_n^2) (PFG), the log-normal with median d (PFL)."""
+    from scipy import stats
+
+    rng = np.random.default_rng(3)
+    z = rng.uniform(0.1, 20.0, size=(1, 7))
+    d = rng.uniform(0.1, 20.0, size=(1, 50, 7))
+    mask = np.zeros((1, 7), bool)
+    if variant == "PFG":
+        cfg, ref = pf.make_config(variant, sigma_n_m=sigma), stats.norm.logpdf(z[:, None, :], loc=d, scale=sigma)
+    else:
+        cfg, ref = pf.make_config(variant, sigma_ln=sigma), stats.lognorm.logpdf(z[:, None, :], s=sigma, scale=d)
+    for k in range(7):  # one reading at a time: the log-likelihood of a particle is that reading's density
+        mask[:] = False
+        mask[0, k] = True
+        np.testing.assert_allclose(pf.log_likelihood(cfg, d, z, mask), ref[..., k], rtol=1e-12)
+
+
+def test_p_rand_lognormal_is_the_density_at_d0():
+    """eq. 4's constant for PFL: the log-normal pdf's normaliser at z = d0, 1 / (d0 sigma_ln sqrt(2 pi))."""
+    from scipy import stats
+
+    for d0, s in ((1.78, 0.4), (2.5, 0.3)):
+        cfg = pf.make_config("PFL", d0_m=d0, sigma_ln=s)
+        assert cfg.p_rand_value == pytest.approx(stats.lognorm.pdf(d0, s=s, scale=d0), rel=1e-12)
+
+
 @pytest.mark.parametrize("variant", ["PFG-C", "PFL-C"])
 def test_log_likelihood_classifier_eqs_3_4(variant):
     """w = p(c|z,x) p(z|x) if p(c|z,x) > p_los else p_rand, product over readings."""

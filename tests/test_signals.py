@@ -5,8 +5,7 @@ thread between two bytecodes, maybe while that thread holds the lock inside a
 ``threading.Event`` it is waiting on or clearing; a handler calling that event's ``set()``
 then waits for ever. The child below loops as the services' workers do (``clear()`` and a
 short ``wait()`` on an event the stop callback sets); with a handler calling ``Event.set()``
-itself, 6 of 200 such processes never stopped (measured once, as the docstring of
-blepos.signals says).
+itself, some of 200 such processes never stopped.
 """
 
 from __future__ import annotations

@@ -137,18 +137,21 @@ class IngestSettings(BusSettings):
         "gateway whose clock restarted at 1970)",
     )
     targets: list[str] | None = Field(
-        None, description="gateway mode: the tag ids to accept (null: any valid id); repeatable"
+        None, description="gateway mode: the tag ids to accept (null: any valid id); repeatable",
+        json_schema_extra={"cli": "main", "metavar": "ID"},
     )
     mqtt_url: str | None = Field(
         None, description="also read ESPresense gateways from this MQTT broker, mqtt://[user:pass@]host[:port] "
         "or mqtts://... (needs the 'mqtt' extra and a gateway-mode site); null: Zenoh scans only",
+        json_schema_extra={"cli": "main", "metavar": "URL"},
     )
     espresense_reference: Literal["rssi@1m", "distance", "none"] = Field(
         "rssi@1m", description="ESPresense readings: refer each RSSI to the node's own rssi@1m calibration of "
         "that device (rssi - rssi@1m + the site's path loss at 1 m), use the node's distance (as the RSSI the "
         "site's path loss gives there), or take the RSSI as sent (none); docs/espresense.md")
     mqtt_base_topic: str = Field(
-        espresense.DEFAULT_BASE, description="ESPresense topic base: messages on {base}/{device_id}/{node_id}"
+        espresense.DEFAULT_BASE, description="ESPresense topic base: messages on {base}/{device_id}/{node_id}",
+        json_schema_extra={"cli": "main", "metavar": "TOPIC"},
     )
     mqtt_client_id: str | None = Field(None, description="MQTT client id (default: blepos-ingest-{instance_id})")
 
@@ -167,10 +170,9 @@ class _SeqMemory:
     """The last ``n`` sequence numbers of one source, with the t_s each came with.
 
     Two preallocated rings of unboxed numbers: a source costs its 16 n bytes from its first scan
-    on, so memory is flat from the first scan of every source (a deque and a dict per source grew
-    by ~7 kB each as they filled: 7 MB over 1,000 phones in `blepos bench soak`). A source counts
-    up, so most seqs are above every one in the ring (``top`` bounds them): those are answered
-    without searching it (two linear searches of the ring were ~4 % of ingest's CPU live).
+    on, so memory is flat from the first scan of every source (a deque and a dict per source would
+    grow as they filled). A source counts up, so most seqs are above every one in the ring
+    (``top`` bounds them): those are answered without searching it.
     """
 
     __slots__ = ("seqs", "ts", "next", "top")
@@ -227,8 +229,8 @@ class _Window:
 class _Pending(NamedTuple):
     """An accepted scan waiting in the re-order heap; items are (target, anchor, rssi_dbm).
 
-    A tuple, ordered by (t_s, order): the heap compares in C, where an ordered dataclass's
-    ``__lt__`` cost ~1 us a comparison, about 9 a scan with 1,000 sources."""
+    A tuple, ordered by (t_s, order): the heap compares in C, not through an ordered dataclass's
+    Python ``__lt__`` (several comparisons a scan)."""
 
     t_s: float
     order: int
@@ -570,10 +572,10 @@ class IngestHandler:
 
     def _ranges(self, anchors: list[str], rssi_dbm: list[float]) -> list[float]:
         """Path-loss ranges, m, clipped to [RANGE_MIN_M, RANGE_MAX_M]: PathLossModel.range_m,
-        z = d0 10 ** ((a - rssi) / (10 gamma)), in plain floats (numpy on the 6-10 readings of a
-        scan cost ~20 us of setup, the arithmetic well under 1)."""
+        z = d0 10 ** ((a - rssi) / (10 gamma)), in plain floats (on the 6-10 readings of a scan
+        numpy's per-call setup costs far more than the arithmetic)."""
         # receivers report whole dBm (medians: halves), so a few hundred (anchor, rssi) pairs make
-        # up a site's readings: each range is computed once (6 % of ingest's CPU live before)
+        # up a site's readings: each range is computed once and cached
         cache = self._range_cache
         if len(cache) > RANGE_CACHE_MAX:
             cache.clear()

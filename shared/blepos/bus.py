@@ -407,25 +407,22 @@ class ServiceRuntime:
       overflow) between calls, not as they arrive. Idle, the worker looks
       again after a tenth of the time it has been idle (0.25-20 ms). Only a
       handler stuck for a whole channel's worth of samples pushes back on Zenoh.
-    - ``"callback"``: Zenoh's callback thread queues each sample as it arrives.
-      In interleaved soaks at 1,000 scans/s it cost the localizer 6 % and
-      ingest 3 % more CPU per scan and tripled the median latency, because
-      that thread and the worker take the GIL in turns.
+    - ``"callback"``: Zenoh's callback thread queues each sample as it arrives:
+      more CPU per scan and a higher latency than ``"channel"``, because that
+      thread and the worker take the GIL in turns.
     ``settings.batch_interval_s`` (default 20 ms): while inputs keep coming, a
     handler call starts at most this often (:meth:`batch_wait_s`: the whole
     interval for a worker busy half the time or more, a proportional part of
     it for a less busy one), so each takes what arrived since the last and its
     outputs leave in one burst. Zenoh's CPU per message falls steeply with the
-    burst size: a put between pauses cost the publishing process ~120 us of
-    CPU, one in a burst of 20 ~25 us. Each handler call also has a fixed cost,
-    large live (caches gone cold while the other processes ran): about 1 ms in
-    ingest and 0.6 ms in the classifier, estimated from their CPU per scan at
-    1,000 and 2,000 scans/s. After a pause the first input is handled at once.
+    burst size, and each handler call has a fixed cost (large live: caches
+    gone cold while the other processes ran), so fewer, larger calls cost less
+    CPU per scan. After a pause the first input is handled at once.
     linger_s: a worker woken from idle by one sample first waits this long for
     more (default 0: no wait). Worth it only for a handler with a large fixed
     cost per call, which then sets its own ``linger_s`` (the localizer: one
-    filter update per batch); ``blepos bench pipeline`` measured that a linger
-    in ingest and classifier adds latency without raising the maximum rate.
+    filter update per batch); in ingest and the classifier a linger adds
+    latency without raising the maximum rate.
     The counters include ``batches`` (handle calls) and ``busy_share`` (the
     share of time the worker spent in the handler lately, an EWMA over ~1 s).
     queryables: key expression -> function returning the message to reply.

@@ -170,9 +170,7 @@ def detect_format(payload: bytes, encoding: str | None = None) -> Literal["json"
 def _plain(cls: type[BaseModel]) -> bool:
     """Whether ``model_dump(mode="python")`` of ``cls`` is its field values as they are: no custom or
     computed serialisation and no extra fields. Then the values themselves can be packed: the same
-    bytes, without building the dump: with the packer kept per thread, encode took 3.4 against 6.9 us
-    for an obs of 8 readings, 4.9 against 8.8 for its los and 3.7 against 8.1 for a pose (the best of
-    three runs, against ``packb(model_dump(mode="python"))``)."""
+    bytes, without the cost of building the dump."""
     dec = cls.__pydantic_decorators__
     return (not dec.field_serializers and not dec.model_serializers and not cls.model_computed_fields
             and cls.model_config.get("extra") != "allow")
@@ -182,8 +180,9 @@ _local = threading.local()
 
 
 def _packer() -> msgpack.Packer:
-    """This thread's msgpack packer (``packb`` builds a new one per call: ~1.4 us of a pose's ~7;
-    one per thread, for query replies are encoded on Zenoh's threads while the worker encodes too)."""
+    """This thread's msgpack packer (``packb`` builds a new one per call, a good part of a small
+    message's encoding; one per thread, for query replies are encoded on Zenoh's threads while the
+    worker encodes too)."""
     p = getattr(_local, "packer", None)
     if p is None:
         p = _local.packer = msgpack.Packer(use_bin_type=True, default=_fields)
@@ -335,7 +334,7 @@ def decode_scan_partial(
         raise DecodeError("too_large", f"readings: {len(raw)} readings in one scan, at most {MAX_READINGS}; "
                                        "split the batch into several scans")
     scans = _adapter(ScanReport)
-    # the common case first: the whole scan is valid, one validation (18 against 28 us for 9 readings)
+    # the common case first: the whole scan is valid, one validation (cheaper than reading by reading)
     try:
         return scans.validate_python(obj, strict=True), ()
     except ValidationError:

@@ -108,7 +108,7 @@ def se_ard_kernel(
     K = np.exp(-0.5 * sq)
     # Entries below 1e-100 are far below the jitter and any decision they could
     # influence; zeroing them keeps BLAS away from subnormal numbers, which are
-    # two orders of magnitude slower on x86 (seen: a 1,000-point Cholesky 50x slower).
+    # far slower on x86.
     K[K < 1e-100] = 0.0
     K *= signal_std**2
     return K
@@ -562,14 +562,13 @@ class GPClassifier:
         1e-8 sf^2 (the jitter's size), in O(n m^2), whenever n >= 100 and the
         rank m needed is <= 0.3 n (:func:`low_rank_kernel`). The final EP at
         the optimum, predictions and log_marginal_likelihood() always use the
-        dense Alg. 3.5. On the 1,000-point benchmark set m = 58 at the optimum,
-        log Z agrees with the dense value to 1e-6 and the fit is 3.5x faster.
+        dense Alg. 3.5. log Z agrees with the dense value to about 1e-6
+        (tests/test_gpc.py), for a much cheaper fit.
     blas_threads:
         BLAS threads during fit (threadpoolctl); None leaves the library's
         setting. The default 1: the fit is many small BLAS calls for which
         OpenBLAS's threads cost more than they give, and far more when other
-        processes keep the cores busy (1,000 points: 4.3 s with 1 thread vs
-        7.4 s with 2 on a quiet 2-core machine, before the low-rank path).
+        processes keep the cores busy.
     n_restarts:
         Extra L-BFGS-B starts drawn around the data-driven initial guess with
         ``random_state``. For large n the restarts are screened on a random

@@ -132,7 +132,7 @@ def _valid_str(s: str) -> bool:
 def check_chunk(s: str) -> str:
     """Return ``s`` unchanged, or raise ValueError naming the problem."""
     # every id of every decoded message comes here, and ids repeat (anchors, targets): a cache hit
-    # costs a third of the match (90 against 264 ns per id inside pydantic)
+    # is cheaper than the match
     if s.__class__ is str and _valid_str(s):
         return s
     problem = chunk_problem(s)
@@ -153,7 +153,7 @@ def _valid_tuple(ids: tuple[str, ...]) -> bool:
 def check_chunks(ids: tuple[str, ...]) -> tuple[str, ...]:
     """Return ``ids`` unchanged, or raise ValueError naming the first invalid one and its index."""
     # one call for the whole tuple, cached by it: the anchors of a message come in the same few
-    # sets again and again (one call per id from pydantic cost ~0.4 us each, ~10 a message)
+    # sets again and again (cheaper than one call per id from pydantic, ~10 a message)
     if _valid_tuple(ids):
         return ids
     for i, s in enumerate(ids):

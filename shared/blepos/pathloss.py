@@ -1,4 +1,4 @@
-"""Log-distance path-loss model and range likelihoods (Ghaffari Jadidi et al., ICRA 2018, Sec. IV-B).
+"""Log-distance path-loss model and its fits (Ghaffari Jadidi et al., ICRA 2018, Sec. IV-B).
 
 RSSI (dBm) of a line-of-sight reading at 3-D distance ``z`` (m) from an anchor::
 
@@ -10,9 +10,9 @@ a positive gamma (Table I: 1.72), which would make RSSI grow with distance; we
 implement the physical sign (RSSI falls with distance), with the same Table I
 numbers.
 
-Also here: the range log-likelihoods the particle filters weigh particles with
-(Gaussian and log-normal in range, Table I), and the constants of the paper's
-eq. 4 mixture for readings classified as not consistent with the model.
+The range likelihoods the particle filters weigh particles with (Gaussian and
+log-normal in range, Table I) and the eq. 4 constant p_rand are in
+:mod:`blepos.pf` (``FilterConfig.p_rand_value``).
 """
 
 from __future__ import annotations
@@ -29,13 +29,8 @@ __all__ = [
     "PathLossFit",
     "fit_pathloss",
     "fit_per_anchor",
-    "loglik_gaussian_range",
-    "loglik_lognormal_range",
-    "p_rand_gaussian",
-    "p_rand_lognormal",
 ]
 
-_LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
 _LOSSES = ("linear", "soft_l1", "huber")
 # Huber's tuning constant: 95 % asymptotic efficiency at the Gaussian.
 _HUBER_K = 1.345
@@ -308,41 +303,3 @@ def fit_per_anchor(
         out[anchor] = replace(pooled, is_fallback=True)
     return out
 
-
-# --- range likelihoods for the particle filters (Sec. V, Table I) -----------------
-
-p_rand_gaussian: float = 0.1  # eq. 4 constant for the Gaussian range model
-
-
-def p_rand_lognormal(d0_m: float = 1.78, sigma_ln: float = 0.4) -> float:
-    """eq. 4 constant for the log-normal range model: 1 / (d0 sigma_ln sqrt(2 pi)).
-
-    This is the log-normal pdf's normaliser evaluated at z = d0 (Table I: d0 = 1.78 m,
-    sigma_ln = 0.4).
-    """
-    return float(1.0 / (d0_m * sigma_ln * np.sqrt(2.0 * np.pi)))
-
-
-def loglik_gaussian_range(z_m: Any, distance_m: Any, sigma_n_m: float = 3.0) -> np.ndarray:
-    """log N(z; d, sigma_n^2): Gaussian range model (Table I: sigma_n = 3 m).
-
-    z_m: measured range (m); distance_m: particle-to-anchor distance (m);
-    broadcast against each other, e.g. (K,) with (N, K).
-    """
-    z_m = np.asarray(z_m, dtype=float)
-    distance_m = np.asarray(distance_m, dtype=float)
-    return -_LOG_SQRT_2PI - np.log(sigma_n_m) - 0.5 * ((z_m - distance_m) / sigma_n_m) ** 2
-
-
-def loglik_lognormal_range(z_m: Any, distance_m: Any, sigma_ln: float = 0.4) -> np.ndarray:
-    """Log-normal pdf of the range z with median d (Table I: sigma_ln = 0.4).
-
-    log p(z | d) = -log(z sigma sqrt(2 pi)) - (ln z - ln d)^2 / (2 sigma^2).
-    z_m, distance_m broadcast; z <= 0 or d <= 0 gives -inf.
-    """
-    z_m = np.asarray(z_m, dtype=float)
-    distance_m = np.asarray(distance_m, dtype=float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ln_z = np.log(z_m)
-        out = -ln_z - np.log(sigma_ln) - _LOG_SQRT_2PI - 0.5 * ((ln_z - np.log(distance_m)) / sigma_ln) ** 2
-    return np.where((z_m > 0.0) & (distance_m > 0.0), out, -np.inf)

@@ -345,10 +345,9 @@ def predict(
     X = _check_particles(X)
     T, N, _ = X.shape
     dt = _dt_per_target(dt_s, T)
-    # X F(dt)^T + u written out for the CV F of cv_transition (x += dt vx, y += dt vy), and u as one
-    # (T N, 4) x (4, 4) product: the same numbers as the batched matmuls, 3x faster at T = 1,000.
-    # Q is diagonal, so the product is one column pick and one multiply per value, bit for bit the
-    # same: no BLAS call, whose second thread spun for ~50 us of CPU per scan in a loaded localizer
+    # X F(dt)^T + u written out for the CV F of cv_transition (x += dt vx, y += dt vy). Q is diagonal,
+    # so u is one column pick and one multiply per value, bit for bit the batched matmuls' numbers:
+    # no BLAS call per step, cheaper for the small matrices of one step (BENCHMARKS.md, bench core)
     cols, scale = _process_columns(cfg.sigma_u_m, cfg.sigma_v_mps)
     out = np.take(rng.standard_normal((T * N, 4)), cols, axis=1)
     out *= scale
@@ -589,7 +588,7 @@ def n_eff(lw: ArrayLike) -> np.ndarray:
 
 def _n_eff_of(w: np.ndarray) -> np.ndarray:
     # normalised weights: every one is <= 1 and the largest >= 1/N, so the plain sum neither over-
-    # nor underflows (scipy's logsumexp cost ~200 us a call in checks, a third of a 4-target update)
+    # nor underflows (no logsumexp needed, whose input checks cost more than the sum)
     value = 1.0 / (w * w).sum(axis=1)
     return np.clip(value, 1.0, w.shape[1])
 
@@ -717,8 +716,7 @@ def correct(
     skipped = ~np.isfinite(lw_post.max(axis=1))
     lw_post[skipped] = lw[skipped]
     lw_post = normalise(lw_post)
-    # the weights once for the estimate, n_eff and the resampling (each normalised and exponentiated
-    # them again; normalise alone, all its calls, was 14 of the tracker's 180 us a los at 40 targets)
+    # the weights exponentiated once, shared by the estimate, n_eff and the resampling
     w = np.exp(lw_post)
     mean, cov_xy = _estimate_of(X, w)
     ess = _n_eff_of(w)

@@ -172,8 +172,8 @@ class _PerAnchor(Message):
     """A target's aggregated readings as columns, one entry per anchor (Observations, LosObservations).
 
     Columns, not a map per reading: the K readings of a window travel as four arrays, which msgpack
-    unpacks and pydantic checks in less than half the time of K small maps (20 against 51 us for 9
-    readings; docs/protocol.md), and which the classifier and the localizer use as arrays anyway. Input may still
+    unpacks and pydantic checks in less than half the time of K small maps (docs/protocol.md), and
+    which the classifier and the localizer use as arrays anyway. Input may still
     give ``readings`` as a list of ``{anchor_id, rssi_dbm, count, range_m}`` (the form before
     0.2, kept for old recordings and hand-written messages); it becomes the columns.
     """

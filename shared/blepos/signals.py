@@ -5,9 +5,7 @@ thread may then be holding a lock: the one inside a ``threading.Event`` while it
 is in ``wait()`` or ``clear()``, for instance. A handler that calls ``set()`` on
 that event waits for the lock its own thread holds, for ever. The services'
 loops wait on such events all the time, so a SIGTERM could, rarely, leave a
-service hung at shutdown (seen twice in CI runs, then reproduced: of 200
-processes in a loop of ``Event.wait(0.2 ms)`` and ``clear()``, stopped by a
-handler that called ``Event.set()``, 6 never stopped).
+service hung at shutdown (tests/test_signals.py stops such loops).
 
 :func:`on_signals` installs a handler that takes no lock: it writes the signal's
 number to a pipe. A watcher thread reads the pipe and calls the callback, where

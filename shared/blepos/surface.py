@@ -125,7 +125,7 @@ def interp_rows(table: np.ndarray, grid: Grid, rows: np.ndarray, distance_m: np.
     # clamp just below the last node so i0 <= G - 2 without another pass
     np.clip(u, 0.0, _below(ftype, G - 1), out=u)
     # u >= 0: floor is the cell; u - floor(u) in u's own type (u -= i0 would cast u to float64 and
-    # back, 5x the time of this in float32), the same numbers
+    # back, far slower in float32), the same numbers
     cell = np.floor(u)
     i0 = cell.astype(np.intp)
     u -= cell

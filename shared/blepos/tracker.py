@@ -79,9 +79,9 @@ class Tracker:
     """
 
     max_group = 128
-    """Targets filtered in one vectorised step at most; larger updates go in several. The (T, N, K)
+    """Targets filtered in one vectorised step at most; larger updates go in several: the (T, N, K)
     temporaries of 128 targets (100 particles, 9 readings: 0.9 MB each) stay in the core's cache,
-    those of 400 do not: the step cost 134-141 against 149-160 us a target at 400 (BENCHMARKS.md)."""
+    which makes the step cheaper per target than larger groups."""
 
     def __init__(self, cfg: pf.FilterConfig, anchors_xyz: np.ndarray, bounds_xy, rng: np.random.Generator,
                  bounds_sigma_m: float | None = 0.5, engine: Engine | None = None):
@@ -101,8 +101,8 @@ class Tracker:
         self.plain_spec = engine.spec.plain
         cfg = engine.cfg
         # every target's particles live in one pool, a slot each: an update gathers its targets'
-        # clouds with one fancy index and scatters them back with another (a Python loop over the
-        # targets cost ~20 us a target at 256 targets), and memory is one block, freed slots reused
+        # clouds with one fancy index and scatters them back with another (no Python loop over the
+        # targets), and memory is one block, freed slots reused
         n = cfg.n_particles
         self._slot: dict[str, int] = {}
         self._free: list[int] = []

@@ -114,6 +114,15 @@ def stage_costs(batch: int, rounds: int, n_scans: int, seed: int = 0,
     return out
 
 
+def handler_costs(n_scans: int = 4000, batch: int = 10, seed: int = 0) -> dict[str, float]:
+    """Cost of each service's handler without Zenoh, us per scan, on the soak's workload, in this
+    process (:func:`stage_costs`: ingest -> classifier -> localizer in batches of ``batch`` scans,
+    outputs encoded; the first quarter is warm-up). Measured next to a live run (``blepos bench
+    soak``), this tells a slow machine from a slow pipeline."""
+    (row,) = stage_costs(batch, rounds=1, n_scans=n_scans - n_scans // 4, seed=seed, warmup_scans=n_scans // 4)
+    return {name: round(v, 1) for name, v in row.items()}
+
+
 def _run(tree: Path | None, batch: int, rounds: int, n_scans: int) -> list[dict[str, float]]:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--batch", str(batch),
            "--rounds", str(rounds), "--scans", str(n_scans)]

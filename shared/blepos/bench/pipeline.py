@@ -7,7 +7,7 @@ pose subscriber in this process. For each offered rate R:
 
 1. warm-up: one scan per phone (creates every filter and every key's route),
    not counted;
-2. run: R scans/s for ``--seconds``, paced on ``perf_counter`` in 1 ms ticks
+2. run: R scans/s for ``--seconds``, paced on ``perf_counter`` in ticks of ``--tick-ms``
    (each tick publishes the scans due by then), each scan one phone hearing
    6-10 beacons, RSSI from the site's path-loss model (Table I) plus
    N(0, sigma_db^2), rounded to whole dBm, ``t_s`` = wall clock at publish;
@@ -109,20 +109,6 @@ class Phones:
         return xy, order, np.take_along_axis(rssi, order, axis=1), k
 
 
-# --------------------------------------------------------------------------- machine speed now
-
-
-def handler_costs(n_scans: int = 4000, batch: int = 10, seed: int = 0) -> dict[str, float]:
-    """Cost of each service's handler without Zenoh, us per scan, on this benchmark's workload, in
-    this process (``blepos bench handlers``: ingest -> classifier -> localizer in batches of ``batch``
-    scans, outputs encoded; the first quarter is warm-up). A shared VM's speed changes from minute to
-    minute: measured next to a live run, this tells a slow machine from a slow pipeline."""
-    from .handlers import stage_costs
-
-    (row,) = stage_costs(batch, rounds=1, n_scans=n_scans - n_scans // 4, seed=seed, warmup_scans=n_scans // 4)
-    return {name: round(v, 1) for name, v in row.items()}
-
-
 # --------------------------------------------------------------------------- publisher process
 
 
@@ -168,10 +154,10 @@ _F64 = struct.Struct(">d").pack  # msgpack's float 64 (after its 0xcb)
 TICK_MS = 10.0
 """The phones' pacing: every tick publishes the scans due by then, each stamped when it is put.
 
-The phones' process is test equipment sharing the machine with the system it measures. Ticks of
-1 ms (2 scans a tick at 2,000 scans/s) cost it 91-97 us of CPU per scan and the router 93; ticks of
-10 ms (20 scans, the bursts a BLE gateway forwards) 56-59 and 74-76 (BENCHMARKS.md, 2026-12-17
-night). Latency is measured from each scan's own put, so a tick adds no latency to the figures."""
+The phones' process is test equipment sharing the machine with the system it measures: ticks of
+10 ms (20 scans at 2,000 scans/s, the bursts a BLE gateway forwards) cost it and the router less
+CPU per scan than ticks of 1 ms. Latency is measured from each scan's own put, so a tick adds no
+latency to the figures."""
 
 
 def add_tick_argument(p) -> None:

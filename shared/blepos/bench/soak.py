@@ -18,8 +18,8 @@ whole series, settling included, so both can be read.
 
 Before and after the run the three handlers also process ``--speed-scans``
 scans of the same workload in this process, without Zenoh: on a shared VM
-whose speed changes by half from one minute to the next, those figures tell
-a slow machine from a slow pipeline.
+whose speed changes from one minute to the next, those figures tell a slow
+machine from a slow pipeline.
 """
 
 from __future__ import annotations
@@ -132,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     from blepos.demo import bundled
     from blepos.site import save_site
 
-    from .pipeline import bench_site, handler_costs, run_rate
+    from .handlers import handler_costs
+    from .pipeline import bench_site, run_rate
 
     def say(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
