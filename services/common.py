@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 from collections.abc import Callable
@@ -18,42 +17,6 @@ from blepos.site import Site, SiteError, load_site
 
 class ConfigError(Exception):
     """A configuration problem the user must fix; printed without a traceback, exit code 2."""
-
-
-class TextFormatter(logging.Formatter):
-    """bus.setup_logging's plain text line, with the record's ``extra`` fields as ``key=value`` after the message.
-
-    ``counters: received=4314 published=717 cpu_s.handle=1.2 ...`` instead of a bare
-    ``counters``; nested dicts are flattened with dots, ``event`` (the JSON format's
-    category) is left out.
-    """
-
-    _skip = set(logging.LogRecord("", 0, "", 0, "", (), None).__dict__) | {"message", "asctime", "event"}
-
-    @staticmethod
-    def _pairs(prefix: str, value: Any):
-        if isinstance(value, dict):
-            for k, v in value.items():
-                yield from TextFormatter._pairs(f"{prefix}.{k}" if prefix else str(k), v)
-        elif isinstance(value, str) and value and not any(c.isspace() or c in "\"=" for c in value):
-            yield f"{prefix}={value}"
-        else:
-            yield f"{prefix}={json.dumps(value, default=str)}"
-
-    def formatMessage(self, record: logging.LogRecord) -> str:
-        extra = {k: v for k, v in record.__dict__.items() if k not in self._skip and not k.startswith("_")}
-        if extra:
-            record.message = f"{record.message}: " + " ".join(p for k, v in extra.items() for p in self._pairs(k, v))
-        return super().formatMessage(record)
-
-
-def setup_service_logging(level: str, fmt: str) -> None:
-    """:func:`blepos.bus.setup_logging`, the text format carrying the extra fields (:class:`TextFormatter`)."""
-    setup_logging(level, fmt)
-    if fmt == "text":
-        for h in logging.getLogger().handlers:
-            old = h.formatter
-            h.setFormatter(TextFormatter(getattr(old, "_fmt", None), getattr(old, "datefmt", None)))
 
 
 def fail(service: str, msg: str) -> int:
@@ -77,7 +40,7 @@ def run_service(
         settings = parse_settings(settings_cls, argv, f"blepos {service}")
     except ValidationError as exc:
         return fail(service, f"invalid settings:\n{exc}")
-    setup_service_logging(settings.log_level, settings.log_format)
+    setup_logging(settings.log_level, settings.log_format)
     if settings.site is None:
         return fail(service, "no site file: give --site FILE (or BLEPOS_SITE)")
     try:

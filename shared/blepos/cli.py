@@ -55,6 +55,10 @@ class DefaultsHelpFormatter(argparse.HelpFormatter):
         return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
 
 
+class RawDefaultsHelpFormatter(DefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """:class:`DefaultsHelpFormatter` that keeps the description's own line breaks."""
+
+
 def usage(head: list[str], table: dict[str, tuple[str, str, str]], title: str, more: str) -> str:
     width = max(len(n) for n in table)
     return "\n".join(head + ["", f"{title}:"] + [f"  {n.ljust(width)}  {h}" for n, (_, _, h) in table.items()]

@@ -42,6 +42,7 @@ from .recording import read_recording
 from .replay import replay
 from .schemas import ErrorReport, LosObservations, Observations, PoseEstimate
 from .site import load_site
+from .cli import DefaultsHelpFormatter
 
 SERVICES = ("ingest", "classifier", "localizer")
 DASHBOARD_PORT = 8080
@@ -319,7 +320,7 @@ def _interrupt(*_args) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, 
         prog="blepos demo",
         description="Start a Zenoh router and the ingest, classifier and localizer services on this machine, "
                     "replay a bundled real recording (Kolakowski 2021 robot track, CC BY 4.0), show live poses "
@@ -331,8 +332,8 @@ def main(argv=None) -> int:
     p.add_argument("--variant", default=None,
                    help="filter spec, e.g. PFG-C or PFL+wall-loss+walls+tuned (default: the model's choice)")
     p.add_argument("--recording", type=Path, help="another recording (with --site and --model)")
-    p.add_argument("--site", type=Path)
-    p.add_argument("--model", type=Path)
+    p.add_argument("--site", type=Path, help="site file of --recording (default: the bundled flat's)")
+    p.add_argument("--model", type=Path, help="model file for --site (default: the bundled flat's)")
     p.add_argument("--dashboard-port", type=int, default=DASHBOARD_PORT,
                    help="port of the live map page (default %(default)s; a free one if taken)")
     p.add_argument("--no-dashboard", action="store_true", help="do not start the live map page")

@@ -36,6 +36,7 @@ from .replay import ConnectFailed, _add_connect_args, _connect, _stop_on_signals
 from .schemas import CalibBatch, ScanReport, TruthPosition
 from .settings import DEFAULT_ROUTER_ENDPOINT
 from .site import SiteError, load_site
+from .cli import DefaultsHelpFormatter
 
 __all__ = ["Recorder", "mark_main", "read_waypoints", "record_main"]
 
@@ -128,7 +129,7 @@ def _site_id(args, prog: str) -> str:
 
 
 def record_main(argv=None) -> int:
-    p = argparse.ArgumentParser(
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, 
         prog="blepos record",
         description="Write the live bus of one site (scans, truth positions, calibration batches) into a "
                     "recording for `blepos train`, `blepos eval` and `blepos replay`, until Ctrl-C or "
@@ -212,7 +213,7 @@ def _point(text: str) -> tuple[float, float, float | None]:
 
 
 def mark_main(argv=None) -> int:
-    p = argparse.ArgumentParser(
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, 
         prog="blepos mark",
         description="Publish where a target is now (truth/{target}, this machine's clock): one point, or "
                     "each waypoint of --waypoints at an Enter. `blepos record` keeps them as the recording's "

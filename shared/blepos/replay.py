@@ -30,6 +30,7 @@ from .schemas import (
 )
 from .settings import DEFAULT_ROUTER_ENDPOINT
 from .signals import on_signals
+from .cli import DefaultsHelpFormatter
 
 
 def replay(
@@ -180,7 +181,7 @@ def wait_for_subscriber(session: zenoh.Session, key: str, stop: threading.Event,
 
 
 def replay_main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="blepos replay",
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, prog="blepos replay",
                                 description="Publish a recording's scans on {prefix}/{site}/scan/{source} and its "
                                             "ground truth on {prefix}/{site}/truth/{target}, paced by their "
                                             "timestamps (real time, or --speed X faster).",
@@ -236,7 +237,7 @@ TAIL_KINDS = {
 
 
 def tail_main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="blepos tail",
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, prog="blepos tail",
                                 description="Print live messages of one kind as JSON lines (decoded and validated).",
                                 epilog=_EXIT_STATUS.format(done="after --count messages"))
     p.add_argument("kind", choices=sorted(TAIL_KINDS) + ["alive"])

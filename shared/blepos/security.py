@@ -33,6 +33,7 @@ all readable by the owner only. Nothing secret is in the repository.
 from __future__ import annotations
 
 import argparse
+from .cli import RawDefaultsHelpFormatter
 import json
 import os
 import secrets
@@ -154,7 +155,7 @@ def write_credentials(out_dir: str | Path, prefix: str = "blepos", roles=ROLES,
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="blepos credentials", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=RawDefaultsHelpFormatter)
     p.add_argument("--out", required=True, type=Path, help="directory for the generated files (keep it private)")
     p.add_argument("--prefix", default="blepos", help="key prefix of the deployment")
     p.add_argument("--roles", nargs="+", default=list(ROLES), choices=ROLES, help="roles to create")

@@ -91,9 +91,8 @@ class BusSettings(BaseSettings):
     gc_threshold: int = Field(
         10_000, ge=0,
         description="allocations between two generation-0 runs of Python's cyclic garbage collector (0: "
-        "Python's default, 700): at the default, a localizer filtering hundreds of targets per call spent "
-        "~14 us of CPU a scan at 2,000 scans/s (one part in 25) collecting young objects that its next call "
-        "freed anyway",
+        "Python's default, 700); higher spares a busy service collecting young objects its next call frees "
+        "anyway (BENCHMARKS.md)",
     )
     intake: Literal["channel", "callback"] = Field(
         "channel",

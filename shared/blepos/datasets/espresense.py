@@ -47,6 +47,7 @@ import yaml
 
 from ..keys import chunk_problem
 from ..site import Anchor, Bounds, Floor, Room, Site, SiteError, Wall, save_site
+from ..cli import DefaultsHelpFormatter
 
 __all__ = ["DEFAULT_WALL_ATTENUATION_DB", "EspresenseConfigError", "load_config", "main", "site_from_config", "snake_id"]
 
@@ -269,7 +270,7 @@ def _site(site_id, name, anchors, bounds, walls, rooms, floors, receiver_height_
 
 def main(argv: list[str] | None = None) -> int:
     """``blepos import espresense config.yaml --out site.json``."""
-    p = argparse.ArgumentParser(
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, 
         prog="blepos import espresense",
         description="Convert an ESPresense-companion config.yaml (floors, rooms, nodes) into a gateway-mode "
                     "blepos site file: nodes become anchors, room edges walls. See docs/espresense.md.")

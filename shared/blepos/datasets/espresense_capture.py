@@ -35,6 +35,7 @@ from pathlib import Path
 
 from ..recording import RecordingWriter
 from ..site import SiteError, load_site
+from ..cli import DefaultsHelpFormatter
 
 __all__ = ["CaptureResult", "convert_capture", "main", "parse_tst"]
 
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     """``blepos import espresense-capture CAPTURE --site SITE --out REC [--truth X,Y,Z]``."""
     from blepos.services.ingest import espresense
 
-    p = argparse.ArgumentParser(
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, 
         prog="blepos import espresense-capture",
         description="Convert a captured ESPresense MQTT stream (JSON lines of `mosquitto_sub -v -F %j`) into a "
                     "blepos recording of gateway scans with the capture's timestamps, for `blepos eval` and "

@@ -63,6 +63,7 @@ from .. import geometry
 from ..recording import RecordingWriter
 from ..schemas import ScanReading, ScanReport
 from ..site import Anchor, Bounds, Site, Wall, save_site
+from ..cli import DefaultsHelpFormatter
 
 __all__ = [
     "ANCHOR_IDS",
@@ -638,7 +639,7 @@ def _print_summary(s: dict[str, Any], file=None) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``blepos import kolakowski DIR --out OUT``: convert the data set, print a summary."""
-    parser = argparse.ArgumentParser(
+    parser = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, 
         prog="blepos import kolakowski",
         description="Convert the Kolakowski BLE RSS calibration data set (doi:10.5281/zenodo.5457591, CC BY 4.0) "
         "into a blepos site file and recordings.",

@@ -16,6 +16,7 @@ the lowest mean RMSE over all houses is the default.
 from __future__ import annotations
 
 import argparse
+from ..cli import DefaultsHelpFormatter
 import json
 import tempfile
 import time
@@ -115,7 +116,7 @@ def _table(res: dict, command: str, wall_s: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="blepos experiment espresense", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, prog="blepos experiment espresense", description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=2, help="filter seeds per capture (default %(default)s)")
     p.add_argument("--duration-s", type=float, default=120.0, help="capture length, s (default %(default)s)")
     p.add_argument("--out", type=Path, default=Path("docs/results/espresense"),

@@ -69,6 +69,7 @@ from ..model import LosModel, train_los_model
 from ..pathloss import PathLossFit, PathLossModel, fit_pathloss, fit_per_anchor
 from ..site import Site
 from ..training import spatial_holdout
+from ..cli import DefaultsHelpFormatter
 
 __all__ = [
     "DEFAULT_TEMPERATURE",
@@ -878,7 +879,7 @@ def _plots(res: dict, out: Path) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, 
         prog="blepos experiment kolakowski",
         description="The Kolakowski 2021 flat (real BLE data, CC BY 4.0): fit path loss and the GP classifier on "
                     "the calibration set, then run the four filters, their site-aware options, weighted "

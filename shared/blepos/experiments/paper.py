@@ -71,6 +71,7 @@ from ..surface import DecisionSurface, interp_rows, training_domain
 from ..sim import DEFAULT_FAILURES, CalibRound, calibration_rounds, office_site, robot_trajectory
 from ..sim import SCENARIOS, scenario_radio, simulate_scans
 from ..sim.statistics import FLAT_TARGETS, TARGET_RANGES, classifier_auc, reading_statistics, survey_readings
+from ..cli import DefaultsHelpFormatter
 
 __all__ = [
     "PAPER_RMSE_M",
@@ -757,7 +758,7 @@ def write_report(res: dict[str, Any], out: Path, command: str) -> dict[str, Any]
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
+    ap = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, 
         prog="blepos experiment paper",
         description="The ICRA 2018 experiment on simulated data: calibration rounds, path-loss fit, GP classifier, "
                     "ROC, N seeded runs of PFG, PFG-C, PFL and PFL-C on the office route; writes Table II "

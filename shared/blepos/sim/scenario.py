@@ -39,6 +39,7 @@ from .calibration import ROUNDS, CalibRound, calibration_rounds
 from .office import office_site
 from .propagation import Failure, RadioModel, ReadingTruth, simulate_scans
 from .trajectories import path_length_m, patrol, robot_trajectory
+from ..cli import DefaultsHelpFormatter
 
 __all__ = ["DEFAULT_FAILURES", "REALISTIC_RADIO", "SCENARIOS", "Scenario", "main", "make_scenario", "scenario_radio",
            "write_scenario"]
@@ -223,7 +224,7 @@ def write_scenario(out_dir: str | Path, seed: int, **kw: Any) -> dict[str, Path]
 
 def main(argv: list[str] | None = None) -> int:
     """`blepos sim --out DIR [--seed S] [--beacons N] [--length M]`: write a simulated scenario."""
-    ap = argparse.ArgumentParser(
+    ap = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, 
         prog="blepos sim",
         description="Simulate the ICRA 2018 experiment (office, robot, BLE beacons, calibration rounds) "
                     "and write site.json, track.jsonl.gz and calibration.jsonl.gz.",
