@@ -32,7 +32,7 @@ from . import codec
 from .bus import sample_items
 from .keys import Keys
 from .recording import RecordingWriter
-from .replay import ConnectFailed, _add_connect_args, _connect, _stop_on_signals, wait_for_subscriber
+from .replay import ConnectFailed, _add_connect_args, _stop_on_signals, connect_tool, wait_for_subscriber
 from .schemas import CalibBatch, ScanReport, TruthPosition
 from .settings import DEFAULT_ROUTER_ENDPOINT
 from .site import SiteError, load_site
@@ -117,15 +117,21 @@ class Recorder:
             return text
 
 
-def _site_id(args, prog: str) -> str:
-    if args.site is not None:
-        try:
-            return load_site(args.site).site_id
-        except SiteError as exc:
-            raise ConnectFailed(f"{prog}: {exc}", 2) from exc
-    if args.site_id:
-        return args.site_id
-    raise ConnectFailed(f"{prog}: give --site FILE (or --site-id ID)", 2)
+def _keys_and_session(prog: str, args, stop: threading.Event) -> tuple[Keys | None, zenoh.Session | None, int]:
+    """The site's keys (--site or --site-id) and the session, or (..., None, exit status)."""
+    try:
+        if args.site is not None:
+            site_id = load_site(args.site).site_id
+        elif args.site_id:
+            site_id = args.site_id
+        else:
+            raise ConnectFailed(f"{prog}: give --site FILE (or --site-id ID)", 2)
+    except (SiteError, ConnectFailed) as exc:
+        print(exc if isinstance(exc, ConnectFailed) else f"{prog}: {exc}", file=sys.stderr)
+        return None, None, getattr(exc, "code", 2)
+    keys = Keys(site_id, args.prefix)
+    session, code = connect_tool(prog, args, stop)
+    return keys, session, code
 
 
 def record_main(argv=None) -> int:
@@ -146,15 +152,10 @@ def record_main(argv=None) -> int:
     args = p.parse_args(argv)
     stop = threading.Event()
     _stop_on_signals(stop)
-    try:
-        site_id = _site_id(args, "blepos record")
-        session = _connect("blepos record", args.connect or [DEFAULT_ROUTER_ENDPOINT], args.connect_timeout_s, stop)
-    except ConnectFailed as exc:
-        print(exc, file=sys.stderr)
-        return exc.code
+    keys, session, code = _keys_and_session("blepos record", args, stop)
     if session is None:
-        return 0
-    keys = Keys(site_id, args.prefix)
+        return code
+    site_id = keys.site
     try:
         writer = RecordingWriter(args.out, site_id=site_id, description="recorded live by `blepos record`",
                                  meta={"recorded_from": args.connect or [DEFAULT_ROUTER_ENDPOINT]})
@@ -237,14 +238,9 @@ def mark_main(argv=None) -> int:
         return 2
     stop = threading.Event()
     _stop_on_signals(stop)
-    try:
-        keys = Keys(_site_id(args, "blepos mark"), args.prefix)
-        session = _connect("blepos mark", args.connect or [DEFAULT_ROUTER_ENDPOINT], args.connect_timeout_s, stop)
-    except ConnectFailed as exc:
-        print(exc, file=sys.stderr)
-        return exc.code
+    keys, session, code = _keys_and_session("blepos mark", args, stop)
     if session is None:
-        return 0
+        return code
     with session:
         if not wait_for_subscriber(session, keys.truth(args.target), stop):
             print(f"blepos mark: nobody subscribes {keys.truth(args.target)} (is `blepos record` or the map "

@@ -180,6 +180,17 @@ def wait_for_subscriber(session: zenoh.Session, key: str, stop: threading.Event,
         probe.undeclare()
 
 
+def connect_tool(prog: str, args: argparse.Namespace, stop: threading.Event) -> tuple[zenoh.Session | None, int]:
+    """The session of a tool's ``--connect`` / ``--connect-timeout-s``, or (None, exit status): 0 when
+    stopped while connecting, else the status of :class:`ConnectFailed` (its message printed)."""
+    try:
+        session = _connect(prog, args.connect or [DEFAULT_ROUTER_ENDPOINT], args.connect_timeout_s, stop)
+    except ConnectFailed as exc:
+        print(exc, file=sys.stderr)
+        return None, exc.code
+    return session, 0
+
+
 def replay_main(argv=None) -> int:
     p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, prog="blepos replay",
                                 description="Publish a recording's scans on {prefix}/{site}/scan/{source} and its "
@@ -207,13 +218,9 @@ def replay_main(argv=None) -> int:
         print("blepos replay: the recording names no site; give --site-id", file=sys.stderr)
         return 2
     keys = Keys(site_id, args.prefix)
-    try:
-        session = _connect("blepos replay", args.connect or [DEFAULT_ROUTER_ENDPOINT], args.connect_timeout_s, stop)
-    except ConnectFailed as exc:
-        print(exc, file=sys.stderr)
-        return exc.code
-    if session is None:  # stopped while connecting
-        return 0
+    session, code = connect_tool("blepos replay", args, stop)
+    if session is None:
+        return code
     total = 0
     with session:
         if rec.scans and not wait_for_subscriber(session, keys.scan(rec.scans[0].source_id), stop):
@@ -270,13 +277,9 @@ def tail_main(argv=None) -> int:
             return not stop.is_set()
 
     base = f"{args.prefix}/{args.site_id}"
-    try:
-        session = _connect("blepos tail", args.connect or [DEFAULT_ROUTER_ENDPOINT], args.connect_timeout_s, stop)
-    except ConnectFailed as exc:
-        print(exc, file=sys.stderr)
-        return exc.code
-    if session is None:  # stopped while connecting
-        return 0
+    session, code = connect_tool("blepos tail", args, stop)
+    if session is None:
+        return code
     with session:
         if args.kind == "alive":
             def on_alive(s: zenoh.Sample) -> None:
