@@ -5,7 +5,7 @@ blepos.geometry's independent sign-based test), exact synthetic ranges (the
 least-squares fix must be the true position), noise-free synthetic RSSI (the
 linear wall-loss fit must return its parameters), a simulated
 white-noise-acceleration trajectory (q known). The real-data test reads
-../shared/datasets/kolakowski_ble_calib2021 (CC BY 4.0, doi:10.5281/zenodo.5457591)
+the raw data set (CC BY 4.0, doi:10.5281/zenodo.5457591; where: tests/data_helpers.py)
 like tests/test_kolakowski.py: skipped without the data only outside CI.
 """
 
@@ -221,9 +221,13 @@ def test_score():
 
 
 def test_cli_without_data_is_a_clear_error(tmp_path, capsys, monkeypatch):
-    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("BLEPOS_KOLAKOWSKI_DIR", raising=False)
     assert exk.main(["--out", str(tmp_path / "r")]) == 2
-    assert "no data set at" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "no data set" in err and "doi:10.5281/zenodo.5457591" in err and "BLEPOS_KOLAKOWSKI_DIR" in err
+    monkeypatch.setenv("BLEPOS_KOLAKOWSKI_DIR", str(tmp_path))  # not the data set: as if unset
+    assert exk.main(["--out", str(tmp_path / "r")]) == 2
+    assert "no data set" in capsys.readouterr().err
     assert exk.main(["--data", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert "does not look like the Kolakowski data set" in err and "anchors.csv" in err

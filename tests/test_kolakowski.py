@@ -1,7 +1,7 @@
 """Kolakowski data set importer: counts, ranges, anchor mapping, round trips, geometric LOS labels, fixtures.
 
 The data-set tests read the real files (CC BY 4.0, doi:10.5281/zenodo.5457591)
-from ../shared/datasets/kolakowski_ble_calib2021, or BLEPOS_KOLAKOWSKI_DIR;
+from the raw data set (tests/data_helpers.py: BLEPOS_KOLAKOWSKI_DIR, or the test machine's copy);
 they are skipped when neither exists. References are read independently here
 with csv.DictReader (by column name), not through the importer's loaders.
 """

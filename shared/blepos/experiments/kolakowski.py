@@ -47,6 +47,7 @@ eqs. 3-4 unchanged), with options appended, each reported on its own:
 from __future__ import annotations
 
 import argparse
+import os
 import json
 import math
 import sys
@@ -97,7 +98,8 @@ __all__ = [
     "tune_temperatures",
 ]
 
-DEFAULT_DATA_REL = Path("..") / "shared" / "datasets" / "kolakowski_ble_calib2021"
+DATA_ENV = "BLEPOS_KOLAKOWSKI_DIR"
+"""The environment variable that names the raw data set's folder (``--data`` overrides it)."""
 D0_M = 1.78  # Table I reference distance, kept for every fit
 BOUNDS_SIGMA_M = 0.5  # the localizer's soft floor constraint (blepos.tracker), for every filter
 TEMPERATURE_GRID = (2.0, 4.0, 8.0, 16.0)  # what `blepos train` searches (blepos.learn.TEMPERATURES)
@@ -134,10 +136,11 @@ class Flat:
         return kol.geometric_labels(self.walls, xy_m, self.anchors_xyz)
 
 
-def default_data_dir(cwd: Path | None = None) -> Path | None:
-    """../shared/datasets/kolakowski_ble_calib2021 relative to cwd (the repo), or None when absent."""
-    p = (Path.cwd() if cwd is None else Path(cwd)) / DEFAULT_DATA_REL
-    return p if (p / kol.ANCHORS_CSV).is_file() else None
+def default_data_dir() -> Path | None:
+    """The raw data set folder named by BLEPOS_KOLAKOWSKI_DIR, or None when unset or not the data set."""
+    env = os.environ.get(DATA_ENV)
+    p = Path(env) if env else None
+    return p if p is not None and (p / kol.ANCHORS_CSV).is_file() else None
 
 
 def load_flat(data_dir: str | Path) -> Flat:
@@ -887,7 +890,7 @@ def main(argv: list[str] | None = None) -> int:
                     "table.md, results.json and PNG figures.",
     )
     p.add_argument("--data", type=Path, default=None,
-                   help=f"the raw data set folder (default: {DEFAULT_DATA_REL} when present)")
+                   help=f"the raw data set's folder (default: ${DATA_ENV})")
     p.add_argument("--out", type=Path, default=Path("reports/kolakowski"), help="report folder")
     p.add_argument("--seeds", type=int, default=20, help="independent runs per filter")
     p.add_argument("--epochs", type=int, default=None, help="score only the first N rows of the robot track")
@@ -903,8 +906,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     data = args.data if args.data is not None else default_data_dir()
     if data is None:
-        print(f"blepos experiment kolakowski: error: no data set at {Path.cwd() / DEFAULT_DATA_REL}; download "
-              "doi:10.5281/zenodo.5457591 (github.com/marckolak/ble-rss-fingerprints-calib2021) and pass --data DIR",
+        print(f"blepos experiment kolakowski: error: no data set: download doi:10.5281/zenodo.5457591 "
+              f"(github.com/marckolak/ble-rss-fingerprints-calib2021) and pass --data DIR or set {DATA_ENV}",
               file=sys.stderr)
         return 2
     if args.seeds < 1 or (args.epochs is not None and args.epochs < 2):
