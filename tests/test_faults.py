@@ -15,8 +15,8 @@ stop the pipeline, leave a process hanging, or make any other service exit.
 After a localizer restart the filter state is re-initialised (global
 localisation over the site bounds, as at first start), not restored: the
 first poses after the restart are of a fresh filter. The time from the
-restarted process's liveliness token to the next pose is printed (measured,
-not asserted: no test asserts on wall time) and reported in docs/reliability.md.
+restarted process's liveliness token to the next pose is measured,
+not asserted (no test asserts on wall time), and printed (`pytest -s`).
 """
 
 from __future__ import annotations
