@@ -162,6 +162,14 @@ def test_import_keeps_every_floor_of_a_house():
     assert site.room_at(5, 5, "upstairs") == "Bedroom" and site.room_at(5, 5, "ground") == "Living Room"
     np.testing.assert_allclose(site.target_heights(), [1.0, 3.7])  # floor + receiver_height_m 1.0
     assert site.floor_index([0.5, 2.69, 2.7, 4.0]).tolist() == [0, 0, 1, 1]
+    # a garden beside the ground floor (same start) is part of that storey; overlapping bounds are cut
+    cfg = load_config(CONFIG)
+    cfg["floors"].append({"id": "garden", "name": "Garden", "bounds": [[10, 0, 0], [20, 8, 3.5]],
+                          "rooms": [{"name": "Lawn", "points": [[10, 0], [20, 0], [20, 8], [10, 8]]}]})
+    house = site_from_config(cfg)
+    assert [(f.id, f.name, f.z_min_m, f.z_max_m) for f in house.floors] == [
+        ("ground", "Ground Floor / Garden", 0.0, 2.7), ("upstairs", "Upstairs", 2.7, 5.4)]
+    assert house.room_at(15, 4, "ground") == "Lawn" and house.bounds.xmax_m == 20
     no_bounds = load_config(CONFIG)
     del no_bounds["floors"][1]["bounds"]
     with pytest.raises(EspresenseConfigError, match=r"floors\[1\] \('upstairs'\): no 'bounds'"):

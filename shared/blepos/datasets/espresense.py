@@ -229,22 +229,38 @@ def site_from_config(
 
 
 def _house(cfg, floors, ids, site_id, wall_attenuation_db, receiver_height_m, floor_attenuation_db, source):
-    """Every floor of the config: floors with their z ranges, nodes at their z, rooms and walls per floor."""
-    fls, walls, rooms = [], [], []
-    boxes = []
+    """Every floor of the config: storeys with their z ranges, nodes at their z, rooms and walls per floor.
+
+    Config floors that start at the same height (to the centimetre; e.g. a garden beside the ground
+    floor) are one storey: its id is the lowest-listed one's, its name all of theirs, and their rooms
+    and walls carry that id. A storey reaches up to the next one's start (overlapping bounds in the
+    config are cut there)."""
+    parts = []  # (z_min, z_max, id, name, rooms, walls, xy box) per config floor
     for k, (fl, fid) in enumerate(zip(floors, ids)):
         where = f"{source}: floors[{k}] ({fid!r})"
         fb = _bounds_of(fl, where)
         if fb is None:
             raise EspresenseConfigError(f"{where}: no 'bounds'; a house of several floors needs each floor's "
                                         "height range (or import one floor with --floor)")
-        boxes.append(fb[0])
-        fls.append(Floor(id=fid, name=str(fl.get("name") or fid), z_min_m=fb[1], z_max_m=fb[2]))
         raw = _list(fl, "rooms", where)
-        walls += [w.model_copy(update={"floor": fid}) for w in _walls(raw, wall_attenuation_db, where)]
-        rooms += _rooms(raw, where, fid)
-    order = sorted(range(len(fls)), key=lambda i: fls[i].z_min_m)
-    fls = [fls[i] for i in order]
+        parts.append((fb[1], fb[2], fid, str(fl.get("name") or fid), _rooms(raw, where, None),
+                      _walls(raw, wall_attenuation_db, where), fb[0]))
+    storeys: dict[float, list] = {}
+    for part in sorted(parts, key=lambda q: q[0]):
+        storeys.setdefault(round(part[0], 2), []).append(part)
+    fls, walls, rooms = [], [], []
+    starts = sorted(storeys)
+    for i, z0 in enumerate(starts):
+        group = storeys[z0]
+        sid = group[0][2]
+        top = max(q[1] for q in group)
+        if i + 1 < len(starts):
+            top = min(top, starts[i + 1])
+        fls.append(Floor(id=sid, name=" / ".join(q[3] for q in group), z_min_m=group[0][0], z_max_m=max(top, z0 + 0.01)))
+        for q in group:
+            rooms += [r.model_copy(update={"floor": sid}) for r in q[4]]
+            walls += [w.model_copy(update={"floor": sid}) for w in q[5]]
+    boxes = [q[6] for q in parts]
     anchors, skipped = _nodes(cfg, source, ids, 0.0)
     if not anchors:
         raise EspresenseConfigError(f"{source}: no enabled, stationary node")
