@@ -199,6 +199,11 @@ beacon_health = st.builds(
     revisit_cells=st.integers(0, 2**20),
 )
 
+truth_positions = st.builds(
+    S.TruthPosition, target_id=ids, t_s=t_s, x_m=finite, y_m=finite, z_m=st.none() | small,
+    source=st.sampled_from(["", "replay", "mark"]),
+)
+
 ALL_MESSAGES = {
     "BeaconHealth": beacon_health,
     "ScanReport": scan_reports,
@@ -209,6 +214,7 @@ ALL_MESSAGES = {
     "CalibBatch": calib_batches,
     "ErrorReport": error_reports,
     "ServiceStats": service_stats,
+    "TruthPosition": truth_positions,
 }
 
 

@@ -467,7 +467,9 @@ def test_empty_scan_is_accepted():
 def test_settings_defaults_and_validation():
     s = IngestSettings()
     assert (s.window_s, s.reorder_s, s.idle_flush_s, s.dedup_window, s.max_sources, s.max_future_s, s.targets) == (
-        None, 0.1, 0.5, 64, 100_000, 300.0, None)
+        None, 0.1, None, 64, 100_000, 300.0, None)
+    # the idle flush waits 0.5 s beyond the window: 0.5 s in receiver mode, 1.5 s in gateway mode
+    assert (make(receiver_site()).idle_flush_s, make(gateway_site()).idle_flush_s) == (0.5, 1.5)
     with pytest.raises(ValueError):
         IngestSettings(targets=["a/b"])
     with pytest.raises(ValueError):

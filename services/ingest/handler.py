@@ -20,7 +20,7 @@ Pipeline for each received scan (docs/architecture.md, "Processes and data flow"
    when a later reading of the same target opens the next window, or (gateway
    mode) as soon as it holds every gateway that heard the target in the
    ``window_expect_s`` before (so a complete epoch waits for nothing);
-6. **flush**: with no accepted scan for ``idle_flush_s`` of wall time, or on
+6. **flush**: with no accepted scan for ``idle_flush_s`` of wall time (0.5 s more than the window), or on
    ``tick(inf)`` (shutdown), everything pending is released and emitted.
 
 ESPresense gateways over MQTT (``--mqtt-url``, :mod:`.mqtt`) enter the same
@@ -84,6 +84,7 @@ nodes about once a second), so readings of one tag from several gateways are
 gathered for up to a second; a window closes sooner once every gateway that
 heard the tag lately is in it (``window_expect_s``)."""
 WINDOW_EXPECT_S = 3.0
+IDLE_FLUSH_S = 0.5  # the idle flush's wait beyond the window
 RANGE_MIN_M = 0.05
 RANGE_MAX_M = 1000.0
 RANGE_CACHE_MAX = 65_536  # (anchor, rssi) ranges kept (about 10 MB at most); cleared when full
@@ -116,8 +117,9 @@ class IngestSettings(BusSettings):
         description="gateway mode: a window closes as soon as it holds every gateway that heard its target in "
         "this many seconds of data time before (0: every window lasts window_s)")
     reorder_s: float = Field(0.1, ge=0.0, description="hold scans this long in data time to re-order them, s")
-    idle_flush_s: float = Field(
-        0.5, gt=0.0, description="wall clock: flush everything pending when no scan was accepted for this long, s"
+    idle_flush_s: float | None = Field(
+        None, gt=0.0, description="wall clock: flush everything pending when no scan was accepted for this long, s "
+        "(default: 0.5 s more than the window, so that a pause shorter than a window does not cut it)"
     )
     dedup_window: int = Field(
         64, ge=1, description="sequence numbers remembered per source for de-duplication (a copy comes within "
@@ -257,6 +259,7 @@ class IngestHandler:
         self.mode: Literal["receiver", "gateway"] = site.mode
         self.window_s = float(s.window_s if s.window_s is not None else
                               (0.0 if self.mode == "receiver" else GATEWAY_WINDOW_S))
+        self.idle_flush_s = float(s.idle_flush_s if s.idle_flush_s is not None else self.window_s + IDLE_FLUSH_S)
         # gateway windows gather different gateways and can be complete; a receiver window gathers
         # repeats of one phone's scans, for their median
         self._expect_s = s.window_expect_s if self.mode == "gateway" else 0.0
@@ -489,7 +492,7 @@ class IngestHandler:
 
     # ------------------------------------------------------------ release and aggregate
     def _idle_flush(self, now_s: float) -> list[Outgoing]:
-        if self._last_input_s is None or not (now_s - self._last_input_s >= self.settings.idle_flush_s):
+        if self._last_input_s is None or not (now_s - self._last_input_s >= self.idle_flush_s):
             return []
         out = self._release(True)
         for target in list(self._windows):
