@@ -120,10 +120,12 @@ class _Target:
     t_recv_s: float
     pending: deque = None  # (t_s, x, y) of poses whose truth is not known yet
     errors: deque = None  # (t_s, error_m) against the truth
+    trail_t: deque = None  # t_s of the trail's poses
 
     def __post_init__(self) -> None:
         self.pending = deque(maxlen=ERROR_POINTS)
         self.errors = deque(maxlen=ERROR_POINTS)
+        self.trail_t = deque(maxlen=self.trail.maxlen)
 
 
 ERROR_POINTS = 600
@@ -186,6 +188,7 @@ class DashboardState:
                 return  # an older epoch arriving late: the latest stays
             t.pose, t.version, t.t_recv_s = d, v, t_recv_s
             t.trail.append((pose.x_m, pose.y_m))
+            t.trail_t.append(pose.t_s)
             t.pending.append((pose.t_s, pose.x_m, pose.y_m))
             self._resolve(pose.target_id, t)
             self._targets.move_to_end(pose.target_id)
@@ -310,10 +313,7 @@ class DashboardState:
                     if tr:
                         ts, x, y = tr[-1]
                         d["truth"] = {"t_s": ts, "x_m": x, "y_m": y}
-                        since_t = t.pending[0][0] if t.pending else (t.errors[-self.trail_points][0]
-                                                                     if len(t.errors) >= self.trail_points
-                                                                     else tr[0][0])
-                        d["truth_trail"] = [[px, py] for pt, px, py in list(tr)[-TRUTH_POINTS:] if pt >= since_t]
+                        d["truth_trail"] = [[px, py] for pt, px, py in tr if pt >= t.trail_t[0]]
                         d["errors"] = [list(e) for e in t.errors]
                     if now_s is not None:
                         d["age_s"] = max(0.0, now_s - t.t_recv_s)

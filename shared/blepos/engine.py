@@ -51,6 +51,7 @@ from scipy.special import log_ndtr
 
 from . import pf
 from .fit import LosNlosModel, PathLossTable, RadioMap, WallLoss, log_emg
+from .site import floor_index
 from .walls import WallConstraint, WallCountMap, inside_outline
 
 __all__ = ["BASES", "DEFAULT_SPEC", "Engine", "EngineParams", "FilterSpec", "OPTIONS", "parse_spec"]
@@ -300,8 +301,7 @@ class Geometry:
         heights = site.target_heights()
         floors = {}
         if len(heights) >= 2:
-            floors = {"floor_z": tuple(float(z) for z in heights),
-                      "floor_starts": tuple(float(f.z_min_m) for f in site.floors[1:]),
+            floors = {"floor_z": tuple(float(z) for z in heights), "floor_starts": site.floor_starts(),
                       "floor_db": float(site.floor_attenuation_db)}
         return cls(site.anchor_ids(), site.anchor_positions(), (b.xmin_m, b.xmax_m, b.ymin_m, b.ymax_m),
                    site.walls_array(), float(heights[0]), **floors)
@@ -312,8 +312,8 @@ class Geometry:
         return max(1, len(self.floor_z))
 
     def floor_of(self, z_m) -> np.ndarray:
-        """The floor index holding each height: (...) -> int (...)."""
-        return np.searchsorted(np.asarray(self.floor_starts, float), np.asarray(z_m, float), side="right")
+        """The floor index holding each height (:func:`blepos.site.floor_index`): (...) -> int (...)."""
+        return floor_index(self.floor_starts, z_m)
 
 
 class Engine:

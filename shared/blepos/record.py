@@ -32,7 +32,7 @@ from . import codec
 from .bus import sample_items
 from .keys import Keys
 from .recording import RecordingWriter
-from .replay import ConnectFailed, _add_connect_args, _stop_on_signals, connect_tool, wait_for_subscriber
+from .replay import _add_connect_args, _stop_on_signals, connect_tool, wait_for_subscriber
 from .schemas import CalibBatch, ScanReport, TruthPosition
 from .settings import DEFAULT_ROUTER_ENDPOINT
 from .site import SiteError, load_site
@@ -119,16 +119,16 @@ class Recorder:
 
 def _keys_and_session(prog: str, args, stop: threading.Event) -> tuple[Keys | None, zenoh.Session | None, int]:
     """The site's keys (--site or --site-id) and the session, or (..., None, exit status)."""
-    try:
-        if args.site is not None:
+    site_id = args.site_id
+    if args.site is not None:
+        try:
             site_id = load_site(args.site).site_id
-        elif args.site_id:
-            site_id = args.site_id
-        else:
-            raise ConnectFailed(f"{prog}: give --site FILE (or --site-id ID)", 2)
-    except (SiteError, ConnectFailed) as exc:
-        print(exc if isinstance(exc, ConnectFailed) else f"{prog}: {exc}", file=sys.stderr)
-        return None, None, getattr(exc, "code", 2)
+        except SiteError as exc:
+            print(f"{prog}: {exc}", file=sys.stderr)
+            return None, None, 2
+    if not site_id:
+        print(f"{prog}: give --site FILE (or --site-id ID)", file=sys.stderr)
+        return None, None, 2
     keys = Keys(site_id, args.prefix)
     session, code = connect_tool(prog, args, stop)
     return keys, session, code

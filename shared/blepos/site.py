@@ -20,8 +20,8 @@ from . import geometry
 from .keys import KeyChunk
 from .schemas import PathLossParams
 
-__all__ = ["Anchor", "Bounds", "Floor", "PathLossParams", "Room", "Site", "SiteError", "Wall", "load_site", "parse_site",
-           "save_site"]
+__all__ = ["Anchor", "Bounds", "Floor", "PathLossParams", "Room", "Site", "SiteError", "Wall", "floor_index",
+           "load_site", "parse_site", "save_site"]
 
 
 class _Frozen(BaseModel):
@@ -195,12 +195,13 @@ class Site(_Frozen):
             return np.array([self.receiver_height_m])
         return np.array([f.z_min_m + self.receiver_height_m for f in self.floors])
 
+    def floor_starts(self) -> tuple[float, ...]:
+        """Where floors 1.. start, m (F - 1,): what :func:`floor_index` needs."""
+        return tuple(float(f.z_min_m) for f in self.floors[1:])
+
     def floor_index(self, z_m) -> np.ndarray:
-        """The floor holding each height (the lowest below the first, the highest above the last): (...) -> int."""
-        if not self.floors:
-            return np.zeros(np.shape(z_m), int)
-        starts = np.array([f.z_min_m for f in self.floors[1:]])
-        return np.searchsorted(starts, np.asarray(z_m, float), side="right")
+        """The floor holding each height (:func:`floor_index`; 0 on a site without floors): (...) -> int."""
+        return floor_index(self.floor_starts(), z_m)
 
     def anchor_ids(self) -> tuple[str, ...]:
         return tuple(a.id for a in self.anchors)
@@ -246,6 +247,12 @@ class Site(_Frozen):
     def attenuation_db(self, p, q) -> np.ndarray:
         """Total wall attenuation on p -> q, dB: p, q (..., 2) -> (...)."""
         return geometry.attenuation_db(p, q, self.walls_array(), self.wall_attenuations_db())
+
+
+def floor_index(floor_starts_m, z_m) -> np.ndarray:
+    """The index of the floor holding each height, given where floors 1.. start (sorted): the lowest floor
+    below the first start, the highest above the last: (...) -> int (...)."""
+    return np.searchsorted(np.asarray(floor_starts_m, float), np.asarray(z_m, float), side="right")
 
 
 class SiteError(ValueError):
