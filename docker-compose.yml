@@ -103,7 +103,7 @@ services:
     command: ["blepos", "localizer"]
     environment:
       <<: *env
-      # the learned filter parameters and the spec `blepos train` chose (BLEPOS_VARIANT overrides it);
+      # the learned filter parameters and the spec `blepos train` chose (BLEPOS_SPEC overrides it);
       # without the file: the default spec and the site's path loss, logged (restart once it is there)
       BLEPOS_MODEL: /data/model.npz
       BLEPOS_MODEL_OPTIONAL: "true"

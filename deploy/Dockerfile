@@ -21,7 +21,7 @@ RUN pip install ".[mqtt]" \
 # read only by docker-compose.demo.yml. /data, the volume, starts empty: your site.json and, once
 # `blepos train` made one for your site, model.npz (docs/deploy.md).
 RUN mkdir -p /opt/blepos/demo /data \
- && python -c "import shutil; from blepos.demo import bundled; [shutil.copy(bundled(k), '/opt/blepos/demo/' + n) for k, n in (('site', 'site.json'), ('model', 'model.npz'), ('robot', 'demo.jsonl.gz'))]" \
+ && python -c "import shutil; from blepos.tools.demo import bundled; [shutil.copy(bundled(k), '/opt/blepos/demo/' + n) for k, n in (('site', 'site.json'), ('model', 'model.npz'), ('robot', 'demo.jsonl.gz'))]" \
  && useradd --system --uid 10001 --home-dir /data blepos \
  && chown -R blepos /data
 

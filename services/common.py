@@ -9,10 +9,10 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from blepos.bus import ServiceRuntime, setup_logging
-from blepos.keys import Keys
-from blepos.settings import BusSettings, parse_settings
-from blepos.site import Site, SiteError, load_site
+from blepos.runtime.bus import ServiceRuntime, setup_logging
+from blepos.wire.keys import Keys
+from blepos.runtime.settings import BusSettings, parse_settings
+from blepos.wire.site import Site, SiteError, load_site
 
 
 class ConfigError(Exception):

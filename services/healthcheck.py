@@ -20,10 +20,10 @@ import urllib.request
 
 import zenoh
 
-from blepos.bus import zenoh_config
-from blepos.keys import Keys
-from blepos.settings import BusSettings, host_label
-from blepos.site import SiteError, load_site
+from blepos.runtime.bus import zenoh_config
+from blepos.wire.keys import Keys
+from blepos.runtime.settings import BusSettings, host_label
+from blepos.wire.site import SiteError, load_site
 
 CONNECT_TIMEOUT_MS = 3000
 

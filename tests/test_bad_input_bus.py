@@ -28,11 +28,11 @@ import zenoh
 from zenoh_helpers import (  # noqa: F401 - router is a fixture
     BusRecorder, client_config, router, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching)
 
-from blepos import codec
-from blepos.bench.pipeline import bench_site
-from blepos.keys import Keys
-from blepos.schemas import ServiceStats
-from blepos.site import load_site, save_site
+from blepos.wire import codec
+from blepos.tools.bench.pipeline import bench_site
+from blepos.wire.keys import Keys
+from blepos.wire.schemas import ServiceStats
+from blepos.wire.site import load_site, save_site
 
 pytestmark = pytest.mark.integration
 

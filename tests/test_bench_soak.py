@@ -14,7 +14,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from blepos.bench.soak import growth_pct, rebase_memory, verdict
+from blepos.tools.bench.soak import growth_pct, rebase_memory, verdict
 
 
 def test_memory_is_judged_from_the_end_of_the_settling():
@@ -30,7 +30,7 @@ def test_memory_is_judged_from_the_end_of_the_settling():
 
 def test_a_short_soak_passes_and_reports_every_figure(tmp_path):
     out = tmp_path / "soak.json"
-    p = subprocess.run([sys.executable, "-m", "blepos.cli", "bench", "soak", "--seconds", "4", "--settle-s", "2",
+    p = subprocess.run([sys.executable, "-m", "blepos.tools.cli", "bench", "soak", "--seconds", "4", "--settle-s", "2",
                         "--rate", "200", "--targets", "20", "--warm-rate", "100", "--speed-scans", "400",
                         "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout + p.stderr[-3000:]
@@ -46,9 +46,9 @@ def test_a_short_soak_passes_and_reports_every_figure(tmp_path):
 
 
 def test_the_benchmark_phones_write_what_the_codec_writes():
-    from blepos import codec
-    from blepos.bench.pipeline import scan_payload
-    from blepos.schemas import ScanReading, ScanReport
+    from blepos.wire import codec
+    from blepos.tools.bench.pipeline import scan_payload
+    from blepos.wire.schemas import ScanReading, ScanReport
 
     ids, rssi = ["b00", "b03", "b07"], [-61.0, -77.0, -90.0]
     msg = ScanReport(source_id="phone0042", kind="receiver", t_s=1797499083.347, seq=12, site_id="bench",
@@ -60,7 +60,7 @@ def test_the_benchmark_phones_write_what_the_codec_writes():
 @pytest.mark.parametrize("seq", [0, 127, 128, 65536, 2**40])
 def test_the_phones_spliced_scans_are_scan_payload_byte_for_byte(seq):
     # the phones pack each scan's readings before the run and splice in the time and the seq
-    from blepos.bench.pipeline import ScanBytes, scan_payload
+    from blepos.tools.bench.pipeline import ScanBytes, scan_payload
 
     ids, rssi = ["b00", "b03", "b07"], [-61.0, -77.0, -90.0]
     sb = ScanBytes("phone0042", "bench")
@@ -75,7 +75,7 @@ def test_bench_handlers_compares_two_checkouts_interleaved():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    done = subprocess.run([sys.executable, "-m", "blepos.cli", "bench", "handlers", "--scans", "300",
+    done = subprocess.run([sys.executable, "-m", "blepos.tools.cli", "bench", "handlers", "--scans", "300",
                            "--rounds", "1", "--repeat", "1", "--batch", "20", "--against", str(root)],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -86,6 +86,6 @@ def test_bench_handlers_compares_two_checkouts_interleaved():
         a, b = float(this.split("/")[0]), float(other.split("/")[0])
         assert a > 0 and b > 0 and abs(float(ratio.split(",")[0]) - a / b) < 0.01, (name, this, other, ratio)
     # a folder that is no checkout is refused with a reason
-    bad = subprocess.run([sys.executable, "-m", "blepos.cli", "bench", "handlers", "--against", str(root / "docs")],
+    bad = subprocess.run([sys.executable, "-m", "blepos.tools.cli", "bench", "handlers", "--against", str(root / "docs")],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "not a blepos checkout" in bad.stderr

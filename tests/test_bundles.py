@@ -22,10 +22,10 @@ from zenoh_helpers import (  # noqa: F401 - router is a fixture
     ProbeHandler, client_config, messages, probe_runtime, router, service_output, start_cli, stop_service, wait_for,
 )
 
-from blepos import codec
-from blepos.bus import BUNDLE_MAX_BYTES, Incoming, Outgoing, plan_puts, sample_items, unbundle
-from blepos.keys import Keys, bundle_head
-from blepos.schemas import Bundle, DistanceGrid, ErrorReport, LosObservations, Observations
+from blepos.wire import codec
+from blepos.runtime.bus import BUNDLE_MAX_BYTES, Incoming, Outgoing, plan_puts, sample_items, unbundle
+from blepos.wire.keys import Keys, bundle_head
+from blepos.wire.schemas import Bundle, DistanceGrid, ErrorReport, LosObservations, Observations
 
 KEYS = Keys("lab")
 GRID = DistanceGrid(start_m=0.0, stop_m=4.0, n=5)

@@ -1,7 +1,7 @@
 """docs/calibrate.md, followed end to end with the commands it gives: a router, `blepos record`, a walk
 whose truth reaches the bus (a simulated walk through `blepos replay`, which publishes its truth as the
 marks would, and one `blepos mark`), `blepos train` on the recording, then the services with the model
-give poses of a second walk. The simulated office (blepos.sim, realistic radio) stands in for the
+give poses of a second walk. The simulated office (blepos.tools.sim, realistic radio) stands in for the
 user's building; `--specs` and `--no-classifier` keep the training short."""
 
 from __future__ import annotations
@@ -18,16 +18,16 @@ import zenoh
 from zenoh_helpers import BusRecorder, client_config, router, service_output, start_cli, stop_service  # noqa: F401
 from zenoh_helpers import wait_alive, wait_for, wait_settled
 
-from blepos.keys import Keys
-from blepos.model import Model
-from blepos.recording import read_recording
-from blepos.site import load_site
+from blepos.wire.keys import Keys
+from blepos.engine.model import Model
+from blepos.wire.recording import read_recording
+from blepos.wire.site import load_site
 
 SPECS = "PFL+per-anchor+relative+tuned,PFL+wall-loss+tuned"
 
 
 def _run(args, timeout=600):
-    r = subprocess.run([sys.executable, "-m", "blepos.cli", *args], capture_output=True, text=True, timeout=timeout)
+    r = subprocess.run([sys.executable, "-m", "blepos.tools.cli", *args], capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, f"blepos {' '.join(args)}:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
     return r
 
@@ -101,7 +101,7 @@ def test_the_calibration_procedure_as_written(router, tmp_path):  # noqa: F811 -
         codes = [stop_service(p) for p in procs]
     assert settled and codes == [0, 0], (counts, [service_output(p)[-2000:] for p in procs])
     assert len(poses) == len(obs) > 100, (len(poses), len(obs))
-    assert {p.variant for p in poses} == {spec}, {p.variant for p in poses}  # the model's filter
+    assert {p.spec for p in poses} == {spec}, {p.spec for p in poses}  # the model's filter
     truth = read_recording(test_walk / "track.jsonl.gz")
     err = [math.dist((p.x_m, p.y_m), truth.truth_at(p.target_id, p.t_s)) for p in poses]
     rmse = math.sqrt(sum(e * e for e in err) / len(err))

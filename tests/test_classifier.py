@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from blepos import codec
-from blepos.bench.core import synthetic_los_dataset
-from blepos.bus import Incoming
-from blepos.keys import Keys
-from blepos.model import LosModel, train_los_model
-from blepos.pathloss import PathLossModel
-from blepos.schemas import Bundle, ClassifierModelInfo, ErrorReport, LosObservations, ObsReading, Observations
+from blepos.wire import codec
+from blepos.tools.bench.core import synthetic_los_dataset
+from blepos.runtime.bus import Incoming
+from blepos.wire.keys import Keys
+from blepos.engine.model import LosModel, train_los_model
+from blepos.core.pathloss import PathLossModel
+from blepos.wire.schemas import Bundle, ClassifierModelInfo, ErrorReport, LosObservations, ObsReading, Observations
 from blepos.services.classifier import ClassifierHandler, ClassifierSettings
-from blepos.site import Anchor, Bounds, Site
+from blepos.wire.site import Anchor, Bounds, Site
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from blepos import schemas as S
-from blepos.codec import (
+from blepos.wire import schemas as S
+from blepos.wire.codec import (
     ENCODING_JSON,
     ENCODING_MSGPACK,
     DecodeError,
@@ -104,7 +104,7 @@ pose_estimates = st.builds(
     anchors_used=st.lists(ids, max_size=5).map(tuple),
     anchors_nlos=st.lists(ids, max_size=5).map(tuple),
     classifier_version=st.just(S.UNCLASSIFIED) | ids,
-    variant=st.sampled_from(["pf", "gpc-pf"]),
+    spec=st.sampled_from(["pf", "gpc-pf"]),
     latency_ms=st.none() | st.floats(0.0, 1e5),
 )
 pathloss_params = st.builds(
@@ -441,7 +441,7 @@ def test_floats_survive_exactly():
     extreme = [5e-324, 1.7976931348623157e308, -0.0, 0.1 + 0.2, math.pi]
     pose = S.PoseEstimate(
         target_id="t", t_s=0.0, x_m=extreme[0], y_m=extreme[1], z_m=extreme[3],
-        cov_xy_m2=((1.0, 0.0), (0.0, 1.0)), n_eff=1.0, classifier_version="v1", variant="pf", vx_mps=extreme[4],
+        cov_xy_m2=((1.0, 0.0), (0.0, 1.0)), n_eff=1.0, classifier_version="v1", spec="pf", vx_mps=extreme[4],
     )
     for enc in (ENCODING_MSGPACK, ENCODING_JSON):
         back = decode(S.PoseEstimate, encode(pose, enc), enc)

@@ -17,14 +17,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from blepos import codec
-from blepos.bus import Incoming, Outgoing, decode_incoming, plan_puts, sample_items, unbundle
-from blepos.codec import ColumnRow, DecodeError, decode_columns, encode_columns, encode_plain
-from blepos.demo import bundled
-from blepos.keys import Keys
-from blepos.model import LosModel
-from blepos.schemas import DistanceGrid, LosObservations, Observations, trusted
-from blepos.site import load_site
+from blepos.wire import codec
+from blepos.runtime.bus import Incoming, Outgoing, decode_incoming, plan_puts, sample_items, unbundle
+from blepos.wire.codec import ColumnRow, DecodeError, decode_columns, encode_columns, encode_plain
+from blepos.tools.demo import bundled
+from blepos.wire.keys import Keys
+from blepos.engine.model import LosModel
+from blepos.wire.schemas import DistanceGrid, LosObservations, Observations, trusted
+from blepos.wire.site import load_site
 
 KEYS = Keys("lab")
 GRID = DistanceGrid(start_m=0.0, stop_m=4.0, n=5)
@@ -224,7 +224,7 @@ def _site_and_model():
 
 
 def test_the_classifier_keeps_the_good_rows_of_a_bundle_and_counts_each_bad_one():
-    from blepos.services.classifier.handler import ClassifierHandler
+    from blepos.runtime.classifier import ClassifierHandler
 
     site, model = _site_and_model()
     keys = Keys(site.site_id)
@@ -250,7 +250,7 @@ def test_the_classifier_keeps_the_good_rows_of_a_bundle_and_counts_each_bad_one(
 
 
 def test_the_localizer_filters_the_good_rows_of_a_los_bundle_and_rejects_the_bad_one():
-    from blepos.services.localizer.handler import LocalizerHandler, LocalizerSettings
+    from blepos.runtime.localizer import LocalizerHandler, LocalizerSettings
 
     site, _ = _site_and_model()
     keys = Keys(site.site_id)

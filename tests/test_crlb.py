@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from blepos.crlb import CRLBResult, efficiency_pct, measurement_information, pcrlb, range_jacobian
+from blepos.core.crlb import CRLBResult, efficiency_pct, measurement_information, pcrlb, range_jacobian
 
 
 def circle_anchors(K, r, dz, centre=(0.0, 0.0), phase=0.3):

@@ -28,15 +28,15 @@ from tool_helpers import require_tool
 from zenoh_helpers import BusRecorder, Pipeline, client_config, free_port, service_output, start_cli, stop_service
 from zenoh_helpers import router, wait_alive, wait_for, wait_settled  # noqa: F401 - router: fixture
 
-from blepos import codec
-from blepos.demo import bundled
-from blepos.keys import Keys
-from blepos.model import LosModel
-from blepos.recording import read_recording
-from blepos.replay import replay
-from blepos.schemas import PoseEstimate
+from blepos.wire import codec
+from blepos.tools.demo import bundled
+from blepos.wire.keys import Keys
+from blepos.engine.model import LosModel
+from blepos.wire.recording import read_recording
+from blepos.tools.replay import replay
+from blepos.wire.schemas import PoseEstimate
 from blepos.services.dashboard.state import DashboardState, Inbox, RawSample, apply_samples, ellipse_2sigma, site_json
-from blepos.site import load_site
+from blepos.wire.site import load_site
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 CHROMIUM = "/usr/bin/chromium"
@@ -47,7 +47,7 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
 def _pose(target="tag", t_s=1.0, x=1.0, y=2.0, cov=((0.5, 0.1), (0.1, 0.2)), nlos=()):
     return PoseEstimate(target_id=target, t_s=t_s, x_m=x, y_m=y, cov_xy_m2=cov, n_eff=50.0,
                         anchors_used=("a1", "a2", "a3"), anchors_nlos=tuple(nlos), classifier_version="v1",
-                        variant="PFG-C")
+                        spec="PFG-C")
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +96,7 @@ def test_state_scores_poses_against_the_interpolated_truth(site):
     """Truth at t = 100, 101, 102 s along x: a pose at 100.5 s, x = 101 is 0.5 m off (by hand); a pose
     after the last truth waits until the truth passes it; a pose before the truth, or across a gap over
     2 s, is not scored; the truth going back in time (a replay loop) starts afresh."""
-    from blepos.schemas import TruthPosition
+    from blepos.wire.schemas import TruthPosition
 
     st = DashboardState(site, Keys(site.site_id))
 
@@ -153,7 +153,7 @@ def test_state_health_from_tokens_and_reports(site):
 
 
 def test_state_keeps_the_newest_beacon_health(site):
-    from blepos.schemas import BeaconHealth
+    from blepos.wire.schemas import BeaconHealth
 
     keys = Keys(site.site_id)
     st = DashboardState(site, keys)
@@ -392,7 +392,7 @@ def test_map_draws_the_sites_rooms_in_chromium(router, tmp_path):  # noqa: F811 
     require_tool("chromium", CHROMIUM)
     from playwright.sync_api import sync_playwright
 
-    from blepos.datasets import cli as datasets_cli
+    from blepos.tools.datasets import cli as datasets_cli
 
     site_path = tmp_path / "site.json"
     assert datasets_cli.main(["espresense", str(Path(__file__).parent / "data" / "espresense_config.yaml"),

@@ -17,11 +17,11 @@ from test_pipeline_integration import _group_left, _stop_demo
 from tool_helpers import require_tool
 from zenoh_helpers import free_port, service_output, start_cli, wait_for
 
-from blepos.demo import bundled
-from blepos.keys import Keys
-from blepos.pipeline import ingest_offline
-from blepos.recording import RecordingWriter, read_recording
-from blepos.site import load_site
+from blepos.tools.demo import bundled
+from blepos.wire.keys import Keys
+from blepos.runtime.offline import ingest_offline
+from blepos.wire.recording import RecordingWriter, read_recording
+from blepos.wire.site import load_site
 
 _PAGE_JS = """() => {
   const m = document.querySelector('#layer-targets g.target .marker');
@@ -42,7 +42,7 @@ def test_demo_command_shows_the_map_with_truth_and_estimate(tmp_path):
     require_tool("chromium", CHROMIUM)
     from playwright.sync_api import sync_playwright
 
-    from blepos.model import Model
+    from blepos.engine.model import Model
 
     port = free_port()
     proc = start_cli(["demo", "--speed", "20", "--dashboard-port", str(port)], name="demo", new_session=True)

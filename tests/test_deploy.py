@@ -34,16 +34,16 @@ from tool_helpers import require_tool, start_mosquitto
 from zenoh_helpers import BusRecorder, client_config, free_port, service_output, start_cli, start_process
 from zenoh_helpers import stop_service, wait_for, wait_settled
 
-from blepos.bus import zenoh_config
-from blepos.demo import bundled
-from blepos.keys import Keys
-from blepos.schemas import UNCLASSIFIED
-from blepos.services.classifier.handler import ClassifierSettings
+from blepos.runtime.bus import zenoh_config
+from blepos.tools.demo import bundled
+from blepos.wire.keys import Keys
+from blepos.wire.schemas import UNCLASSIFIED
+from blepos.runtime.classifier import ClassifierSettings
 from blepos.services.dashboard.settings import DashboardSettings
 from blepos.services.homeassistant.handler import HomeAssistantSettings
-from blepos.services.ingest.handler import IngestSettings
-from blepos.services.localizer.handler import LocalizerSettings
-from blepos.site import load_site
+from blepos.runtime.ingest import IngestSettings
+from blepos.runtime.localizer import LocalizerSettings
+from blepos.wire.site import load_site
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
@@ -57,7 +57,7 @@ DEMO_SERVICES = {**BLEPOS_SERVICES, "replay": None}
 SERVICES = {"router", "mosquitto", *BLEPOS_SERVICES}
 # the user's volume: the site (needed) and its model (optional)
 DATA_DIR, DATA_FILES = "/data/", {"site.json", "model.npz"}
-# what the Dockerfile copies into the demo folder: file name -> blepos.demo.bundled() name
+# what the Dockerfile copies into the demo folder: file name -> blepos.tools.demo.bundled() name
 DEMO_DIR, DEMO_FILES = "/opt/blepos/demo/", {"site.json": "site", "model.npz": "model", "demo.jsonl.gz": "robot"}
 
 

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from blepos import pf
+from blepos.core import pf
 from blepos.engine import Engine, EngineParams, FilterSpec, Geometry, parse_spec
-from blepos.fit import PathLossTable, RadioMap, WallLoss
-from blepos.model import Model
-from blepos.tracker import Epoch, Tracker
+from blepos.engine.fit import PathLossTable, RadioMap, WallLoss
+from blepos.engine.model import Model
+from blepos.engine.tracker import Epoch, Tracker
 
 ANCHORS = np.array([[0.0, 0.0, 2.5], [10.0, 0.0, 2.0], [0.0, 8.0, 2.5], [10.0, 8.0, 1.5]])
 IDS = ("a", "b", "c", "d")
@@ -157,7 +157,7 @@ def test_paper_filter_through_the_engine_is_pf_step_itself():
     """An untuned PFG-C engine in the Tracker gives the numbers of pf.step with the same draws (Table I,
     per-step Q, the soft floor term) as written before the engine existed."""
     cfg = pf.make_config("PFG-C", n_particles=64, p_los=0.5)
-    from blepos.surface import Grid
+    from blepos.core.surface import Grid
 
     grid = Grid(0.0, 20.0, 41)
     tr = Tracker(cfg, ANCHORS, BOUNDS, np.random.default_rng(5))
@@ -166,7 +166,7 @@ def test_paper_filter_through_the_engine_is_pf_step_itself():
     curves = np.linspace(0.2, 0.9, 41)[None].repeat(3, 0)
     idx = np.array([0, 1, 3])
     z = np.array([4.0, 7.0, 5.5])
-    from blepos.surface import interp_curves
+    from blepos.core.surface import interp_curves
 
     def bounds_ll(P):
         xmin, xmax, ymin, ymax = BOUNDS
@@ -209,7 +209,7 @@ def test_parameters_follow_the_sites_anchor_order():
 
 def test_nlos_density_is_the_convolution_of_gaussian_and_exponential_loss():
     """log_emg against numerical integration of N(r + L; mu, s) Exp(L; lam) over L >= 0."""
-    from blepos.fit import log_emg
+    from blepos.engine.fit import log_emg
 
     for r, mu, s, lam in ((-80.0, -70.0, 4.0, 6.0), (-60.0, -70.0, 5.0, 3.0), (-70.0, -70.0, 2.0, 10.0)):
         val, _ = integrate.quad(lambda L: stats.norm.pdf(r + L, mu, s) * stats.expon.pdf(L, scale=lam), 0, 200,
@@ -222,7 +222,7 @@ def test_classifier_mixture_weighs_each_reading_by_the_clouds_average_p_los(rng)
     then log(w_k N(r_k; mu_k(d), s_k) + (1 - w_k) EMG(r_k; mu_k(d), s_k, lam_k)) at every particle, the
     same w_k for all; PFL-N uses the anchor's LOS share instead. No particle can score a reading higher
     by making it look NLOS: its weight does not depend on the particle."""
-    from blepos.fit import LosNlosModel
+    from blepos.engine.fit import LosNlosModel
 
     ln = LosNlosModel(np.array([-52.0, -55.0, -50.0, -58.0]), np.array([2.0, 1.8, 2.2, 2.0]),
                       np.array([4.0, 5.0, 4.5, 3.5]), np.array([6.0, 8.0, 5.0, 7.0]),

@@ -34,14 +34,14 @@ from zenoh_helpers import (
     wait_settled,
 )
 
-from blepos.bus import Incoming
-from blepos.datasets import cli as datasets_cli
-from blepos.datasets.espresense import EspresenseConfigError, load_config, site_from_config, snake_id
-from blepos.keys import Keys
-from blepos.services.ingest import espresense
-from blepos.services.ingest.handler import IngestHandler, IngestSettings
+from blepos.runtime.bus import Incoming
+from blepos.tools.datasets import cli as datasets_cli
+from blepos.tools.datasets.espresense import EspresenseConfigError, load_config, site_from_config, snake_id
+from blepos.wire.keys import Keys
+from blepos.runtime import espresense
+from blepos.runtime.ingest import IngestHandler, IngestSettings
 from blepos.services.ingest.mqtt import BrokerUrl, parse_broker_url
-from blepos.site import Site, load_site
+from blepos.wire.site import Site, load_site
 
 DATA = Path(__file__).parent / "data"
 CONFIG = DATA / "espresense_config.yaml"
@@ -72,7 +72,7 @@ def test_message_to_scan():
     assert [(x.id, x.rssi_dbm) for x in scan.readings] == [("watch:darrell", -68.0)]
     # referred to the node's calibration: 1 dB above what the node expects at 1 m, so 1 dB above the
     # site model's 1 m value; Table I at 1 m: -64.53 + 17.2 log10(1.78) = -60.2227 dBm (by hand)
-    from blepos.schemas import PathLossParams
+    from blepos.wire.schemas import PathLossParams
 
     ref = espresense.reference_at_1m(PathLossParams())
     assert ref == pytest.approx(-60.2227, abs=1e-4)
@@ -355,8 +355,8 @@ def test_mqtt_needs_a_gateway_site(tmp_path):
 def test_rooms_come_with_the_site_and_name_the_pose():
     """The config's rooms become the site's; a pose inside one names it (the fixture's ground floor:
     Kitchen [0, 4] x [0, 4], Hall [0, 4] x [4, 8], Living Room [4, 10] x [0, 8]; points chosen by hand)."""
-    from blepos.pipeline import localize_offline
-    from blepos.schemas import ObsReading, Observations
+    from blepos.runtime.offline import localize_offline
+    from blepos.wire.schemas import ObsReading, Observations
 
     site = site_from_config(load_config(CONFIG), floor="ground")
     assert [r.name for r in site.rooms] == ["Kitchen", "Hall", "Living Room"]

@@ -12,17 +12,17 @@ from datetime import datetime, timedelta, timezone
 import numpy as np
 import pytest
 
-from blepos.bus import Incoming
-from blepos.datasets import cli as datasets_cli
-from blepos.datasets.espresense import load_config, site_from_config
-from blepos.datasets.espresense_capture import parse_tst
-from blepos.keys import Keys
-from blepos.pipeline import ingest_offline
-from blepos.recording import read_recording
-from blepos.schemas import Observations
-from blepos.services.ingest import espresense
-from blepos.services.ingest.handler import IngestHandler, IngestSettings
-from blepos.site import save_site
+from blepos.runtime.bus import Incoming
+from blepos.tools.datasets import cli as datasets_cli
+from blepos.tools.datasets.espresense import load_config, site_from_config
+from blepos.tools.datasets.espresense_capture import parse_tst
+from blepos.wire.keys import Keys
+from blepos.runtime.offline import ingest_offline
+from blepos.wire.recording import read_recording
+from blepos.wire.schemas import Observations
+from blepos.runtime import espresense
+from blepos.runtime.ingest import IngestHandler, IngestSettings
+from blepos.wire.site import save_site
 from test_espresense import CONFIG, capture, payload_bytes
 
 T0 = datetime(2026, 12, 20, 18, 0, 0, tzinfo=timezone(timedelta(hours=1)))

@@ -1,7 +1,7 @@
 """`blepos experiment kolakowski` and its parts: wall-aware particles, multilateration, fits, real-track check.
 
 References: hand-made wall geometry (crossings decided by inspection and by
-blepos.geometry's independent sign-based test), exact synthetic ranges (the
+blepos.core.geometry's independent sign-based test), exact synthetic ranges (the
 least-squares fix must be the true position), noise-free synthetic RSSI (the
 linear wall-loss fit must return its parameters), a simulated
 white-noise-acceleration trajectory (q known). The real-data test reads
@@ -17,9 +17,10 @@ import math
 import numpy as np
 import pytest
 
-from blepos import geometry, pf
-from blepos.experiments import kolakowski as exk
-from blepos.walls import WallConstraint, WallCountMap, WallIndex, apply_walls, crossing_any, inside_outline
+from blepos.core import geometry
+from blepos.core import pf
+from blepos.tools.experiments import kolakowski as exk
+from blepos.core.walls import WallConstraint, WallCountMap, WallIndex, apply_walls, crossing_any, inside_outline
 from data_helpers import KOLAKOWSKI_DIR, needs_kolakowski
 
 DATA_DIR = KOLAKOWSKI_DIR
@@ -176,7 +177,7 @@ def test_motion_noise_q_of_a_simulated_white_acceleration_track(seed):
     rng = np.random.default_rng(seed)
     q, dt, M = 0.05, 1 / 3, 30000
     from blepos.engine import Engine, EngineParams, Geometry
-    from blepos.fit import PathLossTable
+    from blepos.engine.fit import PathLossTable
 
     row = PathLossTable(np.full(1, -60.0), np.full(1, 2.0), np.full(1, 4.0))
     eng = Engine("PFL+tuned", EngineParams(("a",), row, row, motion_q=q), Geometry(

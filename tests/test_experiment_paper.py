@@ -15,9 +15,9 @@ import json
 import numpy as np
 import pytest
 
-from blepos.experiments import paper
-from blepos.schemas import ScanReading, ScanReport
-from blepos.sim import CalibRound, calibration_rounds
+from blepos.tools.experiments import paper
+from blepos.wire.schemas import ScanReading, ScanReport
+from blepos.tools.sim import CalibRound, calibration_rounds
 
 KEYS = ("rmse_m_mean", "rmse_m_se", "eta_pct_mean", "eta_pct_se", "sqrt_crlb_m", "time_s_mean", "time_s_se")
 

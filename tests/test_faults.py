@@ -30,9 +30,9 @@ import pytest
 import zenoh
 from zenoh_helpers import BusRecorder, Pipeline, client_config, start_router, stop_service, wait_for
 
-from blepos.demo import bundled
-from blepos.recording import read_recording
-from blepos.replay import replay
+from blepos.tools.demo import bundled
+from blepos.wire.recording import read_recording
+from blepos.tools.replay import replay
 
 pytestmark = pytest.mark.integration
 

@@ -1,6 +1,6 @@
 """Sites with floors: the site model, the engine's fifth state column (the particle's height, moved between
 floors by the prediction), the floor in the pose, and the ESPresense user's flow on a simulated two-floor
-house (blepos.sim.house): from config.yaml to `blepos eval`, the commands a user runs, and live through a
+house (blepos.tools.sim.house): from config.yaml to `blepos eval`, the commands a user runs, and live through a
 real mosquitto, ingest and localizer."""
 
 from __future__ import annotations
@@ -19,12 +19,12 @@ from tool_helpers import start_mosquitto
 from zenoh_helpers import BusRecorder, client_config, free_port, service_output, start_cli, stop_service
 from zenoh_helpers import router, wait_alive, wait_for  # noqa: F401 - router: fixture
 
-from blepos import pf
-from blepos.datasets.espresense_capture import parse_tst
-from blepos.keys import Keys
+from blepos.core import pf
+from blepos.tools.datasets.espresense_capture import parse_tst
+from blepos.wire.keys import Keys
 from blepos.engine import FLOOR_DWELL_S, Engine, EngineParams, Geometry
-from blepos.site import Anchor, Bounds, Floor, Room, Site, load_site, save_site
-from blepos.sim.house import HouseRadio, house_capture, house_config
+from blepos.wire.site import Anchor, Bounds, Floor, Room, Site, load_site, save_site
+from blepos.tools.sim.house import HouseRadio, house_capture, house_config
 
 
 def _house(**kw) -> Site:
@@ -104,7 +104,7 @@ def test_wall_specs_refuse_a_site_with_floors():
 
 
 def _run(args, **kw):
-    return subprocess.run([sys.executable, "-m", "blepos.cli", *args], capture_output=True, text=True, **kw)
+    return subprocess.run([sys.executable, "-m", "blepos.tools.cli", *args], capture_output=True, text=True, **kw)
 
 
 @pytest.mark.parametrize("truth", [(5.0, 3.0, 1.0), (2.5, 5.0, 3.8)], ids=["ground", "upstairs"])
@@ -125,7 +125,7 @@ def test_espresense_house_flow_finds_the_floor(tmp_path, truth):
     r = _run(["eval", str(rec), "--site", str(site), "--seeds", "3", "--json", str(res)])
     assert r.returncode == 0, r.stderr
     out = json.loads(res.read_text())
-    v = out["variants"][out["default"]]
+    v = out["specs"][out["default"]]
     print(f"\n{truth}: RMSE {v['rmse_m_mean']:.2f} m, floor {v['floor_hit']:.0%}; baselines "
           + ", ".join(f"{k} {b['rmse_m_mean']:.2f}" for k, b in out["baselines"].items()))
     assert v["floor_hit"] >= 0.9 and v["rmse_m_mean"] <= 3.0, v

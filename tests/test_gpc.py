@@ -31,7 +31,7 @@ from numpy.polynomial.hermite_e import hermegauss
 from scipy.special import ndtr
 from scipy.stats import norm
 
-from blepos.gpc import (
+from blepos.core.gpc import (
     GPClassifier,
     _log_Z_gradient,
     _log_Z_gradient_low_rank,

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from blepos.gpc import GPClassifier, input_spacing
-from blepos.metrics import roc_auc
+from blepos.core.gpc import GPClassifier, input_spacing
+from blepos.core.metrics import roc_auc
 
 
 MEAN_DBM = {1.0: -60.0, 3.0: -76.0, 4.0: -70.0, 5.0: -64.0}

@@ -1,9 +1,9 @@
 """Beacon health (issue 8, part 3) on the simulator's failing beacons, through the real localizer handler.
 
-blepos.sim's default scenario has b17 dead all along and b12 losing 0.05 dB/s
+blepos.tools.sim's default scenario has b17 dead all along and b12 losing 0.05 dB/s
 from t = 60 s (by at most 40 dB). Here the robot patrols its 70 m route three
 times (there, back, there: 1,050 s), so every place is revisited. Measured on
-seeds 0-2 with the defaults of blepos.health.HealthConfig (docs/health.md has
+seeds 0-2 with the defaults of blepos.runtime.health.HealthConfig (docs/health.md has
 the table):
 
 - b17 silent on every seed;
@@ -20,17 +20,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from blepos import codec
-from blepos.bus import Incoming
-from blepos.health import BeaconHealthTracker, HealthConfig
-from blepos.keys import Keys
-from blepos.model import train_los_model
-from blepos.pathloss import PathLossModel
-from blepos.pipeline import annotate_offline
-from blepos.schemas import BeaconHealth, Observations
-from blepos.services.ingest.handler import IngestHandler, IngestSettings
-from blepos.services.localizer.handler import LocalizerHandler, LocalizerSettings
-from blepos.sim import make_scenario
+from blepos.wire import codec
+from blepos.runtime.bus import Incoming
+from blepos.runtime.health import BeaconHealthTracker, HealthConfig
+from blepos.wire.keys import Keys
+from blepos.engine.model import train_los_model
+from blepos.core.pathloss import PathLossModel
+from blepos.runtime.offline import annotate_offline
+from blepos.wire.schemas import BeaconHealth, Observations
+from blepos.runtime.ingest import IngestHandler, IngestSettings
+from blepos.runtime.localizer import LocalizerHandler, LocalizerSettings
+from blepos.tools.sim import make_scenario
 
 
 def test_silence_counts_only_where_expected():
@@ -130,7 +130,7 @@ def health(request):
                                      scan.t_s)], scan.t_s)
     outs += ing.tick(float("inf"))
     los = annotate_offline([o.message for o in outs if isinstance(o.message, Observations)], model, site, keys)
-    loc = LocalizerHandler(site, keys, LocalizerSettings(variant="PFG-C", p_los=model.p_los, health_interval_s=5.0),
+    loc = LocalizerHandler(site, keys, LocalizerSettings(spec="PFG-C", p_los=model.p_los, health_interval_s=5.0),
                            rng=np.random.default_rng(0))
     published = []
     for m in los:
@@ -168,7 +168,7 @@ def test_failing_beacons_of_the_simulator(health):
 
 
 def test_revisit_ring_keeps_the_newest_within_the_window():
-    from blepos.health import _Revisits
+    from blepos.runtime.health import _Revisits
 
     ring = _Revisits(capacity=5)
     assert ring.since(0.0).shape == (0, 4)

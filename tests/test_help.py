@@ -17,13 +17,13 @@ import sys
 import pytest
 from zenoh_helpers import router, service_output, start_cli, stop_service, wait_for  # noqa: F401 - router: fixture
 
-from blepos.demo import bundled
-from blepos.services.classifier.handler import ClassifierSettings
+from blepos.tools.demo import bundled
+from blepos.runtime.classifier import ClassifierSettings
 from blepos.services.dashboard.settings import DashboardSettings
 from blepos.services.homeassistant.handler import HomeAssistantSettings
-from blepos.services.ingest.handler import IngestSettings
-from blepos.services.localizer.handler import LocalizerSettings
-from blepos.settings import is_advanced, parse_settings
+from blepos.runtime.ingest import IngestSettings
+from blepos.runtime.localizer import LocalizerSettings
+from blepos.runtime.settings import is_advanced, parse_settings
 
 SERVICES = {"ingest": IngestSettings, "classifier": ClassifierSettings, "localizer": LocalizerSettings,
             "homeassistant": HomeAssistantSettings, "dashboard": DashboardSettings}
@@ -32,7 +32,7 @@ MAX_MAIN_FLAGS = 12
 
 
 def _run(*args: str) -> str:
-    p = subprocess.run([sys.executable, "-m", "blepos.cli", *args], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "blepos.tools.cli", *args], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     return p.stdout
 
@@ -86,7 +86,7 @@ def test_service_help_is_short_and_says_what_matters(name, helps):
 
 
 def test_service_specific_main_flags(helps):
-    assert {"--model", "--variant", "--n-particles"} <= set(_options(helps["localizer"][0]))
+    assert {"--model", "--spec", "--n-particles"} <= set(_options(helps["localizer"][0]))
     assert "(required)" in _options(helps["classifier"][0])["--model"]
     assert "(default: 8080)" in _options(helps["dashboard"][0])["--http-port"]
     assert "(default: mqtt://127.0.0.1:1883)" in _options(helps["homeassistant"][0])["--mqtt-url"]
@@ -142,7 +142,7 @@ def test_advanced_flags_are_accepted_as_before(name, monkeypatch):
 def test_eval_and_train_help_show_defaults():
     ev = _options(_run("eval", "--help"))
     assert "(default: 5)" in ev["--seeds"], ev
-    assert "default" in ev["--site"] and "default" in ev["--model"] and "default" in ev["--variant"]
+    assert "default" in ev["--site"] and "default" in ev["--model"] and "default" in ev["--spec"]
     tr = _options(_run("train", "--help"))
     for flag in ("--data", "--site", "--out"):
         assert "(required)" in tr[flag], tr[flag]

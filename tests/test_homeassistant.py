@@ -16,12 +16,12 @@ import zenoh
 from tool_helpers import start_mosquitto
 from zenoh_helpers import client_config, free_port, router, service_output, start_cli, stop_service, wait_alive  # noqa: F401
 
-from blepos import codec
-from blepos.datasets import cli as datasets_cli
-from blepos.keys import Keys
-from blepos.schemas import PoseEstimate
+from blepos.wire import codec
+from blepos.tools.datasets import cli as datasets_cli
+from blepos.wire.keys import Keys
+from blepos.wire.schemas import PoseEstimate
 from blepos.services.homeassistant.handler import HomeAssistantHandler, object_id
-from blepos.site import load_site
+from blepos.wire.site import load_site
 from test_espresense import CONFIG
 
 pytestmark = pytest.mark.integration
@@ -29,7 +29,7 @@ pytestmark = pytest.mark.integration
 
 def _pose(target, t, x, y):
     return PoseEstimate(target_id=target, t_s=t, x_m=x, y_m=y, z_m=1.0, cov_xy_m2=((0.25, 0.0), (0.0, 0.25)),
-                        n_eff=50.0, classifier_version="unclassified", variant="PFL+tuned",
+                        n_eff=50.0, classifier_version="unclassified", spec="PFL+tuned",
                         room=None)
 
 

@@ -16,12 +16,12 @@ import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
 
-from blepos import codec
-from blepos.bus import Incoming, Outgoing
-from blepos.keys import Keys
-from blepos.schemas import ErrorReport, Observations, PathLossParams, ScanReading, ScanReport
+from blepos.wire import codec
+from blepos.runtime.bus import Incoming, Outgoing
+from blepos.wire.keys import Keys
+from blepos.wire.schemas import ErrorReport, Observations, PathLossParams, ScanReading, ScanReport
 from blepos.services.ingest import GATEWAY_WINDOW_S, IngestHandler, IngestSettings
-from blepos.site import Anchor, Bounds, Site
+from blepos.wire.site import Anchor, Bounds, Site
 
 NOW = 1_700_000_000.0  # wall clock for handle(); scan times are far in its past (replays)
 MSGPACK, JSON = codec.ENCODING_MSGPACK, codec.ENCODING_JSON
@@ -243,7 +243,7 @@ def test_seq_memory_remembers_the_last_n_new_seqs(n, ops):
     restarting (seqs 0..12 in any order) all go through both its fast path and its search."""
     from collections import OrderedDict
 
-    from blepos.services.ingest.handler import _SeqMemory
+    from blepos.runtime.ingest import _SeqMemory
 
     mem, ref = _SeqMemory(n), OrderedDict()
     for seq, t in ops:
@@ -593,7 +593,7 @@ def test_ranges_equal_the_path_loss_inverse(rssi, gamma, a_dbm):
     # the handler's plain-float ranges against PathLossModel.range_m (numpy), clipped to [0.05, 1000] m
     import numpy as np
 
-    from blepos.pathloss import PathLossModel
+    from blepos.core.pathloss import PathLossModel
 
     site = receiver_site(pathloss=PathLossParams(a_dbm=a_dbm, gamma=gamma, d0_m=1.78, sigma_db=3.0))
     h = make(site)

@@ -15,10 +15,10 @@ from zenoh_helpers import (  # noqa: F401 - router is a fixture
     client_config, messages, router, service_output, start_service, stop_service, wait_alive, wait_for, wait_matching,
 )
 
-from blepos import codec
-from blepos.keys import Keys
-from blepos.schemas import ErrorReport, Observations
-from blepos.site import Anchor, Bounds, Site, save_site
+from blepos.wire import codec
+from blepos.wire.keys import Keys
+from blepos.wire.schemas import ErrorReport, Observations
+from blepos.wire.site import Anchor, Bounds, Site, save_site
 
 pytestmark = pytest.mark.integration
 

@@ -7,7 +7,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import BaseModel, ValidationError
 
-from blepos.keys import KINDS, KeyChunk, KeyChunks, KeyParseError, Keys, ParsedKey, chunk_problem, valid_chunk
+from blepos.wire.keys import KINDS, KeyChunk, KeyChunks, KeyParseError, Keys, ParsedKey, chunk_problem, valid_chunk
 
 CHUNK_ALPHABET = "".join(chr(c) for c in range(0x21, 0x7F) if chr(c) not in "/*$?#")
 chunks = st.text(alphabet=CHUNK_ALPHABET, min_size=1, max_size=40).filter(lambda s: not s.startswith("@"))

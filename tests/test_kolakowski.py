@@ -14,10 +14,10 @@ import json
 import numpy as np
 import pytest
 
-from blepos.datasets import cli as datasets_cli
-from blepos.datasets import kolakowski as kol
-from blepos.recording import read_recording
-from blepos.site import Site, load_site
+from blepos.tools.datasets import cli as datasets_cli
+from blepos.tools.datasets import kolakowski as kol
+from blepos.wire.recording import read_recording
+from blepos.wire.site import Site, load_site
 from data_helpers import KOLAKOWSKI_DIR, needs_kolakowski
 
 DATA_DIR = KOLAKOWSKI_DIR

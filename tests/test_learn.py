@@ -10,13 +10,16 @@ import math
 import numpy as np
 import pytest
 
-from blepos import pipeline, training
-from blepos.fit import CalibTrack, motion_noise_q, session_folds
-from blepos.learn import calib_track, learn_params
-from blepos.model import Model
-from blepos.recording import RecordingWriter, read_recording
-from blepos.schemas import ScanReading, ScanReport
-from blepos.site import load_site, save_site, parse_site
+from blepos.runtime import offline
+from blepos.tools import eval as pipeline
+from blepos.tools import train as training
+from blepos.engine.fit import CalibTrack, motion_noise_q, session_folds
+from blepos.engine.learn import learn_params
+from blepos.runtime.offline import calib_track
+from blepos.engine.model import Model
+from blepos.wire.recording import RecordingWriter, read_recording
+from blepos.wire.schemas import ScanReading, ScanReport
+from blepos.wire.site import load_site, save_site, parse_site
 
 ANCHORS = [("g1", 0.0, 0.0), ("g2", 12.0, 0.0), ("g3", 0.0, 9.0), ("g4", 12.0, 9.0), ("g5", 6.0, 4.5)]
 A_DBM = {"g1": -55.0, "g2": -60.0, "g3": -58.0, "g4": -52.0, "g5": -57.0}
@@ -97,11 +100,11 @@ def test_train_without_walls_skips_the_classifier_in_one_line_and_eval_uses_its_
     assert pipeline.main([str(room["test"]), "--site", str(room["site"]), "--model", str(out), "--seeds", "2",
                           "--json", str(js)]) == 0
     res = json.loads(js.read_text())
-    assert res["default"] == model.spec and list(res["variants"]) == [model.spec]
+    assert res["default"] == model.spec and list(res["specs"]) == [model.spec]
     assert set(res["baselines"]) == {"multilateration", "nadaraya-watson", "nearest-anchor"}
-    for entry in (*res["variants"].values(), *res["baselines"].values()):
+    for entry in (*res["specs"].values(), *res["baselines"].values()):
         assert {"rmse_m_mean", "rmse_m_se", "median_m", "p90_m"} <= set(entry)
-    v = res["variants"][model.spec]
+    v = res["specs"][model.spec]
     assert 0.0 <= v["coverage_2sigma"] <= 1.0
     # 5 gateways with 3 dB shadowing and no NLOS: the tracked filter beats per-epoch multilateration
     assert v["rmse_m_mean"] < res["baselines"]["multilateration"]["rmse_m_mean"]
@@ -109,14 +112,14 @@ def test_train_without_walls_skips_the_classifier_in_one_line_and_eval_uses_its_
 
 def test_a_filter_without_the_classifier_needs_no_los_and_logs_no_fallback(room, caplog):
     """The plain specs filter each obs at once: no 'no los for target' warning, no waiting."""
-    from blepos.keys import Keys
+    from blepos.wire.keys import Keys
 
     site = load_site(room["site"])
     rec = read_recording(room["test"])
     keys = Keys(site.site_id)
-    obs, _ = pipeline.ingest_offline(rec, site, keys)
+    obs, _ = offline.ingest_offline(rec, site, keys)
     with caplog.at_level("INFO", logger="blepos.localizer"):
-        poses = pipeline.localize_offline(obs, site, keys, "PFL+per-anchor+relative+tuned", 0)
+        poses = offline.localize_offline(obs, site, keys, "PFL+per-anchor+relative+tuned", 0)
     assert len(poses) == len(obs)
     assert not [r for r in caplog.records if "no los" in r.getMessage()]
 
@@ -149,7 +152,7 @@ def test_folds_are_sessions_when_there_are_few_and_blocks_of_them_otherwise():
 def _calib_lines(path, rng, positions: bool):
     """The synthetic room as calib lines: 40 static points, 6 readings of each gateway at each, with the
     true position (or only the true distance)."""
-    from blepos.schemas import CalibBatch, CalibReading
+    from blepos.wire.schemas import CalibBatch, CalibReading
 
     with RecordingWriter(path, site_id="synth") as w:
         for p_i in range(40):

@@ -12,16 +12,16 @@ import msgpack
 import numpy as np
 import pytest
 
-from blepos import codec
-from blepos.bus import Incoming
-from blepos.keys import Keys
-from blepos.pf import make_config
-from blepos.schemas import UNCLASSIFIED, Bundle, DistanceGrid, ErrorReport, LosObservations, ObsReading, Observations, \
+from blepos.wire import codec
+from blepos.runtime.bus import Incoming
+from blepos.wire.keys import Keys
+from blepos.core.pf import make_config
+from blepos.wire.schemas import UNCLASSIFIED, Bundle, DistanceGrid, ErrorReport, LosObservations, ObsReading, Observations, \
     PoseEstimate
-from blepos.services.localizer.handler import LocalizerHandler, LocalizerSettings
-from blepos.site import Anchor, Bounds, Site
-from blepos.surface import Grid
-from blepos.tracker import Epoch, Tracker
+from blepos.runtime.localizer import LocalizerHandler, LocalizerSettings
+from blepos.wire.site import Anchor, Bounds, Site
+from blepos.core.surface import Grid
+from blepos.engine.tracker import Epoch, Tracker
 
 KEYS = Keys("lab")
 VERSION = "gpc-test1"
@@ -39,7 +39,7 @@ def site() -> Site:
 
 
 def _handler(site, seed, **kw) -> LocalizerHandler:
-    settings = LocalizerSettings(**{"variant": "PFG-C", "n_particles": 200, "fallback_timeout_s": 0.5,
+    settings = LocalizerSettings(**{"spec": "PFG-C", "n_particles": 200, "fallback_timeout_s": 0.5,
                                     "idle_timeout_s": 10.0, "health_interval_s": 0.0, **kw})
     return LocalizerHandler(site, KEYS, settings, rng=np.random.default_rng(seed))
 
@@ -79,7 +79,7 @@ def test_los_gives_pose_with_model_version(site, seed):
     assert len(out) == 1 and out[0].key == KEYS.pose("t1")
     p = out[0].message
     assert isinstance(p, PoseEstimate)
-    assert (p.target_id, p.t_s, p.classifier_version, p.variant) == ("t1", 100.0, VERSION, "PFG-C")
+    assert (p.target_id, p.t_s, p.classifier_version, p.spec) == ("t1", 100.0, VERSION, "PFG-C")
     assert p.anchors_used == site.anchor_ids() and p.anchors_nlos == ()  # all curves are 1 > p_los
     assert 1.0 <= p.n_eff <= 200.0 and p.z_m == site.receiver_height_m
     assert p.latency_ms == pytest.approx(20.0)
@@ -156,14 +156,14 @@ def test_obs_without_los_falls_back_unclassified_and_los_switches_back(site, see
     assert h.handle([_in(_obs(site, "t1", 1.0), 10.0)], 10.0) == []  # waits for its los twin
     assert h.tick(10.4) == []
     (p,) = _poses(h.tick(10.6))
-    assert (p.t_s, p.classifier_version, p.variant) == (1.0, UNCLASSIFIED, "PFG")
+    assert (p.t_s, p.classifier_version, p.spec) == (1.0, UNCLASSIFIED, "PFG")
     assert h.counters()["fallback_switches"] == 1 and h.counters()["poses_unclassified"] == 1
     # in fallback, later obs are used at once
     (p,) = _poses(h.handle([_in(_obs(site, "t1", 2.0), 11.0)], 11.0))
     assert (p.t_s, p.classifier_version) == (2.0, UNCLASSIFIED)
     # the first los switches the target back to classified
     (p,) = _poses(h.handle([_in(_los(site, "t1", 3.0), 12.0)], 12.0))
-    assert (p.t_s, p.classifier_version, p.variant) == (3.0, VERSION, "PFG-C")
+    assert (p.t_s, p.classifier_version, p.spec) == (3.0, VERSION, "PFG-C")
     assert h.counters()["classified_switches"] == 1
     # and obs wait for their twin again
     assert h.handle([_in(_obs(site, "t1", 4.0), 13.0)], 13.0) == []
@@ -379,7 +379,7 @@ def test_tracker_all_los_classified_equals_plain(site, seed):
 
 
 def test_rendezvous_owner_is_stable_balanced_and_moves_only_the_lost_targets():
-    from blepos.services.localizer.handler import rendezvous_owner
+    from blepos.runtime.localizer import rendezvous_owner
 
     targets = [f"t{i}" for i in range(2000)]
     three = {t: rendezvous_owner(t, ["a", "b", "c"]) for t in targets}
@@ -393,8 +393,8 @@ def test_rendezvous_owner_is_stable_balanced_and_moves_only_the_lost_targets():
 
 
 def test_membership_changes_hand_targets_over(site):
-    from blepos.bus import LIVELINESS_DELETE, LIVELINESS_PUT
-    from blepos.services.localizer.handler import rendezvous_owner
+    from blepos.runtime.bus import LIVELINESS_DELETE, LIVELINESS_PUT
+    from blepos.runtime.localizer import rendezvous_owner
 
     h = _handler(site, 0, instance_id="me", fallback_timeout_s=0.01)
     targets = [f"p{i}" for i in range(40)]
@@ -423,7 +423,7 @@ def test_membership_changes_hand_targets_over(site):
 
 def test_recent_times_remembers_the_last_epochs_in_any_order():
     # the ring answers "already filtered?" by value; a time after the newest is answered without a scan
-    from blepos.services.localizer.handler import _RecentTimes
+    from blepos.runtime.localizer import _RecentTimes
 
     r = _RecentTimes(4)
     assert 1.0 not in r and math.nan not in r
@@ -438,7 +438,7 @@ def test_recent_times_remembers_the_last_epochs_in_any_order():
 def test_obs_are_subscribed_only_while_the_fallback_may_need_them(site, seed):
     # obs/** is wanted while no classifier is alive, while los stop for obs_watch_s, and for obs_hold_s
     # after either or after an unclassified epoch; never while los flow from a live classifier
-    from blepos.bus import LIVELINESS_DELETE, LIVELINESS_PUT
+    from blepos.runtime.bus import LIVELINESS_DELETE, LIVELINESS_PUT
 
     h = _handler(site, seed, obs_watch_s=1.0, obs_hold_s=5.0)
     obs_key = frozenset({KEYS.obs_all()})
@@ -528,8 +528,8 @@ def test_an_exception_in_the_filter_is_reported_and_the_service_goes_on(site, se
 
 def test_a_plain_spec_filters_obs_at_once(site, seed):
     """Without the classifier an obs is filtered on arrival (no wait for a los twin, no fallback)."""
-    h = _handler(site, seed, variant="PFL+per-anchor+relative+tuned")
+    h = _handler(site, seed, spec="PFL+per-anchor+relative+tuned")
     assert h.wanted_subscriptions() == frozenset() and not h.uses_classifier
     poses = _poses(h.handle([_in(_obs(site, "t1", 100.0), 50.0)], now_s=50.01))
-    assert len(poses) == 1 and poses[0].variant == "PFL+per-anchor+relative+tuned"
+    assert len(poses) == 1 and poses[0].spec == "PFL+per-anchor+relative+tuned"
     assert h.counters()["fallback_switches"] == 0

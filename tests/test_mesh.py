@@ -14,11 +14,11 @@ import pytest
 import zenoh
 from zenoh_helpers import client_config, free_port, messages, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching
 
-from blepos import codec
-from blepos.bench.pipeline import bench_site
-from blepos.keys import Keys
-from blepos.schemas import Observations, ScanReading, ScanReport
-from blepos.site import save_site
+from blepos.wire import codec
+from blepos.tools.bench.pipeline import bench_site
+from blepos.wire.keys import Keys
+from blepos.wire.schemas import Observations, ScanReading, ScanReport
+from blepos.wire.site import save_site
 
 pytestmark = pytest.mark.integration
 

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from blepos.metrics import (
+from blepos.core.metrics import (
     auc,
     choose_threshold,
     error_cdf,

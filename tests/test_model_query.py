@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from blepos.demo import bundled
-from blepos.model import LosModel
+from blepos.tools.demo import bundled
+from blepos.engine.model import LosModel
 
 from zenoh_helpers import Pipeline, client_config, service_output, wait_for
 

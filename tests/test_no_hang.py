@@ -1,6 +1,6 @@
 """Tools and services never hang: no router, a signal while connecting, ``tail --count``.
 
-Real processes (``python -m blepos.cli ...``) on free ports. Timeouts are failure bounds only:
+Real processes (``python -m blepos.tools.cli ...``) on free ports. Timeouts are failure bounds only:
 no test asserts on how long anything took.
 """
 
@@ -24,10 +24,10 @@ from zenoh_helpers import (  # noqa: F401 - router is a fixture
     wait_matching,
 )
 
-from blepos import codec
-from blepos.demo import bundled
-from blepos.keys import Keys
-from blepos.schemas import Bundle, Observations
+from blepos.wire import codec
+from blepos.tools.demo import bundled
+from blepos.wire.keys import Keys
+from blepos.wire.schemas import Bundle, Observations
 
 pytestmark = pytest.mark.integration
 

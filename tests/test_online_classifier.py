@@ -1,6 +1,6 @@
 """Online retraining in the classifier (issue 8, part 1): buffer, hold-out, the handler's switch and rollback.
 
-Real models throughout: the simulator's calibration rounds (blepos.sim) train
+Real models throughout: the simulator's calibration rounds (blepos.tools.sim) train
 a small dense model; the handler retrains it on calib batches in its thread.
 """
 
@@ -12,18 +12,18 @@ import numpy as np
 import pytest
 from zenoh_helpers import messages, router  # noqa: F401 - router is a pytest fixture
 
-from blepos import codec
-from blepos.bus import Incoming
-from blepos.keys import Keys
-from blepos.model import LosModel, train_los_model
-from blepos.online import CalibBuffer, RetrainConfig, accept, holdout_mask, retrain
-from blepos.pathloss import PathLossModel
-from blepos.schemas import CalibBatch, CalibReading, ClassifierModelInfo, LosObservations, ObsReading, Observations
-from blepos.services.classifier.handler import ClassifierHandler, ClassifierSettings
-from blepos.sim.calibration import calibration_rounds
-from blepos.sim.office import office_site
-from blepos.sim.propagation import RadioModel
-from blepos.surface import DecisionSurface
+from blepos.wire import codec
+from blepos.runtime.bus import Incoming
+from blepos.wire.keys import Keys
+from blepos.engine.model import LosModel, train_los_model
+from blepos.runtime.retrain import CalibBuffer, RetrainConfig, accept, holdout_mask, retrain
+from blepos.core.pathloss import PathLossModel
+from blepos.wire.schemas import CalibBatch, CalibReading, ClassifierModelInfo, LosObservations, ObsReading, Observations
+from blepos.runtime.classifier import ClassifierHandler, ClassifierSettings
+from blepos.tools.sim.calibration import calibration_rounds
+from blepos.tools.sim.office import office_site
+from blepos.tools.sim.propagation import RadioModel
+from blepos.core.surface import DecisionSurface
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +121,7 @@ def test_retrain_uses_sparse_above_dense_max(site, readings, model):
     held = holdout_mask(buf.arrays()["seq"], RetrainConfig())
     a = buf.arrays()
     iv = np.nonzero(held)[0][-RetrainConfig().holdout_recent_n:]
-    from blepos.metrics import roc_auc
+    from blepos.core.metrics import roc_auc
 
     p = res.candidate.los_probability(a["rssi_dbm"][iv], a["distance_m"][iv])
     assert res.auc_candidate == pytest.approx(roc_auc(np.where(a["los"][iv], 1, -1), p))
@@ -244,7 +244,7 @@ def test_classifier_process_retrains_from_calib_stream(router, site, readings, m
     import zenoh
     from zenoh_helpers import client_config, service_output, start_service, stop_service, wait_alive, wait_for
 
-    from blepos.site import save_site
+    from blepos.wire.site import save_site
 
     keys = Keys(site.site_id)
     site_path, model_path, models_dir = tmp_path / "site.json", tmp_path / "m.npz", tmp_path / "models"

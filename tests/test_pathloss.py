@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from blepos.pathloss import (
+from blepos.core.pathloss import (
     PathLossFit,
     PathLossModel,
     fit_pathloss,

@@ -1,4 +1,4 @@
-"""Tests of blepos.pf (SIR particle filters, paper Sec. V).
+"""Tests of blepos.core.pf (SIR particle filters, paper Sec. V).
 
 References: Table I values, the closed forms of eqs. 3-4 evaluated with the
 math module, a Kalman filter written here (exact for the linear-Gaussian CV
@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from blepos import pf
+from blepos.core import pf
 
 HYP = settings(
     max_examples=60,

@@ -4,7 +4,7 @@
 run as subprocesses started exactly as `blepos demo` starts them; the test's
 own client session replays the bundled Kolakowski robot recording and records
 obs, los, poses and error reports. References are the offline pipeline
-(blepos.pipeline: the same handlers without Zenoh, as `blepos eval` runs
+(blepos.tools.eval: the same handlers without Zenoh, as `blepos eval` runs
 them) and the recording's ground truth.
 
 Ingest windows use data time, so the obs do not depend on the replay speed:
@@ -30,18 +30,20 @@ import pytest
 import zenoh
 from zenoh_helpers import BusRecorder, Pipeline, client_config, service_output, start_cli, wait_for, wait_settled
 
-from blepos import codec, pipeline
-from blepos.demo import bundled
-from blepos.keys import Keys
-from blepos.model import LosModel
-from blepos.recording import read_recording
-from blepos.replay import replay
-from blepos.schemas import UNCLASSIFIED, ScanReading, ScanReport
-from blepos.site import load_site
+from blepos.wire import codec
+from blepos.runtime import offline
+from blepos.tools import eval as pipeline
+from blepos.tools.demo import bundled
+from blepos.wire.keys import Keys
+from blepos.engine.model import LosModel
+from blepos.wire.recording import read_recording
+from blepos.tools.replay import replay
+from blepos.wire.schemas import UNCLASSIFIED, ScanReading, ScanReport
+from blepos.wire.site import load_site
 
 pytestmark = pytest.mark.integration
 
-VARIANT = "PFG-C"  # the paper's classified filter: the live-versus-offline checks exercise the los path
+SPEC = "PFG-C"  # the paper's classified filter: the live-versus-offline checks exercise the los path
 N_SEEDS = 5
 SETTLE_TIMEOUT_S = 120.0
 PHASE_TIMEOUT_S = 90.0
@@ -55,12 +57,12 @@ def bundle():
 @pytest.fixture(scope="module")
 def offline(bundle):
     """What `blepos eval` computes for the bundled robot recording: its obs, and the RMSE of
-    VARIANT for seeds 0..N_SEEDS-1 (p_los from the model, as the live localizer takes it)."""
+    SPEC for seeds 0..N_SEEDS-1 (p_los from the model, as the live localizer takes it)."""
     rec, site, model = bundle
     keys = Keys(site.site_id)
-    obs, rejected = pipeline.ingest_offline(rec, site, keys)
-    los = pipeline.annotate_offline(obs, model, site, keys)
-    rmse = [pipeline.score(pipeline.localize_offline(los, site, keys, VARIANT, seed, p_los=float(model.p_los)),
+    obs, rejected = offline.ingest_offline(rec, site, keys)
+    los = offline.annotate_offline(obs, model, site, keys)
+    rmse = [pipeline.score(offline.localize_offline(los, site, keys, SPEC, seed, p_los=float(model.p_los)),
                            rec)["rmse_m"] for seed in range(N_SEEDS)]
     return {"obs": obs, "rejected": rejected, "rmse": np.asarray(rmse)}
 
@@ -95,7 +97,7 @@ def test_live_pipeline_matches_offline(bundle, offline):
     RMSE is within the offline seed spread."""
     rec, site, model = bundle
     n_obs = len(offline["obs"])
-    with Pipeline(bundled("site"), bundled("model"), VARIANT) as pipe:
+    with Pipeline(bundled("site"), bundled("model"), SPEC) as pipe:
         with zenoh.open(client_config(pipe.endpoint)) as session:
             bus = BusRecorder(session, pipe.keys)
             pipe.wait_alive(session)
@@ -113,7 +115,7 @@ def test_live_pipeline_matches_offline(bundle, offline):
     assert errors == []
     assert len(poses) == len(obs) and {p.target_id for p in poses} == {"tag"}
     assert len({p.t_s for p in poses}) == len(poses)  # one pose per epoch
-    assert {(p.classifier_version, p.variant) for p in poses} == {(model.version, VARIANT)}
+    assert {(p.classifier_version, p.spec) for p in poses} == {(model.version, SPEC)}
     live = pipeline.score(poses, rec)["rmse_m"]
     m, sd = float(offline["rmse"].mean()), float(offline["rmse"].std(ddof=1))
     # The filter is random and this recording's RMSE is bimodal over seeds (a run settles near
@@ -123,7 +125,7 @@ def test_live_pipeline_matches_offline(bundle, offline):
     # (poses off the floor, wrong times or anchors). The equalities above (obs windows, counts,
     # versions) are what pin the live pipeline to the offline one.
     tol = max(4 * sd, 0.25 * m)
-    print(f"\noffline {VARIANT} RMSE {m:.3f} +/- {sd:.3f} m (sd; seeds {np.round(offline['rmse'], 3)}); "
+    print(f"\noffline {SPEC} RMSE {m:.3f} +/- {sd:.3f} m (sd; seeds {np.round(offline['rmse'], 3)}); "
           f"live {live:.3f} m; {len(obs)} obs, {len(los)} los, {len(poses)} poses")
     assert abs(live - m) <= tol, f"live RMSE {live:.3f} m, offline {m:.3f} +/- {sd:.3f} m (tol {tol:.3f})"
 
@@ -144,7 +146,7 @@ def test_classifier_killed_and_restarted(bundle, offline):
     replayed: list[int] = []
     failure: list[BaseException] = []
 
-    with Pipeline(bundled("site"), bundled("model"), VARIANT) as pipe:
+    with Pipeline(bundled("site"), bundled("model"), SPEC) as pipe:
         with zenoh.open(client_config(pipe.endpoint)) as session:
             bus = BusRecorder(session, pipe.keys)
             pipe.wait_alive(session)
@@ -196,8 +198,8 @@ def test_classifier_killed_and_restarted(bundle, offline):
     # no obs lost: one pose per obs epoch, none filtered twice
     assert len(poses) == len(obs) == n_obs
     assert sorted(p.t_s for p in poses) == sorted(o.t_s for o in obs)
-    versions = Counter((p.classifier_version, p.variant) for p in poses)
-    assert set(versions) == {(model.version, VARIANT), (UNCLASSIFIED, "PFG")}, versions
+    versions = Counter((p.classifier_version, p.spec) for p in poses)
+    assert set(versions) == {(model.version, SPEC), (UNCLASSIFIED, "PFG")}, versions
     by_t = sorted(poses, key=lambda p: p.t_s)
     unclassified_t = [p.t_s for p in by_t if p.classifier_version == UNCLASSIFIED]
     classified_t = [p.t_s for p in by_t if p.classifier_version == model.version]
@@ -218,7 +220,7 @@ def test_bad_scans_are_reported_and_valid_readings_kept(bundle, offline):
     assert offline["rejected"] == 0  # the recording itself is clean
     sent_bad: Counter = Counter()
 
-    with Pipeline(bundled("site"), bundled("model"), VARIANT) as pipe:
+    with Pipeline(bundled("site"), bundled("model"), SPEC) as pipe:
         keys = pipe.keys
         with zenoh.open(client_config(pipe.endpoint)) as session:
             bus = BusRecorder(session, keys)

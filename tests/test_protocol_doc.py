@@ -1,5 +1,5 @@
 """Every JSON example in docs/protocol.md is a valid message of the schema named above it, and
-round-trips through the codec; every key kind of blepos.keys is in its key table."""
+round-trips through the codec; every key kind of blepos.wire.keys is in its key table."""
 
 from __future__ import annotations
 
@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from blepos import codec, schemas
-from blepos.keys import KINDS
+from blepos.wire import codec
+from blepos.wire import schemas
+from blepos.wire.keys import KINDS
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 EXAMPLES = re.findall(r"<!-- schema: (\w+) -->\n```json\n(.*?)\n```", DOC.read_text(), re.S)

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from blepos.recording import (
+from blepos.wire.recording import (
     Recording,
     RecordingError,
     RecordingHeader,
@@ -19,7 +19,7 @@ from blepos.recording import (
     iter_recording,
     read_recording,
 )
-from blepos.schemas import CalibBatch, CalibReading, ScanReading, ScanReport
+from blepos.wire.schemas import CalibBatch, CalibReading, ScanReading, ScanReport
 
 ids = st.text(alphabet="abcXYZ019-_.:~", min_size=1, max_size=8)
 scan_reports = st.builds(

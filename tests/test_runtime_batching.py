@@ -14,9 +14,9 @@ import time
 import pytest
 from zenoh_helpers import ProbeHandler, probe_runtime, router, wait_for  # noqa: F401 - fixture
 
-from blepos.bus import ServiceRuntime
-from blepos.keys import Keys
-from blepos.settings import BusSettings
+from blepos.runtime.bus import ServiceRuntime
+from blepos.wire.keys import Keys
+from blepos.runtime.settings import BusSettings
 
 N = 150
 

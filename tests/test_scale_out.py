@@ -23,12 +23,12 @@ import zenoh
 from zenoh_helpers import (
     client_config, free_port, service_output, start_cli, start_router, stop_service, wait_for, wait_matching)
 
-from blepos import codec
-from blepos.bench.pipeline import Phones, bench_site
-from blepos.bus import Publisher
-from blepos.keys import Keys
-from blepos.schemas import PoseEstimate, ScanReading, ScanReport, ServiceStats
-from blepos.site import save_site
+from blepos.wire import codec
+from blepos.tools.bench.pipeline import Phones, bench_site
+from blepos.runtime.bus import Publisher
+from blepos.wire.keys import Keys
+from blepos.wire.schemas import PoseEstimate, ScanReading, ScanReport, ServiceStats
+from blepos.wire.site import save_site
 
 pytestmark = pytest.mark.integration
 
@@ -53,7 +53,7 @@ def test_two_localizers_share_targets_and_hand_over(tmp_path):
     common = ["--site", str(site_path), "--connect", endpoint, "--log-format", "text", "--stats-interval-s", "0"]
     procs = {"ingest": start_cli(["ingest", *common, "--reorder-s", "0"], name="ingest")}
     for inst in ("loc-a", "loc-b"):
-        procs[inst] = start_cli(["localizer", *common, "--variant", "PFG", "--instance-id", inst,
+        procs[inst] = start_cli(["localizer", *common, "--spec", "PFG", "--instance-id", inst,
                                  "--fallback-timeout-s", "0.05", "--seed", "1"], name=inst)
     phones = Phones(site, N_PHONES, np.random.default_rng(0))
     names = [f"phone{i:02d}" for i in range(N_PHONES)]

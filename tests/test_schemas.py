@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from blepos import codec
-from blepos import schemas as S
-from blepos.keys import Keys
+from blepos.wire import codec
+from blepos.wire import schemas as S
+from blepos.wire.keys import Keys
 
 KEYS = Keys(site="lab")
 GRID = S.DistanceGrid(start_m=0.5, stop_m=10.5, n=11)
@@ -27,7 +27,7 @@ def obs(n=2):
 def pose(**kw):
     base = dict(
         target_id="robot", t_s=1.0, x_m=1.0, y_m=2.0, cov_xy_m2=((1.0, 0.2), (0.2, 0.5)),
-        n_eff=100.0, classifier_version="unclassified", variant="pf",
+        n_eff=100.0, classifier_version="unclassified", spec="pf",
     )
     base.update(kw)
     return S.PoseEstimate(**base)

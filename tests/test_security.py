@@ -21,15 +21,15 @@ import pytest
 import zenoh
 from zenoh_helpers import free_port, messages, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching
 
-from blepos import codec
-from blepos.bus import zenoh_config
-from blepos.demo import bundled
-from blepos.keys import Keys
-from blepos.recording import read_recording
-from blepos.replay import replay
-from blepos.schemas import Bundle, ObsReading, Observations, PoseEstimate, ScanReading, ScanReport, ServiceStats
-from blepos.security import ROLES, write_credentials
-from blepos.site import load_site
+from blepos.wire import codec
+from blepos.runtime.bus import zenoh_config
+from blepos.tools.demo import bundled
+from blepos.wire.keys import Keys
+from blepos.wire.recording import read_recording
+from blepos.tools.replay import replay
+from blepos.wire.schemas import Bundle, ObsReading, Observations, PoseEstimate, ScanReading, ScanReport, ServiceStats
+from blepos.runtime.security import ROLES, write_credentials
+from blepos.wire.site import load_site
 
 pytestmark = pytest.mark.integration
 
@@ -78,7 +78,7 @@ def test_acl_lets_the_pipeline_work_and_blocks_the_rest(tmp_path):
     try:
         assert wait_for(lambda: _accepting(endpoint, router), 30), service_output(router)
         common = ["--site", str(site_path), "--connect", endpoint, "--log-format", "text", "--stats-interval-s", "0"]
-        for name, extra in (("ingest", []), ("classifier", ["--model", str(model_path)]), ("localizer", ["--variant", "PFG-C"])):
+        for name, extra in (("ingest", []), ("classifier", ["--model", str(model_path)]), ("localizer", ["--spec", "PFG-C"])):
             procs[name] = start_cli([name, *common, *extra, "--zenoh-config", str(sec[f"client-{name}"])], name=name)
 
         # no password, or a wrong one: no session at all

@@ -1,4 +1,4 @@
-"""blepos.signals: SIGTERM and SIGINT reach the callback, however often they come, and never hang it.
+"""blepos.runtime.signals: SIGTERM and SIGINT reach the callback, however often they come, and never hang it.
 
 The failure this guards against is CPython's: a Python-level handler runs in the main
 thread between two bytecodes, maybe while that thread holds the lock inside a
@@ -21,7 +21,7 @@ import textwrap
 CHILD = textwrap.dedent(
     """
     import sys, threading
-    from blepos.signals import on_signals
+    from blepos.runtime.signals import on_signals
 
     n_wanted = int(sys.argv[1])
     got = threading.Event()
@@ -76,7 +76,7 @@ def test_a_later_call_replaces_the_callback_of_its_signals_only():
     code = textwrap.dedent(
         """
         import signal, threading, os
-        from blepos.signals import on_signals
+        from blepos.runtime.signals import on_signals
         calls, a_done, b_done = [], threading.Event(), threading.Event()
         on_signals(lambda: (calls.append("a"), a_done.set()), [signal.SIGUSR1, signal.SIGUSR2])
         on_signals(lambda: (calls.append("b"), b_done.set()), [signal.SIGUSR1])
@@ -97,7 +97,7 @@ def test_a_forked_child_stops_on_sigterm_as_by_default():
     code = textwrap.dedent(
         """
         import os, signal, time
-        from blepos.signals import on_signals
+        from blepos.runtime.signals import on_signals
         on_signals(lambda: None)
         pid = os.fork()
         if pid == 0:

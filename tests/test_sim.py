@@ -1,4 +1,4 @@
-"""The radio simulator (blepos.sim): its statistics against the model it claims, and its files.
+"""The radio simulator (blepos.tools.sim): its statistics against the model it claims, and its files.
 
 Every stochastic test passes for any seed: tolerances are >= 4 standard
 deviations of the estimate, computed from the simulated noise where it matters.
@@ -11,11 +11,11 @@ import functools
 import numpy as np
 import pytest
 
-from blepos import geometry
-from blepos.pathloss import fit_pathloss
-from blepos.recording import read_recording
-from blepos.site import Anchor, Bounds, Site, Wall, load_site
-from blepos.sim import (
+from blepos.core import geometry
+from blepos.core.pathloss import fit_pathloss
+from blepos.wire.recording import read_recording
+from blepos.wire.site import Anchor, Bounds, Site, Wall, load_site
+from blepos.tools.sim import (
     DEFAULT_FAILURES,
     TARGET_RANGES,
     Failure,
@@ -37,8 +37,8 @@ from blepos.sim import (
     simulate_scans,
     write_scenario,
 )
-from blepos.sim.propagation import nlos_loss_db
-from blepos.sim.scenario import main as sim_main
+from blepos.tools.sim.propagation import nlos_loss_db
+from blepos.tools.sim.scenario import main as sim_main
 
 QUIET = RadioModel(shadow_sigma_db=0.0, fading=False, n_people=0, p_receive=1.0)
 
@@ -347,7 +347,7 @@ def test_cli_writes_the_three_files(seed, tmp_path, capsys):
 
 
 def test_training_reads_the_simulated_files(seed, tmp_path):
-    from blepos.training import readings_from_recording
+    from blepos.runtime.offline import readings_from_recording
 
     paths = write_scenario(tmp_path, seed, length_m=10.0)
     site = load_site(paths["site"])
@@ -355,7 +355,7 @@ def test_training_reads_the_simulated_files(seed, tmp_path):
     track = readings_from_recording(paths["track"], site)
     assert len(cal) > 5000 and 0.6 < cal.los.mean() < 0.7  # two LOS rounds of three
     sc = make_scenario(seed, length_m=10.0)
-    # labels and distances derived by blepos.training from the site agree with the simulator's truth
+    # labels and distances derived by blepos.runtime.offline from the site agree with the simulator's truth
     np.testing.assert_array_equal(track.los, sc.truth.los)
     np.testing.assert_allclose(track.distance_m, sc.truth.distance_m, atol=1e-6)
     assert make_scenario(seed + 1, length_m=10.0).scans != sc.scans  # another seed, other scans

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from blepos import geometry
-from blepos.site import Site, SiteError, load_site, parse_site, save_site
+from blepos.core import geometry
+from blepos.wire.site import Site, SiteError, load_site, parse_site, save_site
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "examples" / "site-example.yaml"
 

@@ -5,7 +5,7 @@ References:
   Cholesky selection stops once the residual variance is below 1e-12 sf^2,
   so FITC's prior equals the exact one (Q = K) to that level, and log Z_EP
   and the predictions must equal the dense Alg. 3.5 classifier's
-  (blepos.gpc, itself checked against closed forms and quadrature in
+  (blepos.core.gpc, itself checked against closed forms and quadrature in
   test_gpc.py) to the jitter's level;
 - the analytic gradient (through V = L^-1 K_mn and lam, Z fixed) against
   central finite differences of log Z_EP (EP to tol 1e-12; step 1e-4, where
@@ -21,12 +21,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from blepos.bench.core import synthetic_los_dataset
-from blepos.gpc import GPClassifier, ep_posterior_low_rank
-from blepos.metrics import roc_auc
-from blepos.model import LosModel, train_los_model
-from blepos.pathloss import PathLossModel
-from blepos.sparse_gpc import SparseGPClassifier, _Fitc, _fitc_gradient, select_inducing
+from blepos.tools.bench.core import synthetic_los_dataset
+from blepos.core.gpc import GPClassifier, ep_posterior_low_rank
+from blepos.core.metrics import roc_auc
+from blepos.engine.model import LosModel, train_los_model
+from blepos.core.pathloss import PathLossModel
+from blepos.core.sparse_gpc import SparseGPClassifier, _Fitc, _fitc_gradient, select_inducing
 
 
 def test_all_inputs_inducing_equals_the_dense_classifier():

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from blepos.gpc import GPClassifier
-from blepos.surface import DecisionSurface, Grid, interp_curves, interp_rows
+from blepos.core.gpc import GPClassifier
+from blepos.core.surface import DecisionSurface, Grid, interp_curves, interp_rows
 
 
 @pytest.fixture(scope="module")

@@ -1,12 +1,12 @@
-"""blepos.tracker: several targets of different reading counts filtered in one update."""
+"""blepos.engine.tracker: several targets of different reading counts filtered in one update."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from blepos import pf
-from blepos.surface import Grid
-from blepos.tracker import Epoch, Tracker
+from blepos.core import pf
+from blepos.core.surface import Grid
+from blepos.engine.tracker import Epoch, Tracker
 
 ANCHORS = np.array([[0.0, 0.0, 2.5], [10.0, 0.0, 2.5], [0.0, 10.0, 2.5], [10.0, 10.0, 2.5]])
 GRID = Grid(0.0, 20.0, 41)

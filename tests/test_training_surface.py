@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from blepos.demo import bundled
-from blepos.site import load_site
-from blepos.surface import DEFAULT_DISTANCE_RANGE_M, DEFAULT_RSSI_RANGE_DBM
-from blepos.training import readings_from_recording, train_from_readings
+from blepos.tools.demo import bundled
+from blepos.wire.site import load_site
+from blepos.core.surface import DEFAULT_DISTANCE_RANGE_M, DEFAULT_RSSI_RANGE_DBM
+from blepos.engine.los_training import train_from_readings
+from blepos.runtime.offline import readings_from_recording
 
 
 def test_surface_covers_the_training_readings_only():

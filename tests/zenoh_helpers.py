@@ -28,11 +28,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from blepos import codec
-from blepos.bus import ServiceRuntime, sample_items, zenoh_config
-from blepos.keys import Keys, bundle_head
-from blepos.schemas import ErrorReport, LosObservations, Observations, PoseEstimate, ServiceStats
-from blepos.settings import BusSettings
+from blepos.wire import codec
+from blepos.runtime.bus import ServiceRuntime, sample_items, zenoh_config
+from blepos.wire.keys import Keys, bundle_head
+from blepos.wire.schemas import ErrorReport, LosObservations, Observations, PoseEstimate, ServiceStats
+from blepos.runtime.settings import BusSettings
 
 __all__ = [
     "BusRecorder",
@@ -61,8 +61,8 @@ _ROUTER_SCRIPT = textwrap.dedent(
     """
     import sys, threading
     import zenoh
-    from blepos.bus import zenoh_config
-    from blepos.signals import on_signals
+    from blepos.runtime.bus import zenoh_config
+    from blepos.runtime.signals import on_signals
 
     stop = threading.Event()
     on_signals(stop.set)
@@ -153,8 +153,8 @@ def stop_service(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
 
 def start_cli(args: list[str], name: str | None = None, env: dict[str, str] | None = None,
               new_session: bool = False) -> subprocess.Popen:
-    """``python -m blepos.cli <args...>``, the way ``blepos demo`` starts its processes."""
-    return start_process([sys.executable, "-m", "blepos.cli", *args], name=name or args[0], env=env,
+    """``python -m blepos.tools.cli <args...>``, the way ``blepos demo`` starts its processes."""
+    return start_process([sys.executable, "-m", "blepos.tools.cli", *args], name=name or args[0], env=env,
                          new_session=new_session)
 
 
@@ -364,7 +364,7 @@ class BusRecorder:
 
 class Pipeline:
     """``blepos router`` + ingest + classifier + localizer as subprocesses, started with the same
-    ``python -m blepos.cli ...`` commands as ``blepos demo`` (text logs, no stats), on a free port.
+    ``python -m blepos.tools.cli ...`` commands as ``blepos demo`` (text logs, no stats), on a free port.
 
     Use as a context manager: on exit every process still running gets SIGTERM (then SIGKILL
     after ``stop_timeout_s``), services first, the router last. ``exit_codes`` then holds each
@@ -374,8 +374,8 @@ class Pipeline:
 
     SERVICES = ("ingest", "classifier", "localizer")
 
-    def __init__(self, site_path: Path, model_path: Path, variant: str = "PFG-C", stop_timeout_s: float = 20.0):
-        from blepos.site import load_site
+    def __init__(self, site_path: Path, model_path: Path, spec: str = "PFG-C", stop_timeout_s: float = 20.0):
+        from blepos.wire.site import load_site
 
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.keys = Keys(load_site(site_path).site_id)
@@ -385,7 +385,7 @@ class Pipeline:
         self.commands = {
             "ingest": ["ingest", *common],
             "classifier": ["classifier", *common, "--model", str(model_path)],
-            "localizer": ["localizer", *common, "--variant", variant],
+            "localizer": ["localizer", *common, "--spec", spec],
         }
         self.router_proc: subprocess.Popen | None = None
         self.procs: dict[str, subprocess.Popen] = {}

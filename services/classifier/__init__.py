@@ -1,5 +1,5 @@
 """blepos classifier: annotates obs with per-reading LOS curves from the trained GP model."""
 
-from .handler import SERVICE, ClassifierHandler, ClassifierSettings
+from blepos.runtime.classifier import SERVICE, ClassifierHandler, ClassifierSettings
 
 __all__ = ["SERVICE", "ClassifierHandler", "ClassifierSettings"]

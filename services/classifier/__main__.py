@@ -6,11 +6,11 @@ import logging
 import threading
 from pathlib import Path
 
-from blepos.model import LosModel
+from blepos.engine.model import LosModel
 from blepos.services.common import ConfigError, run_service
-from blepos.signals import on_signals
+from blepos.runtime.signals import on_signals
 
-from .handler import SERVICE, ClassifierHandler, ClassifierSettings
+from blepos.runtime.classifier import SERVICE, ClassifierHandler, ClassifierSettings
 
 log = logging.getLogger("blepos.classifier")
 

@@ -17,17 +17,17 @@ import time
 import zenoh
 from pydantic import ValidationError
 
-from blepos import codec
-from blepos.bus import Publisher, Rejections, open_session, setup_logging
-from blepos.keys import Keys
+from blepos.wire import codec
+from blepos.runtime.bus import Publisher, Rejections, open_session, setup_logging
+from blepos.wire.keys import Keys
 from blepos.services.common import fail
-from blepos.settings import parse_settings
-from blepos.signals import on_signals
-from blepos.site import SiteError, load_site
+from blepos.runtime.settings import parse_settings
+from blepos.runtime.signals import on_signals
+from blepos.wire.site import SiteError, load_site
 
-from . import SERVICE
-from .settings import DashboardSettings
-from .state import DashboardState, Inbox, RawSample, apply_samples, site_json
+from blepos.services.dashboard import SERVICE
+from blepos.services.dashboard.settings import DashboardSettings
+from blepos.services.dashboard.state import DashboardState, Inbox, RawSample, apply_samples, site_json
 
 log = logging.getLogger("blepos.dashboard")
 
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         import uvicorn
 
-        from .app import build_app
+        from blepos.services.dashboard.app import build_app
     except ImportError as exc:
         return fail(SERVICE, f"starlette and uvicorn are missing (a broken install?): pip install blepos ({exc})")
     if settings.site is None:

@@ -33,7 +33,7 @@ from starlette.responses import FileResponse, JSONResponse, Response, StreamingR
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from .state import DashboardState
+from blepos.services.dashboard.state import DashboardState
 
 __all__ = ["build_app", "static_dir"]
 

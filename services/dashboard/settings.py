@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from blepos.settings import BusSettings
+from blepos.runtime.settings import BusSettings
 
 __all__ = ["DashboardSettings"]
 

@@ -21,10 +21,10 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import Any
 
-from blepos import codec
-from blepos.keys import KeyParseError, Keys
-from blepos.schemas import BeaconHealth, ClassifierModelInfo, ErrorReport, PoseEstimate, TruthPosition
-from blepos.site import Site
+from blepos.wire import codec
+from blepos.wire.keys import KeyParseError, Keys
+from blepos.wire.schemas import BeaconHealth, ClassifierModelInfo, ErrorReport, PoseEstimate, TruthPosition
+from blepos.wire.site import Site
 
 __all__ = ["DashboardState", "Inbox", "RawSample", "apply_samples", "ellipse_2sigma", "site_json"]
 

@@ -6,7 +6,7 @@ import logging
 
 from blepos.services.common import run_service
 
-from .handler import SERVICE, HomeAssistantHandler, HomeAssistantSettings
+from blepos.services.homeassistant.handler import SERVICE, HomeAssistantHandler, HomeAssistantSettings
 
 log = logging.getLogger("blepos.homeassistant")
 

@@ -4,6 +4,6 @@ Run it with ``python -m blepos.services.ingest --site site.yaml`` (``--help``
 lists the settings). The logic is :class:`IngestHandler` (no Zenoh inside).
 """
 
-from .handler import GATEWAY_WINDOW_S, SERVICE, IngestHandler, IngestSettings
+from blepos.runtime.ingest import GATEWAY_WINDOW_S, SERVICE, IngestHandler, IngestSettings
 
 __all__ = ["GATEWAY_WINDOW_S", "SERVICE", "IngestHandler", "IngestSettings"]

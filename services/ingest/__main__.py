@@ -6,7 +6,7 @@ import logging
 
 from blepos.services.common import ConfigError, run_service
 
-from .handler import SERVICE, IngestHandler, IngestSettings
+from blepos.runtime.ingest import SERVICE, IngestHandler, IngestSettings
 
 log = logging.getLogger("blepos.ingest")
 
@@ -30,7 +30,7 @@ def _mqtt_inputs(settings: IngestSettings, site) -> list:
         raise ConfigError(f"--mqtt-url reads ESPresense gateways: the site {site.site_id!r} must be in "
                           f"gateway mode, it is in {site.mode!r} mode")
     try:
-        from .mqtt import MqttInput
+        from blepos.services.ingest.mqtt import MqttInput
     except ImportError as exc:
         raise ConfigError(f"--mqtt-url needs paho-mqtt: pip install 'blepos[mqtt]' ({exc})") from exc
     inp = MqttInput(settings.mqtt_url, settings.mqtt_base_topic,

@@ -1,5 +1,5 @@
 """blepos localizer: one particle filter per target; los/obs in, poses out."""
 
-from .handler import SERVICE, LocalizerHandler, LocalizerSettings
+from blepos.runtime.localizer import SERVICE, LocalizerHandler, LocalizerSettings
 
 __all__ = ["SERVICE", "LocalizerHandler", "LocalizerSettings"]

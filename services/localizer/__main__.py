@@ -6,7 +6,7 @@ import logging
 
 from blepos.services.common import run_service
 
-from .handler import CLASSIFIER_SERVICE, SERVICE, LocalizerHandler, LocalizerSettings
+from blepos.runtime.localizer import CLASSIFIER_SERVICE, SERVICE, LocalizerHandler, LocalizerSettings
 
 log = logging.getLogger("blepos.localizer")
 
@@ -18,8 +18,8 @@ def _build(settings: LocalizerSettings, site, keys):
                     extra={"event": "no_model", "model": str(settings.model)})
         settings = settings.model_copy(update={"model": None})
     handler = LocalizerHandler(site, keys, settings)
-    log.info(f"localizer configured: {handler.variant}, {handler.cfg.n_particles} particles",
-             extra={"event": "config", "variant": handler.variant, "n_particles": handler.cfg.n_particles,
+    log.info(f"localizer configured: {handler.spec_name}, {handler.cfg.n_particles} particles",
+             extra={"event": "config", "spec": handler.spec_name, "n_particles": handler.cfg.n_particles,
                     "anchors": len(site.anchors)})
     # a filter without the classifier takes the obs; one with it the los (obs on demand, the fallback).
     # The model info (its p_los) is published when the classifier starts; ask for it in case we start later

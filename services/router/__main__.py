@@ -15,9 +15,9 @@ import zenoh
 from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from blepos.bus import setup_logging, zenoh_config
-from blepos.settings import parse_settings
-from blepos.signals import on_signals
+from blepos.runtime.bus import setup_logging, zenoh_config
+from blepos.runtime.settings import parse_settings
+from blepos.runtime.signals import on_signals
 
 log = logging.getLogger("blepos.router")
 

@@ -37,7 +37,7 @@ function anchorXY(id) {
 }
 
 function floorOfZ(z) {
-  // the floor holding a height (as blepos.site.Site.floor_index): the last one starting at or below it
+  // the floor holding a height (as blepos.wire.site.Site.floor_index): the last one starting at or below it
   const fl = S.site.floors || [];
   let k = 0;
   for (let i = 1; i < fl.length; i++) if (z >= fl[i].z_min_m) k = i;

@@ -1,0 +1,7 @@
+"""`python -m blepos` is the `blepos` command."""
+
+import sys
+
+from blepos.tools.cli import main
+
+sys.exit(main())

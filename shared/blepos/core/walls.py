@@ -1,0 +1,261 @@
+"""Wall-aware particles: a predicted move that crosses a wall is rejected or penalised. Pure numpy.
+
+A person or robot does not walk through walls, so a particle whose predicted
+move p -> q crosses one of the site's wall segments describes an impossible
+motion. :class:`WallConstraint` is the optional motion hook of
+:func:`blepos.core.pf.sir_step`: called with the particles before and after the
+prediction, it returns the particles to keep and a log-weight to add, so
+
+- ``mode="reject"``: a crossing move is undone (the particle stays where it
+  was, its velocity set to zero: it ran into the wall); weights unchanged;
+- ``mode="penalty"``: the move is kept and its log-weight gets
+  ``log_penalty`` (``-inf`` removes the particle at the next resampling).
+
+Crossing rule: the proper crossing of :mod:`blepos.core.geometry` (both end points
+strictly on opposite sides of the wall's line and the wall's ends strictly on
+opposite sides of the move's line); touching a wall or sliding along it is not
+a crossing. The test here is written for speed (one pass over (P, W) products,
+no sign arrays) and agrees with :func:`blepos.core.geometry.segments_cross` except
+within floating-point rounding of an end point.
+
+Walls are segments ``(x1, y1, x2, y2)`` in m, shape (W, 4); particles are the
+filter state ``X`` (T, N, 4) = [x, vx, y, vy] of :mod:`blepos.core.pf`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from blepos.core.geometry import walls_crossed
+
+__all__ = ["WallConstraint", "WallCountMap", "WallIndex", "apply_walls", "crossing_any", "inside_outline"]
+
+
+def _walls(walls: ArrayLike) -> np.ndarray:
+    w = np.asarray(walls, dtype=float).reshape(-1, 4)
+    if not np.all(np.isfinite(w)):
+        raise ValueError("wall coordinates must be finite")
+    return w
+
+
+def _cross_pairs(px, py, qx, qy, ax, ay, bx, by) -> np.ndarray:
+    """Proper crossing of moves and walls, elementwise over broadcast arrays (NaN walls never cross)."""
+    ex, ey = bx - ax, by - ay  # wall direction
+    c_w = ex * ay - ey * ax
+    # side of p and of q w.r.t. the wall line: cross(b - a, p - a) = ex py - ey px - (ex ay - ey ax)
+    out = (ex * py - ey * px - c_w) * (ex * qy - ey * qx - c_w) < 0.0
+    # few pairs pass the first test: the second (wall ends on both sides of the move) only there
+    idx = np.nonzero(out)
+    if idx[0].size:
+        px, py, qx, qy, ax, ay, bx, by = (np.broadcast_to(v, out.shape)[idx]
+                                          for v in (px, py, qx, qy, ax, ay, bx, by))
+        ux, uy = qx - px, qy - py  # move direction
+        c_m = ux * py - uy * px
+        # cross(q - p, a - p) = ux ay - uy ax - (ux py - uy px)
+        out[idx] = (ux * ay - uy * ax - c_m) * (ux * by - uy * bx - c_m) < 0.0
+    return out
+
+
+@dataclass(frozen=True)
+class WallIndex:
+    """Walls near each cell of a square grid, so short moves are tested against a few walls only.
+
+    Cell (i, j) lists (padded with NaN walls) every wall whose bounding box,
+    grown by ``margin_m``, overlaps the cell: a move of length <= margin_m that
+    starts in the cell can only cross those. Build with :meth:`build`.
+    """
+
+    origin_xy: np.ndarray  # (2,) m, lower-left corner of cell (0, 0)
+    cell_m: float
+    margin_m: float
+    table: np.ndarray  # (nx, ny, Kmax, 4) walls per cell, NaN padded
+
+    @classmethod
+    def build(cls, walls: ArrayLike, cell_m: float = 0.25, margin_m: float = 0.5) -> "WallIndex":
+        w = _walls(walls)
+        if not (cell_m > 0.0 and margin_m > 0.0):
+            raise ValueError(f"cell_m and margin_m must be > 0, got {cell_m!r}, {margin_m!r}")
+        lo = np.minimum(w[:, :2], w[:, 2:]) - margin_m  # (W, 2) grown bounding boxes
+        hi = np.maximum(w[:, :2], w[:, 2:]) + margin_m
+        origin = lo.min(axis=0) if len(w) else np.zeros(2)
+        n = np.maximum(np.ceil((hi.max(axis=0) - origin) / cell_m).astype(int), 1) if len(w) else np.ones(2, int)
+        cx0 = origin[0] + cell_m * np.arange(n[0])
+        cy0 = origin[1] + cell_m * np.arange(n[1])
+        # (nx, ny, W): the wall's grown box overlaps the cell [x0, x0 + h] x [y0, y0 + h]
+        ox = (cx0[:, None] <= hi[None, :, 0]) & (cx0[:, None] + cell_m >= lo[None, :, 0])
+        oy = (cy0[:, None] <= hi[None, :, 1]) & (cy0[:, None] + cell_m >= lo[None, :, 1])
+        near = ox[:, None, :] & oy[None, :, :]
+        k_max = max(1, int(near.sum(axis=2).max())) if len(w) else 1
+        table = np.full((n[0], n[1], k_max, 4), np.nan)
+        for i, j in zip(*np.nonzero(near.any(axis=2))):
+            ids = np.flatnonzero(near[i, j])
+            table[i, j, : ids.size] = w[ids]
+        return cls(origin, float(cell_m), float(margin_m), table)
+
+
+def crossing_any(p: ArrayLike, q: ArrayLike, walls: ArrayLike, index: WallIndex | None = None) -> np.ndarray:
+    """Whether each move p -> q properly crosses at least one wall: bool (...).
+
+    p, q: (..., 2) of the same shape, m; walls: (W, 4), m. With ``index`` (a
+    :class:`WallIndex` of the same walls) moves no longer than its margin
+    that start inside its grid are tested against their cell's walls only,
+    with the same result; the others against all walls.
+    """
+    p = np.asarray(p, dtype=float)
+    q = np.asarray(q, dtype=float)
+    if p.shape != q.shape or p.shape[-1:] != (2,):
+        raise ValueError(f"p and q must both have shape (..., 2), got {p.shape} and {q.shape}")
+    w = _walls(walls)
+    shape = p.shape[:-1]
+    if w.shape[0] == 0 or p.size == 0:
+        return np.zeros(shape, dtype=bool)
+    p2, q2 = p.reshape(-1, 2), q.reshape(-1, 2)
+    out = np.zeros(p2.shape[0], dtype=bool)
+    full = np.ones(p2.shape[0], dtype=bool)
+    if index is not None:
+        ij = np.floor((p2 - index.origin_xy) / index.cell_m).astype(np.intp)
+        nx, ny = index.table.shape[:2]
+        short = np.sum((q2 - p2) ** 2, axis=1) <= index.margin_m**2
+        ok = short & (ij[:, 0] >= 0) & (ij[:, 0] < nx) & (ij[:, 1] >= 0) & (ij[:, 1] < ny)
+        sel = np.flatnonzero(ok)
+        c = index.table[ij[sel, 0], ij[sel, 1]]  # (S, Kmax, 4)
+        ps, qs = p2[sel, None, :], q2[sel, None, :]
+        with np.errstate(invalid="ignore"):
+            hit = _cross_pairs(ps[..., 0], ps[..., 1], qs[..., 0], qs[..., 1],
+                               c[..., 0], c[..., 1], c[..., 2], c[..., 3])
+        out[sel] = hit.any(axis=1)
+        full[sel] = False
+    rest = np.flatnonzero(full)
+    if rest.size:
+        pr, qr = p2[rest, :, None], q2[rest, :, None]
+        hit = _cross_pairs(pr[:, 0], pr[:, 1], qr[:, 0], qr[:, 1], w[:, 0], w[:, 1], w[:, 2], w[:, 3])
+        out[rest] = hit.any(axis=1)
+    return out.reshape(shape)
+
+
+def apply_walls(
+    X_prev: np.ndarray,
+    X_new: np.ndarray,
+    walls: ArrayLike,
+    mode: Literal["reject", "penalty"] = "reject",
+    log_penalty: float = -math.inf,
+    index: WallIndex | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Undo or penalise predicted moves that cross a wall.
+
+    X_prev, X_new: (T, N, 4) particles [x, vx, y, vy] before and after the
+    prediction (same particle order); walls: (W, 4), m. Returns (X, lw_add):
+    X (T, N, 4) a new array, lw_add (T, N) the log-weight to add (0 for a move
+    that crosses nothing). ``mode="reject"``: crossing particles get their
+    previous position and zero velocity, lw_add = 0; ``mode="penalty"``: X =
+    X_new and lw_add = ``log_penalty`` (<= 0) for crossing particles.
+    index: optional :class:`WallIndex` of the walls (same result, faster).
+    """
+    X_prev = np.asarray(X_prev, dtype=float)
+    X_new = np.asarray(X_new, dtype=float)
+    if X_prev.shape != X_new.shape or X_new.ndim != 3 or X_new.shape[-1] != 4:
+        raise ValueError(f"X_prev and X_new must both be (T, N, 4), got {X_prev.shape} and {X_new.shape}")
+    if mode not in ("reject", "penalty"):
+        raise ValueError(f"mode must be 'reject' or 'penalty', got {mode!r}")
+    if not (log_penalty <= 0.0):
+        raise ValueError(f"log_penalty must be <= 0 (a log-weight penalty), got {log_penalty!r}")
+    cross = crossing_any(X_prev[..., [0, 2]], X_new[..., [0, 2]], walls, index)
+    lw_add = np.zeros(X_new.shape[:2])
+    X = X_new.copy()
+    if mode == "reject":
+        X[cross] = X_prev[cross]
+        X[..., 1][cross] = 0.0
+        X[..., 3][cross] = 0.0
+    else:
+        lw_add[cross] = log_penalty
+    return X, lw_add
+
+
+@dataclass(frozen=True)
+class WallConstraint:
+    """The motion hook of :func:`blepos.core.pf.sir_step`: ``hook(X_prev, X_new) -> (X, lw_add)``.
+
+    walls: (W, 4) segments, m; mode and log_penalty: see :func:`apply_walls`;
+    cell_m, margin_m: the :class:`WallIndex` built once for these walls (moves
+    longer than margin_m are tested against every wall, so any value is exact).
+    """
+
+    walls: np.ndarray
+    mode: Literal["reject", "penalty"] = "reject"
+    log_penalty: float = -math.inf
+    cell_m: float = 0.25
+    margin_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "walls", _walls(self.walls))
+        if self.mode not in ("reject", "penalty"):
+            raise ValueError(f"mode must be 'reject' or 'penalty', got {self.mode!r}")
+        if not (self.log_penalty <= 0.0):
+            raise ValueError(f"log_penalty must be <= 0, got {self.log_penalty!r}")
+        object.__setattr__(self, "_index", WallIndex.build(self.walls, self.cell_m, self.margin_m))
+
+    def __call__(self, X_prev: np.ndarray, X_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return apply_walls(X_prev, X_new, self.walls, self.mode, self.log_penalty, self._index)
+
+
+def inside_outline(xy: ArrayLike, walls: ArrayLike, far_xy: ArrayLike | None = None) -> np.ndarray:
+    """Even-odd rule: whether each point is inside the closed outline(s) the walls draw: bool (...).
+
+    xy: (..., 2), m. Counts the walls crossed by the segment from the point to
+    ``far_xy`` (default: a point well outside the walls' bounding box, placed
+    at an irrational-looking offset so the ray avoids wall corners); an odd
+    count is inside. Meaningful only when the walls form closed outlines, as
+    the Kolakowski layout does (one closed polygon of the free space).
+    """
+    w = _walls(walls)
+    xy = np.asarray(xy, dtype=float)
+    if far_xy is None:
+        lo = np.minimum(w[:, :2], w[:, 2:]).min(axis=0)
+        hi = np.maximum(w[:, :2], w[:, 2:]).max(axis=0)
+        span = float(np.max(hi - lo)) + 1.0
+        far_xy = lo - span * np.array([1.0, 0.6180339887])
+    far = np.broadcast_to(np.asarray(far_xy, dtype=float), xy.shape)
+    return walls_crossed(xy, far, w) % 2 == 1
+
+
+@dataclass(frozen=True)
+class WallCountMap:
+    """Walls crossed by the link from each raster cell to each anchor, for per-particle lookups.
+
+    counts: int (nx, ny, K), the :func:`blepos.core.geometry.walls_crossed` count
+    from cell centre (origin + (i, j) step) to anchor k. :meth:`lookup` takes
+    the nearest cell (clamped at the edges), so a particle within step/2 of a
+    wall may get the count of the other side: an error on a strip of width
+    step along each wall. Build with :meth:`build`.
+    """
+
+    origin_xy: np.ndarray  # (2,) m, centre of cell (0, 0)
+    step_m: float
+    counts: np.ndarray  # (nx, ny, K) int
+
+    @classmethod
+    def build(cls, anchors_xy: ArrayLike, walls: ArrayLike, bounds_xy: tuple[float, float, float, float],
+              step_m: float = 0.05) -> "WallCountMap":
+        """anchors_xy: (K, 2) (or (K, 3), z ignored), m; bounds_xy: (xmin, xmax, ymin, ymax), m."""
+        A = np.asarray(anchors_xy, dtype=float)[:, :2]
+        w = _walls(walls)
+        xmin, xmax, ymin, ymax = (float(b) for b in bounds_xy)
+        if not (step_m > 0.0 and xmin < xmax and ymin < ymax):
+            raise ValueError(f"need step_m > 0 and non-empty bounds, got {step_m!r}, {bounds_xy!r}")
+        gx = np.arange(xmin, xmax + 0.5 * step_m, step_m)
+        gy = np.arange(ymin, ymax + 0.5 * step_m, step_m)
+        P = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1)  # (nx, ny, 2)
+        counts = np.stack([walls_crossed(P, a, w) for a in A], axis=-1).astype(np.int16)
+        return cls(np.array([xmin, ymin]), float(step_m), counts)
+
+    def lookup(self, x_m: ArrayLike, y_m: ArrayLike) -> np.ndarray:
+        """Wall counts at points (x_m, y_m) of the same shape (...): int (..., K)."""
+        nx, ny = self.counts.shape[:2]
+        i = np.clip(np.rint((np.asarray(x_m, float) - self.origin_xy[0]) / self.step_m), 0, nx - 1).astype(np.intp)
+        j = np.clip(np.rint((np.asarray(y_m, float) - self.origin_xy[1]) / self.step_m), 0, ny - 1).astype(np.intp)
+        return self.counts[i, j]

@@ -1,0 +1,427 @@
+"""Everything the filter engine learns from a calibration track, as pure functions.
+
+A calibration track (:class:`CalibTrack`) is what `blepos train` builds from
+a recording (the ingest handler's epochs paired with the truth) and what the
+Kolakowski experiment builds from the raw CSV: epoch times, true positions,
+one RSSI column per anchor (NaN = not heard) and a session number.
+
+- :func:`fit_anchor_pathloss`: log-distance path loss per anchor and global,
+  robust soft-L1, on all readings (LOS and NLOS: the model then ranges with
+  the average attenuation of the building);
+- :func:`fit_wall_loss`: per-anchor multi-wall model (attenuation per wall
+  face crossed);
+- :func:`fit_radio_map`: a kernel-smoothed map of the wall-loss residuals,
+  bandwidth by spatial-block cross-validation;
+- :func:`motion_noise_q`: the white-noise-acceleration density q from the
+  true trajectories (None when the tag stood still).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from blepos.core.pathloss import fit_pathloss, fit_per_anchor
+
+__all__ = ["CalibTrack", "PathLossTable", "RadioMap", "WallLoss", "fit_anchor_pathloss", "fit_radio_map",
+           "fit_wall_loss", "motion_noise_q", "session_folds", "spatial_blocks"]
+
+D0_M = 1.78  # Table I reference distance, kept for every fit
+MIN_READINGS = 10  # per anchor, for its own fit (fewer: the global fit is used for it)
+RADIO_MAP_BANDWIDTHS_M = (0.15, 0.25, 0.5, 1.0, 2.0)
+RADIO_MAP_STEP_M = 0.05
+RADIO_MAP_MAX_CELLS = 400_000  # per anchor: the raster step grows on large sites to stay below this
+CV_BLOCK_M = 1.0
+
+
+@dataclass(frozen=True)
+class CalibTrack:
+    """Epochs with truth: t_s (M,), xy_m (M, 2), rssi_dbm (M, K) (NaN = not heard), session (M,) int."""
+
+    t_s: np.ndarray
+    xy_m: np.ndarray
+    rssi_dbm: np.ndarray
+    session: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+    def rows(self, idx) -> "CalibTrack":
+        return CalibTrack(self.t_s[idx], self.xy_m[idx], self.rssi_dbm[idx], self.session[idx])
+
+
+def distances(anchors_xyz: np.ndarray, xy_m: np.ndarray, height_m: float) -> np.ndarray:
+    """3-D anchor-tag distances (M, K), m, for tag positions (M, 2) at the tag height."""
+    A = np.asarray(anchors_xyz, float)
+    d2 = ((xy_m[:, None, :] - A[None, :, :2]) ** 2).sum(-1) + (A[:, 2] - height_m) ** 2
+    return np.sqrt(d2)
+
+
+def log_distance_dbm(a_dbm, gamma, d0_m: float, distance_m):
+    """a - 10 gamma log10(d / d0), dBm, with d floored at 1 mm (broadcasting)."""
+    return a_dbm - 10.0 * gamma * np.log10(np.maximum(distance_m, 1e-3) / d0_m)
+
+
+@dataclass(frozen=True)
+class PathLossTable:
+    """Log-distance path loss per anchor: rssi = a_k - 10 gamma_k log10(d / d0) + N(0, sigma_k^2); (K,) each."""
+
+    a_dbm: np.ndarray
+    gamma: np.ndarray
+    sigma_db: np.ndarray
+    d0_m: float = D0_M
+
+    def mean_dbm(self, distance_m: np.ndarray) -> np.ndarray:
+        """Mean RSSI at distances (..., K), dBm."""
+        return log_distance_dbm(self.a_dbm, self.gamma, self.d0_m, distance_m)
+
+    def range_m(self, rssi_dbm: np.ndarray) -> np.ndarray:
+        """The path-loss inverse of RSSI (..., K), m (NaN stays NaN)."""
+        return self.d0_m * 10.0 ** ((self.a_dbm - rssi_dbm) / (10.0 * self.gamma))
+
+    def to_dict(self) -> dict:
+        return {"a_dbm": np.round(self.a_dbm, 4).tolist(), "gamma": np.round(self.gamma, 5).tolist(),
+                "sigma_db": np.round(self.sigma_db, 4).tolist(), "d0_m": self.d0_m}
+
+    @classmethod
+    def from_params(cls, pls, K: int | None = None) -> "PathLossTable":
+        """A table of site path-loss models (``PathLossParams``): one per anchor, or one repeated K times."""
+        pls = [pls] * K if K is not None else list(pls)
+        return cls(np.array([p.a_dbm for p in pls], float), np.array([p.gamma for p in pls], float),
+                   np.array([p.sigma_db for p in pls], float), float(pls[0].d0_m))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PathLossTable":
+        return cls(np.asarray(d["a_dbm"], float), np.asarray(d["gamma"], float), np.asarray(d["sigma_db"], float),
+                   float(d["d0_m"]))
+
+
+def fit_anchor_pathloss(track: CalibTrack, anchors_xyz: np.ndarray, height_m: float,
+                        d0_m: float = D0_M) -> tuple[PathLossTable, PathLossTable, list[str]]:
+    """Global and per-anchor path loss on all heard readings (robust soft-L1 on RSSI vs true distance).
+
+    Returns (global as a table of K equal rows, per anchor, notes). An anchor
+    with fewer than MIN_READINGS readings, or whose own fit gives gamma outside
+    [0.5, 6], gets the global fit, named in the notes.
+    """
+    d = distances(anchors_xyz, track.xy_m, height_m)
+    R = track.rssi_dbm
+    heard = np.isfinite(R)
+    if heard.sum() < MIN_READINGS:
+        raise ValueError(f"{int(heard.sum())} readings with truth: need at least {MIN_READINGS} for a path-loss fit")
+    g = fit_pathloss(R[heard], d[heard], d0_m=d0_m, loss="soft_l1")
+    K = R.shape[1]
+    glob = PathLossTable(np.full(K, g.model.a_dbm), np.full(K, g.model.gamma), np.full(K, g.sigma_db), d0_m)
+    ids = np.broadcast_to(np.arange(K), R.shape)
+    fits = fit_per_anchor(ids[heard], R[heard], d[heard], min_points=MIN_READINGS, fallback=g, d0_m=d0_m,
+                          loss="soft_l1")
+    a, gam, s = glob.a_dbm.copy(), glob.gamma.copy(), glob.sigma_db.copy()
+    notes = []
+    for k in range(K):
+        f, span = fits.get(k), float(np.ptp(d[heard[:, k], k])) if heard[:, k].any() else 0.0
+        if f is None or f.is_fallback:
+            notes.append(f"anchor {k}: {int(heard[:, k].sum())} readings, uses the global path loss")
+        elif not 0.5 <= f.model.gamma <= 6.0 or span < 1.0:
+            notes.append(f"anchor {k}: own fit gamma {f.model.gamma:.2f} over {span:.1f} m of distances, uses the "
+                         "global path loss")
+        else:
+            a[k], gam[k], s[k] = f.model.a_dbm, f.model.gamma, f.sigma_db
+    return glob, PathLossTable(a, gam, s, d0_m), notes
+
+
+@dataclass(frozen=True)
+class WallLoss:
+    """Per-anchor multi-wall path loss: rssi = a_k - 10 gamma_k log10(d / d0) - wall_db_k n_k + e, e ~ N(0, sigma_k^2).
+
+    n_k: wall faces crossed by the link. wall_db >= 0 per face; nlos_extra_db:
+    mean extra loss of the NLOS calibration links (the NLOS scale of PFL-M).
+    """
+
+    a_dbm: np.ndarray
+    gamma: np.ndarray
+    wall_db: np.ndarray
+    sigma_db: np.ndarray
+    nlos_extra_db: np.ndarray
+    d0_m: float = D0_M
+
+    def los_mean_dbm(self, distance_m: np.ndarray) -> np.ndarray:
+        return log_distance_dbm(self.a_dbm, self.gamma, self.d0_m, distance_m)
+
+    def mean_dbm(self, distance_m: np.ndarray, crossed: np.ndarray) -> np.ndarray:
+        return self.los_mean_dbm(distance_m) - self.wall_db * crossed
+
+    def to_dict(self) -> dict:
+        return {"a_dbm": np.round(self.a_dbm, 4).tolist(), "gamma": np.round(self.gamma, 5).tolist(),
+                "wall_db_per_face": np.round(self.wall_db, 4).tolist(), "sigma_db": np.round(self.sigma_db, 4).tolist(),
+                "nlos_extra_db": np.round(self.nlos_extra_db, 4).tolist(), "d0_m": self.d0_m}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "WallLoss":
+        return cls(*(np.asarray(d[k], float) for k in ("a_dbm", "gamma", "wall_db_per_face", "sigma_db",
+                                                          "nlos_extra_db")), float(d["d0_m"]))
+
+
+def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndarray, d0_m: float = D0_M,
+                  fallback: PathLossTable | None = None) -> WallLoss:
+    """Least-squares fit of :class:`WallLoss` per anchor (one lstsq each; wall_db clipped at 0, then refitted).
+
+    rssi_dbm, distance_m, crossed: (M, K); NaN RSSI = not heard. An anchor with
+    fewer than MIN_READINGS readings takes ``fallback``'s row and no wall term.
+    """
+    K = rssi_dbm.shape[1]
+    out = {k: np.zeros(K) for k in ("a", "g", "w", "s", "x")}
+    for k in range(K):
+        ok = np.isfinite(rssi_dbm[:, k])
+        if ok.sum() < MIN_READINGS:
+            if fallback is None:
+                raise ValueError(f"anchor {k}: {int(ok.sum())} readings, need >= {MIN_READINGS} for the wall-loss fit")
+            out["a"][k], out["g"][k], out["s"][k] = fallback.a_dbm[k], fallback.gamma[k], fallback.sigma_db[k]
+            continue
+        y, n = rssi_dbm[ok, k], crossed[ok, k].astype(float)
+        u = -10.0 * np.log10(np.maximum(distance_m[ok, k], 1e-3) / d0_m)
+        X = np.column_stack([np.ones_like(u), u, -n])
+        th, *_ = np.linalg.lstsq(X, y, rcond=None)
+        if th[2] < 0.0 or not np.any(n > 0):
+            th = np.r_[np.linalg.lstsq(X[:, :2], y, rcond=None)[0], 0.0]
+        r = y - X @ th
+        out["a"][k], out["g"][k], out["w"][k] = th
+        out["s"][k] = math.sqrt(float(np.sum(r**2)) / max(len(r) - 3, 1))
+        out["x"][k] = th[2] * (n[n > 0].mean() if np.any(n > 0) else 0.0)
+    return WallLoss(out["a"], out["g"], out["w"], out["s"], out["x"], float(d0_m))
+
+
+@dataclass(frozen=True)
+class RadioMap:
+    """A smoothed residual map (nx, ny, K) dB on a raster (origin = centre of cell (0, 0), step_m), added to
+    the wall-loss mean; sigma_db (K,): the held-out residual spread at the chosen bandwidth."""
+
+    origin_xy: np.ndarray
+    step_m: float
+    residual_dbm: np.ndarray
+    sigma_db: np.ndarray
+    bandwidth_m: float
+    cv_rmse_db: dict
+
+    def cells(self, x_m: np.ndarray, y_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        nx, ny = self.residual_dbm.shape[:2]
+        i = np.clip(np.rint((x_m - self.origin_xy[0]) / self.step_m), 0, nx - 1).astype(np.intp)
+        j = np.clip(np.rint((y_m - self.origin_xy[1]) / self.step_m), 0, ny - 1).astype(np.intp)
+        return i, j
+
+    def residual_at(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+        """Residual map at points (...) by nearest cell, clamped: (..., K) dB."""
+        i, j = self.cells(x_m, y_m)
+        return self.residual_dbm[i, j]
+
+
+def raster(bounds_xy, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cell centres of a raster over the bounds: gx (nx,), gy (ny,), m."""
+    xmin, xmax, ymin, ymax = bounds_xy
+    return np.arange(xmin, xmax + 0.5 * step_m, step_m), np.arange(ymin, ymax + 0.5 * step_m, step_m)
+
+
+def _cells(xy_m: np.ndarray, gx: np.ndarray, gy: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    i = np.clip(np.rint((xy_m[:, 0] - gx[0]) / step_m), 0, len(gx) - 1).astype(np.intp)
+    j = np.clip(np.rint((xy_m[:, 1] - gy[0]) / step_m), 0, len(gy) - 1).astype(np.intp)
+    return i, j
+
+
+def _kernel_smooth_grid(xy_m, r, gx, gy, step_m: float, bandwidth_m: float, shrink: float = 1.0) -> np.ndarray:
+    """Nadaraya-Watson residual map shrunk towards 0: sum_i w_i r_i / (sum_i w_i + shrink), (nx, ny).
+
+    Gaussian kernel of width bandwidth_m on points binned to the nearest cell;
+    ``shrink`` acts as that many pseudo-readings of residual 0 at the cell, so
+    far from every calibration point the map falls back to 0.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    i, j = _cells(xy_m, gx, gy, step_m)
+    S = np.zeros((len(gx), len(gy)))
+    C = np.zeros_like(S)
+    np.add.at(S, (i, j), r)
+    np.add.at(C, (i, j), 1.0)
+    sig = bandwidth_m / step_m
+    Sf = gaussian_filter(S, sig, mode="constant", truncate=4.0)
+    Cf = gaussian_filter(C, sig, mode="constant", truncate=4.0)
+    return Sf / (Cf + shrink / (2.0 * math.pi * sig**2))
+
+
+def spatial_blocks(xy_m: np.ndarray, block_m: float, n_folds: int, seed: int = 0) -> np.ndarray:
+    """A fold number (M,) per row: whole block_m squares of the floor go to one of n_folds folds at random."""
+    blocks = np.floor(xy_m / block_m).astype(np.int64)
+    _, inv = np.unique(blocks, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    return (np.random.default_rng(seed).permutation(inv.max() + 1) % n_folds)[inv]
+
+
+def fit_radio_map(track: CalibTrack, residual_dbm: np.ndarray, bounds_xy, *,
+                  bandwidths_m=RADIO_MAP_BANDWIDTHS_M, step_m: float = RADIO_MAP_STEP_M,
+                  block_m: float = CV_BLOCK_M, n_folds: int = 5, seed: int = 0) -> RadioMap:
+    """Residual radio map; bandwidth and sigma by spatial-block cross-validation.
+
+    residual_dbm: (M, K) rssi minus the wall-loss mean at the calibration
+    points. The bandwidth minimises the held-out RMS residual pooled over
+    anchors; sigma_db per anchor is that held-out RMS at the chosen width.
+    """
+    xmin, xmax, ymin, ymax = bounds_xy
+    while ((xmax - xmin) / step_m + 1) * ((ymax - ymin) / step_m + 1) > RADIO_MAP_MAX_CELLS:
+        step_m *= 2.0
+    R = residual_dbm
+    gx, gy = raster(bounds_xy, step_m)
+    ci, cj = _cells(track.xy_m, gx, gy, step_m)
+    fold = spatial_blocks(track.xy_m, block_m, n_folds, seed)
+    K = R.shape[1]
+    cv: dict[float, np.ndarray] = {}
+    for bw in bandwidths_m:
+        if bw < step_m:
+            continue
+        sq, cnt = np.zeros(K), np.zeros(K)
+        for f in range(n_folds):
+            for k in range(K):
+                tr = (fold != f) & np.isfinite(R[:, k])
+                te = (fold == f) & np.isfinite(R[:, k])
+                if not te.any() or not tr.any():
+                    continue
+                grid = _kernel_smooth_grid(track.xy_m[tr], R[tr, k], gx, gy, step_m, bw)
+                sq[k] += np.sum((R[te, k] - grid[ci[te], cj[te]]) ** 2)
+                cnt[k] += te.sum()
+        cv[bw] = np.sqrt(sq / np.maximum(cnt, 1))
+    best = min(cv, key=lambda b: float(np.sqrt(np.mean(cv[b] ** 2))))
+    res = np.stack([_kernel_smooth_grid(track.xy_m[np.isfinite(R[:, k])], R[np.isfinite(R[:, k]), k], gx, gy,
+                                        step_m, best) if np.isfinite(R[:, k]).any() else np.zeros((len(gx), len(gy)))
+                    for k in range(K)], -1)
+    sig = np.where(cv[best] > 0, cv[best], np.nanstd(R, axis=0))
+    return RadioMap(np.array([gx[0], gy[0]]), float(step_m), res.astype(np.float32), sig, float(best),
+                    {f"{b:g}": [round(float(v), 3) for v in cv[b]] for b in cv})
+
+
+MOTION_LAG_S = 1.0
+STILL_SPEED_MPS = 0.05  # a calibration whose median speed is below this stood still: no motion noise from it
+
+
+def motion_noise_q(track: CalibTrack, lag_s: float = MOTION_LAG_S) -> float | None:
+    """Spectral density q (m^2/s^3) of the white-noise-acceleration model from the true trajectories.
+
+    The velocity of that model is a Wiener process of intensity q. Velocities
+    are position differences over tau = ``lag_s`` (longer than the jitter of
+    consecutive rows); the difference of two adjacent such means has variance
+    (2/3) q tau per axis, so q = 1.5 mean(dv^2) / tau, pooled over both axes
+    and all sessions; windows that contain a time gap are skipped. None when
+    no segment is long enough or the tag stood still (static calibration
+    points say nothing about how people move).
+    """
+    sum_sq, count, speeds = 0.0, 0, []
+    for s in np.unique(track.session):
+        idx = np.flatnonzero(track.session == s)
+        t, xy = track.t_s[idx], track.xy_m[idx]
+        if len(t) < 4:
+            continue
+        dt = float(np.median(np.diff(t)))
+        if not dt > 0:
+            continue
+        L = max(1, int(round(lag_s / dt)))
+        if len(t) < 2 * L + 1:
+            continue
+        v = (xy[L:] - xy[:-L]) / np.maximum(t[L:] - t[:-L], 1e-9)[:, None]
+        dv = v[L:] - v[:-L]
+        ok = np.abs((t[2 * L:] - t[:-2 * L]) - 2 * L * dt) < 0.1 * dt
+        sum_sq += 1.5 * float((dv[ok] ** 2).sum()) / (L * dt)
+        count += 2 * int(ok.sum())
+        speeds.append(np.linalg.norm(v, axis=1))
+    if count == 0 or float(np.median(np.concatenate(speeds))) < STILL_SPEED_MPS:
+        return None
+    return sum_sq / count
+
+
+def session_folds(track: CalibTrack, max_folds: int = 4) -> np.ndarray:
+    """A fold number (M,) per row for leave-one-out cross-validation: the sessions themselves when there
+    are 2..max_folds, else contiguous runs of sessions (or of time, for one session) in max_folds groups."""
+    sessions = np.unique(track.session)
+    if 2 <= len(sessions) <= max_folds:
+        return np.searchsorted(sessions, track.session)
+    if len(sessions) > max_folds:
+        rank = np.searchsorted(sessions, track.session)
+        return (rank * max_folds) // len(sessions)
+    return (np.arange(len(track)) * max_folds) // max(len(track), 1)
+
+
+@dataclass(frozen=True)
+class LosNlosModel:
+    """Per-anchor RSSI densities of the two classes (the filter engine's PFL-N and PFL-NC).
+
+    LOS: rssi = a_k - 10 gamma_k log10(d / d0) + e, e ~ N(0, sigma_k^2).
+    NLOS: the same minus an extra loss L ~ Exp(mean nlos_db_k) (walls and
+    bodies only weaken the signal): an exponentially modified Gaussian.
+    los_share_k: the LOS share of the calibration readings. (K,) each.
+    """
+
+    a_dbm: np.ndarray
+    gamma: np.ndarray
+    sigma_db: np.ndarray
+    nlos_db: np.ndarray
+    los_share: np.ndarray
+    d0_m: float = D0_M
+
+    def to_dict(self) -> dict:
+        return {k: np.round(getattr(self, k), 5).tolist() for k in ("a_dbm", "gamma", "sigma_db", "nlos_db",
+                                                                     "los_share")} | {"d0_m": self.d0_m}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LosNlosModel":
+        return cls(*(np.asarray(d[k], float) for k in ("a_dbm", "gamma", "sigma_db", "nlos_db", "los_share")),
+                   float(d["d0_m"]))
+
+
+def log_emg(r, mu, sigma, lam):
+    """log density of r = mu - L + e, e ~ N(0, sigma^2), L ~ Exp(mean lam) >= 0 (elementwise):
+    -log lam + (r - mu) / lam + sigma^2 / (2 lam^2) + log Phi((mu - r) / sigma - sigma / lam)."""
+    from scipy.special import log_ndtr
+
+    return (-np.log(lam) + (r - mu) / lam + sigma**2 / (2.0 * lam**2)
+            + log_ndtr((mu - r) / sigma - sigma / lam))
+
+
+def fit_los_nlos(rssi_dbm: np.ndarray, distance_m: np.ndarray, los: np.ndarray, d0_m: float = D0_M,
+                 fallback: PathLossTable | None = None) -> LosNlosModel:
+    """Maximum likelihood of :class:`LosNlosModel` per anchor, the labels known (walls' geometry or the
+    calibration's own): LOS readings score the Gaussian, NLOS ones the exponentially modified Gaussian.
+
+    rssi_dbm, distance_m, los: (M, K); NaN RSSI = not heard. An anchor with
+    fewer than MIN_READINGS readings of either class takes ``fallback`` with a
+    6 dB NLOS loss.
+    """
+    from scipy.optimize import minimize
+
+    K = rssi_dbm.shape[1]
+    out = {k: np.zeros(K) for k in ("a", "g", "s", "l", "p")}
+    for k in range(K):
+        ok = np.isfinite(rssi_dbm[:, k])
+        r, u, c = rssi_dbm[ok, k], -10.0 * np.log10(np.maximum(distance_m[ok, k], 1e-3) / d0_m), los[ok, k]
+        out["p"][k] = float(np.mean(c)) if ok.any() else 0.5
+        if c.sum() < MIN_READINGS or (~c).sum() < MIN_READINGS:
+            if fallback is None:
+                raise ValueError(f"anchor {k}: {int(c.sum())} LOS and {int((~c).sum())} NLOS readings, need "
+                                 f">= {MIN_READINGS} of each for the LOS/NLOS fit")
+            out["a"][k], out["g"][k], out["s"][k], out["l"][k] = (fallback.a_dbm[k], fallback.gamma[k],
+                                                                   fallback.sigma_db[k], 6.0)
+            continue
+        A = np.column_stack([np.ones_like(u), u])
+        th0, *_ = np.linalg.lstsq(A[c], r[c], rcond=None)
+        s0 = max(float(np.std(r[c] - A[c] @ th0)), 1.0)
+        l0 = max(float(np.mean(A[~c] @ th0 - r[~c])), 1.0)
+
+        def nll(x):
+            a, g, ls, ll = x
+            mu = a + g * u
+            s, lam = math.exp(ls), math.exp(ll)
+            lp = np.where(c, -0.5 * ((r - mu) / s) ** 2 - ls - 0.5 * math.log(2 * math.pi),
+                          log_emg(r, mu, s, lam))
+            return -float(lp.sum())
+
+        res = minimize(nll, [th0[0], th0[1], math.log(s0), math.log(l0)], method="L-BFGS-B",
+                       bounds=[(-120, 0), (0.1, 8.0), (math.log(0.5), math.log(30.0)), (math.log(0.5), math.log(40.0))])
+        a, g, ls, ll = res.x
+        out["a"][k], out["g"][k], out["s"][k], out["l"][k] = a, g, math.exp(ls), math.exp(ll)
+    return LosNlosModel(out["a"], out["g"], out["s"], out["l"], out["p"], float(d0_m))

@@ -1,0 +1,158 @@
+"""`blepos train`: a calibration recording -> the filter engine's parameters and spec (chosen by
+cross-validation) and the GP LOS/NLOS classifier -> one model file."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from blepos.engine.los_training import train_from_readings
+from blepos.engine.model import LosModel
+from blepos.runtime.offline import readings_from_recording
+from blepos.wire.recording import read_recording
+from blepos.wire.schemas import PathLossParams
+from blepos.wire.site import Site, load_site, save_site
+from blepos.runtime.helpfmt import DefaultsHelpFormatter
+
+
+class _Progress:
+    """One status line on stderr, rewritten in place, for the optimiser's evaluations."""
+
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.last = 0.0
+
+    def __call__(self, info: dict) -> None:
+        now = time.monotonic()
+        if now - self.last < 0.2 and self.tty:
+            return
+        self.last = now
+        line = f"  optimising hyperparameters: {info['stage']}, evaluation {info['n_eval']}, log Z = {info['log_Z']:.2f}"
+        if self.tty:
+            self.stream.write("\r" + line.ljust(100))
+        elif info["n_eval"] % 10 == 1:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def done(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+
+
+def site_with_pathloss(site: Site, model: LosModel) -> Site:
+    """The site with the model's fitted path loss: global, and per anchor where fitted."""
+    anchors = tuple(
+        a.model_copy(update={"pathloss": PathLossParams(**model.anchor_pathloss[a.id].to_dict())})
+        if a.id in model.anchor_pathloss else a
+        for a in site.anchors
+    )
+    return site.model_copy(update={"pathloss": PathLossParams(**model.pathloss.to_dict()), "anchors": anchors})
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(
+        prog="blepos train",
+        description="Learn everything the filter engine needs from a calibration recording (path loss, wall "
+                    "loss, radio map, motion noise, temperature) and the GP LOS/NLOS classifier; choose the "
+                    "filter spec by cross-validation on the calibration data alone and print that table; "
+                    "save one model file that the localizer, the classifier, eval and the demo use.",
+        formatter_class=DefaultsHelpFormatter,
+    )
+    p.add_argument("--data", required=True, type=Path, metavar="REC",
+                   help="recording (.jsonl[.gz]) with scans + truth poses (or calib lines: classifier only)")
+    p.add_argument("--site", required=True, type=Path, metavar="FILE", help="site file (anchors, bounds, walls)")
+    p.add_argument("--out", required=True, type=Path, metavar="FILE", help="model file to write (.npz)")
+    p.add_argument("--specs", default=None, metavar="SPEC,...",
+                   help="comma-separated candidate specs for the cross-validation (default: every dB-domain "
+                        "spec the site and the data allow)")
+    p.add_argument("--no-classifier", action="store_true", help="do not train the GP classifier")
+    g = p.add_argument_group("classifier")
+    g.add_argument("--max-train", type=int, default=1000, metavar="N",
+                   help="GPC training points, a subsample (the paper's ~1,000)")
+    g.add_argument("--holdout", type=float, default=0.3, metavar="FRACTION",
+                   help="fraction held out for the ROC, whole spatial blocks")
+    g.add_argument("--threshold", choices=["youden", "target_fpr"], default="youden", help="how p_los is chosen")
+    g.add_argument("--site-out", type=Path, default=None, metavar="FILE",
+                   help="also write the site with the classifier's LOS path loss (global + per anchor)")
+    g.add_argument("--global-pathloss", action="store_true", help="do not fit per-anchor LOS path loss")
+    g.add_argument("--sparse", action="store_true",
+                   help="train the sparse FITC-EP classifier on every training reading (--max-train ignored)")
+    g.add_argument("--inducing", type=int, default=200, metavar="N", help="inducing inputs of the sparse classifier")
+    g.add_argument("--surface-domain", choices=["training", "full"], default="training",
+                   help="sample the decision surface over the training readings only, clamped outside, or "
+                        "over the full 0-30 m box, where the GP extrapolates")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed")
+    args = p.parse_args(argv)
+    from blepos.engine import DEFAULT_SPEC, EngineParams
+    from blepos.engine.learn import choose
+    from blepos.runtime.offline import calib_track
+    from blepos.engine.model import Model
+
+    try:
+        site = load_site(args.site)
+        rec = read_recording(args.data)
+        data = readings_from_recording(args.data, site)
+    except (OSError, ValueError) as exc:
+        print(f"blepos train: {exc}", file=sys.stderr)
+        return 2
+    n_los = int(data.los.sum())
+    can_classify = not args.no_classifier and 0 < n_los < len(data)
+    track = calib_track(rec, site)
+    if track is None:
+        from blepos.engine.learn import params_from_readings
+
+        spec, cv = DEFAULT_SPEC, {}
+        known = np.isfinite(data.distance_m)
+        if known.sum() >= 10:
+            params = params_from_readings(data.anchor_id[known], data.rssi_dbm[known], data.distance_m[known], site,
+                                          log=print)
+            print(f"filter engine: no positions in the recording (no track to cross-validate); path loss fitted "
+                  f"on {int(known.sum())} readings with their distances; spec {spec}")
+        else:
+            params = EngineParams.from_site(site)
+            print(f"filter engine: the recording has no positions; using {spec} with the site's path loss")
+    else:
+        print(f"filter engine: {len(track)} epochs with truth in {int(track.session.max()) + 1} sessions; "
+              "cross-validating the candidate specs (held-out RMSE):")
+        try:
+            spec, params, cv = choose(track, site, specs=args.specs.split(",") if args.specs else None,
+                                      seed=args.seed, classifier=can_classify)
+        except ValueError as exc:
+            print(f"blepos train: {exc}", file=sys.stderr)
+            return 2
+        c = cv["chosen"]
+        if cv.get("classifier"):
+            k = cv["classifier"]
+            print(f"classifier in the filter: best with it {k['best_with']} {k['rmse_with_m']:.3f} m, best without "
+                  f"{k['best_without']} {k['rmse_without_m']:.3f} m: it {'pays' if k['pays'] else 'does not pay'} "
+                  "on this calibration")
+        print(f"chosen: {spec} with temperature {c['temperature']:g} (held-out RMSE {c['rmse_m_mean']:.3f} m over "
+              f"{cv['folds']} folds by {cv['fold_of']}); covariance scale {cv['cov_scale']:g}; motion q "
+              f"{params.motion_q:.4f} m^2/s^3 ({params.info['motion_q_source']})")
+    los = None
+    if args.no_classifier:
+        print("classifier: not trained (--no-classifier)")
+    elif n_los == 0 or n_los == len(data):
+        print(f"classifier: not trained: all {len(data)} readings are {'LOS' if n_los else 'NLOS'} (the site has no "
+              "walls and the calibration no labels); the filters without the classifier do not need it")
+    else:
+        prog = _Progress()
+        los = train_from_readings(data, seed=args.seed, max_train=args.max_train, holdout=args.holdout,
+                                  threshold=args.threshold, progress=prog, per_anchor=not args.global_pathloss,
+                                  sparse=args.sparse, n_inducing=args.inducing,
+                                  surface_domain=args.surface_domain,
+                                  log=lambda s: (prog.done() if prog.tty else None, print(s)))
+        prog.done()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    Model(spec, params, los, cv).save(args.out)
+    print(f"wrote {args.out} (spec {spec}" + (f", classifier {los.version})" if los is not None else ", no classifier)"))
+    if args.site_out and los is not None:
+        args.site_out.parent.mkdir(parents=True, exist_ok=True)
+        save_site(site_with_pathloss(site, los), args.site_out)
+        print(f"wrote {args.site_out} (site with the fitted path loss)")
+    return 0
