@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import logging
 import sys
 from collections.abc import Callable
 from typing import Any
 
 from pydantic import ValidationError
 
-from blepos.runtime.bus import ServiceRuntime, setup_logging
+from blepos.runtime.logs import setup_logging
+from blepos.runtime.service import ServiceRuntime
 from blepos.wire.keys import Keys
 from blepos.runtime.settings import BusSettings, parse_settings
 from blepos.wire.site import Site, SiteError, load_site

@@ -20,7 +20,7 @@ import urllib.request
 
 import zenoh
 
-from blepos.runtime.bus import zenoh_config
+from blepos.runtime.session import zenoh_config
 from blepos.wire.keys import Keys
 from blepos.runtime.settings import BusSettings, host_label
 from blepos.wire.site import SiteError, load_site

@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 
-from blepos.engine import BASES, Engine, EngineParams, FilterSpec, Geometry, parse_spec
+from blepos.engine import BASES, Engine, EngineParams, Geometry, parse_spec
 from blepos.engine.model import Model
 from blepos.engine.tracker import Epoch, Tracker
 from blepos.runtime import offline
@@ -34,10 +34,10 @@ SEED = 3
 def accepted_specs() -> list[str]:
     """Every base and option combination the spec parser accepts."""
     out = []
-    for base, pa, meas, walls, rel, tuned in itertools.product(
-            BASES, [0, 1], ["range", "wall-loss", "radio-map"], [0, 1], [0, 1], [0, 1]):
+    for base, *opts in itertools.product(BASES, ["", "per-anchor"], ["", "wall-loss", "radio-map"], ["", "walls"],
+                                         ["", "relative"], ["", "tuned"]):
         try:
-            out.append(FilterSpec(base, meas, bool(pa), bool(walls), bool(tuned), bool(rel)).name)
+            out.append(parse_spec("+".join([base, *(o for o in opts if o)])).name)
         except ValueError:
             pass
     return out

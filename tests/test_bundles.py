@@ -23,7 +23,8 @@ from zenoh_helpers import (  # noqa: F401 - router is a fixture
 )
 
 from blepos.wire import codec
-from blepos.runtime.bus import BUNDLE_MAX_BYTES, Incoming, Outgoing, plan_puts, sample_items, unbundle
+from blepos.runtime.bundles import BUNDLE_MAX_BYTES, plan_puts, sample_items, unbundle
+from blepos.runtime.messages import Incoming, Outgoing
 from blepos.wire.keys import Keys, bundle_head
 from blepos.wire.schemas import Bundle, DistanceGrid, ErrorReport, LosObservations, Observations
 

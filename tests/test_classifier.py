@@ -7,10 +7,10 @@ import pytest
 
 from blepos.wire import codec
 from blepos.tools.bench.core import synthetic_los_dataset
-from blepos.runtime.bus import Incoming
+from blepos.runtime.messages import Incoming
 from blepos.wire.keys import Keys
 from blepos.engine.model import LosModel, train_los_model
-from blepos.core.pathloss import PathLossModel
+from blepos.core.pathloss import PathLoss
 from blepos.wire.schemas import Bundle, ClassifierModelInfo, ErrorReport, LosObservations, ObsReading, Observations
 from blepos.services.classifier import ClassifierHandler, ClassifierSettings
 from blepos.wire.site import Anchor, Bounds, Site
@@ -20,7 +20,7 @@ from blepos.wire.site import Anchor, Bounds, Site
 def model():
     r = np.random.default_rng(3)
     X, y = synthetic_los_dataset(200, r)
-    return train_los_model(X, y, PathLossModel(), max_train=200, rng=r, gpc_kw={"n_restarts": 0})
+    return train_los_model(X, y, PathLoss(), max_train=200, rng=r, gpc_kw={"n_restarts": 0})
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from blepos.core.pathloss import PathLoss
 from blepos.wire import schemas as S
 from blepos.wire.codec import (
     ENCODING_JSON,
@@ -108,7 +109,7 @@ pose_estimates = st.builds(
     latency_ms=st.none() | st.floats(0.0, 1e5),
 )
 pathloss_params = st.builds(
-    S.PathLossParams,
+    PathLoss,
     a_dbm=rssi,
     gamma=st.floats(0.1, 10.0),
     d0_m=positive,

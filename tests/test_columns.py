@@ -18,7 +18,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from blepos.wire import codec
-from blepos.runtime.bus import Incoming, Outgoing, decode_incoming, plan_puts, sample_items, unbundle
+from blepos.runtime.bundles import plan_puts, sample_items, unbundle
+from blepos.runtime.messages import Incoming, Outgoing, decode_incoming
 from blepos.wire.codec import ColumnRow, DecodeError, decode_columns, encode_columns, encode_plain
 from blepos.tools.demo import bundled
 from blepos.wire.keys import Keys

@@ -10,7 +10,11 @@ References:
 - for dynamics linear in the state, the PCRLB recursion equals the Kalman
   covariance (Riccati) recursion of the model linearised along the true
   trajectory; the test runs its own KF (Joseph form) with F, Q written out and
-  H from complex-step derivatives of the range.
+  H from complex-step derivatives of the range, with or without a prediction
+  before the first scan (the Tracker predicts on every step, the first with
+  dt = 0);
+- the default prior in closed form: a uniform box's variances w^2 / 12, and
+  with the first prediction those plus Q's diagonal.
 """
 
 from __future__ import annotations
@@ -81,14 +85,16 @@ def numeric_range_jacobian(xy, anchors, h_m, step=1e-20):
     return H, ranges(xy).real
 
 
-def kalman_covariances(true_xy, dt, anchors, heard, h_m, J0, var_fn, su, sv):
-    """Independent covariance recursion of the linearised KF (Joseph form)."""
+def kalman_covariances(true_xy, dt, anchors, heard, h_m, J0, var_fn, su, sv, predict_first=False):
+    """Independent covariance recursion of the linearised KF (Joseph form); predict_first: a prediction
+    with dt = 0 before the first scan too."""
     Q = np.diag([su**2, sv**2, su**2, sv**2])
     P = np.linalg.inv(J0)
     out = []
     for k, xy in enumerate(true_xy):
-        if k > 0:
-            F = np.array([[1, dt[k - 1], 0, 0], [0, 1, 0, 0], [0, 0, 1, dt[k - 1]], [0, 0, 0, 1]], float)
+        if k > 0 or predict_first:
+            step = dt[k - 1] if k > 0 else 0.0
+            F = np.array([[1, step, 0, 0], [0, 1, 0, 0], [0, 0, 1, step], [0, 0, 0, 1]], float)
             P = F @ P @ F.T + Q
         H, d = numeric_range_jacobian(xy, anchors, h_m)
         H, d = H[heard[k]], d[heard[k]]
@@ -102,8 +108,9 @@ def kalman_covariances(true_xy, dt, anchors, heard, h_m, J0, var_fn, su, sv):
     return np.array(out)
 
 
+@pytest.mark.parametrize("predict_first", [False, True])
 @pytest.mark.parametrize("likelihood", ["gaussian", "lognormal"])
-def test_recursion_equals_kalman_riccati(rng, likelihood):
+def test_recursion_equals_kalman_riccati(rng, likelihood, predict_first):
     M, K = 40, 5
     dt = rng.uniform(0.5, 1.5, M - 1)
     v = rng.normal(0, 0.5, 2)
@@ -119,8 +126,8 @@ def test_recursion_equals_kalman_riccati(rng, likelihood):
         var_fn = lambda d: 0.4**2 * d**2  # noqa: E731
 
     res = pcrlb(true_xy, dt, anchors, heard=heard, receiver_height_m=1.0, likelihood=likelihood, J0=J0,
-                sigma_u_m=su, sigma_v_mps=sv)
-    P_kf = kalman_covariances(true_xy, dt, anchors, heard, 1.0, J0, var_fn, su, sv)
+                sigma_u_m=su, sigma_v_mps=sv, predict_first=predict_first)
+    P_kf = kalman_covariances(true_xy, dt, anchors, heard, 1.0, J0, var_fn, su, sv, predict_first)
     # information form vs covariance (Joseph) form: agree to round-off relative to each P_k's scale
     scale = np.abs(P_kf).max(axis=(1, 2))[:, None, None]
     assert np.max(np.abs(res.P - P_kf) / scale) < 1e-9
@@ -201,6 +208,25 @@ def test_default_prior_and_result_shapes():
         pcrlb(xy, 1.0, anchors, heard=np.ones((10, 3), bool))
     with pytest.raises(ValueError, match="positive definite"):
         pcrlb(xy[:1], 1.0, anchors, J0=np.zeros((4, 4)))
+
+
+def test_default_prior_at_rest_with_the_first_prediction():
+    """The Tracker's first cloud: uniform over the bounds, velocity exactly 0, then the first scan's
+    prediction (dt = 0) adds Q, so before that scan the covariance is diag(w^2/12 + su^2, sv^2,
+    h^2/12 + su^2, sv^2). A zero velocity spread needs that prediction."""
+    xy = trajectory(10)
+    anchors = circle_anchors(4, 6.0, 2.0, centre=(4.0, 1.5))
+    kw = dict(bounds_xy=((0.0, 12.0), (-2.0, 4.0)), receiver_height_m=1.0, sigma_u_m=0.1, sigma_v_mps=0.05)
+    res = pcrlb(xy, 1.0, anchors, prior_sigma_v_mps=0.0, predict_first=True, **kw)
+    J_z0 = measurement_information(xy[0], anchors, receiver_height_m=1.0)
+    prior_var = np.array([12.0**2 / 12 + 0.01, 0.0025, 6.0**2 / 12 + 0.01, 0.0025])
+    np.testing.assert_allclose(res.J[0] - J_z0, np.diag(1.0 / prior_var), rtol=1e-12, atol=1e-12)
+    # the same prior given as a velocity spread: the information of diag(w^2/12 + su^2, sv0^2 + sv^2, ...)
+    moving = pcrlb(xy, 1.0, anchors, prior_sigma_v_mps=0.2, predict_first=True, **kw)
+    np.testing.assert_allclose(np.diag(moving.J[0] - J_z0)[[1, 3]], 1.0 / (0.04 + 0.0025), rtol=1e-12)
+    assert np.all(res.pos_var_m2 <= moving.pos_var_m2 + 1e-12)  # a velocity known better can only help
+    with pytest.raises(ValueError, match="prior_sigma_v_mps"):
+        pcrlb(xy, 1.0, anchors, prior_sigma_v_mps=0.0, **kw)
 
 
 def test_static_target_bound_decreases_with_scans():

@@ -34,7 +34,7 @@ from tool_helpers import require_tool, start_mosquitto
 from zenoh_helpers import BusRecorder, client_config, free_port, service_output, start_cli, start_process
 from zenoh_helpers import stop_service, wait_for, wait_settled
 
-from blepos.runtime.bus import zenoh_config
+from blepos.runtime.session import zenoh_config
 from blepos.tools.demo import bundled
 from blepos.wire.keys import Keys
 from blepos.wire.schemas import UNCLASSIFIED

@@ -11,8 +11,9 @@ import pytest
 from scipy import integrate, stats
 
 from blepos.core import pf
-from blepos.engine import Engine, EngineParams, FilterSpec, Geometry, parse_spec
-from blepos.engine.fit import PathLossTable, RadioMap, WallLoss
+from blepos.core.pathloss import PathLoss
+from blepos.engine import Engine, EngineParams, Geometry, parse_spec
+from blepos.engine.fit import RadioMap, WallLoss
 from blepos.engine.model import Model
 from blepos.engine.tracker import Epoch, Tracker
 
@@ -27,9 +28,9 @@ def _geometry(walls=np.zeros((0, 4))):
 
 
 def _params(**kw) -> EngineParams:
-    per = PathLossTable(np.array([-55.0, -60.0, -58.0, -62.0]), np.array([2.0, 2.4, 1.8, 2.2]),
-                        np.array([5.0, 6.0, 4.0, 7.0]), 1.78)
-    glob = PathLossTable(np.full(4, -58.0), np.full(4, 2.1), np.full(4, 6.0), 1.78)
+    per = PathLoss(np.array([-55.0, -60.0, -58.0, -62.0]), np.array([2.0, 2.4, 1.8, 2.2]),
+                   np.array([5.0, 6.0, 4.0, 7.0]), 1.78)
+    glob = PathLoss(np.full(4, -58.0), np.full(4, 2.1), np.full(4, 6.0), 1.78)
     return dataclasses.replace(EngineParams(IDS, glob, per, fitted=True), **kw)
 
 
@@ -49,7 +50,10 @@ def test_spec_strings_round_trip_and_name_their_errors():
         parse_spec("PFG+relative")
     with pytest.raises(ValueError, match="base"):
         parse_spec("KF")
-    assert parse_spec("PFL-C+per-anchor+tuned").plain == FilterSpec("PFL", per_anchor=True, tuned=True)
+    assert parse_spec("PFL-C+per-anchor+tuned").plain == parse_spec("PFL+per-anchor+tuned")
+    assert parse_spec("PFL-M+walls+tuned").plain == parse_spec("PFL+walls+tuned")
+    with pytest.raises(ValueError, match="per-anchor fits already"):
+        parse_spec("PFL-N+per-anchor+tuned")
 
 
 def _cloud(rng, n=7):
@@ -103,8 +107,8 @@ def test_wall_loss_and_radio_map_means_at_each_particle(rng):
     """+wall-loss subtracts wall_db per wall crossed between particle and anchor; +radio-map adds the
     map's residual of the particle's cell: checked against the geometry computed here."""
     walls = np.array([[5.0, -1.0, 5.0, 9.0]])  # one wall across the room at x = 5
-    wl = WallLoss(np.array([-55.0, -60.0, -58.0, -62.0]), np.array([2.0, 2.0, 2.0, 2.0]),
-                  np.array([6.0, 4.0, 5.0, 3.0]), np.array([5.0, 5.0, 5.0, 5.0]), np.zeros(4), 1.78)
+    wl = WallLoss(PathLoss(np.array([-55.0, -60.0, -58.0, -62.0]), np.full(4, 2.0), np.full(4, 5.0), 1.78),
+                  np.array([6.0, 4.0, 5.0, 3.0]), np.zeros(4))
     res = np.zeros((11, 9, 4), np.float32)
     res[:, :, 1] = np.arange(11)[:, None]  # anchor b's residual grows with x: 1 dB per metre
     rm = RadioMap(np.array([0.0, 0.0]), 1.0, res, np.full(4, 5.0), 1.0, {})
@@ -121,8 +125,8 @@ def test_wall_loss_and_radio_map_means_at_each_particle(rng):
             for j, k in enumerate(idx[0]):
                 d = math.dist((x, y, HEIGHT), ANCHORS[k])
                 crossed = (x < 5.0) != (ANCHORS[k, 0] < 5.0)
-                mu = wl.a_dbm[k] - 10 * wl.gamma[k] * math.log10(d / 1.78) - wl.wall_db[k] * crossed
-                s = wl.sigma_db[k]
+                mu = wl.los.a_dbm[k] - 10 * wl.los.gamma[k] * math.log10(d / 1.78) - wl.wall_db[k] * crossed
+                s = wl.los.sigma_db[k]
                 if spec.startswith("PFL+radio-map"):
                     mu += res[int(np.clip(round(x), 0, 10)), int(np.clip(round(y), 0, 8)), k]
                     s = rm.sigma_db[k]
@@ -184,7 +188,8 @@ def test_paper_filter_through_the_engine_is_pf_step_itself():
 
 
 def test_model_file_round_trip_without_classifier(tmp_path):
-    wl = WallLoss(*(np.arange(4.0) + c for c in (-60, 2, 1, 5, 3)), 1.78)
+    wl = WallLoss(PathLoss(np.arange(4.0) - 60, np.arange(4.0) + 2, np.arange(4.0) + 5, 1.78), np.arange(4.0) + 1,
+                  np.arange(4.0) + 3)
     rm = RadioMap(np.array([0.5, -0.5]), 0.25, np.random.default_rng(1).normal(size=(5, 6, 4)).astype(np.float32),
                   np.full(4, 4.5), 0.5, {"0.5": [1.0]})
     params = _params(wall_loss=wl, radio_map=rm, temperature=8.0, cov_scale=1.7, motion_q=0.02)
@@ -201,8 +206,8 @@ def test_model_file_round_trip_without_classifier(tmp_path):
 def test_parameters_follow_the_sites_anchor_order():
     """A model learned with anchors in another order (and without one of them) is reordered by id; the
     missing anchor takes the global fit."""
-    per = PathLossTable(np.array([-61.0, -50.0, -52.0]), np.array([2.0, 2.5, 3.0]), np.ones(3), 1.78)
-    glob = PathLossTable(np.full(3, -57.0), np.full(3, 2.2), np.ones(3), 1.78)
+    per = PathLoss(np.array([-61.0, -50.0, -52.0]), np.array([2.0, 2.5, 3.0]), np.ones(3), 1.78)
+    glob = PathLoss(np.full(3, -57.0), np.full(3, 2.2), np.ones(3), 1.78)
     eng = Engine("PFL+per-anchor+tuned", EngineParams(("d", "a", "b"), glob, per, fitted=True), _geometry())
     np.testing.assert_array_equal(eng.params.anchor_pl.a_dbm, [-50.0, -52.0, -57.0, -61.0])
 
@@ -224,9 +229,9 @@ def test_classifier_mixture_weighs_each_reading_by_the_clouds_average_p_los(rng)
     by making it look NLOS: its weight does not depend on the particle."""
     from blepos.engine.fit import LosNlosModel
 
-    ln = LosNlosModel(np.array([-52.0, -55.0, -50.0, -58.0]), np.array([2.0, 1.8, 2.2, 2.0]),
-                      np.array([4.0, 5.0, 4.5, 3.5]), np.array([6.0, 8.0, 5.0, 7.0]),
-                      np.array([0.4, 0.6, 0.3, 0.5]), 1.78)
+    ln = LosNlosModel(PathLoss(np.array([-52.0, -55.0, -50.0, -58.0]), np.array([2.0, 1.8, 2.2, 2.0]),
+                               np.array([4.0, 5.0, 4.5, 3.5]), 1.78),
+                      np.array([6.0, 8.0, 5.0, 7.0]), np.array([0.4, 0.6, 0.3, 0.5]))
     params = _params(los_nlos=ln, temperature=1.0, outlier_share=0.0)
     X = _cloud(rng, 8)
     lw = np.log(rng.dirichlet(np.ones(8)))[None]
@@ -247,9 +252,9 @@ def test_classifier_mixture_weighs_each_reading_by_the_clouds_average_p_los(rng)
         want = np.zeros(8)
         for i in range(8):
             for j, k in enumerate(idx[0]):
-                mu = ln.a_dbm[k] - 10 * ln.gamma[k] * math.log10(d[i, j] / 1.78)
-                f_los = stats.norm.pdf(r[0, j], mu, ln.sigma_db[k])
-                f_nlos, _ = integrate.quad(lambda L: stats.norm.pdf(r[0, j] + L, mu, ln.sigma_db[k])
+                mu = ln.los.a_dbm[k] - 10 * ln.los.gamma[k] * math.log10(d[i, j] / 1.78)
+                f_los = stats.norm.pdf(r[0, j], mu, ln.los.sigma_db[k])
+                f_nlos, _ = integrate.quad(lambda L: stats.norm.pdf(r[0, j] + L, mu, ln.los.sigma_db[k])
                                            * stats.expon.pdf(L, scale=ln.nlos_db[k]), 0, 200, limit=200)
                 want[i] += math.log(wk[j] * f_los + (1 - wk[j]) * f_nlos)
         np.testing.assert_allclose(got, want, rtol=1e-6)

@@ -34,7 +34,7 @@ from zenoh_helpers import (
     wait_settled,
 )
 
-from blepos.runtime.bus import Incoming
+from blepos.runtime.messages import Incoming
 from blepos.tools.datasets import cli as datasets_cli
 from blepos.tools.datasets.espresense import EspresenseConfigError, load_config, site_from_config, snake_id
 from blepos.wire.keys import Keys
@@ -72,9 +72,9 @@ def test_message_to_scan():
     assert [(x.id, x.rssi_dbm) for x in scan.readings] == [("watch:darrell", -68.0)]
     # referred to the node's calibration: 1 dB above what the node expects at 1 m, so 1 dB above the
     # site model's 1 m value; Table I at 1 m: -64.53 + 17.2 log10(1.78) = -60.2227 dBm (by hand)
-    from blepos.wire.schemas import PathLossParams
+    from blepos.core.pathloss import PathLoss
 
-    ref = espresense.reference_at_1m(PathLossParams())
+    ref = espresense.reference_at_1m(PathLoss())
     assert ref == pytest.approx(-60.2227, abs=1e-4)
     scan = espresense.to_scan(r, t_s=1700000000.5, seq=3, ref_1m_dbm=ref)
     assert scan.readings[0].rssi_dbm == pytest.approx(-59.2227, abs=1e-4)
@@ -83,9 +83,9 @@ def test_message_to_scan():
     assert bare.rssi_1m_dbm is None and espresense.to_scan(bare, 0.0, 0, ref_1m_dbm=ref).readings[0].rssi_dbm == -68
     # the node's distance as the measurement: Table I's mean RSSI at 0.85 m,
     # -64.53 - 17.2 log10(0.85 / 1.78) = -59.0088 dBm (by hand); no (or a broken) distance: as sent
-    scan = espresense.to_scan(r, 0.0, 0, pathloss=PathLossParams())
+    scan = espresense.to_scan(r, 0.0, 0, pathloss=PathLoss())
     assert scan.readings[0].rssi_dbm == pytest.approx(-59.0088, abs=1e-4)
-    assert bare.distance_m is None and espresense.to_scan(bare, 0.0, 0, pathloss=PathLossParams()).readings[0].rssi_dbm == -68
+    assert bare.distance_m is None and espresense.to_scan(bare, 0.0, 0, pathloss=PathLoss()).readings[0].rssi_dbm == -68
 
 
 @pytest.mark.parametrize("topic, payload, reason", [

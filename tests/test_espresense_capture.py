@@ -12,7 +12,7 @@ from datetime import datetime, timedelta, timezone
 import numpy as np
 import pytest
 
-from blepos.runtime.bus import Incoming
+from blepos.runtime.messages import Incoming
 from blepos.tools.datasets import cli as datasets_cli
 from blepos.tools.datasets.espresense import load_config, site_from_config
 from blepos.tools.datasets.espresense_capture import parse_tst

@@ -19,6 +19,7 @@ import pytest
 
 from blepos.core import geometry
 from blepos.core import pf
+from blepos.engine import parse_spec
 from blepos.tools.experiments import kolakowski as exk
 from blepos.core.walls import WallConstraint, WallCountMap, WallIndex, apply_walls, crossing_any, inside_outline
 from data_helpers import KOLAKOWSKI_DIR, needs_kolakowski
@@ -162,10 +163,10 @@ def test_wall_loss_fit_recovers_noise_free_parameters(seed):
     rssi = a - 10 * g * np.log10(d / 1.78) - w * n
     rssi[rng.random((M, K)) < 0.2] = np.nan
     fit = exk.fit_wall_loss(rssi, d, n)
-    np.testing.assert_allclose(fit.a_dbm, a, atol=1e-9)
-    np.testing.assert_allclose(fit.gamma, g, atol=1e-9)
+    np.testing.assert_allclose(fit.los.a_dbm, a, atol=1e-9)
+    np.testing.assert_allclose(fit.los.gamma, g, atol=1e-9)
     np.testing.assert_allclose(fit.wall_db, w, atol=1e-9)
-    np.testing.assert_allclose(fit.sigma_db, 0.0, atol=1e-9)
+    np.testing.assert_allclose(fit.los.sigma_db, 0.0, atol=1e-9)
     np.testing.assert_allclose(fit.mean_dbm(d, n)[np.isfinite(rssi)], rssi[np.isfinite(rssi)], atol=1e-9)
     # an amplifying "wall" is clipped to 0 dB
     fit = exk.fit_wall_loss(a - 10 * g * np.log10(d / 1.78) + 1.0 * n, d, n)
@@ -177,9 +178,9 @@ def test_motion_noise_q_of_a_simulated_white_acceleration_track(seed):
     rng = np.random.default_rng(seed)
     q, dt, M = 0.05, 1 / 3, 30000
     from blepos.engine import Engine, EngineParams, Geometry
-    from blepos.engine.fit import PathLossTable
+    from blepos.core.pathloss import PathLoss
 
-    row = PathLossTable(np.full(1, -60.0), np.full(1, 2.0), np.full(1, 4.0))
+    row = PathLoss(np.full(1, -60.0), np.full(1, 2.0), np.full(1, 4.0))
     eng = Engine("PFL+tuned", EngineParams(("a",), row, row, motion_q=q), Geometry(
         ("a",), np.zeros((1, 3)), (-1e9, 1e9, -1e9, 1e9), np.zeros((0, 4)), 1.0))
     predict = eng.predict_fn
@@ -195,17 +196,17 @@ def test_motion_noise_q_of_a_simulated_white_acceleration_track(seed):
     assert exk.motion_noise_q(still) == pytest.approx(0.0, abs=1e-20)
 
 
-def test_variant_names_round_trip():
-    for v in exk.VARIANTS:
-        assert exk.parse_variant(v.name) == v
-    assert exk.parse_variant("pfl+wall-loss+walls+tuned").name == "PFL+wall-loss+walls+tuned"
+def test_spec_names_round_trip():
+    for v in exk.SPECS:
+        assert parse_spec(v.name) == v
+    assert parse_spec("pfl+wall-loss+walls+tuned").name == "PFL+wall-loss+walls+tuned"
     with pytest.raises(ValueError, match="unknown option"):
-        exk.parse_variant("PFG+magic")
+        parse_spec("PFG+magic")
     with pytest.raises(ValueError):
-        exk.parse_variant("PFG+wall-loss")
+        parse_spec("PFG+wall-loss")
     with pytest.raises(ValueError, match="per-anchor fits already"):
-        exk.parse_variant("PFL-M+per-anchor")
-    names = [v.name for v in exk.VARIANTS]
+        parse_spec("PFL-M+per-anchor")
+    names = [v.name for v in exk.SPECS]
     for required in ("PFG", "PFG-C", "PFL", "PFL-C", "PFG+per-anchor", "PFG-C+walls"):
         assert required in names
 
@@ -239,35 +240,35 @@ def test_cli_without_data_is_a_clear_error(tmp_path, capsys, monkeypatch):
 
 
 @needs_data
-def test_short_real_track_best_variant_beats_multilateration(tmp_path, seed):
+def test_short_real_track_best_spec_beats_multilateration(tmp_path, seed):
     """First 360 rows (120 s) of the robot track, 2 runs, the stored temperature: the best site-aware filter
     beats weighted least-squares multilateration (global and per-anchor path loss) run on the same rows."""
-    variants = "PFL+wall-loss+walls+tuned,PFL+radio-map+walls+tuned"
+    specs = "PFL+wall-loss+walls+tuned,PFL+radio-map+walls+tuned"
     argv = ["--data", str(DATA_DIR), "--out", str(tmp_path), "--seeds", "2", "--epochs", "360", "--no-tune",
-            "--particles", "500", "--variants", variants, "--no-plots", "--no-effort", "--seed", str(seed)]
+            "--particles", "500", "--specs", specs, "--no-plots", "--no-effort", "--seed", str(seed)]
     assert exk.main(argv) == 0
     res = json.loads((tmp_path / "results.json").read_text())
     m = res["methods"]
-    for key in ("multilateration", "multilateration+per-anchor", "nearest-anchor", *variants.split(",")):
+    for key in ("multilateration", "multilateration+per-anchor", "nearest-anchor", *specs.split(",")):
         assert set(m[key]) >= {"rmse_m_mean", "rmse_m_se", "median_m", "p90_m"}
         assert m[key]["n_epochs"] == 360
         # issue 20's marks: every method says whether it uses the classifier and a map at run time
         assert m[key]["uses_classifier"] is False and m[key]["uses_map"] is key.startswith("PFL+")
     assert set(res["walk"]) >= set(m) and all(w["path_rmse_m_mean"] > 0 for w in res["walk"].values())
-    best = min(m[v]["rmse_m_mean"] for v in variants.split(","))
+    best = min(m[v]["rmse_m_mean"] for v in specs.split(","))
     ml = min(m["multilateration"]["rmse_m_mean"], m["multilateration+per-anchor"]["rmse_m_mean"])
     assert best < ml, (best, ml)
-    assert res["target"]["best_rmse_m"] == best
+    assert res["target"]["best_rmse_m"] == best and m[res["target"]["best_spec"]]["rmse_m_mean"] == best
     assert "CC BY 4.0" in res["dataset"]["attribution"]
     table = (tmp_path / "table.md").read_text()
     assert "| multilateration |" in table and "zenodo.5457591" in table
 
 
 @needs_data
-def test_classifier_on_the_flat_and_the_classifier_variants_run(seed):
+def test_classifier_on_the_flat_and_the_classifier_specs_run(seed):
     """The GPC (300 training points here, 1,000 in the experiment) separates the geometric labels of
     spatially held-out calibration readings (the full experiment measures AUC 0.896); the classifier
-    variants and the eq. 4 diagnostics run on a short piece of the robot track."""
+    specs and the eq. 4 diagnostics run on a short piece of the robot track."""
     flat = exk.load_flat(DATA_DIR)
     models = exk.fit_models(flat)
     models.los_model, info = exk.train_classifier(flat, models, seed=seed, max_train=300)
@@ -276,7 +277,7 @@ def test_classifier_on_the_flat_and_the_classifier_variants_run(seed):
     assert len(info["roc_fpr"]) <= 201 and info["roc_fpr"][0] == 0.0 and info["roc_tpr"][-1] == 1.0
     track = flat.robot.rows(slice(0, 60))
     for name in ("PFG-C", "PFL-C+walls", "PFL-M+walls+tuned"):
-        est = exk.run_filter(exk.parse_variant(name), models, track, 2, seed, n_particles=200)
+        est = exk.run_filter(parse_spec(name), models, track, 2, seed, n_particles=200)
         assert est.shape == (2, 60, 2) and np.all(np.isfinite(est))
     diag = exk.classifier_diagnostics(models, track, n_random=200)
     assert diag["PFG-C"]["p_rand"] == 0.1 and 0.0 <= diag["PFG-C"]["share_rejected_at_truth"] <= 1.0
@@ -287,7 +288,7 @@ def test_classifier_on_the_flat_and_the_classifier_variants_run(seed):
 def test_report_figures(tmp_path):
     pytest.importorskip("matplotlib")
     argv = ["--data", str(DATA_DIR), "--out", str(tmp_path), "--seeds", "1", "--epochs", "30", "--no-tune",
-            "--particles", "100", "--variants", "PFL,PFL+wall-loss+walls+tuned", "--no-effort"]
+            "--particles", "100", "--specs", "PFL,PFL+wall-loss+walls+tuned", "--no-effort"]
     assert exk.main(argv) == 0
     for name in ("cdf.png", "trajectory.png"):
         data = (tmp_path / name).read_bytes()

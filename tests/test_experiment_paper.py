@@ -1,7 +1,8 @@
 """`blepos experiment paper`: its pieces against hand-made data, and a small experiment end to end.
 
-The small experiment (3 runs on the first 20 m of the office route, 120 GPC
-points, two worker processes) checks the paper's result shape: the
+The filters are the localizer's (a test compares the engines). The small
+experiment (3 runs on the first 20 m of the office route, 120 GPC points,
+two worker processes) checks the paper's result shape: the
 classifier helps both likelihoods (Table II: PFG 8.08 -> PFG-C 1.99 m,
 PFL 4.11 -> PFL-C 3.06 m). It must hold for any seed.
 """
@@ -81,6 +82,43 @@ def test_scan_matrix_places_each_reading():
     assert rssi[0, 1] == -70.0 and rssi[1, 0] == -81.0 and rssi[1, 2] == -66.0
 
 
+def test_run_curves_are_the_surface_slices_of_each_epochs_readings(rng):
+    """Reference: DecisionSurface.slice_at on the epoch's own readings (what the classifier service
+    computes per scan), against the rows picked from the run's one slice per distinct RSSI."""
+    from blepos.core.surface import DecisionSurface, Grid
+
+    P = rng.uniform(0.0, 1.0, (41, 21))
+    surface = DecisionSurface(P, Grid(-100.0, -40.0, 41), Grid(0.0, 10.0, 21))
+    rssi = rng.integers(-98, -45, (30, 7)).astype(float)
+    rssi[rng.random(rssi.shape) < 0.3] = np.nan
+    curves_fn = paper.run_curves(surface, rssi)
+    for m in range(len(rssi)):
+        ok = np.flatnonzero(np.isfinite(rssi[m]))
+        curves, grid = curves_fn(m, ok)
+        assert grid == surface.distance_grid
+        np.testing.assert_array_equal(curves, surface.slice_at(rssi[m, ok]))
+
+
+@pytest.mark.parametrize("spec", paper.SPECS)
+def test_the_experiments_filter_is_the_one_the_localizer_builds(spec):
+    """The Tracker of the experiment and the localizer service's (LocalizerHandler with the same site,
+    spec, p_los and precision): the same engine, so the experiment measures what the live localizer runs."""
+    from blepos.runtime.localizer import LocalizerHandler, LocalizerSettings
+    from blepos.tools.sim import office_site
+    from blepos.wire.keys import Keys
+
+    site = office_site(n_beacons=20)
+    ours = paper.paper_tracker(spec, site, site.pathloss, 0.3, np.random.default_rng(0)).engine
+    settings = LocalizerSettings(spec=spec, p_los=0.3, likelihood_dtype="float64")
+    live = LocalizerHandler(site, Keys(site.site_id), settings, rng=np.random.default_rng(0)).tracker.engine
+    assert (ours.spec, ours.cfg, ours.bounds_sigma_m, ours.geometry.bounds_xy) == \
+        (live.spec, live.cfg, live.bounds_sigma_m, live.geometry.bounds_xy)
+    assert ours.bounds_sigma_m is not None and ours.cfg.p_los == 0.3  # the soft floor constraint is on
+    np.testing.assert_array_equal(ours.geometry.anchors_xyz, live.geometry.anchors_xyz)
+    for field in ("a_dbm", "gamma", "sigma_db", "d0_m"):
+        np.testing.assert_array_equal(getattr(ours.params.global_pl, field), getattr(live.params.global_pl, field))
+
+
 def test_progress_prints_every_tenth_and_the_end():
     buf = io.StringIO()  # not a terminal: the first run, then one line per 10 %
     p = paper.RunProgress(40, stream=buf)
@@ -106,16 +144,16 @@ def test_small_experiment_classifier_helps_both_likelihoods(small_report):
     rc, out = small_report
     assert rc == 0
     res = json.loads((out / "results.json").read_text())
-    v = res["variants"]
-    assert set(v) == set(paper.VARIANTS)
-    for name in paper.VARIANTS:
+    v = res["specs"]
+    assert set(v) == set(paper.SPECS)
+    for name in paper.SPECS:
         assert all(k in v[name] and v[name][k] is not None for k in KEYS), name
         assert len(res["per_run"]["rmse_m"][name]) == 3
     assert v["PFG-C"]["rmse_m_mean"] < v["PFG"]["rmse_m_mean"]
     assert v["PFL-C"]["rmse_m_mean"] < v["PFL"]["rmse_m_mean"]
     # the same bound for the two filters of one likelihood; no filter beats the bound on average
     assert v["PFG"]["sqrt_crlb_m"] == v["PFG-C"]["sqrt_crlb_m"]
-    for name in paper.VARIANTS:
+    for name in paper.SPECS:
         assert v[name]["rmse_m_mean"] > v[name]["sqrt_crlb_m"] > 0
         assert 0 < v[name]["eta_pct_mean"] < 100
     for key in ("round1_nlos_round2_los", "all_rounds"):
@@ -135,11 +173,11 @@ def test_small_experiment_classifier_helps_both_likelihoods(small_report):
 def test_small_experiment_writes_the_report(small_report):
     rc, out = small_report
     table = (out / "table.md").read_text()
-    for name in paper.VARIANTS:
+    for name in paper.SPECS:
         assert f"| {name} |" in table
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [r["variant"] for r in rows] == list(paper.VARIANTS)
+    assert [r["spec"] for r in rows] == list(paper.SPECS)
     assert "Scenario: **harsh**" in table and "Simulated calibration against the real flat" in table
     res = json.loads((out / "results.json").read_text())
     assert sorted(res["figures"]) == sorted(paper.FIGURES.values())

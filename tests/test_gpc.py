@@ -31,15 +31,15 @@ from numpy.polynomial.hermite_e import hermegauss
 from scipy.special import ndtr
 from scipy.stats import norm
 
-from blepos.core.gpc import (
-    GPClassifier,
-    _log_Z_gradient,
-    _log_Z_gradient_low_rank,
+from blepos.core.ep import (
     ep_posterior,
     ep_posterior_low_rank,
+    log_Z_gradient,
+    log_Z_gradient_low_rank,
     low_rank_kernel,
     se_ard_kernel,
 )
+from blepos.core.gpc import GPClassifier
 
 
 def _quadrature(X, y, m, ell, sf, Xs, deg):
@@ -247,8 +247,8 @@ def test_low_rank_ep_matches_dense_ep(rng, ell, sf, m):
     np.testing.assert_allclose(lr.var, d.var, atol=1e-5)
     np.testing.assert_allclose(lr.b, d.b, atol=1e-5)
     diff2 = [(X[:, j, None] - X[None, :, j]) ** 2 for j in range(2)]
-    g_dense = _log_Z_gradient(K, d, diff2, ell, 1e-8 * sf**2)
-    g_lr = _log_Z_gradient_low_rank(X, lk, lr, ell)
+    g_dense = log_Z_gradient(K, d, diff2, ell, 1e-8 * sf**2)
+    g_lr = log_Z_gradient_low_rank(X, lk, lr, ell)
     np.testing.assert_allclose(g_lr, g_dense, rtol=1e-3, atol=1e-4)
 
 

@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 
 from blepos.wire import codec
-from blepos.runtime.bus import Incoming
+from blepos.runtime.messages import Incoming
 from blepos.runtime.health import BeaconHealthTracker, HealthConfig
 from blepos.wire.keys import Keys
 from blepos.engine.model import train_los_model
-from blepos.core.pathloss import PathLossModel
+from blepos.core.pathloss import PathLoss
 from blepos.runtime.offline import annotate_offline
 from blepos.wire.schemas import BeaconHealth, Observations
 from blepos.runtime.ingest import IngestHandler, IngestSettings
@@ -121,7 +121,7 @@ def health(request):
     idx = np.random.default_rng(0).choice(len(y), 400, replace=False)
     # the surface over the training readings (the default): sampled out to 30 m, the GP's extrapolation
     # accepted far, weak readings and the filter got lost (5-21 m median error on these runs)
-    model = train_los_model(X[idx], y[idx], PathLossModel(), max_train=400, rng=np.random.default_rng(1),
+    model = train_los_model(X[idx], y[idx], PathLoss(), max_train=400, rng=np.random.default_rng(1),
                             gpc_kw={"n_restarts": 0})
     ing = IngestHandler(site, keys, IngestSettings(max_future_s=None))
     outs = []

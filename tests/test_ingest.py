@@ -17,9 +17,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
 
 from blepos.wire import codec
-from blepos.runtime.bus import Incoming, Outgoing
+from blepos.runtime.messages import Incoming, Outgoing
 from blepos.wire.keys import Keys
-from blepos.wire.schemas import ErrorReport, Observations, PathLossParams, ScanReading, ScanReport
+from blepos.core.pathloss import PathLoss
+from blepos.wire.schemas import ErrorReport, Observations, ScanReading, ScanReport
 from blepos.services.ingest import GATEWAY_WINDOW_S, IngestHandler, IngestSettings
 from blepos.wire.site import Anchor, Bounds, Site
 
@@ -31,7 +32,7 @@ BOUNDS = Bounds(xmin_m=0, xmax_m=10, ymin_m=0, ymax_m=10)
 def receiver_site(**kw) -> Site:
     anchors = (
         Anchor(id="b1", x_m=0, y_m=0, z_m=2),
-        Anchor(id="b2", x_m=10, y_m=0, z_m=2, pathloss=PathLossParams(a_dbm=-59.0, gamma=2.0, d0_m=1.0)),
+        Anchor(id="b2", x_m=10, y_m=0, z_m=2, pathloss=PathLoss(a_dbm=-59.0, gamma=2.0, d0_m=1.0)),
         Anchor(id="b3", x_m=0, y_m=10, z_m=2),
     )
     return Site(site_id="lab", mode="receiver", anchors=anchors, bounds=BOUNDS, **kw)
@@ -46,7 +47,7 @@ def make(site: Site, **settings) -> IngestHandler:
     return IngestHandler(site, Keys(site.site_id), IngestSettings(**settings))
 
 
-def ref_range(p: PathLossParams, rssi: float) -> float:
+def ref_range(p: PathLoss, rssi: float) -> float:
     return min(max(p.d0_m * 10 ** ((p.a_dbm - rssi) / (10 * p.gamma)), 0.05), 1000.0)
 
 
@@ -135,7 +136,7 @@ def test_each_scan_is_one_obs_of_medians_counts_and_ranges(rs):
 
 
 def test_range_clipped_at_1000_m():
-    site = receiver_site(pathloss=PathLossParams(a_dbm=-40.0, gamma=0.5, d0_m=1.0))
+    site = receiver_site(pathloss=PathLoss(a_dbm=-40.0, gamma=0.5, d0_m=1.0))
     h = make(site)
     (o,), _ = run(h, [scan_msg(h, "p", 0, 5.0, [("b1", -127)])])
     assert o.readings[0].range_m == 1000.0
@@ -590,15 +591,13 @@ def test_never_raises_on_mutated_scans(rng):
 
 @given(st.lists(st.floats(-127.0, 20.0), min_size=1, max_size=12), st.floats(0.3, 6.0), st.floats(-90.0, -30.0))
 def test_ranges_equal_the_path_loss_inverse(rssi, gamma, a_dbm):
-    # the handler's plain-float ranges against PathLossModel.range_m (numpy), clipped to [0.05, 1000] m
+    # the handler's plain-float ranges against PathLoss.range_m (numpy), clipped to [0.05, 1000] m
     import numpy as np
 
-    from blepos.core.pathloss import PathLossModel
-
-    site = receiver_site(pathloss=PathLossParams(a_dbm=a_dbm, gamma=gamma, d0_m=1.78, sigma_db=3.0))
+    site = receiver_site(pathloss=PathLoss(a_dbm=a_dbm, gamma=gamma, d0_m=1.78, sigma_db=3.0))
     h = make(site)
     anchors = ["b1"] * len(rssi)
-    want = np.clip(PathLossModel(a_dbm=a_dbm, gamma=gamma, d0_m=1.78, sigma_db=3.0).range_m(rssi), 0.05, 1000.0)
+    want = PathLoss(a_dbm=a_dbm, gamma=gamma, d0_m=1.78, sigma_db=3.0).range_m(rssi, clipped=True)
     assert h._ranges(anchors, rssi) == pytest.approx(want.tolist(), rel=1e-12)
     # again, now from the handler's (anchor, rssi) cache: the same values
     assert h._ranges(anchors, rssi) == pytest.approx(want.tolist(), rel=1e-12)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from blepos.wire import codec
-from blepos.runtime.bus import Incoming
+from blepos.runtime.messages import Incoming
 from blepos.wire.keys import Keys
 from blepos.core.pf import make_config
 from blepos.wire.schemas import UNCLASSIFIED, Bundle, DistanceGrid, ErrorReport, LosObservations, ObsReading, Observations, \
@@ -330,13 +330,13 @@ def test_bad_input_is_an_error_report(site, seed, key, payload, reason):
 # --------------------------------------------------------------------------- tracker
 
 
-def _static_run(site, variant: str, seed: int, n_epochs: int = 100, dt_s: float = 0.1) -> list:
+def _static_run(site, spec: str, seed: int, n_epochs: int = 100, dt_s: float = 0.1) -> list:
     """Tracker results for a static target at TRUE_XY with exact ranges, one epoch per dt_s."""
-    cfg = make_config(variant, n_particles=300, receiver_height_m=site.receiver_height_m)
+    cfg = make_config(spec, n_particles=300, receiver_height_m=site.receiver_height_m)
     b = site.bounds
     tr = Tracker(cfg, site.anchor_positions(), (b.xmin_m, b.xmax_m, b.ymin_m, b.ymax_m), np.random.default_rng(seed))
     idx, z = np.arange(len(site.anchors)), _ranges(site)
-    # all-LOS curves for the classified variant
+    # all-LOS curves for the classified spec
     curves = np.ones((len(idx), GRID.n)) if cfg.use_classifier else None
     grid = Grid(GRID.start_m, GRID.stop_m, GRID.n) if cfg.use_classifier else None
     out = []
@@ -347,14 +347,14 @@ def _static_run(site, variant: str, seed: int, n_epochs: int = 100, dt_s: float 
     return out
 
 
-@pytest.mark.parametrize("variant", ["PFG", "PFL"])
-def test_tracker_static_target_with_exact_ranges_converges(site, seed, variant):
+@pytest.mark.parametrize("spec", ["PFG", "PFL"])
+def test_tracker_static_target_with_exact_ranges_converges(site, seed, spec):
     """Reference: the true position. Exact ranges put the likelihood's peak there, so from the
     uniform prior the posterior mean must settle near it. Epochs 0.1 s apart: with the CV
     model's per-step velocity noise (Table I) and sparser epochs, phantom velocity makes the
     estimate wander by a similar amount. Measured over 400 seeds (N = 300): the 20-epoch
     average stays within 0.42 m and single estimates within 0.46 m of the truth."""
-    results = _static_run(site, variant, seed)
+    results = _static_run(site, spec, seed)
     est = np.array([(r.mean[0], r.mean[2]) for r in results])
     err = np.hypot(est[:, 0] - TRUE_XY[0], est[:, 1] - TRUE_XY[1])
     assert np.hypot(*(est[-20:].mean(axis=0) - TRUE_XY)) < 0.5, np.round(err[-20:], 3)
@@ -393,7 +393,7 @@ def test_rendezvous_owner_is_stable_balanced_and_moves_only_the_lost_targets():
 
 
 def test_membership_changes_hand_targets_over(site):
-    from blepos.runtime.bus import LIVELINESS_DELETE, LIVELINESS_PUT
+    from blepos.runtime.messages import LIVELINESS_DELETE, LIVELINESS_PUT
     from blepos.runtime.localizer import rendezvous_owner
 
     h = _handler(site, 0, instance_id="me", fallback_timeout_s=0.01)
@@ -438,7 +438,7 @@ def test_recent_times_remembers_the_last_epochs_in_any_order():
 def test_obs_are_subscribed_only_while_the_fallback_may_need_them(site, seed):
     # obs/** is wanted while no classifier is alive, while los stop for obs_watch_s, and for obs_hold_s
     # after either or after an unclassified epoch; never while los flow from a live classifier
-    from blepos.runtime.bus import LIVELINESS_DELETE, LIVELINESS_PUT
+    from blepos.runtime.messages import LIVELINESS_DELETE, LIVELINESS_PUT
 
     h = _handler(site, seed, obs_watch_s=1.0, obs_hold_s=5.0)
     obs_key = frozenset({KEYS.obs_all()})

@@ -13,11 +13,11 @@ import pytest
 from zenoh_helpers import messages, router  # noqa: F401 - router is a pytest fixture
 
 from blepos.wire import codec
-from blepos.runtime.bus import Incoming
+from blepos.runtime.messages import Incoming
 from blepos.wire.keys import Keys
 from blepos.engine.model import LosModel, train_los_model
 from blepos.runtime.retrain import CalibBuffer, RetrainConfig, accept, holdout_mask, retrain
-from blepos.core.pathloss import PathLossModel
+from blepos.core.pathloss import PathLoss
 from blepos.wire.schemas import CalibBatch, CalibReading, ClassifierModelInfo, LosObservations, ObsReading, Observations
 from blepos.runtime.classifier import ClassifierHandler, ClassifierSettings
 from blepos.tools.sim.calibration import calibration_rounds
@@ -48,7 +48,7 @@ def model(readings):
     X = np.array([[r.rssi_dbm, r.distance_m] for r in readings])
     y = np.array([1.0 if r.los else -1.0 for r in readings])
     idx = np.random.default_rng(0).choice(len(y), 200, replace=False)
-    return train_los_model(X[idx], y[idx], PathLossModel(), max_train=200, rng=np.random.default_rng(1),
+    return train_los_model(X[idx], y[idx], PathLoss(), max_train=200, rng=np.random.default_rng(1),
                            gpc_kw={"n_restarts": 0})
 
 

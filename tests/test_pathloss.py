@@ -13,17 +13,17 @@ from hypothesis import strategies as st
 
 from blepos.core.pathloss import (
     PathLossFit,
-    PathLossModel,
+    PathLoss,
     fit_pathloss,
     fit_per_anchor,
 )
 
-TRUE = PathLossModel(a_dbm=-64.53, gamma=1.72, d0_m=1.78, sigma_db=4.0)
+TRUE = PathLoss(a_dbm=-64.53, gamma=1.72, d0_m=1.78, sigma_db=4.0)
 
 
 def simulate(rng, n, model=TRUE, d_lo=0.5, d_hi=20.0):
     distance_m = np.exp(rng.uniform(np.log(d_lo), np.log(d_hi), n))
-    rssi_dbm = model.rssi_dbm(distance_m) + rng.normal(0.0, model.sigma_db, n)
+    rssi_dbm = model.mean_dbm(distance_m) + rng.normal(0.0, model.sigma_db, n)
     return rssi_dbm, distance_m
 
 
@@ -31,19 +31,19 @@ def simulate(rng, n, model=TRUE, d_lo=0.5, d_hi=20.0):
 
 
 def test_defaults_are_table_one():
-    m = PathLossModel()
+    m = PathLoss()
     assert (m.a_dbm, m.gamma, m.d0_m) == (-64.53, 1.72, 1.78)
     assert m.sigma_db > 0
 
 
 def test_physical_sign_rssi_falls_with_distance():
-    m = PathLossModel()
+    m = PathLoss()
     d = np.array([0.5, 1.78, 5.0, 20.0])
-    r = m.rssi_dbm(d)
+    r = m.mean_dbm(d)
     assert np.all(np.diff(r) < 0)
     assert r[1] == pytest.approx(m.a_dbm)
     # 10 gamma dB per decade
-    assert m.rssi_dbm(17.8) == pytest.approx(m.a_dbm - 10 * m.gamma)
+    assert m.mean_dbm(17.8) == pytest.approx(m.a_dbm - 10 * m.gamma)
 
 
 @settings(max_examples=60, deadline=None)
@@ -54,48 +54,48 @@ def test_physical_sign_rssi_falls_with_distance():
     d=st.lists(st.floats(0.05, 100.0), min_size=1, max_size=20),
 )
 def test_range_inverts_rssi(a, gamma, d0, d):
-    m = PathLossModel(a_dbm=a, gamma=gamma, d0_m=d0)
+    m = PathLoss(a_dbm=a, gamma=gamma, d0_m=d0)
     d = np.array(d)
-    np.testing.assert_allclose(m.range_m(m.rssi_dbm(d)), d, rtol=1e-12)
-    r = m.rssi_dbm(d)
-    np.testing.assert_allclose(m.rssi_dbm(m.range_m(r)), r, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(m.range_m(m.mean_dbm(d)), d, rtol=1e-12)
+    r = m.mean_dbm(d)
+    np.testing.assert_allclose(m.mean_dbm(m.range_m(r)), r, rtol=0, atol=1e-10)
 
 
 def test_vectorised_shapes():
-    m = PathLossModel()
+    m = PathLoss()
     d = np.full((3, 5), 2.0)
-    assert m.rssi_dbm(d).shape == (3, 5)
+    assert m.mean_dbm(d).shape == (3, 5)
     assert m.range_m(np.full((4, 2), -70.0)).shape == (4, 2)
-    assert np.ndim(m.rssi_dbm(3.0)) == 0
+    assert np.ndim(m.mean_dbm(3.0)) == 0
 
 
 def test_dict_round_trip_uses_schema_names():
-    m = PathLossModel(a_dbm=-60.0, gamma=2.1, d0_m=1.0, sigma_db=3.5)
+    m = PathLoss(a_dbm=-60.0, gamma=2.1, d0_m=1.0, sigma_db=3.5)
     d = m.to_dict()
     assert set(d) == {"a_dbm", "gamma", "d0_m", "sigma_db"}
     assert all(type(v) is float for v in d.values())
-    assert PathLossModel.from_dict(d) == m
+    assert PathLoss.from_dict(d) == m
     with pytest.raises(ValueError, match="unknown"):
-        PathLossModel.from_dict({**d, "A": 1.0})
+        PathLoss.from_dict({**d, "A": 1.0})
 
 
 def test_model_validation():
     with pytest.raises(ValueError):
-        PathLossModel(d0_m=0.0)
+        PathLoss(d0_m=0.0)
     with pytest.raises(ValueError):
-        PathLossModel(sigma_db=-1.0)
+        PathLoss(sigma_db=-1.0)
     with pytest.raises(ValueError):
-        PathLossModel(a_dbm=float("nan"))
+        PathLoss(a_dbm=float("nan"))
 
 
 # --- d0 is not identifiable ----------------------------------------------------------
 
 
 def test_with_d0_is_the_same_curve():
-    m = PathLossModel()
+    m = PathLoss()
     m2 = m.with_d0(1.0)
     d = np.geomspace(0.3, 30, 50)
-    np.testing.assert_allclose(m2.rssi_dbm(d), m.rssi_dbm(d), atol=1e-12)
+    np.testing.assert_allclose(m2.mean_dbm(d), m.mean_dbm(d), atol=1e-12)
     assert m2.a_dbm == pytest.approx(m.a_dbm + 10 * m.gamma * np.log10(1.78))
 
 
@@ -154,7 +154,7 @@ def test_standard_errors_match_empirical_spread(rng, loss):
     dist = np.exp(rng.uniform(np.log(0.5), np.log(20.0), n))  # fixed design
     est, se = [], []
     for _ in range(reps):
-        rssi = TRUE.rssi_dbm(dist) + rng.normal(0.0, TRUE.sigma_db, n)
+        rssi = TRUE.mean_dbm(dist) + rng.normal(0.0, TRUE.sigma_db, n)
         f = fit_pathloss(rssi, dist, loss=loss)
         est.append([f.model.a_dbm, f.model.gamma])
         se.append([f.a_dbm_se, f.gamma_se])
@@ -172,7 +172,7 @@ def test_robust_fit_resists_nlos_outliers(rng, loss):
     grid = np.geomspace(0.5, 20.0, 50)
 
     def curve_err(fit):
-        return np.sqrt(np.mean((fit.model.rssi_dbm(grid) - TRUE.rssi_dbm(grid)) ** 2))
+        return np.sqrt(np.mean((fit.model.mean_dbm(grid) - TRUE.mean_dbm(grid)) ** 2))
 
     lin = fit_pathloss(rssi, dist, loss="linear")
     rob = fit_pathloss(rssi, dist, loss=loss)
@@ -213,8 +213,8 @@ def test_max_nfev_reports_non_convergence(rng):
 
 def test_fit_per_anchor_with_fallback(rng):
     models = {
-        "A": PathLossModel(a_dbm=-60.0, gamma=2.0, sigma_db=3.0),
-        "B": PathLossModel(a_dbm=-70.0, gamma=1.5, sigma_db=3.0),
+        "A": PathLoss(a_dbm=-60.0, gamma=2.0, sigma_db=3.0),
+        "B": PathLoss(a_dbm=-70.0, gamma=1.5, sigma_db=3.0),
     }
     ids, rs, ds = [], [], []
     for name, m in models.items():

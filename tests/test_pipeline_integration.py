@@ -31,7 +31,7 @@ import zenoh
 from zenoh_helpers import BusRecorder, Pipeline, client_config, service_output, start_cli, wait_for, wait_settled
 
 from blepos.wire import codec
-from blepos.runtime import offline
+from blepos.runtime import offline as offline_handlers
 from blepos.tools import eval as pipeline
 from blepos.tools.demo import bundled
 from blepos.wire.keys import Keys
@@ -60,9 +60,9 @@ def offline(bundle):
     SPEC for seeds 0..N_SEEDS-1 (p_los from the model, as the live localizer takes it)."""
     rec, site, model = bundle
     keys = Keys(site.site_id)
-    obs, rejected = offline.ingest_offline(rec, site, keys)
-    los = offline.annotate_offline(obs, model, site, keys)
-    rmse = [pipeline.score(offline.localize_offline(los, site, keys, SPEC, seed, p_los=float(model.p_los)),
+    obs, rejected = offline_handlers.ingest_offline(rec, site, keys)
+    los = offline_handlers.annotate_offline(obs, model, site, keys)
+    rmse = [pipeline.score(offline_handlers.localize_offline(los, site, keys, SPEC, seed, p_los=float(model.p_los)),
                            rec)["rmse_m"] for seed in range(N_SEEDS)]
     return {"obs": obs, "rejected": rejected, "rmse": np.asarray(rmse)}
 

@@ -14,7 +14,7 @@ import time
 import pytest
 from zenoh_helpers import ProbeHandler, probe_runtime, router, wait_for  # noqa: F401 - fixture
 
-from blepos.runtime.bus import ServiceRuntime
+from blepos.runtime.service import ServiceRuntime
 from blepos.wire.keys import Keys
 from blepos.runtime.settings import BusSettings
 

@@ -47,7 +47,7 @@ def test_a_full_queue_counts_every_sample_it_drops(router, intake):  # noqa: F81
                 pub.put(b"sample %d" % i)
             if intake == "callback":
                 # Zenoh's callback thread counts each sample as it arrives, while the handler is blocked
-                assert wait_for(lambda: rt.received + rt.overflow == N_SAMPLES, 30), rt.counters()
+                assert wait_for(lambda: rt.intake.received + rt.intake.overflow == N_SAMPLES, 30), rt.counters()
                 c = rt.counters()
                 # the worker holds the first sample, the queue at most its capacity; the rest were dropped
                 assert c["received"] <= 1 + CAPACITY and c["queue_depth"] <= CAPACITY, c
@@ -55,11 +55,11 @@ def test_a_full_queue_counts_every_sample_it_drops(router, intake):  # noqa: F81
             else:
                 # the samples wait in Zenoh (20 in the channel, the rest in the transport's buffers)
                 # until the worker is back: none is counted yet, none is dropped
-                assert wait_for(lambda: h.calls == 1 and rt.received == 1 and rt.overflow == 0, 5)
+                assert wait_for(lambda: h.calls == 1 and rt.intake.received == 1 and rt.intake.overflow == 0, 5)
             h.gate.set()
-            assert wait_for(lambda: rt.received + rt.overflow == N_SAMPLES, 30), rt.counters()
-            assert wait_for(lambda: h.handled == rt.received, 30), (h.handled, rt.counters())
+            assert wait_for(lambda: rt.intake.received + rt.intake.overflow == N_SAMPLES, 30), rt.counters()
+            assert wait_for(lambda: h.handled == rt.intake.received, 30), (h.handled, rt.counters())
         finally:
             h.gate.set()  # before the runtime is stopped: a blocked handler would hold it
-    assert h.handled == rt.received and rt.received + rt.overflow == N_SAMPLES
+    assert h.handled == rt.intake.received and rt.intake.received + rt.intake.overflow == N_SAMPLES
     assert rt.counters()["queue_depth"] == 0

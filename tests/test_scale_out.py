@@ -25,7 +25,7 @@ from zenoh_helpers import (
 
 from blepos.wire import codec
 from blepos.tools.bench.pipeline import Phones, bench_site
-from blepos.runtime.bus import Publisher
+from blepos.runtime.session import Publisher
 from blepos.wire.keys import Keys
 from blepos.wire.schemas import PoseEstimate, ScanReading, ScanReport, ServiceStats
 from blepos.wire.site import save_site

@@ -5,8 +5,9 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 import pytest
-from pydantic import ValidationError
+from pydantic import TypeAdapter, ValidationError
 
+from blepos.core.pathloss import PathLoss
 from blepos.wire import codec
 from blepos.wire import schemas as S
 from blepos.wire.keys import Keys
@@ -44,7 +45,7 @@ def model_info(**kw):
         model_version="gpc-1", created_t_s=0.0, n_train=100,
         hyperparameters=S.GpHyperparameters(mean=0.0, lengthscales=(5.0, 2.0), signal_std=1.0),
         p_los=0.6, rssi_grid=S.RssiGrid(start_dbm=-100.0, stop_dbm=-40.0, n=3), distance_grid=GRID,
-        surface=[[0.5] * GRID.n] * 3, pathloss=S.PathLossParams(),
+        surface=[[0.5] * GRID.n] * 3, pathloss=PathLoss(),
     )
     base.update(kw)
     return S.ClassifierModelInfo(**base)
@@ -194,8 +195,14 @@ def test_classifier_model_info_surface_shape():
 
 
 def test_pathloss_defaults_match_table_i_and_the_core():
-    p = S.PathLossParams()
-    assert (p.a_dbm, p.gamma, p.d0_m, p.sigma_db) == (-64.53, 1.72, 1.78, 4.0)
+    wire = TypeAdapter(S.WirePathLoss)
+    p = wire.validate_python({})
+    assert p == PathLoss() and (p.a_dbm, p.gamma, p.d0_m, p.sigma_db) == (-64.53, 1.72, 1.78, 4.0)
+    assert wire.dump_python(p) == {"a_dbm": -64.53, "gamma": 1.72, "d0_m": 1.78, "sigma_db": 4.0}
+    with pytest.raises(ValidationError, match="greater than 0"):
+        wire.validate_python({"gamma": 0.0})
+    with pytest.raises(ValidationError, match="valid number"):  # a per-anchor table is not one anchor's model
+        wire.validate_python(PathLoss().rows(2))
 
 
 def test_calib_reading_needs_truth():

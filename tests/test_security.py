@@ -22,7 +22,7 @@ import zenoh
 from zenoh_helpers import free_port, messages, service_output, start_cli, stop_service, wait_alive, wait_for, wait_matching
 
 from blepos.wire import codec
-from blepos.runtime.bus import zenoh_config
+from blepos.runtime.session import zenoh_config
 from blepos.tools.demo import bundled
 from blepos.wire.keys import Keys
 from blepos.wire.recording import read_recording

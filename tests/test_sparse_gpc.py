@@ -22,10 +22,11 @@ import numpy as np
 import pytest
 
 from blepos.tools.bench.core import synthetic_los_dataset
-from blepos.core.gpc import GPClassifier, ep_posterior_low_rank
+from blepos.core.ep import ep_posterior_low_rank
+from blepos.core.gpc import GPClassifier
 from blepos.core.metrics import roc_auc
 from blepos.engine.model import LosModel, train_los_model
-from blepos.core.pathloss import PathLossModel
+from blepos.core.pathloss import PathLoss
 from blepos.core.sparse_gpc import SparseGPClassifier, _Fitc, _fitc_gradient, select_inducing
 
 
@@ -72,7 +73,7 @@ def test_sparse_on_all_points_is_no_worse_than_dense_on_a_subsample():
 
 def test_save_load_and_los_model_round_trip(tmp_path):
     X, y = synthetic_los_dataset(1500, np.random.default_rng(5))
-    model = train_los_model(X, y, PathLossModel(), rng=np.random.default_rng(0), sparse=True, n_inducing=60)
+    model = train_los_model(X, y, PathLoss(), rng=np.random.default_rng(0), sparse=True, n_inducing=60)
     assert isinstance(model.classifier, SparseGPClassifier) and model.summary["classifier"] == "sparse-fitc-ep"
     path = model.save(tmp_path / "m.npz")
     back = LosModel.load(path)

@@ -29,7 +29,9 @@ import pytest
 import zenoh
 
 from blepos.wire import codec
-from blepos.runtime.bus import ServiceRuntime, sample_items, zenoh_config
+from blepos.runtime.bundles import sample_items
+from blepos.runtime.service import ServiceRuntime
+from blepos.runtime.session import zenoh_config
 from blepos.wire.keys import Keys, bundle_head
 from blepos.wire.schemas import ErrorReport, LosObservations, Observations, PoseEstimate, ServiceStats
 from blepos.runtime.settings import BusSettings
@@ -61,7 +63,7 @@ _ROUTER_SCRIPT = textwrap.dedent(
     """
     import sys, threading
     import zenoh
-    from blepos.runtime.bus import zenoh_config
+    from blepos.runtime.session import zenoh_config
     from blepos.runtime.signals import on_signals
 
     stop = threading.Event()

@@ -17,8 +17,9 @@ import time
 import zenoh
 from pydantic import ValidationError
 
-from blepos.wire import codec
-from blepos.runtime.bus import Publisher, Rejections, open_session, setup_logging
+from blepos.runtime.logs import setup_logging
+from blepos.runtime.messages import Rejections
+from blepos.runtime.session import Publisher, open_session
 from blepos.wire.keys import Keys
 from blepos.services.common import fail
 from blepos.runtime.settings import parse_settings

@@ -26,7 +26,8 @@ from typing import Any
 from pydantic import Field
 
 from blepos.wire import codec
-from blepos.runtime.bus import Incoming, Outgoing, Rejections, decode_incoming, unbundle
+from blepos.runtime.bundles import unbundle
+from blepos.runtime.messages import Incoming, Outgoing, Rejections, decode_incoming
 from blepos.wire.keys import KeyParseError, Keys
 from blepos.wire.schemas import PoseEstimate
 from blepos.runtime.settings import BusSettings
@@ -120,7 +121,7 @@ class HomeAssistantHandler:
         self._send(f"{base}/room", room or "none", False)
         self.n["states_published"] += 1
 
-    # the blepos.runtime.bus handler protocol
+    # the blepos.runtime.messages handler protocol
     def handle(self, batch: list[Incoming], now_s: float) -> list[Outgoing]:
         batch, bad = unbundle(batch, self.keys)
         out = [self.rejections.reject(exc.reason_code, f"bundle: {exc.detail}", inc.key, now_s) for inc, exc in bad]

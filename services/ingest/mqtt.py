@@ -1,9 +1,9 @@
 """The MQTT input of ingest: ESPresense messages from a broker into the ingest queue (paho-mqtt).
 
-:class:`MqttInput` is a :class:`blepos.runtime.bus.Input`: ``start`` connects, subscribes
+:class:`MqttInput` is a :class:`blepos.runtime.messages.Input`: ``start`` connects, subscribes
 to ``{base}/#`` and waits (up to ``ready_timeout_s``) for the broker to confirm
 the subscription; paho's network thread then hands every message to the
-runtime's queue as an :class:`~blepos.runtime.bus.Incoming` whose ``key`` is the MQTT
+runtime's queue as an :class:`~blepos.runtime.messages.Incoming` whose ``key`` is the MQTT
 topic, ``encoding`` :data:`.espresense.ENCODING` and ``t_recv_s`` the arrival
 time. The callback only copies and queues (never blocks); the ingest handler
 converts and validates on its own thread. Lost connections are retried by
@@ -20,7 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from urllib.parse import unquote, urlsplit
 
-from blepos.runtime.bus import Incoming
+from blepos.runtime.messages import Incoming
 
 from blepos.runtime import espresense
 
@@ -60,7 +60,7 @@ def parse_broker_url(url: str) -> BrokerUrl:
 
 
 class MqttInput:
-    """ESPresense over MQTT as an input of a :class:`blepos.runtime.bus.ServiceRuntime`.
+    """ESPresense over MQTT as an input of a :class:`blepos.runtime.service.ServiceRuntime`.
 
     url: broker (see :func:`parse_broker_url`); base: ESPresense topic base
     (``espresense/devices``); client_id: MQTT client id; ready_timeout_s:

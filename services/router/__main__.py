@@ -15,7 +15,8 @@ import zenoh
 from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from blepos.runtime.bus import setup_logging, zenoh_config
+from blepos.runtime.logs import setup_logging
+from blepos.runtime.session import zenoh_config
 from blepos.runtime.settings import parse_settings
 from blepos.runtime.signals import on_signals
 

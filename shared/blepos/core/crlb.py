@@ -135,7 +135,9 @@ def _step_lengths(dt_s: Any, M: int) -> np.ndarray:
     return dt
 
 
-def _default_J0(true_xy: np.ndarray, anchors_xyz: np.ndarray, bounds_xy: Any, prior_sigma_v_mps: float) -> np.ndarray:
+def _default_prior_var(true_xy: np.ndarray, anchors_xyz: np.ndarray, bounds_xy: Any,
+                       prior_sigma_v_mps: float) -> np.ndarray:
+    """The variances (4,) of [x, vx, y, vy] of the default prior (see :func:`pcrlb`)."""
     if bounds_xy is None:
         pts = np.vstack([true_xy, anchors_xyz[:, :2]])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
@@ -146,7 +148,7 @@ def _default_J0(true_xy: np.ndarray, anchors_xyz: np.ndarray, bounds_xy: Any, pr
     # Uniform prior over the box: var = w^2 / 12 (its Fisher information does not
     # exist; we use the information of the Gaussian with the same covariance).
     var = width**2 / 12.0
-    return np.diag([1.0 / var[0], 1.0 / prior_sigma_v_mps**2, 1.0 / var[1], 1.0 / prior_sigma_v_mps**2])
+    return np.array([var[0], prior_sigma_v_mps**2, var[1], prior_sigma_v_mps**2])
 
 
 def pcrlb(
@@ -164,6 +166,7 @@ def pcrlb(
     J0: Any = None,
     bounds_xy: Any = None,
     prior_sigma_v_mps: float = 1.0,
+    predict_first: bool = False,
 ) -> CRLBResult:
     """Posterior CRLB of the CV range-only tracker along the true trajectory.
 
@@ -177,10 +180,13 @@ def pcrlb(
     J0: (4, 4) prior information before the first scan. None: the information
       of a Gaussian with the covariance of a uniform prior over bounds_xy
       ((xmin, xmax), (ymin, ymax); None: the bounding box of anchors and
-      trajectory), velocity std prior_sigma_v_mps.
+      trajectory), velocity std prior_sigma_v_mps (0 allowed with predict_first).
+    predict_first: whether the first scan follows a prediction too, with dt = 0
+      (F = I, Q added to the prior), as in :class:`blepos.engine.tracker.Tracker`,
+      which predicts on every step, a new target's first included.
 
-    The first scan (step 0) updates J0; each later step predicts with
-    F(dt_k), Q then adds J_z (Tichavsky et al. 1998, eq. 21).
+    Without predict_first the first scan (step 0) updates J0; each later step
+    predicts with F(dt_k), Q then adds J_z (Tichavsky et al. 1998, eq. 21).
     """
     if likelihood not in _LIKELIHOODS:
         raise ValueError(f"likelihood must be one of {_LIKELIHOODS}, got {likelihood!r}")
@@ -198,13 +204,22 @@ def pcrlb(
         heard = np.asarray(heard, dtype=bool)
         if heard.shape != (M, K):
             raise ValueError(f"heard must be (M, K) = {(M, K)}, got {heard.shape}")
-    if J0 is None:
-        J0 = _default_J0(true_xy, anchors_xyz, bounds_xy, prior_sigma_v_mps)
-    J0 = np.asarray(J0, dtype=float)
-    if J0.shape != (4, 4):
-        raise ValueError(f"J0 must be (4, 4), got {J0.shape}")
-
     Q = cv_process_cov(sigma_u_m, sigma_v_mps)
+    if J0 is None:
+        # a velocity known exactly (0) has infinite information, unless the first prediction adds Q to it
+        ok = prior_sigma_v_mps >= 0.0 if predict_first else prior_sigma_v_mps > 0.0
+        if not (np.isfinite(prior_sigma_v_mps) and ok):
+            raise ValueError(f"prior_sigma_v_mps must be finite and > 0 (>= 0 with predict_first), got "
+                             f"{prior_sigma_v_mps!r}")
+        var0 = _default_prior_var(true_xy, anchors_xyz, bounds_xy, prior_sigma_v_mps)
+        J0 = _sym_inv(Q + np.diag(var0), "the predicted prior") if predict_first else np.diag(1.0 / var0)
+    else:
+        J0 = np.asarray(J0, dtype=float)
+        if J0.shape != (4, 4):
+            raise ValueError(f"J0 must be (4, 4), got {J0.shape}")
+        if predict_first:
+            J0 = _sym_inv(Q + _sym_inv(J0, "J0"), "the predicted prior")
+
     kw = dict(receiver_height_m=receiver_height_m, likelihood=likelihood, sigma_n_m=sigma_n_m, sigma_ln=sigma_ln)
     J_all = np.empty((M, 4, 4))
     P_all = np.empty((M, 4, 4))

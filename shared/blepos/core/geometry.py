@@ -1,4 +1,4 @@
-"""Plane geometry of sites: which walls a straight path crosses. Pure numpy.
+"""Geometry of sites: 3-D distances to anchors, which walls a straight path crosses. Pure numpy.
 
 Walls are segments ``(x1, y1, x2, y2)`` in metres, as an array ``(W, 4)``.
 
@@ -22,7 +22,29 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["attenuation_db", "segments_cross", "walls_crossed"]
+__all__ = ["anchor_distances", "attenuation_db", "floor_index", "segments_cross", "walls_crossed"]
+
+
+def anchor_distances(x_m, y_m, z_m, anchors_xyz, dtype=np.float64) -> np.ndarray:
+    """3-D distances sqrt((x - ax)^2 + (y - ay)^2 + (z - az)^2), m, from points to anchors.
+
+    x_m, y_m: the points' coordinates, broadcastable against the anchors'
+    columns ``anchors_xyz[..., 0]`` and ``[..., 1]`` (e.g. (M, 1) against
+    anchors (K, 3) gives (M, K)); they set the result's shape. z_m: the points'
+    height, a float or broadcastable the same way. dtype: of the arithmetic and
+    the result (the particle filter's float32 option). The squares are summed
+    x, y, z in that order, in place.
+    """
+    A = np.asarray(anchors_xyz, dtype=float).astype(dtype, copy=False)
+    d = np.subtract(np.array(x_m, dtype), A[..., 0])  # np.array: contiguous operands
+    d *= d
+    dy = np.subtract(np.array(y_m, dtype), A[..., 1])
+    dy *= dy
+    d += dy
+    dz = np.subtract(np.array(z_m, dtype), A[..., 2])
+    dz *= dz
+    d += dz
+    return np.sqrt(d, out=d)
 
 
 def _orient(ax, ay, bx, by, cx, cy):

@@ -1,4 +1,5 @@
-"""Log-distance path-loss model and its fits (Ghaffari Jadidi et al., ICRA 2018, Sec. IV-B).
+"""Log-distance path loss: the one model type, its formulas and its fits (Ghaffari Jadidi et al., ICRA 2018,
+Sec. IV-B).
 
 RSSI (dBm) of a line-of-sight reading at 3-D distance ``z`` (m) from an anchor::
 
@@ -10,6 +11,12 @@ a positive gamma (Table I: 1.72), which would make RSSI grow with distance; we
 implement the physical sign (RSSI falls with distance), with the same Table I
 numbers.
 
+:class:`PathLoss` is that model for one anchor (float fields: a site file's
+model, a classifier's LOS fit) or for K anchors ((K,) arrays: the engine's
+per-anchor tables). Every mean RSSI is :func:`log_distance_dbm` and every range
+:func:`log_distance_range_m`; :func:`fit_pathloss`, :func:`fit_per_anchor` and
+:func:`fit_site_pathloss` fit them.
+
 The range likelihoods the particle filters weigh particles with (Gaussian and
 log-normal in range, Table I) and the eq. 4 constant p_rand are in
 :mod:`blepos.core.pf` (``FilterConfig.p_rand_value``).
@@ -17,19 +24,36 @@ log-normal in range, Table I) and the eq. 4 constant p_rand are in
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Mapping
+from collections.abc import Hashable, Mapping, Sequence
+import math
 from dataclasses import dataclass, fields, replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from scipy.optimize import least_squares
 
 __all__ = [
-    "PathLossModel",
+    "D0_M",
+    "MIN_DISTANCE_M",
+    "RANGE_MAX_M",
+    "RANGE_MIN_M",
+    "PathLoss",
     "PathLossFit",
     "fit_pathloss",
     "fit_per_anchor",
+    "fit_site_pathloss",
+    "log_distance",
+    "log_distance_dbm",
+    "log_distance_range_m",
 ]
+
+D0_M = 1.78
+"""Table I's reference distance d0 (m), where a_dbm is defined; every fit keeps it fixed (see fit_pathloss)."""
+MIN_DISTANCE_M = 1e-3
+"""Distances are floored here before the log: a particle on an anchor gets a finite mean RSSI."""
+RANGE_MIN_M = 0.05
+RANGE_MAX_M = 1000.0
+"""The ranges the filters use are clipped to [RANGE_MIN_M, RANGE_MAX_M] (``PathLoss.range_m(clipped=True)``)."""
 
 _LOSSES = ("linear", "soft_l1", "huber")
 # Huber's tuning constant: 95 % asymptotic efficiency at the Gaussian.
@@ -38,67 +62,134 @@ _HUBER_K = 1.345
 _MAD_TO_SIGMA = 1.482602218505602
 
 
-@dataclass(frozen=True)
-class PathLossModel:
-    """Log-distance path-loss model, Sec. IV-B; defaults from Table I.
+def log_distance(distance_m, d0_m: float):
+    """log10(d / d0) with d floored at MIN_DISTANCE_M: the regressor of the model (broadcasting)."""
+    return np.log10(np.maximum(distance_m, MIN_DISTANCE_M) / d0_m)
 
-    ``sigma_db`` (shadowing spread in dB) is not given in Table I; 4.0 dB is a
-    typical indoor BLE value. Fit it from calibration data (:func:`fit_pathloss`).
-    Field names match the site schema (``a_dbm``, ``gamma``, ``d0_m``, ``sigma_db``).
+
+def log_distance_dbm(a_dbm, gamma, d0_m: float, distance_m):
+    """The mean RSSI a - 10 gamma log10(d / d0), dBm, d floored at MIN_DISTANCE_M (broadcasting)."""
+    return a_dbm - 10.0 * gamma * log_distance(distance_m, d0_m)
+
+
+def log_distance_range_m(a_dbm, gamma, d0_m: float, rssi_dbm):
+    """The distance whose mean RSSI is ``rssi_dbm``, d0 10 ** ((a - rssi) / (10 gamma)), m: the inverse of
+    :func:`log_distance_dbm` (broadcasting; Python floats in, a Python float out)."""
+    return d0_m * 10.0 ** ((a_dbm - rssi_dbm) / (10.0 * gamma))
+
+
+@dataclass(frozen=True, eq=False)
+class PathLoss:
+    """Log-distance path loss, Sec. IV-B: one anchor's (float fields) or K anchors' ((K,) arrays, one row each).
+
+    Defaults from Table I; ``sigma_db`` (shadowing spread, dB) is not in
+    Table I: 4.0 dB is a typical indoor BLE value, fitted by
+    :func:`fit_pathloss`. The field names are the site file's. ``d0_m`` is one
+    float for all rows.
     """
 
-    a_dbm: float = -64.53  # Table I (A_X): RSSI at d0_m
-    gamma: float = 1.72  # Table I: path-loss exponent
-    d0_m: float = 1.78  # Table I: reference distance
-    sigma_db: float = 4.0  # not in Table I: typical indoor shadowing spread
+    a_dbm: float | np.ndarray = -64.53  # Table I (A_X): RSSI at d0_m
+    gamma: float | np.ndarray = 1.72  # Table I: path-loss exponent
+    sigma_db: float | np.ndarray = 4.0  # not in Table I: typical indoor shadowing spread
+    d0_m: float = D0_M  # Table I: reference distance
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not np.isfinite(value):
-                raise ValueError(f"PathLossModel.{f.name} must be finite, got {value!r}")
-        if self.d0_m <= 0.0:
-            raise ValueError(f"PathLossModel.d0_m must be > 0, got {self.d0_m!r}")
-        if self.sigma_db < 0.0:
-            raise ValueError(f"PathLossModel.sigma_db must be >= 0, got {self.sigma_db!r}")
+        table = np.ndim(self.a_dbm) > 0
+        for name in ("a_dbm", "gamma", "sigma_db"):
+            value = getattr(self, name)
+            if (np.ndim(value) > 0) != table or (table and np.shape(value) != np.shape(self.a_dbm)):
+                raise ValueError(f"PathLoss.{name} must have the shape of a_dbm {np.shape(self.a_dbm)}, got "
+                                 f"{np.shape(value)}")
+            value = np.asarray(value, dtype=float) if table else float(value)
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"PathLoss.{name} must be finite, got {value!r}")
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "d0_m", float(self.d0_m))
+        if not (np.isfinite(self.d0_m) and self.d0_m > 0.0):
+            raise ValueError(f"PathLoss.d0_m must be finite and > 0, got {self.d0_m!r}")
+        if np.any(self.sigma_db < 0.0):
+            raise ValueError(f"PathLoss.sigma_db must be >= 0, got {self.sigma_db!r}")
 
-    def rssi_dbm(self, distance_m: Any) -> np.ndarray:
-        """Mean RSSI (dBm) at ``distance_m`` (m, > 0), any shape; same shape out."""
-        distance_m = np.asarray(distance_m, dtype=float)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return self.a_dbm - 10.0 * self.gamma * np.log10(distance_m / self.d0_m)
+    @property
+    def is_table(self) -> bool:
+        """Whether the fields are per-anchor arrays (else floats)."""
+        return np.ndim(self.a_dbm) > 0
 
-    def range_m(self, rssi_dbm: Any) -> np.ndarray:
-        """Distance (m) whose mean RSSI is ``rssi_dbm``: the exact inverse of :meth:`rssi_dbm`.
+    # ---- the model
+    def mean_dbm(self, distance_m: Any) -> np.ndarray:
+        """Mean RSSI (dBm) at ``distance_m`` (m), broadcasting against the rows (:func:`log_distance_dbm`);
+        float32 distances keep their precision in the log (the filter's likelihood_dtype)."""
+        return log_distance_dbm(self.a_dbm, self.gamma, self.d0_m, np.asarray(distance_m))
 
-        z = d0 * 10 ** ((a - rssi) / (10 gamma)); any shape, same shape out.
-        """
-        if self.gamma == 0.0:
+    def range_m(self, rssi_dbm: Any, *, clipped: bool = False) -> np.ndarray:
+        """The distance (m) whose mean RSSI is ``rssi_dbm`` (:func:`log_distance_range_m`), broadcasting;
+        ``clipped``: to [RANGE_MIN_M, RANGE_MAX_M], the ranges the filters use. NaN stays NaN."""
+        if np.any(self.gamma == 0.0):
             raise ValueError("range_m is undefined for gamma == 0 (RSSI does not depend on distance)")
-        rssi_dbm = np.asarray(rssi_dbm, dtype=float)
-        return self.d0_m * 10.0 ** ((self.a_dbm - rssi_dbm) / (10.0 * self.gamma))
+        z = log_distance_range_m(self.a_dbm, self.gamma, self.d0_m, np.asarray(rssi_dbm, dtype=float))
+        return np.clip(z, RANGE_MIN_M, RANGE_MAX_M) if clipped else z
 
-    def with_d0(self, d0_m: float) -> PathLossModel:
-        """The same curve expressed at another reference distance.
+    def range_sigma_ln(self):
+        """The log-normal shape of the range error that the spread implies: sigma_db ln(10) / (10 gamma)."""
+        return self.sigma_db * math.log(10.0) / (10.0 * self.gamma)
 
-        a' = a - 10 gamma log10(d0' / d0): ``rssi_dbm`` and ``range_m`` are
-        unchanged, which is why d0 cannot be fitted together with a.
+    def with_d0(self, d0_m: float) -> PathLoss:
+        """The same curve expressed at another reference distance: a' is the mean RSSI at d0'.
+
+        ``mean_dbm`` and ``range_m`` are unchanged, which is why d0 cannot be
+        fitted together with a.
         """
-        a_dbm = self.a_dbm - 10.0 * self.gamma * np.log10(d0_m / self.d0_m)
-        return replace(self, a_dbm=float(a_dbm), d0_m=float(d0_m))
+        return replace(self, a_dbm=self.mean_dbm(float(d0_m)), d0_m=float(d0_m))
 
-    def to_dict(self) -> dict[str, float]:
-        """Plain dict ``{a_dbm, gamma, d0_m, sigma_db}`` (the site schema's field names)."""
-        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+    # ---- rows
+    def rows(self, n: int) -> PathLoss:
+        """One anchor's model as a table of ``n`` equal rows."""
+        return PathLoss(np.full(n, self.a_dbm), np.full(n, self.gamma), np.full(n, self.sigma_db), self.d0_m)
+
+    def row(self, k: int) -> PathLoss:
+        """Row ``k`` of a table as one anchor's model."""
+        return PathLoss(float(self.a_dbm[k]), float(self.gamma[k]), float(self.sigma_db[k]), self.d0_m)
+
+    def take(self, idx: Any) -> PathLoss:
+        """The rows at anchor indices ``idx`` (any shape), e.g. (T, 1, K) to broadcast against (T, N, K)."""
+        return PathLoss(self.a_dbm[idx], self.gamma[idx], self.sigma_db[idx], self.d0_m)
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> PathLossModel:
-        """Inverse of :meth:`to_dict`. Unknown keys are an error; missing keys take the defaults."""
+    def stack(cls, models: Sequence[PathLoss], d0_m: float) -> PathLoss:
+        """A table of one-anchor models, one row each, every row expressed at ``d0_m`` (:meth:`with_d0`)."""
+        at = [m.with_d0(d0_m) for m in models]
+        return cls(np.array([m.a_dbm for m in at]), np.array([m.gamma for m in at]),
+                   np.array([m.sigma_db for m in at]), d0_m)
+
+    # ---- file form
+    def to_dict(self) -> dict[str, Any]:
+        """The site file's ``{a_dbm, gamma, d0_m, sigma_db}`` floats; a table (a model file's engine part) as
+        ``{a_dbm, gamma, sigma_db, d0_m}`` lists rounded to 4 decimals (5 for gamma)."""
+        if not self.is_table:
+            return {"a_dbm": self.a_dbm, "gamma": self.gamma, "d0_m": self.d0_m, "sigma_db": self.sigma_db}
+        return {"a_dbm": np.round(self.a_dbm, 4).tolist(), "gamma": np.round(self.gamma, 5).tolist(),
+                "sigma_db": np.round(self.sigma_db, 4).tolist(), "d0_m": self.d0_m}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> PathLoss:
+        """Inverse of :meth:`to_dict` (lists give a table). Unknown keys are an error; missing keys take the
+        defaults."""
         names = {f.name for f in fields(cls)}
         unknown = set(data) - names
         if unknown:
             raise ValueError(f"unknown path-loss fields {sorted(unknown)}; expected a subset of {sorted(names)}")
-        return cls(**{k: float(v) for k, v in data.items()})
+        return cls(**{k: np.asarray(v, dtype=float) if isinstance(v, (list, tuple, np.ndarray)) else float(v)
+                      for k, v in data.items()})
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, PathLoss):
+            return NotImplemented
+        return all(np.array_equal(getattr(self, f.name), getattr(other, f.name)) for f in fields(self))
+
+    def __hash__(self) -> int:
+        if self.is_table:
+            raise TypeError("a PathLoss table (array fields) is unhashable")
+        return hash((self.a_dbm, self.gamma, self.sigma_db, self.d0_m))
 
 
 @dataclass(frozen=True)
@@ -114,7 +205,7 @@ class PathLossFit:
     with too little data (the numbers then describe the fallback data, not the anchor).
     """
 
-    model: PathLossModel
+    model: PathLoss
     a_dbm_se: float
     gamma_se: float
     sigma_db: float
@@ -163,7 +254,7 @@ def fit_pathloss(
     rssi_dbm: Any,
     distance_m: Any,
     *,
-    d0_m: float = 1.78,
+    d0_m: float = D0_M,
     loss: str = "linear",
     f_scale_db: float | None = None,
     fit_d0: bool = False,
@@ -181,7 +272,7 @@ def fit_pathloss(
       (Huber's 95 %-efficiency constant). Ignored for "linear".
     fit_d0: must stay False. a_dbm and d0_m are not separately identifiable:
       a - 10 g log10(z/d0) = (a + 10 g log10 d0) - 10 g log10 z, so any d0 fits
-      equally well once a absorbs it (:meth:`PathLossModel.with_d0`). Choose d0
+      equally well once a absorbs it (:meth:`PathLoss.with_d0`). Choose d0
       (near the geometric mean of the distances gives the smallest a_dbm_se).
     max_nfev, tol: least_squares evaluation budget and ftol/xtol/gtol.
 
@@ -195,7 +286,7 @@ def fit_pathloss(
         raise ValueError(
             "fit_d0=True is not supported: a_dbm and d0_m are not separately identifiable "
             "(a - 10*gamma*log10(z/d0) = (a + 10*gamma*log10(d0)) - 10*gamma*log10(z); any change of d0 "
-            "is absorbed by a_dbm). Fix d0_m and fit a_dbm; use PathLossModel.with_d0 to re-express."
+            "is absorbed by a_dbm). Fix d0_m and fit a_dbm; use PathLoss.with_d0 to re-express."
         )
     if loss not in _LOSSES:
         raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
@@ -207,7 +298,7 @@ def fit_pathloss(
         raise ValueError(f"need at least 3 points to fit a_dbm, gamma and sigma_db, got {n}")
 
     # Design: rssi = a - 10 g u with u = log10(z / d0); residual r = rssi - (a - 10 g u).
-    u = np.log10(distance_m / d0_m)
+    u = log_distance(distance_m, d0_m)
     if np.ptp(u) == 0.0:
         raise ValueError("all distances are equal: gamma is not identifiable from a single distance")
     X = np.column_stack([np.ones(n), -10.0 * u])  # d(model)/d(a, g); the residual Jacobian is -X
@@ -253,7 +344,7 @@ def fit_pathloss(
         sigma_db = float(np.sqrt(np.sum(r**2) / (n - 2)))
     else:
         sigma_db = float(_MAD_TO_SIGMA * np.median(np.abs(r - np.median(r))))
-    model = PathLossModel(a_dbm=a_dbm, gamma=gamma, d0_m=float(d0_m), sigma_db=sigma_db)
+    model = PathLoss(a_dbm, gamma, sigma_db, d0_m)
     return PathLossFit(
         model=model,
         a_dbm_se=float(np.sqrt(cov[0, 0])),
@@ -303,3 +394,41 @@ def fit_per_anchor(
         out[anchor] = replace(pooled, is_fallback=True)
     return out
 
+
+
+def fit_site_pathloss(
+    anchor_ids: Any,
+    rssi_dbm: Any,
+    distance_m: Any,
+    *,
+    readings: Literal["all", "los"],
+    los: Any = None,
+    d0_m: float = D0_M,
+    loss: str = "soft_l1",
+    min_points: int = 10,
+) -> tuple[PathLossFit, dict[Hashable, PathLossFit]]:
+    """Global and per-anchor path loss of a site's readings, robust (``loss``), on an explicit choice of readings.
+
+    anchor_ids, rssi_dbm, distance_m: (n,) one row per reading.
+    readings: "all": every reading, LOS and NLOS: the mean RSSI the filter
+      engine ranges and scores with, the building's average attenuation
+      included (:func:`blepos.engine.fit.fit_anchor_pathloss`); "los": the
+      readings ``los`` (n,) marks line-of-sight (all of them when fewer than
+      ``min_points`` are): the LOS curve of the classifier's model
+      (:mod:`blepos.engine.los_training`).
+    Each anchor with at least ``min_points`` chosen readings gets its own fit,
+    the others the global one (``is_fallback``, :func:`fit_per_anchor`).
+    Returns (global fit, {anchor id: fit}).
+    """
+    if readings == "los":
+        if los is None:
+            raise ValueError('readings="los" needs the readings\' LOS labels (los)')
+        los = np.asarray(los, dtype=bool)
+        if los.sum() >= min_points:
+            anchor_ids, rssi_dbm, distance_m = (np.asarray(x)[los] for x in (anchor_ids, rssi_dbm, distance_m))
+    elif readings != "all":
+        raise ValueError(f'readings must be "all" or "los", got {readings!r}')
+    glob = fit_pathloss(rssi_dbm, distance_m, d0_m=d0_m, loss=loss)
+    per = fit_per_anchor(anchor_ids, rssi_dbm, distance_m, min_points=min_points, fallback=glob, d0_m=d0_m,
+                         loss=loss)
+    return glob, per

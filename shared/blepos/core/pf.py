@@ -13,12 +13,16 @@ target and ``K`` readings (one per anchor) per epoch:
 - particle-anchor distances ``distance_m`` and classifier probabilities
   ``p_los_particles`` = p(c | z, x^[i]): (T, N, K).
 
-There is no Python loop over particles, readings or targets; the offline
-drivers loop over time only. Weights live on the log scale throughout.
+There is no Python loop over particles, readings or targets; the caller
+(:class:`blepos.engine.tracker.Tracker`) loops over time only. Weights live
+on the log scale throughout.
 
-Four variants (Sec. V): PFG / PFL use a Gaussian / log-normal range
-likelihood; the "-C" variants weigh each reading by the GP classifier's LOS
-probability and replace readings it rejects by a constant (eqs. 3-4).
+Four specs (Sec. V, :data:`SPECS`): PFG / PFL use a Gaussian / log-normal
+range likelihood; PFG-C / PFL-C weigh each reading by the GP classifier's LOS
+probability and replace readings it rejects by a constant (eqs. 3-4). Those
+densities are :mod:`blepos.core.range_likelihood`; this module holds the
+rest of the filter: configuration, motion, first clouds, the particles'
+distances to the anchors, weights, resampling and the SIR step.
 """
 
 from __future__ import annotations
@@ -33,22 +37,22 @@ from typing import Literal, Union
 import numpy as np
 from numpy.typing import ArrayLike, DTypeLike
 
+from blepos.core.geometry import anchor_distances
+from blepos.core.pathloss import D0_M
+from blepos.core.range_likelihood import log_likelihood
+
 __all__ = [
     "FilterConfig",
-    "FilterRun",
     "LosSpec",
     "MotionHook",
-    "ParticleFilter",
     "PredictFn",
+    "SPECS",
     "StepInfo",
-    "VARIANTS",
     "correct",
     "cv_process_cov",
     "cv_transition",
     "estimate",
-    "init_gaussian",
     "init_uniform",
-    "log_likelihood",
     "make_config",
     "make_range_loglik",
     "n_eff",
@@ -56,18 +60,10 @@ __all__ = [
     "particle_distances",
     "predict",
     "resample_if_needed",
-    "run_filter",
-    "run_filter_batch",
     "sir_step",
     "step",
     "systematic_resample",
 ]
-
-_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
-# Floor on particle-anchor distances for log d in the log-normal likelihood:
-# a particle exactly at an anchor (only possible when h == az) would give -inf.
-_MIN_DISTANCE_M = 1e-9
-
 
 # ---------------------------------------------------------------------------
 # Motion model (Sec. V): x' = F(t_s) x + u, u ~ N(0, Q)
@@ -89,14 +85,6 @@ def cv_process_cov(sigma_u_m: float = 0.1, sigma_v_mps: float = 0.05) -> np.ndar
     on velocity as per-step noise of the constant-velocity model.
     """
     return np.diag([sigma_u_m**2, sigma_v_mps**2, sigma_u_m**2, sigma_v_mps**2])
-
-
-def _cv_transition_batch(dt_s: np.ndarray) -> np.ndarray:
-    """F(t_s) of :func:`cv_transition` for each target: dt_s (T,) -> (T, 4, 4)."""
-    F = np.repeat(np.eye(4)[None], dt_s.shape[0], axis=0)
-    F[:, 0, 1] = dt_s
-    F[:, 2, 3] = dt_s
-    return F
 
 
 @functools.lru_cache(maxsize=64)
@@ -140,7 +128,7 @@ def _sqrt_psd(C: np.ndarray, name: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Parameters of one particle-filter variant (paper Sec. V, Table I).
+    """Parameters of one of the paper's filters (Sec. V, Table I), or of a spec built on one.
 
     ``p_rand`` is the constant weight given to a reading the classifier rejects
     (eq. 4). ``None`` picks a value on the scale of the chosen range density:
@@ -165,12 +153,12 @@ class FilterConfig:
     sigma_u_m: float = 0.1  # Table I: position process noise per step
     sigma_v_mps: float = 0.05  # Table I: velocity process noise per step
     likelihood: Literal["gaussian", "lognormal"] = "gaussian"  # Sec. V: PFG / PFL
-    use_classifier: bool = False  # Sec. V: the "-C" variants, eqs. 3-4
+    use_classifier: bool = False  # Sec. V: PFG-C and PFL-C, eqs. 3-4
     sigma_n_m: float = 3.0  # Table I: Gaussian range noise
     sigma_ln: float = 0.4  # Table I: log-normal shape (std of ln z)
     p_los: float = 0.4  # Table I: LOS acceptance threshold on p(c | z, x)
     p_rand: float | None = None  # Table I (see p_rand_value): weight of rejected readings
-    d0_m: float = 1.78  # Table I: reference distance d0
+    d0_m: float = D0_M  # Table I: reference distance d0
     receiver_height_m: float = 1.0  # not in Table I: assumed phone height, site overrides
     likelihood_dtype: Literal["float64", "float32"] = "float64"  # not in the paper: see below
 
@@ -224,7 +212,7 @@ class FilterConfig:
 
 
 # The paper's four filters (Sec. V): range likelihood x classifier on/off.
-VARIANTS: dict[str, FilterConfig] = {
+SPECS: dict[str, FilterConfig] = {
     "PFG": FilterConfig(likelihood="gaussian", use_classifier=False),
     "PFG-C": FilterConfig(likelihood="gaussian", use_classifier=True),
     "PFL": FilterConfig(likelihood="lognormal", use_classifier=False),
@@ -232,19 +220,17 @@ VARIANTS: dict[str, FilterConfig] = {
 }
 
 
-def make_config(variant: str, **overrides) -> FilterConfig:
-    """The Table I configuration of ``variant`` ("PFG", "PFG-C", "PFL", "PFL-C"),
+def make_config(spec: str, **overrides) -> FilterConfig:
+    """The Table I configuration of ``spec`` ("PFG", "PFG-C", "PFL", "PFL-C"),
     with ``overrides`` (field names of :class:`FilterConfig`) applied.
 
-    The name is case-insensitive. Raises ValueError for an unknown variant and
+    The name is case-insensitive. Raises ValueError for an unknown spec and
     TypeError for an unknown field.
     """
-    key = str(variant).strip().upper()
-    if key not in VARIANTS:
-        raise ValueError(
-            f"unknown filter variant {variant!r}; valid variants: {', '.join(VARIANTS)}"
-        )
-    return dataclasses.replace(VARIANTS[key], **overrides)
+    key = str(spec).strip().upper()
+    if key not in SPECS:
+        raise ValueError(f"unknown filter spec {spec!r}; the paper's specs: {', '.join(SPECS)}")
+    return dataclasses.replace(SPECS[key], **overrides)
 
 
 # ---------------------------------------------------------------------------
@@ -278,35 +264,6 @@ def init_uniform(
     pos = rng.uniform(lo, hi, size=(T, N, 2))
     vel = speed_std_mps * rng.standard_normal((T, N, 2))
     X = np.stack([pos[..., 0], vel[..., 0], pos[..., 1], vel[..., 1]], axis=-1)
-    return X, np.full((T, N), -math.log(N))
-
-
-def init_gaussian(
-    mean: ArrayLike,
-    cov: ArrayLike,
-    T: int,
-    N: int,
-    rng: np.random.Generator,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Tracking prior: particles ~ N(mean, cov) around a known state.
-
-    mean: (4,) or (T, 4) in [x, vx, y, vy]; cov: (4, 4) or (T, 4, 4), symmetric
-    PSD (singular allowed, e.g. zero velocity variance). Returns X (T, N, 4) and
-    uniform log-weights lw (T, N).
-    """
-    T, N = _check_sizes(T, N)
-    mean = np.asarray(mean, dtype=float)
-    cov = np.asarray(cov, dtype=float)
-    if mean.shape not in ((4,), (T, 4)):
-        raise ValueError(f"mean must have shape (4,) or ({T}, 4), got {mean.shape}")
-    if cov.shape not in ((4, 4), (T, 4, 4)):
-        raise ValueError(f"cov must have shape (4, 4) or ({T}, 4, 4), got {cov.shape}")
-    if not np.all(np.isfinite(mean)):
-        raise ValueError("mean must be finite")
-    S = np.broadcast_to(_sqrt_psd(cov, "cov"), (T, 4, 4))
-    mean = np.broadcast_to(mean, (T, 4))
-    e = rng.standard_normal((T, N, 4))
-    X = mean[:, None, :] + e @ np.swapaxes(S, -1, -2)
     return X, np.full((T, N), -math.log(N))
 
 
@@ -368,7 +325,7 @@ def _check_particles(X: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------
-# Measurement model (Sec. V, eqs. 3-4)
+# Measurement of one epoch: distances, then the range likelihood (Sec. V, eqs. 3-4)
 # ---------------------------------------------------------------------------
 
 
@@ -384,20 +341,8 @@ def particle_distances(
     distance_m: (T, N, K).
     """
     X = _check_particles(X)
-    A = _anchors(anchors_xyz, X.shape[0]).astype(dtype, copy=False)
-    # hot path (T * N * K values per step): contiguous operands, in-place arithmetic
-    d = np.subtract(X[:, :, 0].astype(dtype)[:, :, None], A[:, None, :, 0])
-    d *= d
-    dy = np.subtract(X[:, :, 2].astype(dtype)[:, :, None], A[:, None, :, 1])
-    dy *= dy
-    d += dy
-    if X.shape[-1] == 5:
-        dz = np.subtract(X[:, :, 4].astype(dtype)[:, :, None], A[:, None, :, 2])
-        dz *= dz
-        d += dz
-    else:
-        d += (A.dtype.type(receiver_height_m) - A[:, None, :, 2]) ** 2
-    return np.sqrt(d, out=d)
+    z = X[:, :, 4, None] if X.shape[-1] == 5 else receiver_height_m
+    return anchor_distances(X[:, :, 0, None], X[:, :, 2, None], z, _anchors(anchors_xyz, X.shape[0])[:, None], dtype)
 
 
 def _anchors(anchors_xyz: ArrayLike, T: int) -> np.ndarray:
@@ -407,112 +352,6 @@ def _anchors(anchors_xyz: ArrayLike, T: int) -> np.ndarray:
     if A.ndim != 3 or A.shape[-1] != 3 or A.shape[0] not in (1, T):
         raise ValueError(f"anchors_xyz must have shape (K, 3) or ({T}, K, 3), got {A.shape}")
     return A
-
-
-def _loglik_gaussian(z_m: np.ndarray, distance_m: np.ndarray, sigma_n_m: float) -> np.ndarray:
-    """log N(z; d, sigma_n^2), elementwise (Sec. V, PFG)."""
-    r = np.subtract(z_m, distance_m)
-    r *= r
-    r *= -0.5 / sigma_n_m**2
-    r -= math.log(sigma_n_m) + _LOG_SQRT_2PI
-    return r
-
-
-def _loglik_lognormal(z_m: np.ndarray, distance_m: np.ndarray, sigma_ln: float) -> np.ndarray:
-    """Log-normal range density with median d, elementwise (Sec. V, PFL):
-
-    log p(z | d) = -log(z sigma sqrt(2 pi)) - (ln z - ln d)^2 / (2 sigma^2).
-    """
-    log_z = np.log(z_m)
-    # in place, in the order of -0.5 r r - ln z - ln sigma - ln sqrt(2 pi), r = (ln z - ln d) / sigma
-    # (the same numbers as that expression written out, without its four temporaries)
-    r = np.log(np.maximum(distance_m, _MIN_DISTANCE_M))
-    np.subtract(log_z, r, out=r)
-    r /= sigma_ln
-    out = np.multiply(r, -0.5)
-    out *= r
-    out -= log_z
-    out -= math.log(sigma_ln)
-    out -= _LOG_SQRT_2PI
-    return out
-
-
-def log_likelihood(
-    cfg: FilterConfig,
-    distance_m: np.ndarray,
-    z_m: ArrayLike,
-    mask: ArrayLike,
-    p_los_particles: ArrayLike | None = None,
-) -> np.ndarray:
-    """Log-likelihood of each particle given one epoch's readings: (T, N).
-
-    distance_m: (T, N, K) particle-anchor distances (with float32 ones the
-    arithmetic is float32, the sum over readings float64); z_m: (T, K) ranges from the
-    path-loss inverse; mask: (T, K) bool, True where a reading exists (z_m is
-    ignored elsewhere, NaN allowed there); p_los_particles: p(c | z, x^[i]) for
-    each particle and reading, broadcastable to (T, N, K) (e.g. (T, 1, K) when
-    it does not depend on the particle). Required if cfg.use_classifier,
-    ignored otherwise.
-
-    Readings are independent given the state, so the log-likelihood is the sum
-    over valid readings of (eqs. 3-4, "-C" variants)
-
-        log w_k = log p(c | z_k, x) + log p(z_k | x)   if p(c | z_k, x) > p_los
-                = log p_rand                            otherwise,
-
-    and of log p(z_k | x) alone without the classifier. A target with no valid
-    reading gets 0 (its weights are unchanged).
-    """
-    distance_m = np.asarray(distance_m)
-    if distance_m.dtype != np.float32:  # float32 distances keep their precision (likelihood_dtype)
-        distance_m = distance_m.astype(float, copy=False)
-    dtype = distance_m.dtype
-    if distance_m.ndim != 3:
-        raise ValueError(f"distance_m must have shape (T, N, K), got {distance_m.shape}")
-    T, N, K = distance_m.shape
-    z_m = np.asarray(z_m, dtype=float)
-    mask = np.asarray(mask, dtype=bool)
-    if z_m.shape != (T, K) or mask.shape != (T, K):
-        raise ValueError(
-            f"z_m and mask must have shape ({T}, {K}), got {z_m.shape} and {mask.shape}"
-        )
-    z_valid = z_m[mask]
-    if not np.all(np.isfinite(z_valid)):
-        raise ValueError("z_m must be finite where mask is True")
-    if cfg.likelihood == "lognormal" and np.any(z_valid <= 0.0):
-        raise ValueError("z_m must be > 0 where mask is True for the log-normal likelihood")
-
-    # Masked-out slots get a harmless placeholder so no NaN/inf is computed there.
-    z = np.where(mask, z_m, 1.0).astype(dtype, copy=False)[:, None, :]
-    if cfg.likelihood == "gaussian":
-        ll = _loglik_gaussian(z, distance_m, cfg.sigma_n_m)
-    else:
-        ll = _loglik_lognormal(z, distance_m, cfg.sigma_ln)
-
-    if cfg.use_classifier:
-        if p_los_particles is None:
-            raise ValueError(
-                "cfg.use_classifier is True: p_los_particles (T, N, K) is required"
-            )
-        p_c = np.asarray(p_los_particles, dtype=dtype)
-        if p_c.shape != (T, N, K):  # only when needed: broadcast_to's overhead is that of two ufunc passes
-            p_c = np.broadcast_to(p_c, (T, N, K))
-        # eq. 4: accept the reading only if the classifier finds it LOS enough
-        # (NaN probabilities compare False, i.e. are treated as rejected).
-        rejected = np.greater(p_c, cfg.p_los)
-        np.logical_not(rejected, out=rejected)
-        # eq. 3: joint weight p(c | z, x) p(z | x) of an accepted reading
-        # (log of p_c where accepted, in place; rejected slots get log p_rand).
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ll += np.log(p_c)  # -inf / NaN only where rejected, overwritten next
-        # putmask rather than copyto(where=): the same values, in a third of the time
-        np.putmask(ll, rejected, math.log(cfg.p_rand_value))
-
-    if not mask.all():
-        # every slot is finite here (placeholder z, rejected slots set), so x 0 gives 0 where no
-        # reading is and x 1 leaves the rest exact: cheaper than copyto(where=) broadcast
-        ll *= mask[:, None, :]
-    return ll.sum(axis=-1, dtype=float)
 
 
 # Optional motion parts of sir_step: a hook (X_prev, X_pred) -> (X, lw_add (T, N))
@@ -778,208 +617,3 @@ def step(
     """
     loglik_fn = make_range_loglik(anchors_xyz, z_m, mask, cfg, p_los_particles)
     return sir_step(X, lw, dt_s, loglik_fn, cfg, rng, motion_hook=motion_hook)
-
-
-# ---------------------------------------------------------------------------
-# Stateful wrapper and offline drivers
-# ---------------------------------------------------------------------------
-
-
-class ParticleFilter:
-    """A batch of T independent filters that remembers particles and time.
-
-    A thin wrapper around the pure functions: the first :meth:`update`
-    initialises the particles (uniform over ``bounds_xy``, or Gaussian around
-    ``prior = (mean, cov)``) from the ``rng`` it is given and applies the first
-    readings without prediction (the prior describes the state at the first
-    timestamp); later updates call :func:`step` with dt = t_s - last t_s per
-    target. A non-positive dt (repeated or out-of-order timestamp) is clamped to
-    0: the particles do not move but still receive the per-step noise Q, and
-    the stored last time stays the latest one seen.
-    """
-
-    def __init__(
-        self,
-        cfg: FilterConfig,
-        n_targets: int = 1,
-        *,
-        bounds_xy: tuple[float, float, float, float] | None = None,
-        prior: tuple[ArrayLike, ArrayLike] | None = None,
-        speed_std_mps: float = 0.0,
-    ) -> None:
-        if (bounds_xy is None) == (prior is None):
-            raise ValueError("give exactly one of bounds_xy (global) or prior=(mean, cov)")
-        self.cfg = cfg
-        self.n_targets, _ = _check_sizes(n_targets, cfg.n_particles)
-        self.bounds_xy = bounds_xy
-        self.prior = prior
-        self.speed_std_mps = speed_std_mps
-        self.X: np.ndarray | None = None  # (T, N, 4)
-        self.lw: np.ndarray | None = None  # (T, N)
-        self.t_s: np.ndarray | None = None  # (T,) latest timestamp seen
-        self.last_info: StepInfo | None = None
-
-    @property
-    def initialised(self) -> bool:
-        return self.X is not None
-
-    def _init(self, rng: np.random.Generator) -> None:
-        T, N = self.n_targets, self.cfg.n_particles
-        if self.bounds_xy is not None:
-            self.X, self.lw = init_uniform(T, N, self.bounds_xy, rng, self.speed_std_mps)
-        else:
-            mean, cov = self.prior
-            self.X, self.lw = init_gaussian(mean, cov, T, N, rng)
-
-    def update(
-        self,
-        t_s: ArrayLike,
-        anchors_xyz: ArrayLike,
-        z_m: ArrayLike,
-        mask: ArrayLike,
-        rng: np.random.Generator,
-        los_fn: LosSpec = None,
-    ) -> StepInfo:
-        """Process one epoch of readings.
-
-        t_s: scalar or (T,) s; anchors_xyz: (K, 3) or (T, K, 3); z_m, mask:
-        (T, K) (or (K,) when T = 1); los_fn: see :func:`step`. Returns StepInfo.
-        """
-        T = self.n_targets
-        t = np.asarray(t_s, dtype=float)
-        t = np.full(T, float(t)) if t.ndim == 0 else t
-        if t.shape != (T,) or not np.all(np.isfinite(t)):
-            raise ValueError(f"t_s must be finite, a scalar or shape ({T},), got {t.shape}")
-        z_m = np.asarray(z_m, dtype=float)
-        mask = np.asarray(mask, dtype=bool)
-        if T == 1 and z_m.ndim == 1:
-            z_m, mask = z_m[None], mask[None]
-        if not self.initialised:
-            self._init(rng)
-            loglik_fn = make_range_loglik(anchors_xyz, z_m, mask, self.cfg, los_fn)
-            self.X, self.lw, info = correct(self.X, self.lw, loglik_fn, self.cfg, rng)
-            self.t_s = t
-        else:
-            dt = np.maximum(t - self.t_s, 0.0)
-            self.X, self.lw, info = step(
-                self.X, self.lw, dt, anchors_xyz, z_m, mask, self.cfg, rng, los_fn
-            )
-            self.t_s = np.maximum(self.t_s, t)
-        self.last_info = info
-        return info
-
-    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
-        """Current weighted mean (T, 4) and cov_xy (T, 2, 2); see :func:`estimate`.
-
-        After a resampling step this is the estimate of the resampled cloud,
-        which differs (by Monte-Carlo noise) from StepInfo.mean of that step.
-        """
-        if not self.initialised:
-            raise RuntimeError("ParticleFilter.estimate() called before the first update")
-        return estimate(self.X, self.lw)
-
-
-@dataclass(frozen=True)
-class FilterRun:
-    """Result of an offline run: per-epoch estimates (see :class:`StepInfo`).
-
-    run_filter: mean (M, 4), cov_xy (M, 2, 2), n_eff (M,), resampled_count int.
-    run_filter_batch: mean (T, M, 4), cov_xy (T, M, 2, 2), n_eff (T, M),
-    resampled_count (T,).
-    """
-
-    mean: np.ndarray
-    cov_xy: np.ndarray
-    n_eff: np.ndarray
-    resampled_count: np.ndarray | int
-
-
-def run_filter_batch(
-    cfg: FilterConfig,
-    t_s: ArrayLike,
-    anchors_xyz: ArrayLike,
-    z_m: ArrayLike,
-    mask: ArrayLike,
-    rng: np.random.Generator,
-    *,
-    bounds_xy: tuple[float, float, float, float] | None = None,
-    prior: tuple[ArrayLike, ArrayLike] | None = None,
-    los_fn_factory: Callable[[int], LosSpec] | None = None,
-    speed_std_mps: float = 0.0,
-) -> FilterRun:
-    """Filter T independent trajectories of M epochs at once (loop over time only).
-
-    t_s: (M,) shared or (T, M); anchors_xyz: (K, 3) or (T, K, 3); z_m, mask:
-    (T, M, K); prior = (mean (4,) or (T, 4), cov (4, 4)) or bounds_xy, exactly
-    one; los_fn_factory(m) returns epoch m's ``los_fn`` (see :func:`step`),
-    e.g. binding that epoch's RSSI. Gives the same numbers as driving a
-    :class:`ParticleFilter` epoch by epoch with the same rng.
-    """
-    z_m = np.asarray(z_m, dtype=float)
-    mask = np.asarray(mask, dtype=bool)
-    if z_m.ndim != 3 or mask.shape != z_m.shape:
-        raise ValueError(
-            f"z_m and mask must have the same shape (T, M, K), got {z_m.shape}, {mask.shape}"
-        )
-    T, M, _ = z_m.shape
-    t = np.asarray(t_s, dtype=float)
-    t = np.broadcast_to(t, (T, M)) if t.shape == (M,) else t
-    if t.shape != (T, M):
-        raise ValueError(f"t_s must have shape ({M},) or ({T}, {M}), got {t.shape}")
-    pf = ParticleFilter(
-        cfg, T, bounds_xy=bounds_xy, prior=prior, speed_std_mps=speed_std_mps
-    )
-    mean = np.empty((T, M, 4))
-    cov_xy = np.empty((T, M, 2, 2))
-    ess = np.empty((T, M))
-    resampled_count = np.zeros(T, dtype=int)
-    for m in range(M):
-        los_fn = los_fn_factory(m) if los_fn_factory is not None else None
-        info = pf.update(t[:, m], anchors_xyz, z_m[:, m], mask[:, m], rng, los_fn)
-        mean[:, m] = info.mean
-        cov_xy[:, m] = info.cov_xy
-        ess[:, m] = info.n_eff
-        resampled_count += info.resampled
-    return FilterRun(mean, cov_xy, ess, resampled_count)
-
-
-def run_filter(
-    cfg: FilterConfig,
-    t_s: ArrayLike,
-    anchors_xyz: ArrayLike,
-    z_m: ArrayLike,
-    mask: ArrayLike,
-    rng: np.random.Generator,
-    *,
-    bounds_xy: tuple[float, float, float, float] | None = None,
-    prior: tuple[ArrayLike, ArrayLike] | None = None,
-    los_fn_factory: Callable[[int], LosSpec] | None = None,
-    speed_std_mps: float = 0.0,
-) -> FilterRun:
-    """Filter one trajectory offline: t_s (M,), anchors_xyz (K, 3), z_m and mask (M, K).
-
-    Exactly one of bounds_xy (global localisation) or prior = (mean (4,),
-    cov (4, 4)). los_fn_factory(m) returns the los_fn for epoch m, called on the
-    predicted particles' distances (1, N, K) -> (1, N, K). Returns FilterRun with
-    mean (M, 4), cov_xy (M, 2, 2), n_eff (M,) and the number of resampling steps.
-    """
-    z_m = np.asarray(z_m, dtype=float)
-    mask = np.asarray(mask, dtype=bool)
-    if z_m.ndim != 2:
-        raise ValueError(f"z_m must have shape (M, K), got {z_m.shape}")
-    if prior is not None:
-        mean0, cov0 = prior
-        prior = (np.asarray(mean0, dtype=float).reshape(4), cov0)
-    run = run_filter_batch(
-        cfg,
-        np.asarray(t_s, dtype=float),
-        anchors_xyz,
-        z_m[None],
-        mask[None],
-        rng,
-        bounds_xy=bounds_xy,
-        prior=prior,
-        los_fn_factory=los_fn_factory,
-        speed_std_mps=speed_std_mps,
-    )
-    return FilterRun(run.mean[0], run.cov_xy[0], run.n_eff[0], int(run.resampled_count[0]))

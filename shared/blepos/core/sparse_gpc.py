@@ -12,7 +12,7 @@ with m inducing inputs Z (a few hundred) chosen among the training inputs
 by pivoted Cholesky (greedy largest residual variance, so they cover the
 data where the kernel needs them). With V = L^-1 K_mn (L L^T = K_mm) this is
 ``G G^T + diag(lam)`` with G = V^T: the representation
-:func:`blepos.core.gpc.ep_posterior_low_rank` runs EP on in O(n m^2), the same
+:func:`blepos.core.ep.ep_posterior_low_rank` runs EP on in O(n m^2), the same
 site updates, log Z_EP and fixed point as the dense Alg. 3.5 on this prior.
 
 Hyperparameters maximise this model's log Z_EP (analytic gradient through
@@ -21,34 +21,23 @@ classifier's optimum on a random 1,000-point subsample. Predictions use
 the FITC test conditional: cross-covariance Q_*n, exact prior variance k_**.
 
 API as the dense classifier: ``fit``, ``predict_latent``, ``predict_proba``,
-``log_marginal_likelihood``, ``save``/``load`` (npz + JSON; stores Z and
-m-sized vectors, not the training set).
+``log_marginal_likelihood``, ``save``/``load`` (:mod:`blepos.core.gpc_file`;
+stores Z and m-sized vectors, not the training set).
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 from scipy import linalg as sla
 from scipy import optimize, special
 
-from blepos.core.gpc import (
-    GPClassifier,
-    LowRankKernel,
-    _blas_limit,
-    _cholesky_lower,
-    ep_posterior_low_rank,
-    pivoted_cholesky,
-    se_ard_kernel,
-    write_model_npz,
-)
+from blepos.core.ep import LowRankKernel, cholesky_lower, ep_posterior_low_rank, pivoted_cholesky, se_ard_kernel
+from blepos.core.gpc import GPClassifier, blas_limit
+from blepos.core.gpc_file import SPARSE_FORMAT, SPARSE_FORMAT_VERSION, read_model_npz, write_model_npz
 
 __all__ = ["SparseGPClassifier", "select_inducing"]
-
-FORMAT = "blepos-gpc-sparse"
-FORMAT_VERSION = 1
 
 
 def select_inducing(X: np.ndarray, lengthscales, signal_std: float, m: int) -> np.ndarray:
@@ -65,7 +54,7 @@ class _Fitc:
         self.jitter_abs = jitter * sf**2
         self.Kmm = se_ard_kernel(Z, Z, ell, sf)
         self.Kmm[np.diag_indices_from(self.Kmm)] += self.jitter_abs
-        self.L = _cholesky_lower(self.Kmm.copy())
+        self.L = cholesky_lower(self.Kmm.copy())
         self.Kmn = se_ard_kernel(Z, X, ell, sf)
         self.V = sla.solve_triangular(self.L, self.Kmn, lower=True, check_finite=False)  # (m, n)
         self.lam = np.maximum(sf**2 - np.einsum("ij,ij->j", self.V, self.V), 0.0) + self.jitter_abs
@@ -171,7 +160,7 @@ class SparseGPClassifier:
         if self.lengthscales.shape[0] != X.shape[1]:
             self.lengthscales = np.repeat(self.lengthscales[:1], X.shape[1])
         rng = np.random.default_rng(self.random_state)
-        with _blas_limit(self.blas_threads):
+        with blas_limit(self.blas_threads):
             info: dict = {"n": int(len(y))}
             if optimize_hyper:
                 # start from the dense optimum on a subsample (cheap, and the same surface shape)
@@ -249,8 +238,8 @@ class SparseGPClassifier:
 
     # ------------------------------------------------------------ save/load
     def metadata(self) -> dict:
-        return {"format": FORMAT, "format_version": FORMAT_VERSION, "kernel": "se_ard", "likelihood": "probit",
-                "inference": "ep-fitc", "hyperparameters": self.hyperparameters,
+        return {"format": SPARSE_FORMAT, "format_version": SPARSE_FORMAT_VERSION, "kernel": "se_ard",
+                "likelihood": "probit", "inference": "ep-fitc", "hyperparameters": self.hyperparameters,
                 "settings": {"n_inducing": self.n_inducing, "jitter": self.jitter, "tol": self.tol,
                              "random_state": self.random_state},
                 "log_Z": self.log_marginal_likelihood(), "optimizer": self.optimizer_result_}
@@ -262,16 +251,12 @@ class SparseGPClassifier:
 
     @classmethod
     def load_with_extras(cls, path):
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["metadata_json"]))
-            if meta.get("format") != FORMAT:
-                raise ValueError(f"{path}: not a blepos sparse GPC model (format={meta.get('format')!r})")
-            hp, st = meta["hyperparameters"], meta["settings"]
-            clf = cls(hp["mean"], hp["lengthscales"], hp["signal_std"], n_inducing=st["n_inducing"],
-                      jitter=st["jitter"], tol=st["tol"], random_state=st["random_state"])
-            clf.Z_ = z["Z"]
-            clf._pred = {"w": z["w"], "P": z["P"]}
-            arrays = {k[6:]: z[k] for k in z.files if k.startswith("extra_")}
+        meta, own, arrays = read_model_npz(path, SPARSE_FORMAT, "sparse GPC", ("Z", "w", "P"))
+        hp, st = meta["hyperparameters"], meta["settings"]
+        clf = cls(hp["mean"], hp["lengthscales"], hp["signal_std"], n_inducing=st["n_inducing"],
+                  jitter=st["jitter"], tol=st["tol"], random_state=st["random_state"])
+        clf.Z_ = own["Z"]
+        clf._pred = {"w": own["w"], "P": own["P"]}
         clf.optimizer_result_ = meta.get("optimizer")
         clf._saved_log_Z = meta.get("log_Z")
         return clf, meta.get("extra", {}), arrays

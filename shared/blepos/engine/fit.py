@@ -7,7 +7,8 @@ one RSSI column per anchor (NaN = not heard) and a session number.
 
 - :func:`fit_anchor_pathloss`: log-distance path loss per anchor and global,
   robust soft-L1, on all readings (LOS and NLOS: the model then ranges with
-  the average attenuation of the building);
+  the average attenuation of the building;
+  :func:`blepos.core.pathloss.fit_site_pathloss` with ``readings="all"``);
 - :func:`fit_wall_loss`: per-anchor multi-wall model (attenuation per wall
   face crossed);
 - :func:`fit_radio_map`: a kernel-smoothed map of the wall-loss residuals,
@@ -23,12 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from blepos.core.pathloss import fit_pathloss, fit_per_anchor
+from blepos.core.geometry import anchor_distances
+from blepos.core.pathloss import D0_M, PathLoss, fit_site_pathloss, log_distance
 
-__all__ = ["CalibTrack", "PathLossTable", "RadioMap", "WallLoss", "fit_anchor_pathloss", "fit_radio_map",
-           "fit_wall_loss", "motion_noise_q", "session_folds", "spatial_blocks"]
+__all__ = ["CalibTrack", "LosNlosModel", "RadioMap", "WallLoss", "fit_anchor_pathloss", "fit_los_nlos",
+           "fit_radio_map", "fit_wall_loss", "log_emg", "motion_noise_q", "session_folds", "spatial_blocks"]
 
-D0_M = 1.78  # Table I reference distance, kept for every fit
 MIN_READINGS = 10  # per anchor, for its own fit (fewer: the global fit is used for it)
 RADIO_MAP_BANDWIDTHS_M = (0.15, 0.25, 0.5, 1.0, 2.0)
 RADIO_MAP_STEP_M = 0.05
@@ -51,72 +52,29 @@ class CalibTrack:
     def rows(self, idx) -> "CalibTrack":
         return CalibTrack(self.t_s[idx], self.xy_m[idx], self.rssi_dbm[idx], self.session[idx])
 
-
-def distances(anchors_xyz: np.ndarray, xy_m: np.ndarray, height_m: float) -> np.ndarray:
-    """3-D anchor-tag distances (M, K), m, for tag positions (M, 2) at the tag height."""
-    A = np.asarray(anchors_xyz, float)
-    d2 = ((xy_m[:, None, :] - A[None, :, :2]) ** 2).sum(-1) + (A[:, 2] - height_m) ** 2
-    return np.sqrt(d2)
-
-
-def log_distance_dbm(a_dbm, gamma, d0_m: float, distance_m):
-    """a - 10 gamma log10(d / d0), dBm, with d floored at 1 mm (broadcasting)."""
-    return a_dbm - 10.0 * gamma * np.log10(np.maximum(distance_m, 1e-3) / d0_m)
-
-
-@dataclass(frozen=True)
-class PathLossTable:
-    """Log-distance path loss per anchor: rssi = a_k - 10 gamma_k log10(d / d0) + N(0, sigma_k^2); (K,) each."""
-
-    a_dbm: np.ndarray
-    gamma: np.ndarray
-    sigma_db: np.ndarray
-    d0_m: float = D0_M
-
-    def mean_dbm(self, distance_m: np.ndarray) -> np.ndarray:
-        """Mean RSSI at distances (..., K), dBm."""
-        return log_distance_dbm(self.a_dbm, self.gamma, self.d0_m, distance_m)
-
-    def range_m(self, rssi_dbm: np.ndarray) -> np.ndarray:
-        """The path-loss inverse of RSSI (..., K), m (NaN stays NaN)."""
-        return self.d0_m * 10.0 ** ((self.a_dbm - rssi_dbm) / (10.0 * self.gamma))
-
-    def to_dict(self) -> dict:
-        return {"a_dbm": np.round(self.a_dbm, 4).tolist(), "gamma": np.round(self.gamma, 5).tolist(),
-                "sigma_db": np.round(self.sigma_db, 4).tolist(), "d0_m": self.d0_m}
-
-    @classmethod
-    def from_params(cls, pls, K: int | None = None) -> "PathLossTable":
-        """A table of site path-loss models (``PathLossParams``): one per anchor, or one repeated K times."""
-        pls = [pls] * K if K is not None else list(pls)
-        return cls(np.array([p.a_dbm for p in pls], float), np.array([p.gamma for p in pls], float),
-                   np.array([p.sigma_db for p in pls], float), float(pls[0].d0_m))
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PathLossTable":
-        return cls(np.asarray(d["a_dbm"], float), np.asarray(d["gamma"], float), np.asarray(d["sigma_db"], float),
-                   float(d["d0_m"]))
+    def distances(self, anchors_xyz: np.ndarray, height_m: float) -> np.ndarray:
+        """3-D anchor-tag distances (M, K), m, of the epochs' true positions at the tag height."""
+        return anchor_distances(self.xy_m[:, :1], self.xy_m[:, 1:], height_m, anchors_xyz)
 
 
 def fit_anchor_pathloss(track: CalibTrack, anchors_xyz: np.ndarray, height_m: float,
-                        d0_m: float = D0_M) -> tuple[PathLossTable, PathLossTable, list[str]]:
+                        d0_m: float = D0_M) -> tuple[PathLoss, PathLoss, list[str]]:
     """Global and per-anchor path loss on all heard readings (robust soft-L1 on RSSI vs true distance).
 
     Returns (global as a table of K equal rows, per anchor, notes). An anchor
     with fewer than MIN_READINGS readings, or whose own fit gives gamma outside
     [0.5, 6], gets the global fit, named in the notes.
     """
-    d = distances(anchors_xyz, track.xy_m, height_m)
+    d = track.distances(anchors_xyz, height_m)
     R = track.rssi_dbm
     heard = np.isfinite(R)
     if heard.sum() < MIN_READINGS:
         raise ValueError(f"{int(heard.sum())} readings with truth: need at least {MIN_READINGS} for a path-loss fit")
-    g = fit_pathloss(R[heard], d[heard], d0_m=d0_m, loss="soft_l1")
     K = R.shape[1]
-    glob = PathLossTable(np.full(K, g.model.a_dbm), np.full(K, g.model.gamma), np.full(K, g.sigma_db), d0_m)
     ids = np.broadcast_to(np.arange(K), R.shape)
-    fits = fit_per_anchor(ids[heard], R[heard], d[heard], min_points=MIN_READINGS, fallback=g, d0_m=d0_m,
-                          loss="soft_l1")
+    g, fits = fit_site_pathloss(ids[heard], R[heard], d[heard], readings="all", d0_m=d0_m, loss="soft_l1",
+                                min_points=MIN_READINGS)
+    glob = g.model.rows(K)
     a, gam, s = glob.a_dbm.copy(), glob.gamma.copy(), glob.sigma_db.copy()
     notes = []
     for k in range(K):
@@ -128,43 +86,42 @@ def fit_anchor_pathloss(track: CalibTrack, anchors_xyz: np.ndarray, height_m: fl
                          "global path loss")
         else:
             a[k], gam[k], s[k] = f.model.a_dbm, f.model.gamma, f.sigma_db
-    return glob, PathLossTable(a, gam, s, d0_m), notes
+    return glob, PathLoss(a, gam, s, d0_m), notes
+
+
+_PATHLOSS_KEYS = ("a_dbm", "gamma", "sigma_db", "d0_m")
 
 
 @dataclass(frozen=True)
 class WallLoss:
     """Per-anchor multi-wall path loss: rssi = a_k - 10 gamma_k log10(d / d0) - wall_db_k n_k + e, e ~ N(0, sigma_k^2).
 
-    n_k: wall faces crossed by the link. wall_db >= 0 per face; nlos_extra_db:
-    mean extra loss of the NLOS calibration links (the NLOS scale of PFL-M).
+    los: the log-distance part (K,) (a, gamma, sigma, d0); n_k: wall faces
+    crossed by the link; wall_db >= 0 per face; nlos_extra_db: mean extra loss
+    of the NLOS calibration links (the NLOS scale of PFL-M).
     """
 
-    a_dbm: np.ndarray
-    gamma: np.ndarray
+    los: PathLoss
     wall_db: np.ndarray
-    sigma_db: np.ndarray
     nlos_extra_db: np.ndarray
-    d0_m: float = D0_M
-
-    def los_mean_dbm(self, distance_m: np.ndarray) -> np.ndarray:
-        return log_distance_dbm(self.a_dbm, self.gamma, self.d0_m, distance_m)
 
     def mean_dbm(self, distance_m: np.ndarray, crossed: np.ndarray) -> np.ndarray:
-        return self.los_mean_dbm(distance_m) - self.wall_db * crossed
+        return self.los.mean_dbm(distance_m) - self.wall_db * crossed
 
     def to_dict(self) -> dict:
-        return {"a_dbm": np.round(self.a_dbm, 4).tolist(), "gamma": np.round(self.gamma, 5).tolist(),
-                "wall_db_per_face": np.round(self.wall_db, 4).tolist(), "sigma_db": np.round(self.sigma_db, 4).tolist(),
-                "nlos_extra_db": np.round(self.nlos_extra_db, 4).tolist(), "d0_m": self.d0_m}
+        pl = self.los.to_dict()
+        return {"a_dbm": pl["a_dbm"], "gamma": pl["gamma"], "wall_db_per_face": np.round(self.wall_db, 4).tolist(),
+                "sigma_db": pl["sigma_db"], "nlos_extra_db": np.round(self.nlos_extra_db, 4).tolist(),
+                "d0_m": pl["d0_m"]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "WallLoss":
-        return cls(*(np.asarray(d[k], float) for k in ("a_dbm", "gamma", "wall_db_per_face", "sigma_db",
-                                                          "nlos_extra_db")), float(d["d0_m"]))
+        return cls(PathLoss.from_dict({k: d[k] for k in _PATHLOSS_KEYS}), np.asarray(d["wall_db_per_face"], float),
+                   np.asarray(d["nlos_extra_db"], float))
 
 
 def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndarray, d0_m: float = D0_M,
-                  fallback: PathLossTable | None = None) -> WallLoss:
+                  fallback: PathLoss | None = None) -> WallLoss:
     """Least-squares fit of :class:`WallLoss` per anchor (one lstsq each; wall_db clipped at 0, then refitted).
 
     rssi_dbm, distance_m, crossed: (M, K); NaN RSSI = not heard. An anchor with
@@ -180,7 +137,7 @@ def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndar
             out["a"][k], out["g"][k], out["s"][k] = fallback.a_dbm[k], fallback.gamma[k], fallback.sigma_db[k]
             continue
         y, n = rssi_dbm[ok, k], crossed[ok, k].astype(float)
-        u = -10.0 * np.log10(np.maximum(distance_m[ok, k], 1e-3) / d0_m)
+        u = -10.0 * log_distance(distance_m[ok, k], d0_m)
         X = np.column_stack([np.ones_like(u), u, -n])
         th, *_ = np.linalg.lstsq(X, y, rcond=None)
         if th[2] < 0.0 or not np.any(n > 0):
@@ -189,7 +146,7 @@ def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndar
         out["a"][k], out["g"][k], out["w"][k] = th
         out["s"][k] = math.sqrt(float(np.sum(r**2)) / max(len(r) - 3, 1))
         out["x"][k] = th[2] * (n[n > 0].mean() if np.any(n > 0) else 0.0)
-    return WallLoss(out["a"], out["g"], out["w"], out["s"], out["x"], float(d0_m))
+    return WallLoss(PathLoss(out["a"], out["g"], out["s"], d0_m), out["w"], out["x"])
 
 
 @dataclass(frozen=True)
@@ -205,15 +162,11 @@ class RadioMap:
     cv_rmse_db: dict
 
     def cells(self, x_m: np.ndarray, y_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The raster cell (i, j) nearest each point, clamped to the raster: two int arrays of x_m's shape."""
         nx, ny = self.residual_dbm.shape[:2]
         i = np.clip(np.rint((x_m - self.origin_xy[0]) / self.step_m), 0, nx - 1).astype(np.intp)
         j = np.clip(np.rint((y_m - self.origin_xy[1]) / self.step_m), 0, ny - 1).astype(np.intp)
         return i, j
-
-    def residual_at(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
-        """Residual map at points (...) by nearest cell, clamped: (..., K) dB."""
-        i, j = self.cells(x_m, y_m)
-        return self.residual_dbm[i, j]
 
 
 def raster(bounds_xy, step_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -351,27 +304,26 @@ def session_folds(track: CalibTrack, max_folds: int = 4) -> np.ndarray:
 class LosNlosModel:
     """Per-anchor RSSI densities of the two classes (the filter engine's PFL-N and PFL-NC).
 
-    LOS: rssi = a_k - 10 gamma_k log10(d / d0) + e, e ~ N(0, sigma_k^2).
+    LOS (``los``): rssi = a_k - 10 gamma_k log10(d / d0) + e, e ~ N(0, sigma_k^2).
     NLOS: the same minus an extra loss L ~ Exp(mean nlos_db_k) (walls and
     bodies only weaken the signal): an exponentially modified Gaussian.
     los_share_k: the LOS share of the calibration readings. (K,) each.
     """
 
-    a_dbm: np.ndarray
-    gamma: np.ndarray
-    sigma_db: np.ndarray
+    los: PathLoss
     nlos_db: np.ndarray
     los_share: np.ndarray
-    d0_m: float = D0_M
 
     def to_dict(self) -> dict:
-        return {k: np.round(getattr(self, k), 5).tolist() for k in ("a_dbm", "gamma", "sigma_db", "nlos_db",
-                                                                     "los_share")} | {"d0_m": self.d0_m}
+        pl = self.los
+        cols = {"a_dbm": pl.a_dbm, "gamma": pl.gamma, "sigma_db": pl.sigma_db, "nlos_db": self.nlos_db,
+                "los_share": self.los_share}
+        return {k: np.round(v, 5).tolist() for k, v in cols.items()} | {"d0_m": pl.d0_m}
 
     @classmethod
     def from_dict(cls, d: dict) -> "LosNlosModel":
-        return cls(*(np.asarray(d[k], float) for k in ("a_dbm", "gamma", "sigma_db", "nlos_db", "los_share")),
-                   float(d["d0_m"]))
+        return cls(PathLoss.from_dict({k: d[k] for k in _PATHLOSS_KEYS}), np.asarray(d["nlos_db"], float),
+                   np.asarray(d["los_share"], float))
 
 
 def log_emg(r, mu, sigma, lam):
@@ -384,7 +336,7 @@ def log_emg(r, mu, sigma, lam):
 
 
 def fit_los_nlos(rssi_dbm: np.ndarray, distance_m: np.ndarray, los: np.ndarray, d0_m: float = D0_M,
-                 fallback: PathLossTable | None = None) -> LosNlosModel:
+                 fallback: PathLoss | None = None) -> LosNlosModel:
     """Maximum likelihood of :class:`LosNlosModel` per anchor, the labels known (walls' geometry or the
     calibration's own): LOS readings score the Gaussian, NLOS ones the exponentially modified Gaussian.
 
@@ -398,7 +350,7 @@ def fit_los_nlos(rssi_dbm: np.ndarray, distance_m: np.ndarray, los: np.ndarray, 
     out = {k: np.zeros(K) for k in ("a", "g", "s", "l", "p")}
     for k in range(K):
         ok = np.isfinite(rssi_dbm[:, k])
-        r, u, c = rssi_dbm[ok, k], -10.0 * np.log10(np.maximum(distance_m[ok, k], 1e-3) / d0_m), los[ok, k]
+        r, u, c = rssi_dbm[ok, k], -10.0 * log_distance(distance_m[ok, k], d0_m), los[ok, k]
         out["p"][k] = float(np.mean(c)) if ok.any() else 0.5
         if c.sum() < MIN_READINGS or (~c).sum() < MIN_READINGS:
             if fallback is None:
@@ -424,4 +376,4 @@ def fit_los_nlos(rssi_dbm: np.ndarray, distance_m: np.ndarray, los: np.ndarray, 
                        bounds=[(-120, 0), (0.1, 8.0), (math.log(0.5), math.log(30.0)), (math.log(0.5), math.log(40.0))])
         a, g, ls, ll = res.x
         out["a"][k], out["g"][k], out["s"][k], out["l"][k] = a, g, math.exp(ls), math.exp(ll)
-    return LosNlosModel(out["a"], out["g"], out["s"], out["l"], out["p"], float(d0_m))
+    return LosNlosModel(PathLoss(out["a"], out["g"], out["s"], d0_m), out["l"], out["p"])

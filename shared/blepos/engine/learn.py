@@ -24,8 +24,8 @@ import time
 import numpy as np
 
 from blepos.engine import TWO_SIGMA_COVERAGE, WALKING_Q_M2PS3, Engine, EngineParams, Geometry, parse_spec
-from blepos.engine.fit import (CalibTrack, distances, fit_anchor_pathloss, fit_los_nlos, fit_radio_map, fit_wall_loss,
-                  motion_noise_q, session_folds)
+from blepos.engine.fit import (CalibTrack, fit_anchor_pathloss, fit_los_nlos, fit_radio_map, fit_wall_loss,
+                               motion_noise_q, session_folds)
 from blepos.core.metrics import mahalanobis2
 from blepos.engine.tracker import Tracker, run_track
 
@@ -69,7 +69,7 @@ def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature
     g = Geometry.of_site(site)
     A, h = g.anchors_xyz, g.height_m
     glob, per, notes = fit_anchor_pathloss(track, A, h)
-    d = distances(A, track.xy_m, h)
+    d = track.distances(A, h)
     walls = g.walls
     crossed = crossed_walls(site, track)
     wl = fit_wall_loss(track.rssi_dbm, d, crossed, glob.d0_m, fallback=per)
@@ -115,7 +115,7 @@ def _labels(track: CalibTrack, site) -> tuple[np.ndarray, np.ndarray, np.ndarray
     """Classifier inputs of a track's heard readings: X (n, 2) [rssi, true distance], y (+1 LOS), from the
     walls' geometry."""
     g = Geometry.of_site(site)
-    d = distances(g.anchors_xyz, track.xy_m, g.height_m)
+    d = track.distances(g.anchors_xyz, g.height_m)
     crossed = crossed_walls(site, track)
     heard = np.isfinite(track.rssi_dbm)
     return np.column_stack([track.rssi_dbm[heard], d[heard]]), np.where(crossed[heard] == 0, 1.0, -1.0), heard
@@ -123,13 +123,13 @@ def _labels(track: CalibTrack, site) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 def _fold_classifier(train: CalibTrack, site, params: EngineParams, seed: int):
     """The GP classifier of one fold, trained on its training rows only (geometric labels)."""
+    from blepos.core.pathloss import PathLoss
     from blepos.engine.model import train_los_model
-    from blepos.core.pathloss import PathLossModel
 
     X, y, _ = _labels(train, site)
     if len(np.unique(y)) < 2:
         return None
-    pl = PathLossModel(float(params.global_pl.a_dbm[0]), float(params.global_pl.gamma[0]), params.global_pl.d0_m)
+    pl = PathLoss(params.global_pl.a_dbm[0], params.global_pl.gamma[0], d0_m=params.global_pl.d0_m)
     return train_los_model(X, y, pl, max_train=CV_CLASSIFIER_POINTS, rng=np.random.default_rng(seed))
 
 

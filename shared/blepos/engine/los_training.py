@@ -16,9 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from blepos.engine.model import LosModel, train_los_model
-from blepos.core.pathloss import fit_per_anchor, fit_pathloss
+from blepos.core.geometry import anchor_distances
+from blepos.core.pathloss import fit_site_pathloss
 from blepos.core.surface import training_domain
+from blepos.engine.model import LosModel, train_los_model
 
 
 @dataclass
@@ -58,8 +59,7 @@ def link_geometry(site, anchor_ids, xy_m: np.ndarray):
     """
     idx = site.anchor_index()
     A = site.anchor_positions()[[idx[a] for a in anchor_ids]]
-    dz = A[:, 2] - site.receiver_height_m
-    d = np.sqrt(((xy_m - A[:, :2]) ** 2).sum(1) + dz**2)
+    d = anchor_distances(xy_m[:, 0], xy_m[:, 1], site.receiver_height_m, A)
     crossed = site.walls_crossed(xy_m, A[:, :2]) if site.walls else np.zeros(len(d), int)
     return d, np.asarray(crossed) == 0
 
@@ -92,12 +92,10 @@ def spatial_holdout(xy_m: np.ndarray, rng: np.random.Generator, fraction: float 
     return val
 
 
-def fit_site_pathloss(data: LabelledReadings, d0_m: float = 1.78, loss: str = "soft_l1"):
-    """Global and per-anchor path loss fitted on the LOS readings (robust loss)."""
-    los = data.subset(data.los) if data.los.sum() >= 10 else data
-    glob = fit_pathloss(los.rssi_dbm, los.distance_m, d0_m=d0_m, loss=loss)
-    per = fit_per_anchor(los.anchor_id, los.rssi_dbm, los.distance_m, d0_m=d0_m, loss=loss, fallback=glob)
-    return glob, per
+def fit_los_pathloss(data: LabelledReadings, **kw):
+    """Global and per-anchor path loss of the classifier's model: fitted on the LOS readings, robust
+    (:func:`blepos.core.pathloss.fit_site_pathloss` with ``readings="los"``; kw: d0_m, loss)."""
+    return fit_site_pathloss(data.anchor_id, data.rssi_dbm, data.distance_m, readings="los", los=data.los, **kw)
 
 
 def train_from_readings(data: LabelledReadings, *, seed: int = 0, max_train: int = 1000,
@@ -120,7 +118,7 @@ def train_from_readings(data: LabelledReadings, *, seed: int = 0, max_train: int
     train, valid = data.subset(~val), data.subset(val)
     log(f"readings: {len(data)} ({data.los.mean() * 100:.1f}% LOS); training pool {len(train)}, "
         f"held out {len(valid)} (spatial blocks)")
-    glob, per = fit_site_pathloss(train)
+    glob, per = fit_los_pathloss(train)
     log(f"path loss (LOS, robust): a = {glob.model.a_dbm:.2f} +/- {glob.a_dbm_se:.2f} dBm, "
         f"gamma = {glob.model.gamma:.3f} +/- {glob.gamma_se:.3f}, sigma = {glob.sigma_db:.2f} dB, "
         f"d0 = {glob.model.d0_m} m (fixed)")

@@ -13,16 +13,18 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from blepos.core.gpc import FORMAT as DENSE_FORMAT
 from blepos.core.gpc import GPClassifier
-from blepos.core.sparse_gpc import FORMAT as SPARSE_FORMAT
+from blepos.core.gpc_file import DENSE_FORMAT, SPARSE_FORMAT
 from blepos.core.sparse_gpc import SparseGPClassifier
+
+if TYPE_CHECKING:
+    from blepos.engine.params import EngineParams
 from blepos.core.metrics import choose_threshold, roc_auc, roc_curve
-from blepos.core.pathloss import PathLossModel
+from blepos.core.pathloss import PathLoss
 from blepos.core.surface import DecisionSurface, Grid, interp_regular, training_domain
 
 __all__ = ["LosModel", "Model", "load_classifier_with_extras", "train_los_model"]
@@ -40,9 +42,9 @@ class LosModel:
 
     classifier: GPClassifier | SparseGPClassifier
     surface: DecisionSurface
-    pathloss: PathLossModel = field(default_factory=PathLossModel)
+    pathloss: PathLoss = field(default_factory=PathLoss)
     p_los: float = 0.4  # Table I
-    anchor_pathloss: dict[str, PathLossModel] = field(default_factory=dict)
+    anchor_pathloss: dict[str, PathLoss] = field(default_factory=dict)
     summary: dict[str, Any] = field(default_factory=dict)
     created_t_s: float = 0.0
 
@@ -54,7 +56,7 @@ class LosModel:
                             sort_keys=True).encode())
         return f"gpc-{h.hexdigest()[:12]}"
 
-    def pathloss_for(self, anchor_id: str) -> PathLossModel:
+    def pathloss_for(self, anchor_id: str) -> PathLoss:
         return self.anchor_pathloss.get(anchor_id, self.pathloss)
 
     def curves(self, rssi_dbm, grid: Grid | None = None) -> np.ndarray:
@@ -100,9 +102,9 @@ class LosModel:
         model = cls(
             classifier=clf,
             surface=DecisionSurface.from_arrays(arrays),
-            pathloss=PathLossModel.from_dict(meta["pathloss"]),
+            pathloss=PathLoss.from_dict(meta["pathloss"]),
             p_los=float(meta["p_los"]),
-            anchor_pathloss={k: PathLossModel.from_dict(v) for k, v in meta.get("anchor_pathloss", {}).items()},
+            anchor_pathloss={k: PathLoss.from_dict(v) for k, v in meta.get("anchor_pathloss", {}).items()},
             summary=meta.get("summary", {}),
             created_t_s=float(meta.get("created_t_s", 0.0)),
         )
@@ -144,7 +146,7 @@ class Model:
 
     @classmethod
     def load(cls, path) -> "Model":
-        from blepos.engine import EngineParams
+        from blepos.engine.params import EngineParams
 
         path = Path(path)
         if not path.exists():
@@ -181,7 +183,7 @@ def load_classifier_with_extras(path):
 def train_los_model(
     X: np.ndarray,
     y: np.ndarray,
-    pathloss: PathLossModel,
+    pathloss: PathLoss,
     *,
     X_val: np.ndarray | None = None,
     y_val: np.ndarray | None = None,
@@ -192,7 +194,7 @@ def train_los_model(
     surface_kw: dict | None = None,
     surface_domain: str = "training",
     gpc_kw: dict | None = None,
-    anchor_pathloss: dict[str, PathLossModel] | None = None,
+    anchor_pathloss: dict[str, PathLoss] | None = None,
     progress=None,
     created_t_s: float = 0.0,
     sparse: bool = False,

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from blepos.core import pf
-from blepos.engine import Engine, EngineParams, Geometry
-from blepos.engine.fit import PathLossTable
-from blepos.core.pathloss import PathLossModel
+from blepos.core.geometry import anchor_distances
+from blepos.core.pathloss import PathLoss
 from blepos.core.surface import Grid, interp_curves
+from blepos.engine import Engine, EngineParams, Geometry
 
 __all__ = ["Epoch", "TrackResult", "Tracker"]
 
@@ -92,13 +92,12 @@ class Tracker:
         if engine is None:  # the paper's filter of cfg; its ranges come with the epochs (no path loss needed)
             ids = tuple(f"a{k}" for k in range(len(self.anchors)))
             base = ("PFG" if cfg.likelihood == "gaussian" else "PFL") + ("-C" if cfg.use_classifier else "")
-            row = PathLossTable.from_params(PathLossModel(d0_m=cfg.d0_m), len(ids))
+            row = PathLoss(d0_m=cfg.d0_m).rows(len(ids))
             engine = Engine(base, EngineParams(ids, row, row),
                             Geometry(ids, self.anchors, self.bounds_xy, np.zeros((0, 4)), cfg.receiver_height_m),
                             bounds_sigma_m=bounds_sigma_m)
             engine.cfg = cfg
         self.engine = engine
-        self.plain_spec = engine.spec.plain
         cfg = engine.cfg
         # every target's particles live in one pool, a slot each: an update gathers its targets'
         # clouds with one fancy index and scatters them back with another (no Python loop over the
@@ -225,19 +224,15 @@ class Tracker:
             def los_fn(distance_m):  # (T, N, K) -> (T, N, K)
                 return interp_curves(curves, grid, distance_m)
 
-        spec = eng.spec if classified else self.plain_spec
-        loglik = eng.loglik(idx, z, rssi, mask, los_fn, spec, prior_lw=lw)
-        X, lw, info = pf.sir_step(X, lw, dt, loglik, cfg, self.rng, motion_hook=eng.motion_hook,
-                                  predict_fn=eng.predict_fn)
+        loglik = eng.loglik(idx, z, rssi, mask, los_fn, prior_lw=lw, plain=not classified)
+        X, lw, info = pf.sir_step(X, lw, dt, loglik, cfg, self.rng, motion_hook=eng.hook, predict_fn=eng.predict_fn)
         cov_xy = eng.report_cov(info.cov_xy)
         if classified:
             # the readings judged NLOS at each target's estimate: p(LOS) at the mean's distances, all
             # targets in one lookup (T, 1, K)
             m = info.mean
-            anchors = self.anchors[idx]
             h = m[:, 4:5] if m.shape[-1] == 5 else cfg.receiver_height_m
-            d = np.sqrt((anchors[..., 0] - m[:, 0:1]) ** 2 + (anchors[..., 1] - m[:, 2:3]) ** 2
-                        + (anchors[..., 2] - h) ** 2)
+            d = anchor_distances(m[:, 0:1], m[:, 2:3], h, self.anchors[idx])
             p_mean = interp_curves(curves, epochs[0].grid, d[:, None, :].astype(curves.dtype))[:, 0]
         self._X[slots] = X
         self._lw[slots] = lw
@@ -270,8 +265,7 @@ def run_track(tracker: Tracker, t_s: np.ndarray, rssi_dbm: np.ndarray, n_runs: i
     M = len(t_s)
     session = np.zeros(M, int) if session is None else np.asarray(session)
     if z_m is None:
-        t = tracker.engine.params.global_pl
-        z_m = np.clip(t.range_m(rssi_dbm), 0.05, 1000.0)
+        z_m = tracker.engine.params.global_pl.range_m(rssi_dbm, clipped=True)
     est = np.full((n_runs, M, 2), np.nan)
     cov = np.full((n_runs, M, 2, 2), np.nan)
     for m in range(M):

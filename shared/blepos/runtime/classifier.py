@@ -21,7 +21,8 @@ import numpy as np
 from pydantic import Field
 
 from blepos.wire import codec
-from blepos.runtime.bus import Incoming, Outgoing, Rejections, decode_incoming, unbundle
+from blepos.runtime.bundles import unbundle
+from blepos.runtime.messages import Incoming, Outgoing, Rejections, decode_incoming
 from blepos.wire.keys import Keys
 from blepos.engine.model import LosModel
 from blepos.runtime.retrain import CalibBuffer, RetrainConfig, RetrainResult, retrain
@@ -32,7 +33,6 @@ from blepos.wire.schemas import (
     GpHyperparameters,
     LosObservations,
     Observations,
-    PathLossParams,
     RssiGrid,
     quantise_curves,
     trusted,
@@ -107,7 +107,7 @@ def model_info(model: LosModel) -> ClassifierModelInfo:
         distance_grid=DistanceGrid(start_m=s.distance_grid.start, stop_m=s.distance_grid.stop,
                                    n=s.distance_grid.n),
         surface=tuple(tuple(r) for r in s.P.tolist()),
-        pathloss=PathLossParams(**model.pathloss.to_dict()),
+        pathloss=model.pathloss,
     )
 
 

@@ -34,6 +34,7 @@ import json
 import math
 from typing import NamedTuple
 
+from blepos.core.pathloss import PathLoss
 from blepos.wire.keys import chunk_problem
 from blepos.wire.schemas import RSSI_MAX_DBM, RSSI_MIN_DBM, ScanReading, ScanReport
 
@@ -82,14 +83,14 @@ class EspresenseReading(NamedTuple):
     distance_m: float | None = None
 
 
-def reference_at_1m(pathloss) -> float:
+def reference_at_1m(pathloss: PathLoss) -> float:
     """A path-loss model's mean RSSI at 1 m, dBm: a - 10 gamma log10(1 m / d0)."""
-    return float(pathloss.a_dbm + 10.0 * pathloss.gamma * math.log10(pathloss.d0_m))
+    return float(pathloss.mean_dbm(1.0))
 
 
-def rssi_at(pathloss, distance_m: float) -> float:
+def rssi_at(pathloss: PathLoss, distance_m: float) -> float:
     """A path-loss model's mean RSSI at a distance (at least 0.1 m), dBm: a - 10 gamma log10(d / d0)."""
-    return float(pathloss.a_dbm - 10.0 * pathloss.gamma * math.log10(max(distance_m, 0.1) / pathloss.d0_m))
+    return float(pathloss.mean_dbm(max(distance_m, 0.1)))
 
 
 def parse_topic(topic: str, base: str = DEFAULT_BASE) -> tuple[str, str]:

@@ -57,6 +57,9 @@ from typing import Any, Literal
 
 import numpy as np
 
+from blepos.core.geometry import anchor_distances
+from blepos.core.pathloss import log_distance_dbm
+
 __all__ = ["AnchorHealth", "BeaconHealthTracker", "HealthConfig", "STATUSES"]
 
 STATUSES = ("ok", "degraded", "silent", "drifting", "unknown")
@@ -201,10 +204,10 @@ class BeaconHealthTracker:
 
     def predicted_rssi_dbm(self, x_m: float, y_m: float) -> tuple[np.ndarray, np.ndarray]:
         """(RSSI the site predicts from every anchor at (x, y), dBm (A,); wall attenuation, dB (A,))."""
-        d = np.sqrt((self.xyz[:, 0] - x_m) ** 2 + (self.xyz[:, 1] - y_m) ** 2 + (self.xyz[:, 2] - self.h) ** 2)
+        d = anchor_distances(x_m, y_m, self.h, self.xyz)
         a, g, d0 = self.pl.T
         walls = self.wall_db(x_m, y_m) if self.wall_db is not None else np.zeros(len(self.ids))
-        return a - 10.0 * g * np.log10(np.maximum(d, 0.1) / d0) - walls, walls
+        return log_distance_dbm(a, g, d0, np.maximum(d, 0.1)) - walls, walls
 
     def update(self, target_id: str, t_s: float, x_m: float, y_m: float, pose_sd_m: float,
                rssi_dbm: dict[str, float], nlos: set[str] | None) -> None:

@@ -53,13 +53,12 @@ from dataclasses import dataclass, field
 from operator import itemgetter
 from typing import Any, Literal, NamedTuple
 
-import numpy as np
 from pydantic import Field, model_validator
 
-from blepos.runtime.bus import Incoming, Outgoing, Rejections
+from blepos.runtime.messages import Incoming, Outgoing, Rejections
 from blepos.wire.codec import DecodeError, RejectedReading, decode_scan_partial
 from blepos.wire.keys import KeyParseError, Keys, chunk_problem
-from blepos.core.pathloss import PathLossModel
+from blepos.core.pathloss import RANGE_MAX_M, RANGE_MIN_M, PathLoss, log_distance_range_m
 from blepos.wire.schemas import MAX_READINGS, Observations, ScanReport, trusted
 from blepos.runtime.settings import BusSettings
 from blepos.wire.site import Site
@@ -68,8 +67,6 @@ from blepos.runtime import espresense
 
 __all__ = [
     "GATEWAY_WINDOW_S",
-    "RANGE_MAX_M",
-    "RANGE_MIN_M",
     "IngestHandler",
     "IngestSettings",
     "SERVICE",
@@ -85,8 +82,6 @@ gathered for up to a second; a window closes sooner once every gateway that
 heard the tag lately is in it (``window_expect_s``)."""
 WINDOW_EXPECT_S = 3.0
 IDLE_FLUSH_S = 0.5  # the idle flush's wait beyond the window
-RANGE_MIN_M = 0.05
-RANGE_MAX_M = 1000.0
 RANGE_CACHE_MAX = 65_536  # (anchor, rssi) ranges kept (about 10 MB at most); cleared when full
 _DETAIL_ITEMS = 5  # bad readings named in one ErrorReport's detail
 _first = itemgetter(0)
@@ -244,7 +239,7 @@ class _Pending(NamedTuple):
 
 
 class IngestHandler:
-    """The ingest service's handler (:class:`blepos.runtime.bus.Handler`): scans -> obs and error reports.
+    """The ingest service's handler (:class:`blepos.runtime.messages.Handler`): scans -> obs and error reports.
 
     site: the site (anchors, mode, path-loss parameters); keys: the keys of this
     service's site; settings: :class:`IngestSettings` (default: its defaults).
@@ -267,10 +262,10 @@ class IngestHandler:
         self.site_ids = frozenset({site.site_id, keys.site})
         self.targets = frozenset(s.targets) if s.targets is not None else None
         # equal path-loss models share one object: _ranges groups anchors by identity
-        shared: dict[PathLossModel, PathLossModel] = {}
-        self.models: dict[str, PathLossModel] = {}
+        shared: dict[PathLoss, PathLoss] = {}
+        self.models: dict[str, PathLoss] = {}
         for a in self.anchors:
-            m = PathLossModel(**site.pathloss_for(a).model_dump())
+            m = site.pathloss_for(a)
             self.models[a] = shared.setdefault(m, m)
         self.rejections = Rejections(SERVICE, keys)
         self._range_cache: dict[tuple[str, float], float] = {}  # (anchor, rssi_dbm) -> range_m, see _ranges
@@ -574,9 +569,9 @@ class IngestHandler:
         return self._emit(target, w)
 
     def _ranges(self, anchors: list[str], rssi_dbm: list[float]) -> list[float]:
-        """Path-loss ranges, m, clipped to [RANGE_MIN_M, RANGE_MAX_M]: PathLossModel.range_m,
-        z = d0 10 ** ((a - rssi) / (10 gamma)), in plain floats (on the 6-10 readings of a scan
-        numpy's per-call setup costs far more than the arithmetic)."""
+        """Path-loss ranges, m, clipped to [RANGE_MIN_M, RANGE_MAX_M]: :func:`log_distance_range_m`
+        (PathLoss.range_m's formula) in plain floats (on the 6-10 readings of a scan numpy's
+        per-call setup costs far more than the arithmetic)."""
         # receivers report whole dBm (medians: halves), so a few hundred (anchor, rssi) pairs make
         # up a site's readings: each range is computed once and cached
         cache = self._range_cache
@@ -587,8 +582,10 @@ class IngestHandler:
             z = cache.get((a, r))
             if z is None:
                 m = self.models[a]
-                e = (m.a_dbm - r) / (10.0 * m.gamma)
-                z = m.d0_m * 10.0 ** e if e < 300.0 else math.inf  # 10 ** 300 m is past any clip anyway
+                try:
+                    z = log_distance_range_m(m.a_dbm, m.gamma, m.d0_m, r)
+                except OverflowError:  # beyond 1e308 m: past any clip anyway
+                    z = math.inf
                 z = cache[(a, r)] = min(max(z, RANGE_MIN_M), RANGE_MAX_M)
             out.append(z)
         return out

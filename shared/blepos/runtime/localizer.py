@@ -47,7 +47,8 @@ import numpy as np
 from pydantic import Field
 
 from blepos.wire import codec
-from blepos.runtime.bus import (
+from blepos.runtime.bundles import unbundle
+from blepos.runtime.messages import (
     LIVELINESS_DELETE,
     LIVELINESS_PUT,
     Incoming,
@@ -57,7 +58,6 @@ from blepos.runtime.bus import (
     incoming_curves,
     incoming_error,
     peek_incoming_t_s,
-    unbundle,
 )
 from blepos.wire.keys import KeyParseError, Keys
 from blepos.engine import DEFAULT_SPEC, Engine, EngineParams, Geometry, parse_spec
@@ -241,7 +241,7 @@ class LocalizerHandler:
         self.settings = settings or LocalizerSettings()
         self.keys = keys
         self.site = site
-        self.linger_s = self.settings.batch_linger_s  # read by blepos.runtime.bus.ServiceRuntime
+        self.linger_s = self.settings.batch_linger_s  # read by blepos.runtime.service.ServiceRuntime
         if model is None and self.settings.model is not None:
             from blepos.engine.model import Model
 
@@ -262,7 +262,6 @@ class LocalizerHandler:
         self.anchor_index = site.anchor_index()
         self._rows: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray | None]] = {}  # see _anchor_rows
         self._grids: dict[Any, Grid] = {}  # (start_m, stop_m, n) of a DistanceGrid -> Grid
-        b = site.bounds
         self.tracker = Tracker.from_engine(self.engine,
                                            rng if rng is not None else np.random.default_rng(self.settings.seed))
         self.targets: dict[str, _Target] = {}
@@ -453,7 +452,7 @@ class LocalizerHandler:
         return self._with_late_rejections(out)
 
     def wanted_subscriptions(self) -> frozenset[str]:
-        """The on-demand subscriptions wanted now (``blepos.runtime.bus.ServiceRuntime`` declares and undeclares
+        """The on-demand subscriptions wanted now (``blepos.runtime.service.ServiceRuntime`` declares and undeclares
         them): obs/** while no classifier is alive, while no los came for ``obs_watch_s``, and for
         ``obs_hold_s`` after that or after an unclassified epoch; always with ``obs_always``."""
         s, now = self.settings, self._now_s

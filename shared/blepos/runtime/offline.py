@@ -9,7 +9,7 @@ import numpy as np
 from blepos.engine.fit import CalibTrack
 from blepos.engine.los_training import LabelledReadings, link_geometry
 from blepos.engine.model import LosModel
-from blepos.runtime.bus import Incoming
+from blepos.runtime.messages import Incoming
 from blepos.runtime.classifier import ClassifierHandler
 from blepos.runtime.ingest import IngestHandler, IngestSettings
 from blepos.runtime.localizer import LocalizerHandler, LocalizerSettings

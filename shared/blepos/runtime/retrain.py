@@ -30,7 +30,7 @@ from blepos.engine.model import LosModel, train_los_model
 from blepos.wire.schemas import CalibBatch
 from blepos.wire.site import Site
 from blepos.core.surface import training_domain
-from blepos.engine.los_training import LabelledReadings, fit_site_pathloss, link_geometry
+from blepos.engine.los_training import LabelledReadings, fit_los_pathloss, link_geometry
 
 __all__ = ["CalibBuffer", "RetrainConfig", "RetrainResult", "accept", "holdout_auc", "retrain"]
 
@@ -198,7 +198,7 @@ def retrain(data: dict[str, np.ndarray], current: LosModel, cfg: RetrainConfig, 
     pool = LabelledReadings(np.full(len(yt), "calib"), np.full(len(yt), "calib"), data["t_s"][~held],
                             Xt[:, 0], Xt[:, 1], yt > 0, np.full((len(yt), 2), np.nan))
     try:
-        glob, _ = fit_site_pathloss(pool, d0_m=current.pathloss.d0_m)
+        glob, _ = fit_los_pathloss(pool, d0_m=current.pathloss.d0_m)
         cand = train_los_model(Xt, yt, glob.model, X_val=Xv, y_val=yv, max_train=max(len(yt), 1), rng=rng,
                                sparse=sparse, n_inducing=cfg.n_inducing,
                                gpc_kw=None if sparse else (cfg.gpc_kw or None),

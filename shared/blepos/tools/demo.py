@@ -21,7 +21,6 @@ def bundled(name: str) -> Path:
 import argparse
 import bisect
 import math
-import os
 import signal
 import shutil
 import socket
@@ -35,12 +34,13 @@ import numpy as np
 import zenoh
 
 from blepos.wire import codec
-from blepos.runtime.bus import sample_items, zenoh_config
+from blepos.runtime.bundles import sample_items
+from blepos.runtime.session import zenoh_config
 from blepos.wire.keys import Keys
 from blepos.core.metrics import percentiles, rmse
 from blepos.wire.recording import read_recording
 from blepos.tools.replay import replay
-from blepos.wire.schemas import ErrorReport, LosObservations, Observations, PoseEstimate
+from blepos.wire.schemas import ErrorReport, PoseEstimate
 from blepos.wire.site import load_site
 from blepos.runtime.helpfmt import DefaultsHelpFormatter
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import zenoh
 
 from blepos.wire import codec
-from blepos.runtime.bus import sample_items
+from blepos.runtime.bundles import sample_items
 from blepos.wire.keys import Keys
 from blepos.wire.recording import RecordingWriter
 from blepos.tools.replay import _add_connect_args, _stop_on_signals, connect_tool, wait_for_subscriber

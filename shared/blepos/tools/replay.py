@@ -15,7 +15,8 @@ import numpy as np
 import zenoh
 
 from blepos.wire import codec
-from blepos.runtime.bus import Publisher, open_until, sample_items, zenoh_config
+from blepos.runtime.bundles import sample_items
+from blepos.runtime.session import Publisher, open_until, zenoh_config
 from blepos.wire.keys import Keys
 from blepos.wire.recording import Recording, read_recording
 from blepos.wire.schemas import (

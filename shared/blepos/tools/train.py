@@ -14,7 +14,9 @@ from blepos.engine.los_training import train_from_readings
 from blepos.engine.model import LosModel
 from blepos.runtime.offline import readings_from_recording
 from blepos.wire.recording import read_recording
-from blepos.wire.schemas import PathLossParams
+from pydantic import TypeAdapter
+
+from blepos.wire.schemas import WirePathLoss
 from blepos.wire.site import Site, load_site, save_site
 from blepos.runtime.helpfmt import DefaultsHelpFormatter
 
@@ -45,13 +47,14 @@ class _Progress:
 
 
 def site_with_pathloss(site: Site, model: LosModel) -> Site:
-    """The site with the model's fitted path loss: global, and per anchor where fitted."""
+    """The site with the model's fitted path loss: global, and per anchor where fitted (each checked against
+    the site file's limits)."""
+    checked = TypeAdapter(WirePathLoss).validate_python
     anchors = tuple(
-        a.model_copy(update={"pathloss": PathLossParams(**model.anchor_pathloss[a.id].to_dict())})
-        if a.id in model.anchor_pathloss else a
-        for a in site.anchors
+        a.model_copy(update={"pathloss": checked(model.anchor_pathloss[a.id])}) if a.id in model.anchor_pathloss
+        else a for a in site.anchors
     )
-    return site.model_copy(update={"pathloss": PathLossParams(**model.pathloss.to_dict()), "anchors": anchors})
+    return site.model_copy(update={"pathloss": checked(model.pathloss), "anchors": anchors})
 
 
 def main(argv=None) -> int:

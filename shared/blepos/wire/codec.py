@@ -41,6 +41,7 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
+from blepos.core.pathloss import PathLoss
 from blepos.wire.keys import valid_chunk, valid_chunks
 
 from blepos.wire.schemas import (
@@ -50,7 +51,6 @@ from blepos.wire.schemas import (
     RSSI_MAX_DBM,
     RSSI_MIN_DBM,
     Columns,
-    DistanceGrid,
     LosObservations,
     Observations,
     ScanReading,
@@ -190,9 +190,12 @@ def _packer() -> msgpack.Packer:
 
 
 def _fields(obj: Any) -> Any:
-    """msgpack's hook for what it cannot pack itself: a nested model, as its dump would give it."""
+    """msgpack's hook for what it cannot pack itself: a nested model or path-loss model, as its dump would give
+    it."""
     if isinstance(obj, BaseModel):
         return obj.__dict__ if _plain(type(obj)) else obj.model_dump(mode="python")
+    if isinstance(obj, PathLoss):  # a WirePathLoss field (schemas): its serializer's dict
+        return obj.to_dict()
     raise TypeError(f"cannot encode a {type(obj).__name__}")
 
 

@@ -21,7 +21,7 @@ key                                    builder             payload
 
 A *bundle* carries the obs (or los) that one call of a service's handler made,
 for many targets, in one Zenoh put (:class:`blepos.wire.schemas.Columns`; see
-:mod:`blepos.runtime.bus`). Its key has one chunk more than a target's, so it cannot be
+:mod:`blepos.runtime.bundles`). Its key has one chunk more than a target's, so it cannot be
 mistaken for one (a target may be called ``bundle``), and ``obs/**`` matches
 both: subscriptions and access rules written for ``obs/**`` cover bundles.
 

@@ -22,8 +22,11 @@ import functools
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, GetCoreSchemaHandler, GetPydanticSchema, ValidationError,
+                      ValidationInfo, field_validator, model_validator)
+from pydantic_core import PydanticCustomError, core_schema
 
+from blepos.core.pathloss import PathLoss
 from blepos.wire.keys import KeyChunk, KeyChunks, Keys
 
 __all__ = [
@@ -50,7 +53,7 @@ __all__ = [
     "Message",
     "ObsReading",
     "Observations",
-    "PathLossParams",
+    "WirePathLoss",
     "PoseEstimate",
     "RssiGrid",
     "ScanReading",
@@ -541,18 +544,42 @@ class TruthPosition(Message):
 # --------------------------------------------------------------------------- model
 
 
-class PathLossParams(_Frozen):
-    """Log-distance path loss ``rssi = a_dbm - 10 gamma log10(d / d0_m) + N(0, sigma_db^2)``.
+_TABLE_I = PathLoss()
 
-    Same field names as ``blepos.core.pathloss.PathLossModel``. Defaults: a_dbm,
-    gamma, d0_m from Ghaffari Jadidi et al. (ICRA 2018), Table I; sigma_db is
-    not in Table I, 4.0 dB is a typical indoor BLE spread.
-    """
 
-    a_dbm: float = Field(default=-64.53, ge=RSSI_MIN_DBM, le=RSSI_MAX_DBM, description="RSSI at d0_m, dBm")  # Table I
-    gamma: float = Field(default=1.72, gt=0.0, le=10.0, description="path-loss exponent")  # Table I
-    d0_m: float = Field(default=1.78, gt=0.0, description="reference distance, m")  # Table I
-    sigma_db: float = Field(default=4.0, gt=0.0, description="shadowing standard deviation, dB")  # typical, not Table I
+class PathLossFields(_Frozen):
+    """Log-distance path loss ``rssi = a_dbm - 10 gamma log10(d / d0_m) + N(0, sigma_db^2)`` on the wire: the
+    fields and limits of :class:`blepos.core.pathloss.PathLoss` (whose defaults are Table I's, with 4.0 dB
+    for sigma_db, a typical indoor BLE spread), validated here and made into one (:data:`WirePathLoss`)."""
+
+    model_config = ConfigDict(title="PathLoss")
+
+    a_dbm: float = Field(default=_TABLE_I.a_dbm, ge=RSSI_MIN_DBM, le=RSSI_MAX_DBM, description="RSSI at d0_m, dBm")
+    gamma: float = Field(default=_TABLE_I.gamma, gt=0.0, le=10.0, description="path-loss exponent")
+    d0_m: float = Field(default=_TABLE_I.d0_m, gt=0.0, description="reference distance, m")
+    sigma_db: float = Field(default=_TABLE_I.sigma_db, gt=0.0, description="shadowing standard deviation, dB")
+
+
+def _pathloss_input(value: Any) -> Any:
+    """A PathLoss is checked by its fields (a per-anchor table, with array fields, is refused there)."""
+    if isinstance(value, PathLoss):
+        return value.to_dict()
+    if not isinstance(value, dict):
+        raise PydanticCustomError("model_type", "Input should be a valid dictionary or instance of PathLoss")
+    return value
+
+
+def _pathloss_schema(source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
+    """A :class:`PathLoss` field: a mapping (or a PathLoss) checked as :class:`PathLossFields`, written as its
+    ``to_dict``."""
+    make = core_schema.no_info_after_validator_function(lambda f: PathLoss(f.a_dbm, f.gamma, f.sigma_db, f.d0_m),
+                                                        handler.generate_schema(PathLossFields))
+    return core_schema.no_info_before_validator_function(
+        _pathloss_input, make, serialization=core_schema.plain_serializer_function_ser_schema(PathLoss.to_dict))
+
+
+WirePathLoss = Annotated[PathLoss, GetPydanticSchema(_pathloss_schema)]
+"""A :class:`blepos.core.pathloss.PathLoss` field of a message or a site file (one anchor's model, floats)."""
 
 
 class GpHyperparameters(_Frozen):
@@ -587,7 +614,7 @@ class ClassifierModelInfo(Message):
     surface: tuple[tuple[Probability, ...], ...] = Field(
         max_length=MAX_GRID_N, description="p(LOS) on rssi_grid x distance_grid, (rssi_grid.n, distance_grid.n)"
     )
-    pathloss: PathLossParams
+    pathloss: WirePathLoss
 
     @model_validator(mode="after")
     def _shape(self) -> ClassifierModelInfo:

@@ -19,9 +19,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationIn
 from blepos.core import geometry
 from blepos.core.geometry import floor_index
 from blepos.wire.keys import KeyChunk
-from blepos.wire.schemas import PathLossParams
+from blepos.core.pathloss import PathLoss
+from blepos.wire.schemas import WirePathLoss
 
-__all__ = ["Anchor", "Bounds", "Floor", "PathLossParams", "Room", "Site", "SiteError", "Wall", "floor_index",
+__all__ = ["Anchor", "Bounds", "Floor", "Room", "Site", "SiteError", "Wall", "floor_index",
            "load_site", "parse_site", "save_site"]
 
 
@@ -39,7 +40,7 @@ class Anchor(_Frozen):
     role: Literal["beacon", "gateway"] | None = Field(
         default=None, description="beacon or gateway; defaults from the site mode and must agree with it"
     )
-    pathloss: PathLossParams | None = Field(default=None, description="per-anchor override of the site's model")
+    pathloss: WirePathLoss | None = Field(default=None, description="per-anchor override of the site's model")
 
 
 class Bounds(_Frozen):
@@ -143,7 +144,7 @@ class Site(_Frozen):
         ge=0.0,
         description="height of the moving target above the floor, m (the phone/robot in receiver mode, the tag in gateway mode)",
     )
-    pathloss: PathLossParams = Field(default_factory=PathLossParams)
+    pathloss: WirePathLoss = Field(default_factory=PathLoss)
     attribution: str | None = Field(default=None, description="where the data came from, licence")
     description: str | None = None
 
@@ -226,7 +227,7 @@ class Site(_Frozen):
         """Anchor positions (x, y, z), m: (K, 3)."""
         return np.array([[a.x_m, a.y_m, a.z_m] for a in self.anchors], dtype=float)
 
-    def pathloss_for(self, anchor_id: str) -> PathLossParams:
+    def pathloss_for(self, anchor_id: str) -> PathLoss:
         """The anchor's path-loss override, or the site default."""
         a = self.anchor(anchor_id)
         return a.pathloss if a.pathloss is not None else self.pathloss

@@ -24,7 +24,8 @@ import numpy as np
 
 from blepos.core.gpc import GPClassifier
 from blepos.core.metrics import roc_auc
-from blepos.core.pathloss import PathLossModel
+from blepos.core.geometry import anchor_distances
+from blepos.core.pathloss import PathLoss
 from blepos.core.surface import DecisionSurface
 
 
@@ -35,10 +36,10 @@ def synthetic_los_dataset(n: int, rng: np.random.Generator):
     (a wall or a body in the way); 50/50 classes, d ~ U(0.5, 12) m, RSSI
     rounded to integers as receivers report it.
     """
-    model = PathLossModel()
+    model = PathLoss()
     d = rng.uniform(0.5, 12.0, n)
     los = rng.uniform(size=n) < 0.5
-    rssi = model.rssi_dbm(d) + np.where(los, rng.normal(0, 3.0, n), -8.0 + rng.normal(0, 5.0, n))
+    rssi = model.mean_dbm(d) + np.where(los, rng.normal(0, 3.0, n), -8.0 + rng.normal(0, 5.0, n))
     X = np.column_stack([np.round(rssi), d])
     return X, np.where(los, 1.0, -1.0)
 
@@ -121,7 +122,7 @@ def bench_gpc(n_train: int = 1000, n_test: int = 20000, seed: int = 0, log=print
     for name, target in (("GPy EP", ">= 10x faster, AUC within 0.005"), ("scikit-learn", ">= 3x faster")):
         t, a = results[name]
         rows.append(Row(f"GPC fit+optimise, n={n_train}", t_b, name, t, "s", target,
-                        {"auc_blepos": auc_b, f"auc_baseline": a,
+                        {"auc_blepos": auc_b, "auc_baseline": a,
                          "auc_diff": None if a is None else auc_b - a}))
     return rows
 
@@ -158,7 +159,7 @@ def bench_pf(seed: int = 0, log=print, n_anchors: int = 10, n_particles: int = 1
     X0, y0 = synthetic_los_dataset(300, rng)
     clf = GPClassifier(n_restarts=0, random_state=seed).fit(X0, y0)
     surf = DecisionSurface.from_classifier(clf)
-    model = PathLossModel()
+    model = PathLoss()
     cfg = pf.make_config("PFG-C", n_particles=n_particles)
     anchors = np.column_stack([rng.uniform(0, 20, n_anchors), rng.uniform(0, 20, n_anchors), np.full(n_anchors, 2.5)])
     rows = []
@@ -166,8 +167,8 @@ def bench_pf(seed: int = 0, log=print, n_anchors: int = 10, n_particles: int = 1
     for T in (1, 1000):
         X, lw = pf.init_uniform(T, n_particles, (0, 20, 0, 20), rng)
         truth = rng.uniform(0, 20, (T, 2))
-        d = np.sqrt(((truth[:, None, :] - anchors[None, :, :2]) ** 2).sum(-1) + (2.5 - 1.0) ** 2)
-        rssi = model.rssi_dbm(d) + rng.normal(0, 4, d.shape)
+        d = anchor_distances(truth[:, :1], truth[:, 1:], 1.0, anchors)
+        rssi = model.mean_dbm(d) + rng.normal(0, 4, d.shape)
         z = model.range_m(rssi)
         mask = np.ones((T, n_anchors), bool)
         curves = surf.slice_at(rssi.ravel()).reshape(T, n_anchors, -1)
@@ -197,18 +198,17 @@ def bench_tracker(anchors, surf, model, seed: int, log, n_particles: int = 100) 
     likelihood, at most Tracker.max_group targets a call, the NLOS pass at the estimate), 1,000 targets
     with a new epoch each per update call; PFG-C with its LOS curves, and the default spec."""
     from blepos.engine import DEFAULT_SPEC, Engine, EngineParams, Geometry
-    from blepos.engine.fit import PathLossTable
     from blepos.engine.tracker import Epoch, Tracker
 
     rng = np.random.default_rng(seed + 1)
     K = len(anchors)
     ids = tuple(f"a{k}" for k in range(K))
     geo = Geometry(ids, anchors, (0.0, 20.0, 0.0, 20.0), np.zeros((0, 4)), 1.0)
-    row = PathLossTable(np.full(K, model.a_dbm), np.full(K, model.gamma), np.full(K, 4.0), model.d0_m)
+    row = model.rows(K)
     T = 1000
     truth = rng.uniform(0, 20, (T, 2))
-    d = np.sqrt(((truth[:, None, :] - anchors[None, :, :2]) ** 2).sum(-1) + (2.5 - 1.0) ** 2)
-    rssi = model.rssi_dbm(d) + rng.normal(0, 4, d.shape)
+    d = anchor_distances(truth[:, :1], truth[:, 1:], 1.0, anchors)
+    rssi = model.mean_dbm(d) + rng.normal(0, 4, d.shape)
     z = model.range_m(rssi)
     curves = surf.slice_at(rssi.ravel()).reshape(T, K, -1).astype(np.float32)
     idx = np.arange(K)

@@ -128,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from blepos.wire import codec
-    from blepos.runtime.bus import sample_items, zenoh_config
+    from blepos.runtime.bundles import sample_items
+    from blepos.runtime.session import zenoh_config
     from blepos.tools.demo import Processes, free_port, wait_alive
     from blepos.wire.keys import Keys
     from blepos.wire.schemas import Observations, ServiceStats

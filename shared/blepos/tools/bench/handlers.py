@@ -4,7 +4,7 @@ The soak's workload (1,000 phones, 2,000 scans/s of data time, 6-12 beacons a sc
 three handlers in batches of ``--batch`` scans: ingest decodes the scans and publishes obs, the
 classifier annotates them, the localizer filters the los (and the obs twins too, for a localizer that
 subscribes to obs/** all the time, as blepos did before 0.2). Each stage's time includes encoding
-its outputs as a live service publishes them (:func:`blepos.runtime.bus.plan_puts`: the obs and los of a
+its outputs as a live service publishes them (:func:`blepos.runtime.bundles.plan_puts`: the obs and los of a
 call in bundles), and the next stage takes the bundles apart, as its runtime does. Rounds of
 ``--scans`` scans follow one another on the same handlers (the first is warm-up and not reported).
 
@@ -54,7 +54,7 @@ def stage_costs(batch: int, rounds: int, n_scans: int, seed: int = 0,
 
     from blepos.wire import codec
     from blepos.tools.bench.pipeline import Phones, bench_site, scan_payload
-    from blepos.runtime.bus import Incoming
+    from blepos.runtime.messages import Incoming
     from blepos.tools.demo import bundled
     from blepos.wire.keys import Keys
     from blepos.engine.model import LosModel
@@ -72,7 +72,7 @@ def stage_costs(batch: int, rounds: int, n_scans: int, seed: int = 0,
     # a localizer that asks for its subscriptions gets the obs only when it wants them (never here)
     obs_twins = not hasattr(stages["localizer"], "wanted_subscriptions")
     try:
-        from blepos.runtime.bus import plan_puts
+        from blepos.runtime.bundles import plan_puts
         from blepos.runtime.settings import BusSettings
 
         bundle_max = BusSettings().bundle_max

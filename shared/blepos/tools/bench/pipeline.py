@@ -49,6 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
+from blepos.core.geometry import anchor_distances
+
 TARGET_RATE = 2000.0  # scans/s sustained with no loss (issue)
 TARGET_P99_MS = 20.0  # p99 scan-to-pose latency at 1,000 scans/s (issue)
 SERVICES = ("ingest", "classifier", "localizer")
@@ -85,10 +87,8 @@ class Phones:
     """
 
     def __init__(self, site, n_phones: int, rng: np.random.Generator):
-        from blepos.core.pathloss import PathLossModel
-
         self.anchors = site.anchor_positions()
-        self.pathloss = PathLossModel(**site.pathloss.model_dump())
+        self.pathloss = site.pathloss
         self.z_m = site.receiver_height_m
         self.rng = rng
         self.centre = rng.uniform(8.0, 12.0, (n_phones, 2))
@@ -101,8 +101,8 @@ class Phones:
 
     def scans(self, idx: np.ndarray, t_rel_s: np.ndarray):
         xy = self.position(idx, t_rel_s)
-        d = np.sqrt(((xy[:, None, :] - self.anchors[None, :, :2]) ** 2).sum(-1) + (self.anchors[:, 2] - self.z_m) ** 2)
-        rssi = self.pathloss.rssi_dbm(d) + self.rng.normal(0.0, self.pathloss.sigma_db, d.shape)
+        d = anchor_distances(xy[:, :1], xy[:, 1:], self.z_m, self.anchors)
+        rssi = self.pathloss.mean_dbm(d) + self.rng.normal(0.0, self.pathloss.sigma_db, d.shape)
         rssi = np.clip(np.round(rssi), -127.0, 20.0)
         order = np.argsort(-rssi, axis=1)
         k = self.rng.integers(6, min(10, self.anchors.shape[0]) + 1, len(idx))
@@ -175,7 +175,7 @@ def _publisher(endpoint: str, site_path: str, rate: float, seconds: float, n_pho
     scan due by then, each stamped with the wall clock when it is published."""
     import zenoh
 
-    from blepos.runtime.bus import Publisher, zenoh_config
+    from blepos.runtime.session import Publisher, zenoh_config
     from blepos.wire.keys import Keys
     from blepos.wire.site import load_site
 
@@ -377,7 +377,8 @@ def run_rate(rate: float, args, site_path: Path, model_path: Path, log_root: Pat
     import zenoh
 
     from blepos.wire import codec
-    from blepos.runtime.bus import sample_items, zenoh_config
+    from blepos.runtime.bundles import sample_items
+    from blepos.runtime.session import zenoh_config
     from blepos.tools.demo import Collector, Processes, free_port, wait_alive
     from blepos.wire.keys import Keys
     from blepos.wire.schemas import UNCLASSIFIED, LosObservations, Observations, PoseEstimate

@@ -23,7 +23,7 @@ Pipeline (one function each, called in this order by :func:`run_experiment`):
    (:func:`run_filter`) on the robot track, ``n_runs`` independent runs each.
 6. :func:`write_report`: table.md, results.json, PNG figures.
 
-Variant names: the paper's PFG, PFG-C, PFL, PFL-C (Table I, global path loss,
+Spec names: the paper's PFG, PFG-C, PFL, PFL-C (Table I, global path loss,
 eqs. 3-4 unchanged), with options appended, each reported on its own:
 
 - ``+per-anchor``: ranges from per-anchor path-loss fits;
@@ -59,16 +59,17 @@ import numpy as np
 
 from blepos.engine import fit
 from blepos.core import pf
-from blepos.core.baselines import multilaterate, nadaraya_watson, nearest_anchor
+from blepos.core.baselines import multilaterate, nearest_anchor
 from blepos.tools.datasets import kolakowski as kol
 from blepos.engine import WALKING_Q_M2PS3, Engine, EngineParams, FilterSpec, Geometry, parse_spec
-from blepos.engine.fit import CalibTrack, PathLossTable, RadioMap, fit_wall_loss
+from blepos.engine.fit import CalibTrack, RadioMap, fit_wall_loss
 from blepos.engine.fit import WallLoss as WallLossModel
 from blepos.engine.learn import choose, cross_validate
 from blepos.engine.tracker import Tracker, run_track
 from blepos.core.metrics import mean_se, percentiles, roc_auc, roc_curve
 from blepos.engine.model import LosModel, train_los_model
-from blepos.core.pathloss import PathLossFit, PathLossModel, fit_pathloss, fit_per_anchor
+from blepos.core.geometry import anchor_distances
+from blepos.core.pathloss import D0_M, PathLoss, PathLossFit, fit_pathloss, fit_per_anchor
 from blepos.wire.site import Site
 from blepos.engine.los_training import spatial_holdout
 from blepos.runtime.helpfmt import DefaultsHelpFormatter
@@ -79,8 +80,7 @@ __all__ = [
     "Models",
     "RadioMap",
     "Track",
-    "VARIANTS",
-    "Variant",
+    "SPECS",
     "WallLossModel",
     "default_data_dir",
     "fit_models",
@@ -91,7 +91,6 @@ __all__ = [
     "motion_noise_q",
     "multilaterate",
     "nearest_anchor",
-    "parse_variant",
     "run_experiment",
     "run_filter",
     "score",
@@ -101,7 +100,6 @@ __all__ = [
 
 DATA_ENV = "BLEPOS_KOLAKOWSKI_DIR"
 """The environment variable that names the raw data set's folder (``--data`` overrides it)."""
-D0_M = 1.78  # Table I reference distance, kept for every fit
 BOUNDS_SIGMA_M = 0.5  # the localizer's soft floor constraint (blepos.engine.tracker), for every filter
 TEMPERATURE_GRID = (2.0, 4.0, 8.0, 16.0)  # what `blepos train` searches (blepos.engine.learn.TEMPERATURES)
 # The temperature of every tuned spec with --no-tune (otherwise each is chosen by tune_temperatures).
@@ -130,7 +128,7 @@ class Flat:
 
     def distances(self, xy_m: np.ndarray) -> np.ndarray:
         """3-D anchor-tag distances (M, K), m, for tag positions (M, 2) at the tag height."""
-        return fit.distances(self.anchors_xyz, xy_m, self.height_m)
+        return anchor_distances(xy_m[:, :1], xy_m[:, 1:], self.height_m, self.anchors_xyz)
 
     def crossed(self, xy_m: np.ndarray) -> np.ndarray:
         """Wall faces crossed by each anchor-tag link (M, K), int (0 = LOS)."""
@@ -224,8 +222,8 @@ def fit_models(flat: Flat, calib: Track | None = None) -> Models:
     z = glob.model.range_m(c.rssi_dbm[heard])
     err = z - d[heard]
     sigma_n = float(1.482602218505602 * np.median(np.abs(err - np.median(err))))
-    pl = PathLossTable(np.array([p.model.a_dbm for p in per.values()]), np.array([p.model.gamma for p in per.values()]),
-                       np.array([p.sigma_db for p in per.values()]), D0_M)
+    pl = PathLoss(np.array([p.model.a_dbm for p in per.values()]), np.array([p.model.gamma for p in per.values()]),
+                  np.array([p.sigma_db for p in per.values()]), D0_M)
     ln = fit.fit_los_nlos(c.rssi_dbm, d, n == 0, D0_M, fallback=pl)
     return Models(flat, glob, glob_los, [per[k] for k in range(d.shape[1])], wl, sigma_n, motion_noise_q(c),
                   los_nlos=ln)
@@ -295,29 +293,21 @@ def _thin(n: int, k: int = 201) -> np.ndarray:
 # --------------------------------------------------------------------------- filters
 
 
-Variant = FilterSpec  # the engine's filter spec (blepos.engine)
-parse_variant = parse_spec
-
-
-def _default_variants() -> list[Variant]:
-    out = [Variant(b) for b in ("PFG", "PFG-C", "PFL", "PFL-C")]
-    for opt in ("per_anchor", "walls", "tuned"):
-        out += [Variant(b, **{opt: True}) for b in ("PFG", "PFG-C", "PFL", "PFL-C")]
-    out += [Variant(b, per_anchor=True, walls=True, tuned=True) for b in ("PFG", "PFG-C", "PFL", "PFL-C")]
-    out += [Variant("PFL", "wall-loss"), Variant("PFL", "wall-loss", tuned=True),
-            Variant("PFL", "wall-loss", walls=True, tuned=True),
-            Variant("PFL-M", walls=True, tuned=True),
-            Variant("PFL", per_anchor=True, relative=True, tuned=True),
-            Variant("PFL", "wall-loss", walls=True, relative=True, tuned=True),
-            Variant("PFL", "radio-map", tuned=True),
-            Variant("PFL", "radio-map", walls=True, tuned=True),
-            Variant("PFL", "radio-map", walls=True, relative=True, tuned=True),
-            Variant("PFL-N", tuned=True), Variant("PFL-NC", tuned=True),
-            Variant("PFL-N", walls=True, tuned=True), Variant("PFL-NC", walls=True, tuned=True)]
+def _default_specs() -> list[FilterSpec]:
+    paper = ("PFG", "PFG-C", "PFL", "PFL-C")
+    out = [parse_spec(b) for b in paper]
+    for opt in ("per-anchor", "walls", "tuned"):
+        out += [parse_spec(f"{b}+{opt}") for b in paper]
+    out += [parse_spec(f"{b}+per-anchor+walls+tuned") for b in paper]
+    out += [parse_spec(s) for s in (
+        "PFL+wall-loss", "PFL+wall-loss+tuned", "PFL+wall-loss+walls+tuned", "PFL-M+walls+tuned",
+        "PFL+per-anchor+relative+tuned", "PFL+wall-loss+walls+relative+tuned", "PFL+radio-map+tuned",
+        "PFL+radio-map+walls+tuned", "PFL+radio-map+walls+relative+tuned", "PFL-N+tuned", "PFL-NC+tuned",
+        "PFL-N+walls+tuned", "PFL-NC+walls+tuned")]
     return out
 
 
-VARIANTS: tuple[Variant, ...] = tuple(_default_variants())
+SPECS: tuple[FilterSpec, ...] = tuple(_default_specs())
 BASELINES = ("multilateration", "multilateration+per-anchor", "nearest-anchor")
 
 
@@ -327,16 +317,16 @@ def engine_params(models: Models, temperature: float | None = None) -> EnginePar
     ids = f.site.anchor_ids()
     K = len(ids)
     g = models.pl_global
-    glob = PathLossTable(np.full(K, g.model.a_dbm), np.full(K, g.model.gamma), np.full(K, g.sigma_db), D0_M)
-    per = PathLossTable(np.array([p.model.a_dbm for p in models.pl_anchor]),
-                        np.array([p.model.gamma for p in models.pl_anchor]),
-                        np.array([p.sigma_db for p in models.pl_anchor]), D0_M)
+    glob = PathLoss(np.full(K, g.model.a_dbm), np.full(K, g.model.gamma), np.full(K, g.sigma_db), D0_M)
+    per = PathLoss(np.array([p.model.a_dbm for p in models.pl_anchor]),
+                   np.array([p.model.gamma for p in models.pl_anchor]),
+                   np.array([p.sigma_db for p in models.pl_anchor]), D0_M)
     return EngineParams(ids, glob, per, models.wall_loss, models.radio_map, models.motion_q,
                         models.temperature if temperature is None else temperature, TUNED_PARTICLES,
                         models.sigma_n_m, 1.0, fitted=True, los_nlos=models.los_nlos)
 
 
-def make_engine(v: Variant, models: Models, n_particles: int | None = None,
+def make_engine(v: FilterSpec, models: Models, n_particles: int | None = None,
                 temperature: float | None = None) -> Engine:
     """The library engine for one spec with the experiment's fitted parameters."""
     p_los = float(models.los_model.p_los) if v.uses_classifier and models.los_model is not None else None
@@ -356,12 +346,12 @@ def _curves_fn(models: Models, rssi: np.ndarray):
     return curves
 
 
-def run_filter(v: Variant, models: Models, track: Track, n_runs: int, seed: int = 0,
+def run_filter(v: FilterSpec, models: Models, track: Track, n_runs: int, seed: int = 0,
                n_particles: int | None = None, temperature: float | None = None) -> np.ndarray:
     """``n_runs`` independent runs of one spec over a track through the library's Tracker: (R, M, 2) m.
 
     Estimates are the weighted particle means after each update (before
-    resampling). The first epoch updates the initial cloud without prediction.
+    resampling). Every epoch is predicted, the first with dt = 0.
     """
     v = parse_spec(v)
     eng = make_engine(v, models, n_particles, temperature)
@@ -387,7 +377,7 @@ def score(est: np.ndarray, truth_xy: np.ndarray) -> dict:
             "p90_m": round(pc[90], 4), "n_runs": int(e.shape[0]), "n_epochs": int(e.shape[1])}
 
 
-def tune_temperatures(flat: Flat, specs: list[Variant], *, grid=TEMPERATURE_GRID, seed: int = 0,
+def tune_temperatures(flat: Flat, specs: list[FilterSpec], *, grid=TEMPERATURE_GRID, seed: int = 0,
                       log=print) -> dict:
     """Each tuned spec's likelihood temperature by leave-one-session-out on the calibration set.
 
@@ -448,7 +438,7 @@ def classifier_generalisation(flat: Flat, *, max_train: int = 1000, n_distance_g
         aucs, rssi_aucs = [], []
         for k in np.unique(g):
             tr, te = g != k, g == k
-            model = train_los_model(X[tr], y[tr], PathLossModel(), max_train=max_train, rng=rng)
+            model = train_los_model(X[tr], y[tr], PathLoss(), max_train=max_train, rng=rng)
             aucs.append(round(float(roc_auc(y[te], model.los_probability(X[te, 0], X[te, 1]))), 4))
             rssi_aucs.append(round(float(roc_auc(y[te], X[te, 0])), 4))
         out[name] = {"auc_per_group": aucs, "auc_mean": round(float(np.mean(aucs)), 4),
@@ -538,7 +528,7 @@ def classifier_diagnostics(models: Models, track: Track, n_random: int = 2000, s
     # rank of the truth among random positions, PFG vs PFG-C
     P = rng.uniform([flat.bounds_xy[0], flat.bounds_xy[2]], [flat.bounds_xy[1], flat.bounds_xy[3]], (n_random, 2))
     for name in ("PFG", "PFG-C", "PFL", "PFL-C"):
-        eng = make_engine(Variant(name), models)
+        eng = make_engine(parse_spec(name), models)
         worse = []
         for m in range(0, len(track), 3):
             ok = np.flatnonzero(np.isfinite(track.rssi_dbm[m]))
@@ -562,13 +552,13 @@ def classifier_diagnostics(models: Models, track: Track, n_random: int = 2000, s
 
 
 def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | None = None,
-                   variants: list[Variant] | None = None, tune: bool = True, seed: int = 0,
+                   specs: list[FilterSpec] | None = None, tune: bool = True, seed: int = 0,
                    n_particles: int | None = None, effort: bool = True, log=print) -> dict:
     """The whole experiment; returns the results dict (see :func:`write_report`) with estimates in ``_est``."""
     t_start = time.perf_counter()
     flat = load_flat(data_dir)
     robot = flat.robot if n_epochs is None else flat.robot.rows(slice(0, n_epochs))
-    variants = list(VARIANTS) if variants is None else variants
+    specs = list(SPECS) if specs is None else specs
     log(f"data: {len(flat.calib)} calibration rows in {len(np.unique(flat.calib.session))} sessions, "
         f"robot track {len(robot)} rows ({robot.t_s[-1] - robot.t_s[0]:.0f} s)")
     models = fit_models(flat)
@@ -587,13 +577,13 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
     log(f"path loss (all readings, soft-L1): a = {models.pl_global.model.a_dbm:.2f} dBm, "
         f"gamma = {models.pl_global.model.gamma:.3f}, sigma = {models.pl_global.sigma_db:.2f} dB; "
         f"LOS readings only: gamma = {models.pl_global_los.model.gamma:.3f}")
-    need_c = any(v.uses_classifier for v in variants)
+    need_c = any(v.uses_classifier for v in specs)
     if need_c:
         models.los_model, cinfo = train_classifier(flat, models, seed=seed)
         res["classifier"] = cinfo
         log(f"GPC: {cinfo['n_train']} training points, AUC {cinfo['auc_held_out']:.3f} on {cinfo['n_held_out']} "
             f"spatially held-out readings (robot track: {cinfo['auc_robot_track']:.3f}), p_los {cinfo['p_los']:.3f}")
-    if any(v.measurement == "radio-map" for v in variants):
+    if any("radio-map" in v.options for v in specs):
         models.radio_map = fit_radio_map(flat, models.wall_loss)
         log(f"radio map: bandwidth {models.radio_map.bandwidth_m} m (spatial-block CV), "
             f"sigma {np.round(models.radio_map.sigma_db, 2).tolist()} dB")
@@ -602,12 +592,12 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
                             "sigma_db": [round(float(x), 3) for x in models.radio_map.sigma_db]}
     res["motion"] = {"q_m2ps3": round(models.motion_q, 5), "lag_s": MOTION_LAG_S,
                      "source": "velocity structure function of the calibration trajectories"}
-    if tune and any(v.tuned for v in variants):
+    if tune and any(v.tuned for v in specs):
         log("tuning each spec's likelihood temperature (leave-one-session-out on the calibration set):")
-        res["tuning"] = tune_temperatures(flat, variants, seed=seed, log=log)
+        res["tuning"] = tune_temperatures(flat, specs, seed=seed, log=log)
     else:
         res["tuning"] = {v.name: {"chosen": models.temperature, "from": "DEFAULT_TEMPERATURE (--no-tune)"}
-                         for v in variants if v.tuned}
+                         for v in specs if v.tuned}
     log(f"motion q {models.motion_q:.4f} m^2/s^3")
     if need_c:
         res["classifier_diagnostics"] = classifier_diagnostics(models, robot)
@@ -638,7 +628,7 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
         est = (nearest_anchor(walk_rssi, A) if name == "nearest-anchor" else
                multilaterate(models.ranges(walk_rssi, name.endswith("per-anchor")), A, flat.height_m, flat.bounds_xy))
         walk[name] = score_path(est, path)
-    for v in variants:
+    for v in specs:
         t0 = time.perf_counter()
         T = res["tuning"].get(v.name, {}).get("chosen") if v.tuned else None
         est = run_filter(v, models, robot, n_runs, seed, n_particles, T)
@@ -652,12 +642,12 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
         s = methods[v.name]
         log(f"{v.name:34s} RMSE {s['rmse_m_mean']:.3f} +/- {s['rmse_m_se']:.3f} m, median {s['median_m']:.2f}, "
             f"p90 {s['p90_m']:.2f} ({s['time_s']:.1f} s)")
-    filt = [v.name for v in variants]
+    filt = [v.name for v in specs]
     best = min(filt, key=lambda k: methods[k]["rmse_m_mean"]) if filt else None
     ml = min(("multilateration", "multilateration+per-anchor"), key=lambda k: methods[k]["rmse_m_mean"])
     if best is not None:
         b, mlr = methods[best]["rmse_m_mean"], methods[ml]["rmse_m_mean"]
-        res["target"] = {"best_variant": best, "best_rmse_m": b, "multilateration_baseline": ml,
+        res["target"] = {"best_spec": best, "best_rmse_m": b, "multilateration_baseline": ml,
                          "multilateration_rmse_m": mlr, "reduction_pct": round(100 * (1 - b / mlr), 1),
                          "met": bool(b <= 1.3 and b <= 0.7 * mlr),
                          "rule": "best RMSE <= 1.3 m and >= 30% below the better multilateration"}
@@ -687,18 +677,18 @@ DESCRIPTIONS = {
 def _describe(name: str) -> str:
     if name in DESCRIPTIONS:
         return DESCRIPTIONS[name]
-    v = parse_variant(name)
+    v = parse_spec(name)
     if v.base == "PFL-M":
         return "new: LOS/NLOS mixture weighted by the classifier"
-    if v.measurement == "wall-loss":
+    if "wall-loss" in v.options:
         return "new: wall attenuation in the expected RSSI"
-    if v.measurement == "radio-map":
+    if "radio-map" in v.options:
         return "new: radio map of the calibration set (fingerprinting-like)"
     if v.base == "PFL-N":
         return "new: LOS/NLOS mixture densities, the anchor's LOS share"
     if v.base == "PFL-NC":
         return "new: LOS/NLOS mixture weighted by the classifier over the cloud (docs/classifier.md)"
-    return "paper, Table I" if not (v.per_anchor or v.walls or v.tuned) else ""
+    return "paper, Table I" if not v.options else ""
 
 
 def table_markdown(res: dict) -> str:
@@ -715,7 +705,7 @@ def table_markdown(res: dict) -> str:
                      f"{_describe(name)} |")
     t = res.get("target")
     if t:
-        lines += ["", f"Target (best <= 1.3 m and >= 30 % below multilateration): best {t['best_variant']} "
+        lines += ["", f"Target (best <= 1.3 m and >= 30 % below multilateration): best {t['best_spec']} "
                       f"{t['best_rmse_m']:.3f} m vs {t['multilateration_baseline']} "
                       f"{t['multilateration_rmse_m']:.3f} m ({t['reduction_pct']:.1f} % lower): "
                       f"**{'met' if t['met'] else 'not met'}**."]
@@ -798,14 +788,14 @@ def write_report(res: dict, out_dir: str | Path, plots: bool = True, log=print) 
 
 
 def _best_of(res: dict, keep) -> str | None:
-    """The filter variant with the lowest mean RMSE among those ``keep(name)`` accepts."""
+    """The filter spec with the lowest mean RMSE among those ``keep(name)`` accepts."""
     names = [n for n, s in res["methods"].items() if n not in BASELINES and keep(n)]
     return min(names, key=lambda n: res["methods"][n]["rmse_m_mean"]) if names else None
 
 
 def _plot_methods(res: dict) -> list[str]:
     m = res["methods"]
-    best = res.get("target", {}).get("best_variant")
+    best = res.get("target", {}).get("best_spec")
     names = ["multilateration", "nearest-anchor", "PFG", "PFG-C", "PFL", "PFL-C",
              _best_of(res, lambda n: "radio-map" not in n), best]
     return [n for n in dict.fromkeys(names) if n in m and n in res["_est"]]
@@ -821,7 +811,7 @@ def _plots(res: dict, out: Path) -> list[Path]:
     for n in names:
         e = np.sort(np.sqrt(((est[n] - robot.xy_m[None]) ** 2).sum(-1)).ravel())
         ax.plot(e, np.arange(1, e.size + 1) / e.size, label=f"{n} ({res['methods'][n]['rmse_m_mean']:.2f} m)",
-                lw=2.0 if n == res.get("target", {}).get("best_variant") else 1.2)
+                lw=2.0 if n == res.get("target", {}).get("best_spec") else 1.2)
     ax.set_xlabel("position error (m)")
     ax.set_ylabel("CDF over epochs and runs")
     ax.set_xlim(0, 6)
@@ -833,7 +823,7 @@ def _plots(res: dict, out: Path) -> list[Path]:
     fig.savefig(files[-1])
     plt.close(fig)
 
-    best = res.get("target", {}).get("best_variant")
+    best = res.get("target", {}).get("best_spec")
     physical = _best_of(res, lambda n: "radio-map" not in n)
     show = [n for n in dict.fromkeys(["multilateration", physical, best]) if n in est]
     fig, axes = plt.subplots(1, len(show), figsize=(3.6 * len(show), 3.6), dpi=100, sharey=True, squeeze=False)
@@ -895,8 +885,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("reports/kolakowski"), help="report folder")
     p.add_argument("--seeds", type=int, default=20, help="independent runs per filter")
     p.add_argument("--epochs", type=int, default=None, help="score only the first N rows of the robot track")
-    p.add_argument("--variants", default=None,
-                   help="comma-separated filter variants (default: all), e.g. PFL,PFL+wall-loss+walls+tuned")
+    p.add_argument("--specs", default=None,
+                   help="comma-separated filter specs (default: all), e.g. PFL,PFL+wall-loss+walls+tuned")
     p.add_argument("--particles", type=int, default=None, help=f"particles of the tuned filters ({TUNED_PARTICLES})")
     p.add_argument("--no-tune", action="store_true",
                    help=f"skip the leave-one-session-out temperature search, use {DEFAULT_TEMPERATURE:g}")
@@ -915,8 +905,8 @@ def main(argv: list[str] | None = None) -> int:
         print("blepos experiment kolakowski: error: --seeds must be >= 1 and --epochs >= 2", file=sys.stderr)
         return 2
     try:
-        variants = None if args.variants is None else [parse_variant(v) for v in args.variants.split(",") if v]
-        res = run_experiment(data, n_runs=args.seeds, n_epochs=args.epochs, variants=variants,
+        specs = None if args.specs is None else [parse_spec(v) for v in args.specs.split(",") if v]
+        res = run_experiment(data, n_runs=args.seeds, n_epochs=args.epochs, specs=specs,
                              tune=not args.no_tune, seed=args.seed, n_particles=args.particles,
                              effort=not args.no_effort)
     except (kol.DatasetError, ValueError, OSError) as exc:

@@ -15,11 +15,15 @@ Table II. Their data are not public; :mod:`blepos.tools.sim` simulates the set-u
    (b) all raw readings of both rounds; p_los = the Youden point of (a);
 3. ``runs`` independent runs on the office route: each a new simulated day
    (shadowing, fading, people, receiver drops) and new filter seeds; PFG,
-   PFG-C, PFL, PFL-C with Table I parameters, particles uniform over the
-   floor at the first scan (global localisation);
+   PFG-C, PFL, PFL-C with Table I parameters, each through the localizer's
+   :class:`blepos.engine.tracker.Tracker` (the engine the services build, so
+   the experiment measures what the live localizer runs): particles uniform
+   over the floor at rest at the first scan (global localisation), a
+   prediction on every scan (the first with dt = 0), the soft floor
+   constraint;
 4. Table II: sqrt(CRLB) (:func:`blepos.core.crlb.pcrlb` along the true track with
-   the anchors heard in each scan), RMSE, efficiency eta and time per run,
-   mean +/- standard error over the runs;
+   the anchors heard in each scan and the filters' prior), RMSE, efficiency
+   eta and time per run, mean +/- standard error over the runs;
 5. the report folder: table.md, results.csv, results.json and, with the
    `plots` extra, Figs. 1-6 as PNG.
 
@@ -63,11 +67,13 @@ import numpy as np
 
 from blepos.core import pf
 from blepos.core.crlb import pcrlb
+from blepos.engine import Engine, EngineParams, Geometry
+from blepos.engine.tracker import Tracker, run_track
 from blepos.core.metrics import mean_se, percentiles, roc_auc, roc_curve
 from blepos.engine.model import LosModel, train_los_model
-from blepos.core.pathloss import PathLossFit, PathLossModel, fit_pathloss
+from blepos.core.pathloss import D0_M, PathLoss, PathLossFit, fit_pathloss
 from blepos.wire.schemas import ScanReport
-from blepos.core.surface import DecisionSurface, interp_rows, training_domain
+from blepos.core.surface import DecisionSurface, training_domain
 from blepos.tools.sim import DEFAULT_FAILURES, CalibRound, calibration_rounds, office_site, robot_trajectory
 from blepos.tools.sim import SCENARIOS, scenario_radio, simulate_scans
 from blepos.tools.sim.statistics import FLAT_TARGETS, TARGET_RANGES, classifier_auc, reading_statistics, survey_readings
@@ -75,13 +81,14 @@ from blepos.runtime.helpfmt import DefaultsHelpFormatter
 
 __all__ = [
     "PAPER_RMSE_M",
-    "VARIANTS",
+    "SPECS",
     "ExperimentConfig",
     "calibration_survey",
     "co_timestamped_medians",
     "fit_calibration_pathloss",
     "main",
     "one_run",
+    "paper_tracker",
     "roc_sets",
     "run_experiment",
     "scan_matrix",
@@ -91,12 +98,9 @@ __all__ = [
     "training_set",
 ]
 
-VARIANTS = ("PFG", "PFG-C", "PFL", "PFL-C")
+SPECS = tuple(pf.SPECS)  # the paper's four filters, the rows of Table II
 # Table II of the paper: RMSE (m) of each filter on the real office run (the shape to meet)
 PAPER_RMSE_M = {"PFG": 8.08, "PFG-C": 1.99, "PFL": 4.11, "PFL-C": 3.06}
-_LIKELIHOOD = {"PFG": "gaussian", "PFG-C": "gaussian", "PFL": "lognormal", "PFL-C": "lognormal"}
-# velocity spread of the initial particles and of the CRLB's prior (the robot drives at 0.2 m/s)
-INIT_SPEED_STD_MPS = 0.2
 _THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 FIGURES = {
     "fig1": "fig1_decision_surface.png",
@@ -184,7 +188,7 @@ def roc_sets(rounds: dict[str, CalibRound]) -> dict[str, tuple[np.ndarray, np.nd
             "all_rounds": raw(["round1_los", "round1_nlos", "round2_los"])}
 
 
-def fit_calibration_pathloss(rounds: dict[str, CalibRound], d0_m: float = 1.78) -> PathLossFit:
+def fit_calibration_pathloss(rounds: dict[str, CalibRound], d0_m: float = D0_M) -> PathLossFit:
     """Least-squares log-distance fit (a_dbm, gamma, sigma_db) to the LOS rounds' raw readings, d0 fixed (Table I)."""
     los = [r for r in rounds.values() if np.all(r.los)]
     return fit_pathloss(np.concatenate([r.rssi_dbm for r in los]), np.concatenate([r.distance_m for r in los]),
@@ -202,7 +206,7 @@ class Classifier:
     train_s: float
 
 
-def train_classifier(rounds: dict[str, CalibRound], pathloss: PathLossModel, *, max_train: int,
+def train_classifier(rounds: dict[str, CalibRound], pathloss: PathLoss, *, max_train: int,
                      rng: np.random.Generator, surface: str = "training", progress=None) -> Classifier:
     """GPC on :func:`training_set` (EP, marginal-likelihood hyperparameters), ROC (a) and (b) from surface
     lookups, p_los = Youden point of (a).
@@ -242,41 +246,52 @@ def scan_matrix(scans: list[ScanReport], anchor_ids: tuple[str, ...]) -> tuple[n
     return t, rssi
 
 
-def filter_run(variant: str, t_s: np.ndarray, rssi_dbm: np.ndarray, anchors_xyz: np.ndarray,
-               pathloss: PathLossModel, surface: DecisionSurface, p_los: float,
-               bounds_xy: tuple[float, float, float, float], receiver_height_m: float,
-               rng: np.random.Generator) -> tuple[np.ndarray, float]:
-    """One filter over one run's scans: estimates (M, 2) m and the time it took (s).
+def paper_tracker(spec: str, site, pathloss: PathLoss, p_los: float, rng: np.random.Generator) -> Tracker:
+    """The Tracker the localizer builds for one of the paper's specs on ``site``: Table I parameters, ranges
+    from ``pathloss``, the classifier's threshold ``p_los``."""
+    ids = site.anchor_ids()
+    row = pathloss.rows(len(ids))
+    return Tracker.from_engine(Engine(spec, EngineParams(ids, row, row), Geometry.of_site(site), p_los=p_los), rng)
 
-    Each scan is one epoch with its raw readings; ranges from ``pathloss``;
-    the -C variants look up each reading's LOS curve (the surface's slice at
-    its RSSI) and evaluate it at every particle's distance (eqs. 3-4). The
-    time covers the range conversion, the classifier lookups and the filter.
+
+def run_curves(surface: DecisionSurface, rssi_dbm: np.ndarray):
+    """Epoch m's LOS curves for :func:`blepos.engine.tracker.run_track`, as the classifier service computes
+    them (the surface's slice at each reading's RSSI, on its distance grid): ``curves(m, anchor_idx) ->
+    (curves (K, G), grid)``.
+
+    The whole run is sliced off the surface at once, one row per distinct RSSI (BLE reports whole dBm: a
+    few dozen rows), and each epoch picks its rows: the same curves as one slice per scan, for less time.
     """
-    cfg = pf.make_config(variant, receiver_height_m=receiver_height_m, p_los=p_los)
+    heard = np.isfinite(rssi_dbm)
+    levels, level_of = np.unique(rssi_dbm[heard], return_inverse=True)
+    table = surface.slice_at(levels)
+    rows = np.zeros(heard.shape, np.intp)
+    rows[heard] = level_of.ravel()
+    grid = surface.distance_grid
+
+    def curves(m: int, anchor_idx: np.ndarray):
+        return table[rows[m, anchor_idx]], grid
+
+    return curves
+
+
+def filter_run(spec: str, t_s: np.ndarray, rssi_dbm: np.ndarray, site, pathloss: PathLoss,
+               surface: DecisionSurface, p_los: float, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """One filter over one run's scans through :func:`paper_tracker`: estimates (M, 2) m and the time it
+    took (s).
+
+    Each scan is one epoch with its raw readings; ranges from ``pathloss``
+    (:func:`blepos.engine.tracker.run_track`, clipped to 0.05-1000 m as the
+    ingest clips them); PFG-C and PFL-C get each reading's LOS curve
+    (:func:`run_curves`), which the Tracker evaluates at every particle's
+    distance (eqs. 3-4). The time covers the range conversion, the
+    classifier lookups and the filter.
+    """
     t0 = time.perf_counter()
-    mask = np.isfinite(rssi_dbm)
-    z = pathloss.range_m(np.where(mask, rssi_dbm, pathloss.a_dbm))
-    factory = None
-    if cfg.use_classifier:
-        # the LOS curves of the whole run in one slice of the surface, one row per distinct RSSI (BLE
-        # reports whole dBm: a few dozen rows, cache-resident) and a last row at the grid's lowest RSSI
-        # for the anchors not heard (their slots are masked out): each epoch only picks its rows,
-        # instead of slicing the surface once per scan. The same curves, so the same numbers.
-        levels, level_of = np.unique(rssi_dbm[mask], return_inverse=True)
-        table = surface.slice_at(np.append(levels, surface.rssi_grid.start))  # (n_levels + 1, G)
-        rows = np.full(mask.shape, len(levels))
-        rows[mask] = level_of.ravel()
-        grid = surface.distance_grid
-
-        def factory(m: int):
-            rows_m = rows[m : m + 1]  # (1, K)
-            return lambda distance_m: interp_rows(table, grid, rows_m, distance_m)
-
-    run = pf.run_filter(cfg, t_s, anchors_xyz, z, mask, rng, bounds_xy=bounds_xy, los_fn_factory=factory,
-                        speed_std_mps=INIT_SPEED_STD_MPS)
-    elapsed = time.perf_counter() - t0
-    return run.mean[:, [0, 2]], elapsed
+    tracker = paper_tracker(spec, site, pathloss, p_los, rng)
+    curves = run_curves(surface, rssi_dbm) if tracker.cfg.use_classifier else None
+    est, _ = run_track(tracker, t_s, rssi_dbm, curves_fn=curves)
+    return est[0], time.perf_counter() - t0
 
 
 _WORKER: dict[str, Any] = {}
@@ -300,31 +315,30 @@ def one_run(index: int, seed_seq: np.random.SeedSequence, keep_tracks: bool = Fa
     """Run ``index``: simulate a new day's scans along the route, run the four filters, score them.
 
     Uses the state set by :func:`_init_worker`. Random streams: seed_seq.spawn(5)
-    -> scans, then one per variant. Returns JSON-able numbers plus per-epoch
+    -> scans, then one per spec. Returns JSON-able numbers plus per-epoch
     errors (float32) and, with keep_tracks, the true and estimated tracks.
+    The bound's prior is the filters': positions uniform over the floor, at
+    rest, and the first scan predicted like every other (the per-step Q).
     """
     W = _WORKER
     site = W["site"]
-    streams = seed_seq.spawn(1 + len(VARIANTS))
+    streams = seed_seq.spawn(1 + len(SPECS))
     scans, truth = simulate_scans(site, W["traj_t_s"], W["traj_xy"], W["radio"], np.random.default_rng(streams[0]))
     t, rssi = scan_matrix(scans, site.anchor_ids())
     true_xy = np.column_stack([np.interp(t, W["traj_t_s"], W["traj_xy"][:, 0]),
                                np.interp(t, W["traj_t_s"], W["traj_xy"][:, 1])])
-    A = site.anchor_positions()
     b = site.bounds
-    bounds = (b.xmin_m, b.xmax_m, b.ymin_m, b.ymax_m)
     heard = np.isfinite(rssi)
-    crlb = {lik: pcrlb(true_xy, t, A, heard=heard, receiver_height_m=site.receiver_height_m, likelihood=lik,
-                       bounds_xy=((b.xmin_m, b.xmax_m), (b.ymin_m, b.ymax_m)),
-                       prior_sigma_v_mps=INIT_SPEED_STD_MPS).sqrt_crlb_m
+    crlb = {lik: pcrlb(true_xy, t, site.anchor_positions(), heard=heard, receiver_height_m=site.receiver_height_m,
+                       likelihood=lik, bounds_xy=((b.xmin_m, b.xmax_m), (b.ymin_m, b.ymax_m)),
+                       prior_sigma_v_mps=0.0, predict_first=True).sqrt_crlb_m
             for lik in ("gaussian", "lognormal")}
     out: dict[str, Any] = {"index": index, "rmse_m": {}, "time_s": {}, "errors": {}, "sqrt_crlb_m": crlb,
                            "n_scans": int(len(t)), "readings_per_scan": float(heard.sum() / max(len(t), 1)),
                            "los_share": truth.los_share(), "duration_s": float(t[-1] - t[0])}
     tracks = {}
-    for v, ss in zip(VARIANTS, streams[1:]):
-        est, dt = filter_run(v, t, rssi, A, W["pathloss"], W["surface"], W["p_los"], bounds,
-                             site.receiver_height_m, np.random.default_rng(ss))
+    for v, ss in zip(SPECS, streams[1:]):
+        est, dt = filter_run(v, t, rssi, site, W["pathloss"], W["surface"], W["p_los"], np.random.default_rng(ss))
         err = np.linalg.norm(est - true_xy, axis=1)
         out["rmse_m"][v] = float(np.sqrt(np.mean(err**2)))
         out["time_s"][v] = float(dt)
@@ -411,10 +425,10 @@ def run_all(shared: dict[str, Any], seeds: list[np.random.SeedSequence], jobs: i
 
 
 def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    """Table II per variant: sqrt_crlb_m (mean over runs), rmse_m/eta_pct/time_s mean and s.e., error percentiles."""
+    """Table II per spec: sqrt_crlb_m (mean over runs), rmse_m/eta_pct/time_s mean and s.e., error percentiles."""
     out = {}
-    for v in VARIANTS:
-        lik = _LIKELIHOOD[v]
+    for v in SPECS:
+        lik = pf.SPECS[v].likelihood
         rmse = np.array([r["rmse_m"][v] for r in runs])
         crlb = np.array([r["sqrt_crlb_m"][lik] for r in runs])
         eta = 100.0 * crlb / rmse
@@ -433,7 +447,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 # --------------------------------------------------------------------------- the experiment
 
 
-def _shared_state(cfg: ExperimentConfig, clf: Classifier, pathloss: PathLossModel) -> dict[str, Any]:
+def _shared_state(cfg: ExperimentConfig, clf: Classifier, pathloss: PathLoss) -> dict[str, Any]:
     site = office_site(n_beacons=cfg.n_beacons)
     ids = set(site.anchor_ids())
     radio = scenario_radio(cfg.scenario, tuple(f for f in DEFAULT_FAILURES if f.beacon_id in ids))
@@ -442,7 +456,7 @@ def _shared_state(cfg: ExperimentConfig, clf: Classifier, pathloss: PathLossMode
             "surface": clf.model.surface, "p_los": float(clf.model.p_los)}
 
 
-def calibration_survey(cfg: ExperimentConfig, shared: dict[str, Any], clf: Classifier, pathloss: PathLossModel,
+def calibration_survey(cfg: ExperimentConfig, shared: dict[str, Any], clf: Classifier, pathloss: PathLoss,
                        seed_seq: np.random.SeedSequence) -> dict[str, Any]:
     """The scenario's calibration walk measured like the real flat's calibration set (:data:`FLAT_TARGETS`).
 
@@ -492,7 +506,7 @@ def run_experiment(cfg: ExperimentConfig, *, log=print, progress_stream=None) ->
     m = fit.model
     log(f"path loss (LOS rounds, least squares): a = {m.a_dbm:.2f} dBm, gamma = {m.gamma:.3f}, "
         f"sigma = {m.sigma_db:.2f} dB at d0 = {m.d0_m} m (Table I: -64.53 dBm, 1.72)")
-    pathloss = m if cfg.pathloss == "fit" else PathLossModel()
+    pathloss = m if cfg.pathloss == "fit" else PathLoss()
     n_avail = len(training_set(rounds)[1])
     log(f"training the GP classifier on {min(n_avail, cfg.max_train)} of {n_avail} per-scan medians "
         f"(Round I NLOS + Round II LOS) ...")
@@ -512,7 +526,7 @@ def run_experiment(cfg: ExperimentConfig, *, log=print, progress_stream=None) ->
         f"GPC AUC {sv['auc_held_out']:.3f} (0.896); the rounds' classifier on it: AUC "
         f"{survey['paper_classifier']['auc']:.3f}")
     seeds = runs_ss.spawn(cfg.runs)
-    log(f"{cfg.runs} runs x {len(VARIANTS)} filters on the {cfg.length_m:g} m route, {cfg.jobs} process(es) ...")
+    log(f"{cfg.runs} runs x {len(SPECS)} filters on the {cfg.length_m:g} m route, {cfg.jobs} process(es) ...")
     runs = run_all(shared, seeds, cfg.jobs, RunProgress(cfg.runs, progress_stream))
     table = summarise(runs)
     return {"config": cfg, "rounds": rounds, "fit": fit, "pathloss": pathloss, "classifier": clf, "shared": shared,
@@ -561,7 +575,7 @@ def results_dict(res: dict[str, Any], command: str, figures: list[str], figures_
         "paper": "Ghaffari Jadidi, Patel, Valls Miro, ICRA 2018 (set-up simulated with blepos.tools.sim)",
         "command": command,
         "config": asdict(cfg),
-        "variants": table,
+        "specs": table,
         "auc": auc,
         "auc_round1_nlos_round2_los": auc["round1_nlos_round2_los"],
         "auc_all_rounds": auc["all_rounds"],
@@ -572,7 +586,7 @@ def results_dict(res: dict[str, Any], command: str, figures: list[str], figures_
         "pathloss": {"used": cfg.pathloss, "ranges_from": res["pathloss"].to_dict(),
                      "fit": {**fit.model.to_dict(), "a_dbm_se_iid": fit.a_dbm_se, "gamma_se_iid": fit.gamma_se,
                              "n": fit.n},
-                     "table1": PathLossModel().to_dict()},
+                     "table1": PathLoss().to_dict()},
         "classifier": {"n_train": s["n_train"], "n_available": s["n_available"],
                        "hyperparameters": s["hyperparameters"], "ep_converged": s["ep_converged"],
                        "optimizer": s["optimizer"],
@@ -587,8 +601,8 @@ def results_dict(res: dict[str, Any], command: str, figures: list[str], figures_
                      "readings_per_scan_mean": float(np.mean([r["readings_per_scan"] for r in runs])),
                      "los_share_mean": float(np.mean([r["los_share"] for r in runs])),
                      "failures": [f"{f.beacon_id}: {f.kind}" for f in res["shared"]["radio"].failures]},
-        "per_run": {"rmse_m": {v: [r["rmse_m"][v] for r in runs] for v in VARIANTS},
-                    "time_s": {v: [r["time_s"][v] for r in runs] for v in VARIANTS},
+        "per_run": {"rmse_m": {v: [r["rmse_m"][v] for r in runs] for v in SPECS},
+                    "time_s": {v: [r["time_s"][v] for r in runs] for v in SPECS},
                     "sqrt_crlb_m": {lik: [r["sqrt_crlb_m"][lik] for r in runs] for lik in ("gaussian", "lognormal")}},
         "wall_s": res["wall_s"],
         "figures": figures,
@@ -608,15 +622,15 @@ def write_figures(res: dict[str, Any], out: Path) -> list[str]:
     names.append(FIGURES["fig1"])
     tracks = runs[0]["tracks"]
     plots.floor_plan(out / FIGURES["fig2"], res["shared"]["site"], tracks["truth"],
-                     {v: tracks[v] for v in VARIANTS},
+                     {v: tracks[v] for v in SPECS},
                      title="Fig. 2: the office, true (black) and estimated trajectories of run 1 "
                            "(view clipped 3 m beyond the floor)")
     names.append(FIGURES["fig2"])
     dgrid = np.linspace(0.5, 10.5, 100)
     groups = {k.replace("_", " "): (r.distance_m, r.rssi_dbm) for k, r in rounds.items()}
     plots.rssi_vs_distance(out / FIGURES["fig3"], groups,
-                           {"fit (LOS rounds)": (dgrid, res["fit"].model.rssi_dbm(dgrid)),
-                            "Table I": (dgrid, PathLossModel().rssi_dbm(dgrid))},
+                           {"fit (LOS rounds)": (dgrid, res["fit"].model.mean_dbm(dgrid)),
+                            "Table I": (dgrid, PathLoss().mean_dbm(dgrid))},
                            title="Fig. 3: raw RSSI of the calibration rounds and the path-loss fit")
     names.append(FIGURES["fig3"])
     label = {"round1_nlos_round2_los": "Round I NLOS + Round II LOS", "all_rounds": "all readings, both rounds"}
@@ -626,11 +640,11 @@ def write_figures(res: dict[str, Any], out: Path) -> list[str]:
     plots.roc(out / FIGURES["fig4"], {label[k]: (r["fpr"], r["tpr"], r["auc"]) for k, r in clf.roc.items()},
               points={f"p_los = {model.p_los:.2f}": pt}, title="Fig. 4: ROC of the classifier (raw readings)")
     names.append(FIGURES["fig4"])
-    plots.error_cdf(out / FIGURES["fig5"], {v: [r["errors"][v] for r in runs] for v in VARIANTS},
+    plots.error_cdf(out / FIGURES["fig5"], {v: [r["errors"][v] for r in runs] for v in SPECS},
                     title=f"Fig. 5: error CDF, median over {len(runs)} runs (band: 25-75 %)",
                     xmax_m=float(np.percentile(np.concatenate([r["errors"]["PFL"] for r in runs]), 95)))
     names.append(FIGURES["fig5"])
-    plots.box_plot(out / FIGURES["fig6"], {v: np.concatenate([r["errors"][v] for r in runs]) for v in VARIANTS},
+    plots.box_plot(out / FIGURES["fig6"], {v: np.concatenate([r["errors"][v] for r in runs]) for v in SPECS},
                    title=f"Fig. 6: error over all epochs of {len(runs)} runs (whiskers 5-95 %)", log_y=True)
     names.append(FIGURES["fig6"])
     return names
@@ -746,7 +760,7 @@ def write_report(res: dict[str, Any], out: Path, command: str) -> dict[str, Any]
     res["wall_s"] = time.perf_counter() - res["t0"]  # everything, the figures included
     results = results_dict(res, command, figures, note)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    cols = ["variant", "sqrt_crlb_m", "rmse_m_mean", "rmse_m_se", "eta_pct_mean", "eta_pct_se", "time_s_mean",
+    cols = ["spec", "sqrt_crlb_m", "rmse_m_mean", "rmse_m_se", "eta_pct_mean", "eta_pct_se", "time_s_mean",
             "time_s_se", "median_error_m", "p90_error_m", "paper_rmse_m"]
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.writer(f)

@@ -23,11 +23,12 @@ The radio, per node-device pair (choices, not measurements; docs/espresense.md):
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from datetime import datetime, timezone
 
 import numpy as np
+
+from blepos.core.pathloss import log_distance_dbm, log_distance_range_m
 
 __all__ = ["HouseRadio", "house_capture", "house_config"]
 
@@ -102,7 +103,7 @@ def house_capture(cfg: dict, devices: dict[str, tuple[float, float, float]], dur
     for (dev, nid), (p, q, r1, ref, shadow) in pairs.items():
         d = max(float(np.linalg.norm(p - q)), 0.1)
         floors = abs(_floor_of(p[2]) - _floor_of(q[2]))
-        mean = ref - 10.0 * radio.gamma * math.log10(d) - radio.floor_db * floors + shadow
+        mean = log_distance_dbm(ref, radio.gamma, 1.0, d) - radio.floor_db * floors + shadow  # ref: at 1 m
         t = t0_s + rng.uniform(0, radio.interval_s)
         while t < t0_s + duration_s:
             rssi = float(np.round(mean + rng.normal(0, radio.noise_sigma_db)))
@@ -112,7 +113,7 @@ def house_capture(cfg: dict, devices: dict[str, tuple[float, float, float]], dur
     events.sort()
     lines = []
     for t, dev, nid, rssi, r1 in events:
-        dist = 10.0 ** ((r1 - rssi) / (10.0 * radio.absorption))
+        dist = log_distance_range_m(r1, radio.absorption, 1.0, rssi)  # the node's own estimate
         payload = json.dumps({"id": dev, "rssi@1m": r1, "rssi": rssi, "raw": round(dist, 2),
                               "distance": round(dist, 2), "int": int(radio.interval_s * 1000)},
                              separators=(",", ":"))

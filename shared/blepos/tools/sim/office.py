@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from blepos.wire.schemas import PathLossParams
+from blepos.core.pathloss import PathLoss
 from blepos.wire.site import Anchor, Bounds, Site, Wall
 
 __all__ = [
@@ -196,7 +196,7 @@ def office_site(
         bounds=Bounds(xmin_m=0.0, xmax_m=LENGTH_M, ymin_m=0.0, ymax_m=WIDTH_M),
         walls=tuple(walls),
         receiver_height_m=receiver_height_m,
-        pathloss=PathLossParams(),
+        pathloss=PathLoss(),
         attribution="synthetic: blepos.tools.sim (no real data)",
         description=(
             f"40 m x 20 m office: corridor y 8.5-11.5 m, 2 x 8 cabins of 5 m x 8.5 m with 1 m doors, "

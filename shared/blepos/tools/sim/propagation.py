@@ -47,7 +47,7 @@ from scipy import fft as sfft
 from scipy.special import exp1, gammainccinv, ndtr
 
 from blepos.core import geometry
-from blepos.core.pathloss import PathLossModel
+from blepos.core.pathloss import D0_M, PathLoss, log_distance_dbm
 from blepos.wire.schemas import RSSI_MAX_DBM, RSSI_MIN_DBM, ScanReading, ScanReport
 from blepos.wire.site import Bounds, Site
 from blepos.tools.sim.trajectories import random_walks
@@ -139,7 +139,7 @@ class RadioModel:
 
     a_dbm: float = -64.53  # Table I (A_X): RSSI at d0_m
     gamma: float = 1.72  # Table I: path-loss exponent
-    d0_m: float = 1.78  # Table I: reference distance
+    d0_m: float = D0_M  # Table I: reference distance
     shadow_sigma_db: float = 3.0  # log-normal shadowing spread
     shadow_decorr_m: float = 3.0  # Gudmundson: corr = exp(-d / d_corr)
     shadow_step_m: float = 0.25  # grid of the sampled shadowing field
@@ -194,15 +194,15 @@ class RadioModel:
             return 0.0
         return float(np.sqrt(_rician_db_var(self.k_los if k is None else k)))
 
-    def pathloss_model(self) -> PathLossModel:
+    def pathloss_model(self) -> PathLoss:
         """The LOS path-loss curve with the total LOS spread (shadowing and fading) as sigma_db."""
         sigma = float(np.hypot(self.shadow_sigma_db, self.fading_sd_db()))
-        return PathLossModel(a_dbm=self.a_dbm, gamma=self.gamma, d0_m=self.d0_m, sigma_db=max(sigma, 1e-6))
+        return PathLoss(self.a_dbm, self.gamma, max(sigma, 1e-6), self.d0_m)
 
     def mean_rssi_dbm(self, distance_m) -> np.ndarray:
         """Path-loss mean (no walls, people, shadowing or fading), dBm: any shape."""
         d = np.maximum(np.asarray(distance_m, dtype=float), self.min_distance_m)
-        return self.a_dbm - 10.0 * self.gamma * np.log10(d / self.d0_m)
+        return log_distance_dbm(self.a_dbm, self.gamma, self.d0_m, d)
 
     def with_(self, **changes: Any) -> RadioModel:
         """A copy with some parameters changed."""
@@ -508,8 +508,7 @@ def simulate_links(
         raise ValueError(f"nlos_field has {nlos_field.values_db.shape[0]} fields for {K} anchors")
     people = _people_at(site, t_s, radio, rng) if people_xy is None else np.asarray(people_xy, dtype=float)
 
-    dz = A[:, 2] - site.receiver_height_m
-    distance = np.sqrt(((xy[:, None, :] - A[None, :, :2]) ** 2).sum(-1) + dz[None, :] ** 2)
+    distance = geometry.anchor_distances(xy[:, :1], xy[:, 1:], site.receiver_height_m, A)
     walls = site.walls_array()
     att = radio.wall_means_db(site)
     crossed = np.zeros((M, K), dtype=int)

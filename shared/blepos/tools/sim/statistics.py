@@ -28,12 +28,11 @@ from typing import Any
 import numpy as np
 
 from blepos.engine import fit
-from blepos.core.pathloss import fit_pathloss
+from blepos.core.pathloss import D0_M, fit_pathloss
 from blepos.tools.sim.propagation import LinkSample
 
 __all__ = ["FLAT_TARGETS", "TARGET_RANGES", "classifier_auc", "reading_statistics", "survey_readings"]
 
-D0_M = 1.78  # Table I, the fits' fixed reference distance
 
 # Measured on the real Kolakowski flat (docs/results/kolakowski/results.json and its experiment; all calibration
 # readings, geometric labels). nlos_extra_db_per_anchor: blepos.engine.fit.fit_los_nlos on that set.
