@@ -124,11 +124,16 @@ def test_file_level_errors(tmp_path):
     p.write_text("site_id: x")
     with pytest.raises(SiteError, match="unknown site file type"):
         load_site(p)
-    with pytest.raises(SiteError, match="cannot read"):
+    with pytest.raises(SiteError, match="missing.yaml: no such site file"):
         load_site(tmp_path / "missing.yaml")
+    with pytest.raises(SiteError, match="is a folder"):
+        load_site(tmp_path)
+    (tmp_path / "latin1.yaml").write_bytes(b"site_id: caf\xe9\n")
+    with pytest.raises(SiteError, match="cannot read"):
+        load_site(tmp_path / "latin1.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("site_id: [unclosed\n")
-    with pytest.raises(SiteError, match="invalid YAML"):
+    with pytest.raises(SiteError, match=r"bad.yaml:2:1: invalid YAML: expected ',' or '\]'"):
         load_site(bad)
     dup = tmp_path / "dup.yaml"
     dup.write_text("site_id: a\nsite_id: b\n")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -90,8 +91,7 @@ class LosModel:
     @classmethod
     def load(cls, path) -> "LosModel":
         path = Path(path)
-        if not path.exists():
-            raise FileNotFoundError(f"model file {path} not found (write one with `blepos train`)")
+        _check_model_file(path)
         return cls.from_parts(path, *load_classifier_with_extras(path))
 
     @classmethod
@@ -111,6 +111,15 @@ class LosModel:
         if model.version != meta.get("version"):
             raise ValueError(f"{path}: content does not match its recorded version {meta.get('version')}")
         return model
+
+
+def _check_model_file(path: Path) -> None:
+    """A model file exists and is an .npz (zip) archive; else an error that says so (np.load would
+    take any other file for a pickle and advise loading it unsafely)."""
+    if not path.exists():
+        raise FileNotFoundError(f"model file {path} not found (write one with `blepos train`)")
+    if path.is_dir() or not zipfile.is_zipfile(path):
+        raise ValueError(f"{path}: not a blepos model file (not an .npz archive; `blepos train` writes one)")
 
 
 MODEL_KIND = "blepos-model"  # a model file without a classifier (calibration with one class only)
@@ -149,8 +158,7 @@ class Model:
         from blepos.engine.params import EngineParams
 
         path = Path(path)
-        if not path.exists():
-            raise FileNotFoundError(f"model file {path} not found (write one with `blepos train`)")
+        _check_model_file(path)
         try:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(str(z["metadata_json"]))

@@ -350,5 +350,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: run_demo has stopped the services already
         print("blepos demo: interrupted; router and services stopped", file=sys.stderr)
         return 130
+    except (OSError, ValueError, RuntimeError) as exc:  # a bad file, a service that could not start
+        print(f"blepos demo: {exc}", file=sys.stderr)
+        return 1
     ok = s["lost"] == 0 and all(v == 0 for v in s["exit_codes"].values())
     return 0 if ok else 1

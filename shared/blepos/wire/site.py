@@ -23,7 +23,7 @@ from blepos.core.pathloss import PathLoss
 from blepos.wire.schemas import WirePathLoss
 
 __all__ = ["Anchor", "Bounds", "Floor", "Room", "Site", "SiteError", "Wall", "floor_index",
-           "load_site", "parse_site", "save_site"]
+           "load_site", "parse_site", "save_site", "yaml_error_text"]
 
 
 class _Frozen(BaseModel):
@@ -285,6 +285,17 @@ def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: b
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
 
 
+def yaml_error_text(source: str, exc: yaml.YAMLError) -> str:
+    """One line for a YAML error: ``source:line:column: invalid YAML: what`` (PyYAML's own text spans
+    several lines with carets; its marks count from 0)."""
+    mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+    context = getattr(exc, "context", None)
+    what = f"{problem} ({context})" if context and problem != context else problem
+    where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark is not None else source
+    return f"{where}: invalid YAML: {' '.join(str(what).split())}"
+
+
 def _format_of(path: Path) -> str:
     suffix = path.suffix.lower()
     if suffix in (".yaml", ".yml"):
@@ -298,7 +309,9 @@ def parse_site(text: str, fmt: Literal["yaml", "json"] = "yaml", source: str = "
     """Parse and validate site text; ``source`` names it in errors."""
     try:
         data: Any = yaml.load(text, Loader=_UniqueKeyLoader) if fmt == "yaml" else json.loads(text)
-    except (yaml.YAMLError, ValueError) as exc:
+    except yaml.YAMLError as exc:
+        raise SiteError(yaml_error_text(source, exc)) from None
+    except ValueError as exc:
         raise SiteError(f"{source}: invalid {fmt.upper()}: {exc}") from exc
     if not isinstance(data, dict):
         raise SiteError(f"{source}: a site file must be a mapping at the top level, got {type(data).__name__}")
@@ -311,6 +324,10 @@ def parse_site(text: str, fmt: Literal["yaml", "json"] = "yaml", source: str = "
 def load_site(path: str | Path) -> Site:
     """Load a site file (YAML for .yaml/.yml, JSON for .json). Raises :class:`SiteError`."""
     path = Path(path)
+    if not path.exists():
+        raise SiteError(f"{path}: no such site file (write one as in docs/formats.md, or with `blepos import`)")
+    if path.is_dir():
+        raise SiteError(f"{path}: is a folder, not a site file")
     fmt = _format_of(path)
     try:
         text = path.read_text(encoding="utf-8")

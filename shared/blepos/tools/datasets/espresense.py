@@ -46,7 +46,7 @@ from typing import Any
 import yaml
 
 from blepos.wire.keys import chunk_problem
-from blepos.wire.site import Anchor, Bounds, Floor, Room, Site, SiteError, Wall, save_site
+from blepos.wire.site import Anchor, Bounds, Floor, Room, Site, SiteError, Wall, save_site, yaml_error_text
 from blepos.runtime.helpfmt import DefaultsHelpFormatter
 
 __all__ = ["DEFAULT_WALL_ATTENUATION_DB", "EspresenseConfigError", "load_config", "main", "site_from_config", "snake_id"]
@@ -104,7 +104,9 @@ def load_config(path: str | Path) -> dict:
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+    except yaml.YAMLError as exc:
+        raise EspresenseConfigError(yaml_error_text(str(path), exc)) from None
+    except (OSError, UnicodeDecodeError) as exc:
         raise EspresenseConfigError(f"{path}: cannot read: {exc}") from exc
     if not isinstance(data, dict):
         raise EspresenseConfigError(f"{path}: expected a YAML mapping at the top level")
