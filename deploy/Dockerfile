@@ -13,7 +13,7 @@ WORKDIR /src
 COPY pyproject.toml README.md LICENSE ./
 COPY shared/blepos ./shared/blepos
 COPY services ./services
-RUN pip install ".[mqtt]" \
+RUN pip install . \
  && cd / && rm -rf /src \
  && python -c "import blepos.services.dashboard.app, blepos.services.ingest.mqtt"
 

@@ -47,6 +47,6 @@ def run_service(
         site = load_site(settings.site)
         keys = Keys(settings.site_id or site.site_id, settings.prefix)
         handler, subscriptions, kw = build(settings, site, keys)
-    except (SiteError, ConfigError, ValueError, OSError) as exc:
+    except (SiteError, ConfigError, ValueError, OSError, ImportError) as exc:  # ImportError: a missing client
         return fail(service, str(exc))
     return ServiceRuntime(service, settings, keys, handler, subscriptions, **kw).run()

@@ -173,7 +173,7 @@ def test_dockerfile():
     for src in re.findall(r"^COPY (.+) \S+$", text, re.M):
         for item in src.split():
             assert (ROOT / item).exists(), item
-    assert 'pip install ".[mqtt]"' in text
+    assert re.search(r"^RUN pip install \. \\$", text, re.M)  # the MQTT client is a core dependency
     for name, key in DEMO_FILES.items():
         assert f"('{key}', '{name}')" in text and bundled(key).is_file()
     assert f"'{DEMO_DIR}' + n" in text and "'/data/' + n" not in text  # /data starts empty

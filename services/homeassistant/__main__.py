@@ -12,9 +12,9 @@ log = logging.getLogger("blepos.homeassistant")
 
 
 def _build(settings: HomeAssistantSettings, site, keys):
-    import paho.mqtt.client as mqtt  # the 'mqtt' extra
+    from blepos.services.ingest.mqtt import mqtt_client_module, parse_broker_url
 
-    from blepos.services.ingest.mqtt import parse_broker_url
+    mqtt = mqtt_client_module("blepos homeassistant")
 
     broker = parse_broker_url(settings.mqtt_url)
     client = mqtt.Client(callback_api_version=mqtt.CallbackAPIVersion.VERSION2,

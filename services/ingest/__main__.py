@@ -29,10 +29,9 @@ def _mqtt_inputs(settings: IngestSettings, site) -> list:
     if site.mode != "gateway":
         raise ConfigError(f"--mqtt-url reads ESPresense gateways: the site {site.site_id!r} must be in "
                           f"gateway mode, it is in {site.mode!r} mode")
-    try:
-        from blepos.services.ingest.mqtt import MqttInput
-    except ImportError as exc:
-        raise ConfigError(f"--mqtt-url needs paho-mqtt: pip install 'blepos[mqtt]' ({exc})") from exc
+    from blepos.services.ingest.mqtt import MqttInput, mqtt_client_module
+
+    mqtt_client_module("--mqtt-url")  # a clear error if the MQTT client is missing
     inp = MqttInput(settings.mqtt_url, settings.mqtt_base_topic,
                     settings.mqtt_client_id or f"blepos-ingest-{settings.instance_id}")
     log.info("ESPresense MQTT input", extra={"event": "config", "broker": f"{inp.broker.host}:{inp.broker.port}",

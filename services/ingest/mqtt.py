@@ -26,7 +26,21 @@ from blepos.runtime import espresense
 
 log = logging.getLogger("blepos.ingest.mqtt")
 
-__all__ = ["BrokerUrl", "MqttInput", "parse_broker_url"]
+__all__ = ["BrokerUrl", "MqttInput", "MqttMissing", "mqtt_client_module", "parse_broker_url"]
+
+
+class MqttMissing(ImportError):
+    """paho-mqtt, a dependency of blepos, cannot be imported (an install without it)."""
+
+
+def mqtt_client_module(what: str):
+    """``paho.mqtt.client``, or :class:`MqttMissing` saying what needs it and how to install it."""
+    try:
+        import paho.mqtt.client as mqtt
+    except ImportError as exc:
+        raise MqttMissing(f"{what} needs the MQTT client paho-mqtt, which blepos depends on but which cannot be "
+                          f"imported here ({exc}); install it with: pip install 'paho-mqtt>=2.0'") from None
+    return mqtt
 
 
 @dataclass(frozen=True)
@@ -70,8 +84,7 @@ class MqttInput:
 
     def __init__(self, url: str, base: str = espresense.DEFAULT_BASE, client_id: str = "blepos-ingest",
                  ready_timeout_s: float = 10.0):
-        import paho.mqtt.client as mqtt  # the 'mqtt' extra; imported only when used
-
+        mqtt = mqtt_client_module("the MQTT input")
         self._mqtt = mqtt
         self.broker = parse_broker_url(url)
         self.topic = base.rstrip("/") + "/#"

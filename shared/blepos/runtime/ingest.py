@@ -139,7 +139,7 @@ class IngestSettings(BusSettings):
     )
     mqtt_url: str | None = Field(
         None, description="also read ESPresense gateways from this MQTT broker, mqtt://[user:pass@]host[:port] "
-        "or mqtts://... (needs the 'mqtt' extra and a gateway-mode site); null: Zenoh scans only",
+        "or mqtts://... (a gateway-mode site); null: Zenoh scans only",
         json_schema_extra={"cli": "main", "metavar": "URL"},
     )
     espresense_reference: Literal["rssi@1m", "distance", "none"] = Field(

@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "classifier": ("blepos.services.classifier.__main__", "main", "service: obs in, los out (per-reading LOS curves from the GP model)"),
     "localizer": ("blepos.services.localizer.__main__", "main", "service: los/obs in, poses out (one particle filter per target)"),
     "homeassistant": ("blepos.services.homeassistant.__main__", "main",
-                      "service: each target's room and x/y/z to Home Assistant over MQTT, with discovery (extra 'mqtt')"),
+                      "service: each target's room and x/y/z to Home Assistant over MQTT, with discovery"),
     "dashboard": ("blepos.services.dashboard.__main__", "main", "service: live map in the browser, http://127.0.0.1:8080/"),
     "train": ("blepos.tools.train", "main", "learn a site's filter and classifier, spec by cross-validation: `blepos train --data F --site S --out M`"),
     "eval": ("blepos.tools.eval", "main", "score a recording offline against the baselines: `blepos eval REC [--model M] [--seeds 5]`"),
