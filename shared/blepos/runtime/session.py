@@ -4,16 +4,18 @@ Rules from measurement (docs/architecture.md, "Zenoh rules"):
 - sessions are always closed (``with``), never carried across fork;
 - data hops publish with congestion control BLOCK (DROP loses data under load);
 - multicast scouting is off, endpoints are explicit, and clients wait for
-  the router (``connect/timeout_ms = -1``) and reconnect after it restarts.
+  the router (``connect/timeout_ms = -1``) and reconnect after it restarts;
+  a service that waits says so every few seconds, with the endpoints it tries.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
@@ -21,6 +23,13 @@ import zenoh
 from blepos.runtime.settings import BusSettings
 from blepos.wire import codec
 from blepos.wire.schemas import Message
+
+log = logging.getLogger("blepos.session")
+
+WAIT_FIRST_S = 2.0
+"""A service still waiting for the router this long after it began says so ..."""
+WAIT_EVERY_S = 5.0
+"""... and again at this interval until it is connected."""
 
 
 def zenoh_config(
@@ -46,21 +55,34 @@ def zenoh_config(
 def open_session(settings: BusSettings, stop: threading.Event | None = None) -> zenoh.Session | None:
     """Open a session from bus settings; use it as a context manager.
 
-    With ``stop``: given up (None) once it is set while waiting for the router (:func:`open_until`).
+    With ``stop``: given up (None) once it is set while waiting for the router (:func:`open_until`);
+    while it waits, a warning names the endpoints every few seconds.
     """
     cfg = zenoh_config(settings.mode, settings.connect, settings.listen,
                        str(settings.zenoh_config) if settings.zenoh_config else None)
-    return zenoh.open(cfg) if stop is None else open_until(cfg, stop)
+    if stop is None:
+        return zenoh.open(cfg)
+    where = ", ".join(settings.connect) or "(no --connect endpoint)"
+
+    def waiting(waited_s: float) -> None:
+        log.warning(f"waiting for the Zenoh router at {where} ({waited_s:.0f} s so far; is `blepos router` "
+                    f"running there? --connect or BLEPOS_CONNECT names another)",
+                    extra={"event": "waiting_for_router", "connect": list(settings.connect),
+                           "waited_s": round(waited_s, 1)})
+
+    return open_until(cfg, stop, on_wait=waiting)
 
 
 def open_until(config: zenoh.Config, stop: threading.Event, timeout_s: float | None = None,
-               poll_s: float = 0.05) -> zenoh.Session | None:
+               poll_s: float = 0.05, on_wait: Callable[[float], None] | None = None) -> zenoh.Session | None:
     """``zenoh.open(config)``, or None when ``stop`` is set before it returns.
 
     zenoh.open waits in native code while it connects (with ``connect/timeout_ms`` -1 until a
     router answers) and no signal interrupts it, so it runs in a daemon thread, left behind
     when stopped (a session it opens after that is closed at once). Raises what zenoh.open
     raised, or TimeoutError after ``timeout_s`` (a bound on top of zenoh's own timeout).
+    ``on_wait(seconds waited)`` is called after :data:`WAIT_FIRST_S` and then every :data:`WAIT_EVERY_S`
+    while zenoh.open has not returned.
     """
     lock = threading.Lock()
     box: dict[str, Any] = {}
@@ -80,9 +102,14 @@ def open_until(config: zenoh.Config, stop: threading.Event, timeout_s: float | N
             session.close()
 
     threading.Thread(target=work, name="zenoh-open", daemon=True).start()
-    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    t_start = time.monotonic()
+    deadline = None if timeout_s is None else t_start + timeout_s
+    next_say = t_start + WAIT_FIRST_S
     while True:
         stopped = stop.wait(poll_s)
+        if on_wait is not None and not stopped and time.monotonic() >= next_say and not box:
+            next_say += WAIT_EVERY_S
+            on_wait(time.monotonic() - t_start)
         with lock:
             if "session" in box or "error" in box:
                 break
