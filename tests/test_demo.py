@@ -120,10 +120,33 @@ def test_demo_loop_restamps_each_pass(tmp_path):
     out = service_output(proc)
     assert proc.returncode == 0 and not orphans, out[-4000:]
     passes = int(re.search(r"stopping after (\d+) full pass", out).group(1))
-    m = re.search(r"obs (\d+), los (\d+), poses (\d+) .*; error reports (\d+)", out)
+    m = re.search(r"obs (\d+), los (\d+), poses (\d+)[^;]*; error reports (\d+)", out)
     n_obs, n_los, n_poses, n_err = map(int, m.groups())
     assert passes >= 2, out[-3000:]
     assert n_poses == n_obs and n_err == 0 and "messages lost: 0" in out, out[-3000:]
     assert n_poses >= passes * len(one_pass) * 0.8, (passes, n_poses, len(one_pass))
     rmse = float(re.search(r"RMSE against ground truth: ([0-9.]+) m", out).group(1))
     assert rmse <= 3.0, out[-3000:]
+
+
+def test_summary_explains_or_drops_the_classifier_count():
+    """The summary's count of poses filtered without the classifier means something only for a spec that
+    uses it (PFG-C, PFL-C): there it says what it counts; for a plain spec (the bundled model's) it is
+    left out and the filter line says that the filter has no classifier."""
+    import io
+
+    from blepos.tools.demo import print_summary
+
+    base = {"scans_published": 10, "scans_in_recording": 10, "obs": 5, "los": 5, "poses": 5, "errors": 0,
+            "unclassified_poses": 5, "rmse_m": 1.0, "latency_ms_p50": 1.0, "latency_ms_p99": 2.0, "lost": 0,
+            "exit_codes": {}}
+    out = io.StringIO()
+    print_summary({**base, "spec": "PFL+radio-map+walls+tuned"}, out)
+    text = out.getvalue()
+    assert "without the classifier" not in text and "poses 5; error reports 0" in text, text
+    assert "filter: PFL+radio-map+walls+tuned (a filter without the LOS/NLOS classifier)" in text, text
+    out = io.StringIO()
+    print_summary({**base, "spec": "PFL-C+tuned", "unclassified_poses": 2}, out)
+    text = out.getvalue()
+    assert "poses 5 (2 filtered without the classifier's p(LOS): its los came too late)" in text, text
+    assert "filter: PFL-C+tuned\n" in text, text

@@ -167,3 +167,31 @@ def test_text_log_counters_carry_numbers(router):  # noqa: F811 - pytest fixture
     line = pattern.search(out).group(0)
     assert "cpu_s.process=" in line and "busy_share=" in line, line
     assert not re.search(r"counters\s*$", out, re.M), out  # never a bare "counters"
+
+
+def _command_line(name: str) -> str:
+    """The line of `blepos --help` that describes command ``name``."""
+    for line in _run("--help").splitlines():
+        if line.split()[:1] == [name]:
+            return line
+    raise AssertionError(f"no {name!r} line in blepos --help")
+
+
+def test_the_command_list_names_what_the_commands_take():
+    """`blepos --help`'s one-liners list what the code accepts: every kind `blepos tail` prints, every
+    importer of `blepos import`, and `demo --speed 0`."""
+    from blepos.tools.datasets.cli import IMPORTERS
+    from blepos.tools.replay import TAIL_KINDS
+
+    kinds = re.search(r"`blepos tail ([\w|]+)`", _command_line("tail")).group(1).split("|")
+    assert sorted(kinds) == sorted([*TAIL_KINDS, "alive"]), kinds
+    assert set(kinds) >= {"truth", "scan", "calib"}
+    tail_help = _run("tail", "--help")
+    assert all(k in tail_help for k in kinds)
+    line = _command_line("import")
+    names = re.search(r"`blepos import ([\w|-]+) ", line).group(1).split("|")
+    assert sorted(names) == sorted(IMPORTERS), line
+    import_help = _run("import", "--help")
+    assert all(re.search(rf"^  {re.escape(n)}\s", import_help, re.M) for n in IMPORTERS), import_help
+    assert "0: as fast as possible" in _command_line("demo")
+    assert "0 = as fast as possible" in _options(_run("demo", "--help"))["--speed"]

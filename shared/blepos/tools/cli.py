@@ -12,7 +12,7 @@ import sys
 
 # name -> (module, function taking argv, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
-    "demo": ("blepos.tools.demo", "main", "the whole system on a bundled real recording: `blepos demo [--speed 10]`"),
+    "demo": ("blepos.tools.demo", "main", "the whole system on a bundled real recording: `blepos demo [--speed 10]` (0: as fast as possible)"),
     "router": ("blepos.services.router.__main__", "main", "service: an embedded Zenoh router for local use (tcp/127.0.0.1:7447)"),
     "ingest": ("blepos.services.ingest.__main__", "main", "service: scans in, per-target obs out (validate, de-duplicate, re-order, median, range)"),
     "classifier": ("blepos.services.classifier.__main__", "main", "service: obs in, los out (per-reading LOS curves from the GP model)"),
@@ -23,11 +23,12 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "train": ("blepos.tools.train", "main", "learn a site's filter and classifier, spec by cross-validation: `blepos train --data F --site S --out M`"),
     "eval": ("blepos.tools.eval", "main", "score a recording offline against the baselines: `blepos eval REC [--model M] [--seeds 5]`"),
     "replay": ("blepos.tools.replay", "replay_main", "publish a recording's scans: `blepos replay REC [--speed X] [--loop]`"),
-    "tail": ("blepos.tools.replay", "tail_main", "print live messages: `blepos tail pose|obs|los|errors|model|alive`"),
+    "tail": ("blepos.tools.replay", "tail_main", "print live messages: `blepos tail pose|obs|los|scan|truth|calib|errors|model|alive`"),
     "record": ("blepos.tools.record", "record_main", "the live bus into a recording: `blepos record --site S --out REC`"),
     "mark": ("blepos.tools.record", "mark_main", "publish where a target is now: `blepos mark X,Y --target T --site S`"),
     "sim": ("blepos.tools.sim.scenario", "main", "simulate the ICRA 2018 office set-up: `blepos sim --out DIR [--seed S]`"),
-    "import": ("blepos.tools.datasets.cli", "main", "convert a public data set: `blepos import kolakowski DIR --out OUT`"),
+    "import": ("blepos.tools.datasets.cli", "main", "convert a data set, a config or a captured MQTT stream: "
+               "`blepos import kolakowski|espresense|espresense-capture ...`"),
     "experiment": ("blepos.tools.experiments", "main", "reproduce a study: `blepos experiment paper|kolakowski|espresense [--out DIR]`"),
     "credentials": ("blepos.runtime.security", "main", "access control: a password per role, the router's ACL config: "
                     "`blepos credentials --out DIR`"),

@@ -211,7 +211,8 @@ def run_demo(speed: float = 10.0, loop: bool = False, spec: str | None = None, r
                     import webbrowser
 
                     webbrowser.open(url)
-            say(f"services alive; replaying {len(rec.scans)} scans of {rec_path.name} at {speed:g}x "
+            pace = f"at {speed:g}x" if speed > 0 else "as fast as possible"
+            say(f"services alive; replaying {len(rec.scans)} scans of {rec_path.name} {pace} "
                 f"({rec.scans[-1].t_s - rec.scans[0].t_s:.0f} s of data)")
             stop = threading.Event()
             truth_target = next(iter(rec.truth), None)
@@ -301,12 +302,26 @@ def summarize(col: Collector, published, rec, n_scans, period_s: float = math.in
     }
 
 
+def _uses_classifier(spec: str | None) -> bool:
+    from blepos.engine.spec import parse_spec
+
+    try:
+        return spec is not None and parse_spec(spec).uses_classifier
+    except ValueError:
+        return False
+
+
 def print_summary(s: dict, out=sys.stdout) -> None:
     print("\nsummary", file=out)
+    # a spec with the classifier (PFG-C, PFL-C) weighs each reading by its p(LOS); a pose it had to filter
+    # without (no los in time) is counted. A spec without it never uses the classifier: nothing to count
+    fallback = (f" ({s['unclassified_poses']} filtered without the classifier's p(LOS): its los came too late)"
+                if _uses_classifier(s.get("spec")) else "")
     print(f"  scans published {s['scans_published']} / {s['scans_in_recording']}; obs {s['obs']}, "
-          f"los {s['los']}, poses {s['poses']} ({s['unclassified_poses']} without the classifier); "
-          f"error reports {s['errors']}", file=out)
-    print(f"  filter: {s.get('spec')}", file=out)
+          f"los {s['los']}, poses {s['poses']}{fallback}; error reports {s['errors']}", file=out)
+    spec = s.get("spec")
+    print(f"  filter: {spec}" + ("" if spec is None or _uses_classifier(spec) else
+                                 " (a filter without the LOS/NLOS classifier)"), file=out)
     print(f"  RMSE against ground truth: {s['rmse_m']:.2f} m", file=out)
     print(f"  scan-to-pose latency: p50 {s['latency_ms_p50']:.1f} ms, p99 {s['latency_ms_p99']:.1f} ms", file=out)
     print(f"  messages lost: {s['lost']}", file=out)
@@ -326,7 +341,7 @@ def main(argv=None) -> int:
                     "replay a bundled real recording (Kolakowski 2021 robot track, CC BY 4.0), show live poses "
                     "against ground truth and end with RMSE, latency and lost messages.",
     )
-    p.add_argument("--speed", type=float, default=10.0, help="replay speed factor (1 = real time, 352 s)")
+    p.add_argument("--speed", type=float, default=10.0, help="replay speed factor (1 = real time, 352 s for the bundled track; 0 = as fast as possible)")
     p.add_argument("--loop", action="store_true",
                    help="replay again and again until Ctrl-C, each pass restamped to follow the last")
     p.add_argument("--spec", default=None,
