@@ -564,7 +564,7 @@ def fixture_path(name: str) -> Path:
     """Path of a bundled copy of the importer's output: ``name`` in :data:`FIXTURES` (site, robot, calibration)."""
     if name not in FIXTURES:
         raise KeyError(f"no bundled fixture {name!r}; choose from {', '.join(FIXTURES)}")
-    return Path(__file__).resolve().parent.parent / "data" / FIXTURES[name]
+    return Path(__file__).resolve().parents[2] / "data" / FIXTURES[name]  # shared/blepos/data
 
 
 def write_fixtures(src_dir: str | Path, data_dir: str | Path, work_dir: str | Path) -> dict[str, Path]:
