@@ -13,8 +13,8 @@ import pytest
 from blepos.runtime import offline
 from blepos.tools import eval as pipeline
 from blepos.tools import train as training
-from blepos.engine.fit import CalibTrack, motion_noise_q, session_folds
-from blepos.engine.learn import learn_params
+from blepos.engine.fit import CalibTrack, cv_folds, motion_noise_q, session_folds, spatial_cells
+from blepos.engine.learn import complexity, learn_params, one_se_choice
 from blepos.runtime.offline import calib_track
 from blepos.engine.model import Model
 from blepos.wire.recording import RecordingWriter, read_recording
@@ -138,7 +138,7 @@ def test_motion_noise_from_trajectories_and_none_for_a_tag_that_stood_still():
     assert motion_noise_q(still) is None
 
 
-def test_folds_are_sessions_when_there_are_few_and_blocks_of_them_otherwise():
+def test_folds_are_whole_sessions_when_there_are_several():
     def track(sessions):
         s = np.asarray(sessions)
         return CalibTrack(np.arange(len(s), dtype=float), np.zeros((len(s), 2)), np.zeros((len(s), 1)), s)
@@ -146,7 +146,83 @@ def test_folds_are_sessions_when_there_are_few_and_blocks_of_them_otherwise():
     assert session_folds(track([0, 0, 1, 1, 2])).tolist() == [0, 0, 1, 1, 2]
     f = session_folds(track(list(range(12))))
     assert f.tolist() == [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
-    assert session_folds(track([0] * 8)).tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert session_folds(track([0] * 8)) is None  # one session: no time blocks of it
+    folds, kind = cv_folds(track([0, 0, 1, 1, 2]))
+    assert kind == "session" and len(folds) == 3
+    for i, fold in enumerate(folds):
+        assert fold.test.tolist() == [s == i for s in (0, 0, 1, 1, 2)]
+        assert (fold.train == ~fold.test).all() and (fold.tracked == fold.test).all()
+
+
+def test_one_walk_that_revisits_places_is_cut_into_spatial_cells_that_never_share_positions():
+    """A single session walking back and forth over the room: each fold scores one spatial cell and learns
+    only from epochs farther than the buffer from every scored epoch; the cells cover every epoch once."""
+    rng = np.random.default_rng(5)
+    t, xy = _walk(rng, 0.0, 400.0)
+    track = CalibTrack(t, xy, np.zeros((len(t), 1)), np.zeros(len(t), int))
+    folds, kind = cv_folds(track, n_cells=4, buffer_m=1.0, lead_in_s=10.0)
+    assert kind.startswith("spatial cell") and len(folds) == 4
+    covered = np.sum([f.test for f in folds], axis=0)
+    assert (covered == 1).all()
+    for f in folds:
+        assert f.test.sum() > 0.1 * len(t) and f.train.sum() > 0.2 * len(t)
+        # the filter runs through the test epochs and the 10 s before each visit, no more
+        assert (f.tracked >= f.test).all() and f.tracked.sum() < len(t)
+        lead = np.flatnonzero(f.tracked & ~f.test)
+        nxt = np.searchsorted(np.flatnonzero(f.test), lead)
+        assert (t[np.flatnonzero(f.test)[nxt]] - t[lead] <= 10.0).all()
+        gap = np.min(np.linalg.norm(xy[f.train][:, None] - xy[f.test][None], axis=-1))
+        assert gap > 1.0
+        # the walk comes back to the cell: a time block would have trained on its neighbours in time
+        visits = np.sum(np.diff(f.test.astype(int)) == 1) + int(f.test[0])
+        assert visits >= 2
+    cells = spatial_cells(xy, 4)
+    assert sorted(np.unique(cells)) == [0, 1, 2, 3] and cells[0] == 0
+
+
+def _row(spec, mean, se, calibrated=True):
+    return {"spec": spec, "temperature": 8.0, "calibrated": calibrated, "rmse_m_mean": mean, "rmse_m_se": se}
+
+
+def test_the_one_standard_error_rule_prefers_the_default_then_fewer_options():
+    rm = _row("PFL+radio-map+walls+tuned", 1.30, 0.10)
+    pa = _row("PFL+per-anchor+tuned", 1.38, 0.05)
+    default = _row("PFL+per-anchor+relative+tuned", 1.39, 0.04, calibrated=False)
+    chosen, best = one_se_choice([rm, pa, default])
+    assert best is rm and chosen is default  # within 1.30 + 0.10
+    chosen, _ = one_se_choice([rm, pa, {**default, "rmse_m_mean": 1.41}])
+    assert chosen is pa  # the default is out; per-anchor has fewer options than radio-map+walls
+    chosen, _ = one_se_choice([{**rm, "rmse_m_se": 0.02}, pa, default])
+    assert chosen["spec"] == rm["spec"]  # nothing simpler within 1.32
+    assert complexity("PFL+per-anchor+tuned") < complexity("PFL+radio-map+walls+tuned") < \
+        complexity("PFL+radio-map+walls+relative+tuned")
+    assert complexity("PFL-N+tuned") < complexity("PFL-NC+tuned")
+
+
+def _gateway_bursts(path, seconds=60.0, speed_mps=1.0):
+    """The synthetic room in gateway mode: every 2 s the five gateways report the tag 0.1 s apart
+    (one ingest window of 1 s each burst) while the tag moves along x at ``speed_mps``."""
+    with RecordingWriter(path, site_id="synth") as w:
+        for ti in np.arange(0.0, seconds, 0.1):
+            w.write_truth("tag", float(ti), 1.0 + speed_mps * float(ti) / 10.0, 4.0)
+        for j in range(int(seconds / 2) - 1):
+            for k, (a, x, y) in enumerate(ANCHORS):
+                t = 2.0 * j + 0.1 * k
+                w.write_scan(ScanReport(source_id=a, kind="gateway", t_s=t, seq=j,
+                                        readings=(ScanReading(id="tag", rssi_dbm=-60.0 - k),), site_id="synth"))
+    return path
+
+
+def test_a_calibration_epoch_is_labelled_at_the_mean_time_of_its_window_readings(room):
+    """An ingest window's RSSI is the median of readings 0.0-0.4 s into the burst; its obs carries the last
+    reading's time, and the label is the truth at the readings' mean time, 0.2 s earlier."""
+    site = load_site(room["site"])
+    rec = read_recording(_gateway_bursts(room["dir"] / "bursts.jsonl.gz"))
+    track = calib_track(rec, site)
+    assert track is not None and len(track) == 29
+    np.testing.assert_allclose(track.t_s % 2.0, 0.4, atol=1e-9)  # the filter's time: the window's last reading
+    np.testing.assert_allclose(track.xy_m[:, 0], 1.0 + (track.t_s - 0.2) / 10.0, atol=1e-6)
+    assert np.isfinite(track.rssi_dbm).all()
 
 
 def _calib_lines(path, rng, positions: bool):

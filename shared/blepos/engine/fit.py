@@ -14,7 +14,9 @@ one RSSI column per anchor (NaN = not heard) and a session number.
 - :func:`fit_radio_map`: a kernel-smoothed map of the wall-loss residuals,
   bandwidth by spatial-block cross-validation;
 - :func:`motion_noise_q`: the white-noise-acceleration density q from the
-  true trajectories (None when the tag stood still).
+  true trajectories (None when the tag stood still);
+- :func:`cv_folds`: the cross-validation's folds, whole sessions or whole
+  spatial cells with a buffer, so no fold learns from the positions it scores.
 """
 
 from __future__ import annotations
@@ -27,8 +29,9 @@ import numpy as np
 from blepos.core.geometry import anchor_distances
 from blepos.core.pathloss import D0_M, PathLoss, fit_site_pathloss, log_distance
 
-__all__ = ["CalibTrack", "LosNlosModel", "RadioMap", "WallLoss", "fit_anchor_pathloss", "fit_los_nlos",
-           "fit_radio_map", "fit_wall_loss", "log_emg", "motion_noise_q", "session_folds", "spatial_blocks"]
+__all__ = ["CalibTrack", "Fold", "LosNlosModel", "RadioMap", "WallLoss", "coverage_gap_m", "cv_folds", "fit_anchor_pathloss",
+           "fit_los_nlos", "fit_radio_map", "fit_wall_loss", "log_emg", "motion_noise_q", "session_folds",
+           "spatial_blocks", "spatial_cells"]
 
 MIN_READINGS = 10  # per anchor, for its own fit (fewer: the global fit is used for it)
 RADIO_MAP_BANDWIDTHS_M = (0.15, 0.25, 0.5, 1.0, 2.0)
@@ -288,16 +291,115 @@ def motion_noise_q(track: CalibTrack, lag_s: float = MOTION_LAG_S) -> float | No
     return sum_sq / count
 
 
-def session_folds(track: CalibTrack, max_folds: int = 4) -> np.ndarray:
-    """A fold number (M,) per row for leave-one-out cross-validation: the sessions themselves when there
-    are 2..max_folds, else contiguous runs of sessions (or of time, for one session) in max_folds groups."""
+CV_CELLS = 4  # spatial cells of a single-session calibration, one fold each
+CV_BUFFER_M = 1.0  # training epochs within this distance of a held-out cell's epochs are left out of that fold
+CV_LEAD_IN_S = 10.0  # the filter starts this long before each visit of a held-out cell (not scored)
+CV_COVERAGE_Q = 0.75  # the buffer grows to this quantile of the site's distances to the calibration positions
+
+
+@dataclass(frozen=True)
+class Fold:
+    """One fold of the cross-validation, as masks over a track's epochs (M,) bool: ``train`` what is learned
+    from, ``test`` the epochs scored, ``tracked`` the epochs the filter runs through in time order (the
+    test epochs, and for a spatial cell the lead-in before each visit, so the filter enters the cell as it
+    would live, with the motion it had; each run of consecutive tracked epochs starts a new filter)."""
+
+    train: np.ndarray
+    test: np.ndarray
+    tracked: np.ndarray
+
+
+def session_folds(track: CalibTrack, max_folds: int = 4) -> np.ndarray | None:
+    """A fold number (M,) per row when the track has several sessions: the sessions themselves when there
+    are 2..max_folds, else contiguous runs of whole sessions in max_folds groups; None for one session
+    (its epochs revisit the same places, so time blocks of it would share positions: see
+    :func:`spatial_cells`)."""
     sessions = np.unique(track.session)
-    if 2 <= len(sessions) <= max_folds:
-        return np.searchsorted(sessions, track.session)
-    if len(sessions) > max_folds:
-        rank = np.searchsorted(sessions, track.session)
-        return (rank * max_folds) // len(sessions)
-    return (np.arange(len(track)) * max_folds) // max(len(track), 1)
+    if len(sessions) < 2:
+        return None
+    rank = np.searchsorted(sessions, track.session)
+    if len(sessions) <= max_folds:
+        return rank
+    return (rank * max_folds) // len(sessions)
+
+
+def spatial_cells(xy_m: np.ndarray, n_cells: int = CV_CELLS, n_iter: int = 30) -> np.ndarray:
+    """A cell number (M,) per position: k-means (Lloyd) of the positions into ``n_cells`` compact spatial
+    cells, started from farthest points (deterministic). Fewer cells when there are fewer distinct points."""
+    xy = np.asarray(xy_m, float)
+    pts = np.unique(xy, axis=0)
+    k = int(min(n_cells, len(pts)))
+    if k < 1:
+        return np.zeros(len(xy), int)
+    c = [pts[np.argmin(np.linalg.norm(pts - pts.mean(0), axis=1))]]
+    for _ in range(1, k):
+        d = np.min(np.linalg.norm(pts[:, None] - np.asarray(c)[None], axis=-1), axis=1)
+        c.append(pts[np.argmax(d)])
+    c = np.asarray(c)
+    for _ in range(n_iter):
+        lab = np.argmin(((xy[:, None] - c[None]) ** 2).sum(-1), axis=1)
+        new = np.array([xy[lab == j].mean(0) if np.any(lab == j) else c[j] for j in range(k)])
+        if np.allclose(new, c):
+            break
+        c = new
+    lab = np.argmin(((xy[:, None] - c[None]) ** 2).sum(-1), axis=1)
+    # number the cells in the order of their first epoch
+    _, first = np.unique(lab, return_index=True)
+    order = np.argsort(first)
+    remap = np.empty(k, int)
+    remap[np.unique(lab)[order]] = np.arange(len(order))
+    return remap[lab]
+
+
+def coverage_gap_m(track: CalibTrack, bounds_xy, q: float = CV_COVERAGE_Q, step_m: float = 0.25) -> float:
+    """How far the site is from its calibration: the ``q`` quantile, over a raster of the site's bounds,
+    of the distance to the nearest calibration position, m."""
+    from scipy.spatial import cKDTree
+
+    gx, gy = raster(bounds_xy, step_m)
+    g = np.stack(np.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
+    d, _ = cKDTree(track.xy_m).query(g)
+    return float(np.quantile(d, q))
+
+
+def cv_folds(track: CalibTrack, *, max_folds: int = 4, n_cells: int = CV_CELLS, buffer_m: float = CV_BUFFER_M,
+             lead_in_s: float = CV_LEAD_IN_S, bounds_xy=None) -> tuple[list[Fold], str]:
+    """The folds of leave-one-out cross-validation, none of which shares positions between what it learns
+    from and what it scores, and their kind ("session", or "spatial cell" with its buffer).
+
+    Several sessions (recorded on different days or runs): leave whole sessions out
+    (:func:`session_folds`). One session, a walk that revisits places or a static survey: leave one
+    spatial cell out (:func:`spatial_cells`), and learn only from the epochs farther than ``buffer_m``
+    from every epoch of that cell; the filter starts ``lead_in_s`` before each visit of the cell and is
+    scored in the cell. With the site's ``bounds_xy`` the buffer grows to :func:`coverage_gap_m`: a
+    calibration that covers part of the site is scored as far from its training positions as the rest
+    of the site is from the calibration.
+    """
+    M = len(track)
+    by_session = session_folds(track, max_folds)
+    if by_session is not None:
+        folds = [Fold(by_session != f, by_session == f, by_session == f) for f in range(int(by_session.max()) + 1)]
+        return folds, "session"
+    from scipy.spatial import cKDTree
+
+    cell = spatial_cells(track.xy_m, n_cells)
+    if bounds_xy is not None:
+        buffer_m = max(buffer_m, coverage_gap_m(track, bounds_xy))
+    folds = []
+    for f in range(int(cell.max()) + 1):
+        test = cell == f
+        dist, _ = cKDTree(track.xy_m[test]).query(track.xy_m, distance_upper_bound=buffer_m + 1e-9)
+        # an epoch is tracked when a test epoch of its session follows within lead_in_s
+        t_next = np.full(M, np.inf)
+        nxt = np.inf
+        for i in range(M - 1, -1, -1):
+            if i < M - 1 and track.session[i + 1] != track.session[i]:
+                nxt = np.inf
+            if test[i]:
+                nxt = track.t_s[i]
+            t_next[i] = nxt
+        folds.append(Fold(~test & ~(dist <= buffer_m), test, test | (t_next - track.t_s <= lead_in_s)))
+    return folds, f"spatial cell ({buffer_m:.1f} m buffer)"
 
 
 @dataclass(frozen=True)

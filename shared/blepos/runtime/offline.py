@@ -19,7 +19,8 @@ from blepos.wire.recording import Recording, read_recording
 from blepos.wire.schemas import LosObservations, Observations, PoseEstimate
 from blepos.wire.site import Site
 
-__all__ = ["annotate_offline", "calib_track", "ingest_offline", "localize_offline", "readings_from_recording"]
+__all__ = ["annotate_offline", "calib_track", "ingest_offline", "localize_offline", "readings_from_recording",
+           "window_mean_times"]
 
 SESSION_GAP_S = 10.0
 """A gap longer than this between a calibration's epochs starts a new session (a fold of its own)."""
@@ -59,19 +60,56 @@ def localize_offline(msgs: list, site: Site, keys: Keys, spec: str | None, seed:
     return poses
 
 
+def window_mean_times(rec: Recording, obs: list[Observations], index: dict) -> list[float]:
+    """The mean time of the readings behind each obs of ``rec`` (in the ingest's emission order): a window's
+    readings are its target's site readings after the target's previous obs, up to its own ``t_s`` (the
+    window's last reading); an obs behind its target's previous one (a late scan) is its own scan's time."""
+    times: dict[str, list[float]] = {}
+    for scan in rec.scans:
+        if scan.kind == "receiver":
+            n = sum(1 for r in scan.readings if r.id in index)
+            if n:
+                times.setdefault(scan.source_id, []).extend([scan.t_s] * n)
+        elif scan.source_id in index:
+            for r in scan.readings:
+                times.setdefault(r.id, []).append(scan.t_s)
+    cum: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for target, t in times.items():
+        t = np.sort(np.asarray(t, float))
+        cum[target] = (t, np.concatenate([[0.0], np.cumsum(t)]))
+    last: dict[str, tuple[float, float]] = {}  # target -> (t_s of its previous obs, that obs' mean time)
+    out = []
+    for o in obs:
+        prev = last.get(o.target_id)
+        if prev is not None and o.t_s == prev[0]:  # another part of the same window
+            out.append(prev[1])
+            continue
+        if prev is not None and o.t_s < prev[0] or o.target_id not in cum:
+            out.append(o.t_s)
+            continue
+        t, c = cum[o.target_id]
+        lo = 0 if prev is None else int(np.searchsorted(t, prev[0], "right"))
+        hi = int(np.searchsorted(t, o.t_s, "right"))
+        m = (c[hi] - c[lo]) / (hi - lo) if hi > lo else o.t_s
+        last[o.target_id] = (o.t_s, float(m))
+        out.append(float(m))
+    return out
+
+
 def calib_track(rec, site) -> CalibTrack | None:
-    """Epochs with truth from a recording: its scans through the ingest handler (the live windows) paired
-    with the truth, else its calib lines that carry positions (one epoch per target and time); None when
-    neither gives a position."""
+    """Epochs with truth from a recording: its scans through the ingest handler (the live windows), each
+    paired with the truth at the mean time of its window's readings (:func:`window_mean_times`; the RSSI
+    is the window's median, so its last reading's time would lag), else its calib lines that carry
+    positions (one epoch per target and time); None when neither gives a position."""
     index = site.anchor_index()
     if not rec.truth or not rec.scans:
         return _calib_lines_track(rec, index)
     obs, _ = ingest_offline(rec, site, Keys(site.site_id))
     rows_t, rows_xy, rows_r = [], [], []
-    for o in obs:
+    for o, t_mean in zip(obs, window_mean_times(rec, obs, index)):
         if o.target_id not in rec.truth:
             continue
-        xy = rec.truth_at(o.target_id, o.t_s)
+        xy = rec.truth_at(o.target_id, t_mean)
         if not np.all(np.isfinite(xy)):
             continue
         r = np.full(len(index), np.nan)

@@ -128,15 +128,32 @@ def main(argv=None) -> int:
         except ValueError as exc:
             print(f"blepos train: {exc}", file=sys.stderr)
             return 2
-        c = cv["chosen"]
+        c, u, b = cv["chosen"], cv["uncalibrated"], cv["best"]
         if cv.get("classifier"):
             k = cv["classifier"]
             print(f"classifier in the filter: best with it {k['best_with']} {k['rmse_with_m']:.3f} m, best without "
                   f"{k['best_without']} {k['rmse_without_m']:.3f} m: it {'pays' if k['pays'] else 'does not pay'} "
                   "on this calibration")
-        print(f"chosen: {spec} with temperature {c['temperature']:g} (held-out RMSE {c['rmse_m_mean']:.3f} m over "
-              f"{cv['folds']} folds by {cv['fold_of']}); covariance scale {cv['cov_scale']:g}; motion q "
-              f"{params.motion_q:.4f} m^2/s^3 ({params.info['motion_q_source']})")
+        folds = f"{cv['folds']} folds by {cv['fold_of']}, {cv['n_particles']} particles, {cv['time_s']:.0f} s"
+        if not cv["calibration_pays"]:
+            cal = [r for r in cv["candidates"] if r["calibrated"]]
+            if cal:
+                bc = min(cal, key=lambda r: r["rmse_m_mean"])
+                how = "better than" if not b["calibrated"] else "within one standard error of"
+                why = (f"the uncalibrated default {u['spec']} ({u['rmse_m_mean']:.3f} m held out) is {how} the best "
+                       f"calibrated spec {bc['spec']} ({bc['rmse_m_mean']:.3f} +/- {bc['rmse_m_se']:.3f} m; {folds})")
+            else:
+                why = cv["note"]
+            print(f"calibration does not pay: {why}. The model keeps the default {spec}: the site file's path "
+                  "loss, nothing learned. To calibrate, record more: another session on another day, or a walk "
+                  "or survey over every room (docs/calibrate.md)")
+        else:
+            print(f"calibration pays: {spec} with temperature {c['temperature']:g}, held-out RMSE "
+                  f"{c['rmse_m_mean']:.3f} +/- {c['rmse_m_se']:.3f} m against {u['rmse_m_mean']:.3f} m for the "
+                  f"uncalibrated default {u['spec']} ({folds})")
+            print(f"chosen: {spec} with temperature {c['temperature']:g} (the simplest within one standard error "
+                  f"of the best, {b['spec']} {b['rmse_m_mean']:.3f} m); covariance scale {cv['cov_scale']:g}; "
+                  f"motion q {params.motion_q:.4f} m^2/s^3 ({params.info['motion_q_source']})")
     los = None
     if args.no_classifier:
         print("classifier: not trained (--no-classifier)")
