@@ -57,6 +57,7 @@ class Engine:
         self.plain_measurement = self.measurement if plain is spec else MeasurementModel(plain, p, g, self.anchors)
         self.motion = MotionModel(spec.motion, g, p, lambda: self.cfg, bounds_sigma_m)
         self.temperature = p.temperature if spec.tuned else 1.0
+        self._pending = None
 
     # ---- motion
     @property
@@ -83,7 +84,8 @@ class Engine:
 
     # ---- measurement
     def loglik(self, idx: np.ndarray, z_m: np.ndarray, rssi_dbm: np.ndarray | None, mask: np.ndarray,
-               los_fn=None, prior_lw: np.ndarray | None = None, *, plain: bool = False):
+               los_fn=None, prior_lw: np.ndarray | None = None, *, plain: bool = False,
+               cal_slots: np.ndarray | None = None):
         """The epochs' log-likelihood X (T, N, 4|5) -> (T, N), tempered, with the soft floor constraint.
 
         idx: (T, K) anchor indices; z_m: (T, K) the ingest's ranges (used by
@@ -92,19 +94,41 @@ class Engine:
         los_fn: distances (T, N, K) -> p(LOS) (T, N, K) for the classifier;
         prior_lw: (T, N) the weights the predicted cloud carries (PFL-NC
         averages the classifier over it; default: equal); plain: score with the
-        spec's plain twin (epochs without LOS curves).
+        spec's plain twin (epochs without LOS curves); cal_slots: (T,) the
+        epochs' self-calibration groups (:meth:`cal_slots`; +selfcal).
         """
         model = self.plain_measurement if plain else self.measurement
-        inner = model.loglik(Readings(idx, z_m, rssi_dbm, mask, los_fn, prior_lw), self.cfg)
+        readings = Readings(idx, z_m, rssi_dbm, mask, los_fn, prior_lw, cal_slots)
+        inner = model.loglik(readings, self.cfg)
         temp, bounds_loglik = self.temperature, self.motion.bounds_loglik
+        learns = model.selfcal is not None
 
         def loglik_fn(X: np.ndarray) -> np.ndarray:
+            if learns:  # the step's predicted cloud, for :meth:`learn`
+                self._pending = (model, readings, X)
             ll = inner(X)
             if temp != 1.0:
                 ll = ll / temp
             return ll + bounds_loglik(X)
 
         return loglik_fn
+
+    # ---- self-calibration
+    @property
+    def selfcal(self):
+        """The self-calibration state (:class:`blepos.engine.selfcal.SelfCalibration`), None without +selfcal."""
+        return self.measurement.selfcal
+
+    def cal_slots(self, groups) -> np.ndarray | None:
+        """The self-calibration slots (T,) of the epochs' groups; None without +selfcal."""
+        return None if self.selfcal is None else self.selfcal.slots(groups)
+
+    def learn(self, X_post: np.ndarray, lw_post: np.ndarray, rng: np.random.Generator) -> None:
+        """Self-calibration's update from the step just scored (:meth:`loglik`) and its posterior cloud."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            model, readings, X_pred = pending
+            model.learn(readings, X_pred, X_post, lw_post, self.cfg, rng)
 
     def report_cov(self, cov_xy: np.ndarray) -> np.ndarray:
         """The covariance a pose reports: the cloud's, times the calibrated scale of a tuned spec."""

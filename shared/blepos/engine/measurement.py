@@ -16,8 +16,10 @@
   anchor's LOS share (PFL-N) or by the classifier averaged over the predicted
   cloud (PFL-NC, docs/classifier.md).
 - offset (:class:`Offset`): what an epoch's readings share beyond the mean:
-  nothing, or an unknown offset common to the epoch, integrated out under a
-  flat prior (``+relative``).
+  nothing, an unknown offset common to the epoch, integrated out under a
+  flat prior (``+relative``), or the site's offset, exponent and anchor gains
+  learned across epochs from the traffic (``+selfcal``,
+  :mod:`blepos.engine.selfcal`).
 
 Each model checks the spec it is part of (``check``) and the parameters and
 site it is bound to (``check_site``), naming the spec in its message.
@@ -35,7 +37,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from blepos.core import pf
-from blepos.core.pathloss import PathLoss
+from blepos.core.pathloss import PathLoss, log_distance
 from blepos.core.walls import WallCountMap
 from blepos.engine.fit import RadioMap, log_emg
 
@@ -45,7 +47,7 @@ if TYPE_CHECKING:
     from blepos.engine.spec import FilterSpec
 
 __all__ = ["ClassifierGate", "ClassifierMixture", "CloudClassifierMixture", "DbGaussian", "EpochOffset",
-           "GaussianRange", "LogDistanceMean", "LogNormalRange", "LosLineMean", "LosNlosLineMean",
+           "GaussianRange", "LearnedOffset", "LogDistanceMean", "LogNormalRange", "LosLineMean", "LosNlosLineMean",
            "LosShareMixture", "Mean", "MeasurementModel", "NLOS_SCALE_DB", "NoOffset", "Noise", "OUTLIER_SPAN_DB",
            "Offset", "RadioMapMean", "Readings", "WallLossMean"]
 
@@ -64,7 +66,8 @@ class Readings:
     idx: (T, K) anchor indices; z_m: (T, K) the ingest's ranges; rssi_dbm:
     (T, K) or None; mask: (T, K) bool, True where a reading is; los_fn:
     distances (T, N, K) -> the classifier's p(LOS) (T, N, K), or None;
-    prior_lw: (T, N) the predicted cloud's log-weights (None: equal).
+    prior_lw: (T, N) the predicted cloud's log-weights (None: equal);
+    cal_slots: (T,) each epoch's self-calibration group slot (+selfcal).
     """
 
     idx: np.ndarray
@@ -73,6 +76,7 @@ class Readings:
     mask: np.ndarray
     los_fn: Callable[[np.ndarray], np.ndarray] | None = None
     prior_lw: np.ndarray | None = None
+    cal_slots: np.ndarray | None = None  # (T,) each epoch's self-calibration group (+selfcal)
 
 
 def _log_gauss(u: np.ndarray, s_k: np.ndarray) -> np.ndarray:
@@ -128,10 +132,11 @@ class BoundMean:
     residual_map: RadioMap | None = None
     ranges_from_rssi: bool = False
 
-    def at(self, idx: np.ndarray) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-        """The mean RSSI of the readings of anchors idx (T, K): (X (T, N, 4|5), d (T, N, K)) -> (T, N, K) dBm."""
+    def at(self, idx: np.ndarray, line: PathLoss | None = None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """The mean RSSI of the readings of anchors idx (T, K): (X (T, N, 4|5), d (T, N, K)) -> (T, N, K) dBm;
+        ``line``: the log-distance rows (T, 1, K) to use instead of the bound line's (self-calibration)."""
         idx_b = idx[:, None, :]
-        line = self.line.take(idx_b)
+        line = self.line.take(idx_b) if line is None else line
         floor = None if self.floor_loss is None else self.floor_loss.at(idx)
         cm, rm = self.count_map, self.residual_map
         w_k = None if cm is None else self.wall_db[idx_b]
@@ -289,22 +294,26 @@ def _count_map(anchors: np.ndarray, walls: np.ndarray, bounds_xy) -> WallCountMa
 class Offset:
     """Base of the offset models: what an epoch's readings share beyond the mean.
 
-    ``bind`` gives the correction of the dB residuals e = r - mu (T, N, K) of
-    one batch, a function of (e, d) given the readings, their LOS lines
-    (T, 1, K) and spreads (T, 1, K); None leaves them as they are. A model
-    learned across epochs (an offset, exponent or gain per target or anchor)
-    is one more subclass that keeps its own estimates.
+    ``bind`` gives, for one batch, the line the mean uses (T, 1, K) and the
+    correction of the dB residuals e = r - mu (T, N, K): a function of (e, d)
+    returning the corrected residuals and a log-likelihood term (T, N) to add
+    (or None), or None to leave them as they are. ``learns``: the model keeps
+    estimates across epochs (:class:`blepos.engine.selfcal.SelfCalibration`).
     """
 
     token: ClassVar[str] = ""
+    learns: ClassVar[bool] = False
 
     def check(self, spec: FilterSpec) -> None:
         """Raise ValueError, naming the spec, when the spec's noise cannot take this offset."""
+        if self.token and not spec.noise.takes_offset:
+            raise ValueError(f"{spec}: +{self.token} applies to the dB-domain Gaussian filters: PFL+tuned, "
+                             "PFL+wall-loss, PFL+radio-map")
 
     def check_site(self, spec: FilterSpec, params: EngineParams, geometry: Geometry) -> None:
         """Raise ValueError, naming the spec, when the parameters lack what this offset needs."""
 
-    def bind(self, readings: Readings, line_k: PathLoss, s_k: np.ndarray, mask: np.ndarray):
+    def bind(self, m: MeasurementModel, readings: Readings, line_k: PathLoss, s_k: np.ndarray, mask: np.ndarray):
         raise NotImplementedError
 
 
@@ -312,8 +321,28 @@ class Offset:
 class NoOffset(Offset):
     """The readings share nothing beyond the mean (the paper's model)."""
 
-    def bind(self, readings: Readings, line_k: PathLoss, s_k: np.ndarray, mask: np.ndarray) -> None:
-        return None
+    def bind(self, m: MeasurementModel, readings: Readings, line_k: PathLoss, s_k: np.ndarray, mask: np.ndarray):
+        return line_k, None
+
+
+def common_offset(s_k: np.ndarray, mask: np.ndarray, prior_precision: np.ndarray | None = None):
+    """The correction that integrates out an offset common to an epoch's readings, N(0, 1 / prior_precision)
+    (None: a flat prior): e -> (e - c, -prior_precision c^2 / 2), c the offset's posterior mean
+    sum(w e) / (prior_precision + sum(w)), w = 1 / s^2. Exact for the Gaussian part: the quadratic form of
+    N(e; 0, S + 11' / prior_precision) up to a constant per epoch."""
+    wt_k = np.where(mask, 1.0 / s_k**2, 0.0)
+    wt_sum = np.maximum(wt_k.sum(-1, keepdims=True), 1e-12)
+    if prior_precision is None:
+        def correct(e: np.ndarray, d: np.ndarray):
+            # the common offset's maximum-likelihood value (its flat-prior marginal up to a constant)
+            return e - (wt_k * e).sum(-1, keepdims=True) / wt_sum, None
+        return correct
+    den = prior_precision + wt_sum
+
+    def correct_prior(e: np.ndarray, d: np.ndarray):
+        c = (wt_k * e).sum(-1, keepdims=True) / den
+        return e - c, -0.5 * (prior_precision * c * c)[..., 0]
+    return correct_prior
 
 
 @dataclass(frozen=True)
@@ -324,19 +353,24 @@ class EpochOffset(Offset):
 
     token: ClassVar[str] = "relative"
 
-    def check(self, spec: FilterSpec) -> None:
-        if not spec.noise.takes_offset:
-            raise ValueError(f"{spec}: +relative applies to the dB-domain Gaussian filters: PFL+tuned, "
-                             "PFL+wall-loss, PFL+radio-map")
+    def bind(self, m: MeasurementModel, readings: Readings, line_k: PathLoss, s_k: np.ndarray, mask: np.ndarray):
+        return line_k, common_offset(s_k, mask)
 
-    def bind(self, readings: Readings, line_k: PathLoss, s_k: np.ndarray, mask: np.ndarray):
-        wt_k = np.where(mask, 1.0 / s_k**2, 0.0)
-        wt_sum = np.maximum(wt_k.sum(-1, keepdims=True), 1e-12)
 
-        def correct(e: np.ndarray, d: np.ndarray) -> np.ndarray:
-            # the common offset's maximum-likelihood value (its flat-prior marginal up to a constant)
-            return e - (wt_k * e).sum(-1, keepdims=True) / wt_sum
-        return correct
+@dataclass(frozen=True)
+class LearnedOffset(Offset):
+    """The site's reference-power offset, path-loss exponent and anchor gains, learned across epochs from
+    the traffic itself (+selfcal, :mod:`blepos.engine.selfcal`): the mean runs on the learned line, and
+    each epoch integrates out a common offset with the estimate's remaining variance."""
+
+    token: ClassVar[str] = "selfcal"
+    learns: ClassVar[bool] = True
+
+    def bind(self, m: MeasurementModel, readings: Readings, line_k: PathLoss, s_k: np.ndarray, mask: np.ndarray):
+        if readings.cal_slots is None:
+            raise ValueError(f"{m.spec}: self-calibration needs each epoch's calibration group (cal_slots)")
+        line_k, prec = m.selfcal.line(readings.cal_slots, readings.idx, line_k)
+        return line_k, common_offset(s_k, mask, prec)
 
 
 # --------------------------------------------------------------------------- noise models
@@ -440,17 +474,20 @@ class DbGaussian(Noise):
 
     def loglik(self, m: MeasurementModel, readings: Readings, cfg: pf.FilterConfig):
         r, mask = m.rssi(readings)
-        mean_dbm = m.mean.at(readings.idx)
         s_k = np.maximum(m.mean.sigma_db[readings.idx], MIN_SIGMA_DB)[:, None, :]
-        correct = m.spec.offset.bind(readings, m.mean.line.take(readings.idx[:, None, :]), s_k, mask)
+        base = m.mean.line.take(readings.idx[:, None, :])
+        line_k, correct = m.spec.offset.bind(m, readings, base, s_k, mask)
+        mean_dbm = m.mean.at(readings.idx, None if line_k is base else line_k)
         eps, distances = m.outlier_share, m.distances(readings, cfg)
 
         def loglik(X: np.ndarray) -> np.ndarray:
             d = distances(X)
             e = r - mean_dbm(X, d)
+            extra = None
             if correct is not None:
-                e = correct(e, d)
-            return np.where(mask, _with_outliers(_log_gauss(e / s_k, s_k), eps), 0.0).sum(-1, dtype=float)
+                e, extra = correct(e, d)
+            ll = np.where(mask, _with_outliers(_log_gauss(e / s_k, s_k), eps), 0.0).sum(-1, dtype=float)
+            return ll if extra is None else ll + extra
         return loglik
 
 
@@ -582,6 +619,13 @@ class MeasurementModel:
         self.anchors = anchors
         self.mean = spec.mean.bind(params, geometry, anchors)
         self.outlier_share = params.outlier_share if spec.tuned else 0.0
+        self.selfcal = None
+        if spec.offset.learns:
+            from blepos.engine.selfcal import SelfCalibration
+
+            self.selfcal = SelfCalibration(self.mean.line.gamma, fitted=params.fitted,
+                                           temperature=params.temperature if spec.tuned else 1.0,
+                                           outlier_share=self.outlier_share, outlier_span_db=OUTLIER_SPAN_DB)
 
     def loglik(self, readings: Readings, cfg: pf.FilterConfig) -> Callable[[np.ndarray], np.ndarray]:
         """The readings' log-likelihood, X (T, N, 4|5) -> (T, N) (untempered)."""
@@ -593,6 +637,33 @@ class MeasurementModel:
             raise ValueError(f"{self.spec} scores RSSI: the epochs need rssi_dbm")
         return (np.where(readings.mask, readings.rssi_dbm, PLACEHOLDER_DBM)[:, None, :],
                 readings.mask[:, None, :])
+
+    def learn(self, readings: Readings, X_pred: np.ndarray, X_post: np.ndarray, lw_post: np.ndarray,
+              cfg: pf.FilterConfig, rng: np.random.Generator) -> None:
+        """Self-calibration's update from one step: the readings, the predicted cloud (T, N, D) the step
+        scored and the posterior (X_post, lw_post); a no-op without +selfcal."""
+        sc = self.selfcal
+        if sc is None or readings.rssi_dbm is None or not readings.mask.any():
+            return
+        T, N = lw_post.shape
+        M = min(N, sc.settings.subset)
+        pick = rng.choice(N, M, replace=False) if M < N else np.arange(N)
+        r, mask = readings.rssi_dbm, readings.mask
+        r = np.where(mask, r, PLACEHOLDER_DBM)
+        s_k = np.maximum(self.mean.sigma_db[readings.idx], MIN_SIGMA_DB)
+        distances, mean_dbm = self.distances(readings, cfg), self.mean.at(readings.idx)
+        d0 = self.mean.line.d0_m
+
+        def at(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            d = distances(X).astype(float)
+            return mean_dbm(X, d), log_distance(d, d0)
+
+        mu_pred, L_pred = at(X_pred[:, pick])
+        mu_post, L_post = at(X_post[:, pick])
+        w = lw_post[:, pick]
+        w = np.exp(w - w.max(-1, keepdims=True))
+        w /= w.sum(-1, keepdims=True)
+        sc.update(readings.cal_slots, readings.idx, r, mask, s_k, mu_pred, L_pred, mu_post, L_post, w)
 
     def distances(self, readings: Readings, cfg: pf.FilterConfig) -> Callable[[np.ndarray], np.ndarray]:
         """X -> the particles' 3-D distances to the readings' anchors (T, N, K), in the likelihood's dtype."""

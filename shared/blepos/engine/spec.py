@@ -8,7 +8,9 @@
   or a wall-loss or radio-map mean, ranges otherwise;
 - ``+per-anchor``, ``+wall-loss``, ``+radio-map``: the mean model (default: the
   global log-distance fit);
-- ``+relative``: the offset model (default: none);
+- ``+relative``, ``+selfcal``: the offset model (default: none): an epoch's
+  common offset under a flat prior, or the site's offset, exponent and gains
+  learned from the traffic;
 - ``+walls``: the motion model's wall constraint;
 - ``+tuned``: the parameters `blepos train` learned: white-noise-acceleration
   motion (else the paper's per-step model), the fitted spreads, the outlier
@@ -26,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from blepos.engine.measurement import (ClassifierGate, ClassifierMixture, CloudClassifierMixture, DbGaussian,
-                                       EpochOffset, GaussianRange, LogDistanceMean, LogNormalRange, LosShareMixture,
+                                       EpochOffset, GaussianRange, LearnedOffset, LogDistanceMean, LogNormalRange, LosShareMixture,
                                        Mean, Noise, NoOffset, Offset, RadioMapMean, WallLossMean)
 from blepos.engine.motion import ConstantVelocity, Motion, WhiteNoiseAcceleration
 
@@ -48,7 +50,7 @@ _BASES: dict[str, Callable[[Mean, bool], Noise]] = {
     "PFL-NC": lambda mean, tuned: CloudClassifierMixture(),
 }
 _MEANS: dict[str, Mean] = {m.token: m for m in (LogDistanceMean(per_anchor=True), WallLossMean(), RadioMapMean())}
-_OFFSETS: dict[str, Offset] = {o.token: o for o in (EpochOffset(),)}
+_OFFSETS: dict[str, Offset] = {o.token: o for o in (EpochOffset(), LearnedOffset())}
 
 BASES = tuple(_BASES)
 OPTIONS = (*_MEANS, "walls", *_OFFSETS, "tuned")
@@ -137,6 +139,9 @@ def _compose(base: str, options: tuple[str, ...], text) -> FilterSpec:
         raise ValueError(f"{text!r}: give one of {' and '.join(m.token for m in means)}")
     tuned = "tuned" in options
     noise = _BASES[base](means[0] if means else LogDistanceMean(), tuned)
-    offset = next((_OFFSETS[o] for o in options if o in _OFFSETS), NoOffset())
+    offsets = [_OFFSETS[o] for o in options if o in _OFFSETS]
+    if len(offsets) > 1:
+        raise ValueError(f"{text!r}: give one offset model of {' and '.join('+' + o.token for o in offsets)}")
+    offset = offsets[0] if offsets else NoOffset()
     motion = (WhiteNoiseAcceleration if tuned else ConstantVelocity)(walls="walls" in options)
     return FilterSpec(noise, means[0] if means else noise.default_mean(), offset, motion, tuned)

@@ -33,7 +33,8 @@ class Epoch:
     anchor_idx: (K,) indices into the tracker's anchors; z_m: (K,) ranges
     from the path-loss inverse; curves: (K, G) LOS curves on ``grid`` (None
     for an unclassified epoch); rssi_dbm: (K,) the readings (the engine's dB
-    models and learned path loss need them).
+    models and learned path loss need them); cal_group: the self-calibration
+    group (+selfcal; all live targets share the default).
     """
 
     target_id: str
@@ -43,6 +44,7 @@ class Epoch:
     curves: np.ndarray | None = None
     grid: Grid | None = None
     rssi_dbm: np.ndarray | None = None
+    cal_group: str = ""  # whose self-calibration the epoch feeds and uses (+selfcal): live targets share one
 
     @property
     def classified(self) -> bool:
@@ -224,8 +226,11 @@ class Tracker:
             def los_fn(distance_m):  # (T, N, K) -> (T, N, K)
                 return interp_curves(curves, grid, distance_m)
 
-        loglik = eng.loglik(idx, z, rssi, mask, los_fn, prior_lw=lw, plain=not classified)
+        cal = eng.cal_slots([e.cal_group for e in epochs])
+        loglik = eng.loglik(idx, z, rssi, mask, los_fn, prior_lw=lw, plain=not classified, cal_slots=cal)
         X, lw, info = pf.sir_step(X, lw, dt, loglik, cfg, self.rng, motion_hook=eng.hook, predict_fn=eng.predict_fn)
+        if cal is not None:
+            eng.learn(X, lw, self.rng)
         cov_xy = eng.report_cov(info.cov_xy)
         if classified:
             # the readings judged NLOS at each target's estimate: p(LOS) at the mean's distances, all
@@ -276,8 +281,8 @@ def run_track(tracker: Tracker, t_s: np.ndarray, rssi_dbm: np.ndarray, n_runs: i
             continue
         cg = curves_fn(m, ok) if curves_fn is not None else None
         curves, grid = cg if cg is not None else (None, None)
-        epochs = [Epoch(f"run{r}-s{session[m]}", float(t_s[m]), ok, z_m[m, ok], curves, grid, rssi_dbm[m, ok])
-                  for r in range(n_runs)]
+        epochs = [Epoch(f"run{r}-s{session[m]}", float(t_s[m]), ok, z_m[m, ok], curves, grid, rssi_dbm[m, ok],
+                        cal_group=f"run{r}") for r in range(n_runs)]
         for r, res in enumerate(tracker.update(epochs)):
             est[r, m] = res.mean[[0, 2]]
             cov[r, m] = res.cov_xy

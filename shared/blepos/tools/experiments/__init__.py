@@ -17,6 +17,8 @@ EXPERIMENTS: dict[str, tuple[str, str, str]] = {
                    "the Kolakowski 2021 flat: four filters vs multilateration and nearest-anchor"),
     "espresense": ("blepos.tools.experiments.espresense", "main",
                    "ESPresense readings on a simulated two-floor house: rssi@1m, the nodes' distance or raw RSSI"),
+    "selfcal": ("blepos.tools.experiments.selfcal", "main",
+                "self-calibration on simulated houses and offices whose radio the site file gets wrong"),
 }
 
 

@@ -1,0 +1,237 @@
+"""Self-calibration: the building's static radio parameters, learned from live traffic without truth
+(``+selfcal``).
+
+Per reading of anchor k at a particle x the model is
+
+    r_k = mu0_k(x) + delta + g_k - 10 dgamma L_k(x) + u + e_k,   L_k = log10(d_k / d0),
+
+mu0 the spec's mean on the parameters it runs with (the site file's without a calibration), delta a
+reference-power offset shared by the tags, g_k anchor k's gain offset, dgamma the path-loss exponent's
+departure from the mean's, u ~ N(0, tau^2) an offset of one epoch (a body, the tag's momentary power) and
+e_k ~ N(0, s_k^2) the mean's spread.
+
+- dgamma runs over a grid (the exponents :data:`GAMMA_GRID` without a calibration; only the calibrated
+  exponent with one). Each grid value keeps a Gaussian posterior over beta = [delta, g_1..g_K] in
+  information form, from the prior N(0, diag(sd_offset^2, sd_gain^2, ...)): gains shrink towards zero.
+- After each filter step the readings and the filter's posterior cloud give pseudo-observations
+  y_k = E[r_k - mu0_k + 10 dgamma L_k] with variance s_k^2 + Var[...] (the cloud's spread enters as
+  errors in the regressor), u integrated out (Sherman-Morrison), each reading down-weighted when it is
+  far from the prediction (Huber: NLOS readings are biased weak). That is a conjugate update: closed
+  form, no iteration.
+- The grid values are weighed by how well the best particle of the predicted cloud explains the
+  epoch's readings under each value's prediction (a prequential profile likelihood, tempered like the
+  filter's), plus a Gaussian prior on the exponent centred on the mean's.
+- The filter runs on the best value: its line (a + delta + g_k, gamma + dgamma), and per epoch a common
+  offset with the posterior's remaining variance plus tau^2, integrated out. With no data that variance
+  is the prior's, so a fresh deployment starts close to ``+relative`` and hardens as it learns.
+
+State is kept per calibration group (all live targets share one; an offline run of R independent
+runs gives each its own), and serialises with :meth:`SelfCalibration.to_dict`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from blepos.core.pathloss import PathLoss, log_distance
+
+__all__ = ["GAMMA_GRID", "SelfCalibration", "SelfCalSettings"]
+
+GAMMA_GRID = (1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5)
+"""Path-loss exponents self-calibration weighs without a calibration: free space (2) to dense offices and
+through-floor links (4 and more) (Rappaport, Wireless Communications, Table 4.2)."""
+
+
+@dataclass(frozen=True)
+class SelfCalSettings:
+    """Prior and noise of self-calibration (dB; the exponent's prior sd is unitless)."""
+
+    sd_offset_db: float = 8.0  # how far a site file's reference power may be off
+    sd_gain_db: float = 2.0  # spread of the anchors' gain offsets (mounting, enclosure, hardware)
+    tau_db: float = 2.0  # prior of an epoch's common offset beyond the static one (learned, see tau2)
+    tau_prior_epochs: float = 20.0  # weight of tau_db's prior, in epochs
+    sd_gamma: float = 0.75  # the exponent's prior about the mean's
+    huber_k: float = 2.5  # standardised residual beyond which a reading is down-weighted
+    subset: int = 48  # particles of a cloud the learner reads (moments and the profile)
+    epochs_per_sample: float = 30.0  # consecutive epochs' errors are correlated (a walker's shadowing, the
+    # filter's own error): this many count as one independent observation
+
+
+class SelfCalibration:
+    """The posterior of the static radio parameters for each calibration group (see the module docstring).
+
+    gamma_k: (K,) the exponents of the mean's line; fitted: the line came from a calibration (the
+    exponent is then kept, the offset and gains refine it with tighter priors); temperature: the
+    filter's likelihood temperature; outlier_share: the dB models' outlier weight.
+    """
+
+    def __init__(self, gamma_k: np.ndarray, *, fitted: bool, temperature: float, outlier_share: float,
+                 settings: SelfCalSettings | None = None, outlier_span_db: float = 60.0):
+        s = self.settings = settings or SelfCalSettings()
+        self.K = K = len(gamma_k)
+        self.P = K + 1
+        g0 = float(np.median(gamma_k))
+        self.dgamma = np.zeros(1) if fitted else np.array(GAMMA_GRID) - g0
+        self.G = len(self.dgamma)
+        sd_off, sd_gain = (s.sd_offset_db, s.sd_gain_db) if not fitted else (s.sd_offset_db / 2, s.sd_gain_db / 2)
+        self._prior = np.diag([1.0 / sd_off**2] + [1.0 / sd_gain**2] * K)
+        self._log_prior = -0.5 * (self.dgamma / s.sd_gamma) ** 2
+        self.temperature = float(temperature)
+        self.eps = float(outlier_share)
+        self.span = float(outlier_span_db)
+        self.groups: dict[str, int] = {}
+        self.lam = np.zeros((0, self.G, self.P, self.P))
+        self.eta = np.zeros((0, self.G, self.P))
+        self.score = np.zeros((0, self.G))
+        self.n = np.zeros(0, np.int64)
+        self.beta = np.zeros((0, self.G, self.P))
+        self.var0 = np.zeros((0, self.G))
+        self._tau_stats = np.zeros((0, 3))  # per slot: sum c^2, sum of c's sampling variance, epochs
+
+    # ---- groups
+    def slots(self, groups) -> np.ndarray:
+        """Each group's slot (T,), new groups starting from the prior."""
+        out = np.empty(len(groups), np.intp)
+        for t, g in enumerate(groups):
+            s = self.groups.get(g)
+            if s is None:
+                s = self.groups[g] = len(self.groups)
+                self._grow()
+            out[t] = s
+        return out
+
+    def _grow(self) -> None:
+        self.lam = np.concatenate([self.lam, np.broadcast_to(self._prior, (1, self.G, self.P, self.P))])
+        self.eta = np.concatenate([self.eta, np.zeros((1, self.G, self.P))])
+        self.score = np.concatenate([self.score, self._log_prior[None].copy()])
+        self.n = np.concatenate([self.n, np.zeros(1, np.int64)])
+        self.beta = np.concatenate([self.beta, np.zeros((1, self.G, self.P))])
+        self.var0 = np.concatenate([self.var0, np.full((1, self.G), 1.0 / self._prior[0, 0])])
+        self._tau_stats = np.concatenate([self._tau_stats, np.zeros((1, 3))])
+
+    def tau2(self, slots: np.ndarray) -> np.ndarray:
+        """Each slot's variance of an epoch's common offset (T,), dB^2: the epochs' mean residuals about the
+        estimate, less their sampling variance, with tau_db as a prior worth tau_prior_epochs epochs."""
+        st = self.settings
+        c2, v, n = self._tau_stats[slots].T
+        n0 = st.tau_prior_epochs
+        return np.maximum(0.25, (c2 - v + n0 * st.tau_db**2) / (n + n0))
+    def best(self, slots: np.ndarray) -> np.ndarray:
+        """Each slot's grid index in use (T,)."""
+        return np.argmax(self.score[slots], axis=-1)
+
+    # ---- what the filter runs on
+    def line(self, slots: np.ndarray, idx: np.ndarray, line_k: PathLoss) -> tuple[PathLoss, np.ndarray]:
+        """The mean's line (T, 1, K) of anchors idx (T, K) with the learned offset, gains and exponent,
+        and the precision (T, 1, 1) of the epoch's remaining common offset (posterior variance + tau^2)."""
+        j = self.best(slots)
+        beta = self.beta[slots, j]  # (T, P)
+        a = line_k.a_dbm + (beta[:, 0, None] + np.take_along_axis(beta[:, 1:], idx, -1))[:, None, :]
+        gam = line_k.gamma + self.dgamma[j][:, None, None]
+        prec = 1.0 / (self.var0[slots, j] + self.tau2(slots))
+        return PathLoss(a, gam, line_k.sigma_db, line_k.d0_m), prec[:, None, None]
+
+    # ---- learning
+    def update(self, slots: np.ndarray, idx: np.ndarray, r: np.ndarray, mask: np.ndarray, s_k: np.ndarray,
+               mu0_pred: np.ndarray, L_pred: np.ndarray, mu0_post: np.ndarray, L_post: np.ndarray,
+               w_post: np.ndarray) -> None:
+        """One epoch per row: idx, r, mask (T, K); s_k (T, K) the mean's spread; mu0_* and L_* (T, M, K) the
+        mean on the base line and log10(d / d0) at M particles of the predicted (profile) and posterior
+        (moments, weights w_post (T, M) summing to 1) clouds."""
+        st = self.settings
+        T, K = idx.shape
+        m = mask.astype(float)
+        dg = self.dgamma  # (G,)
+        # ---- prequential profile score of each grid value, before this epoch's update
+        beta = self.beta[slots]  # (T, G, P)
+        pred = beta[:, :, 0, None] + np.take_along_axis(beta[:, :, 1:], np.broadcast_to(idx[:, None], (T, self.G, K)),
+                                                        -1)  # (T, G, K)
+        wk = m / s_k**2  # (T, K)
+        tau2 = self.tau2(slots)  # (T,)
+        prec_off = 1.0 / (self.var0[slots] + tau2[:, None])  # (T, G)
+        e = (r[:, None, None, :] - mu0_pred[:, None] - pred[:, :, None, :]
+             + 10.0 * dg[None, :, None, None] * L_pred[:, None])  # (T, G, M, K)
+        W = wk.sum(-1)[:, None, None]  # (T, 1, 1)
+        c = (wk[:, None, None] * e).sum(-1) / (prec_off[:, :, None] + W)  # (T, G, M)
+        u = (e - c[..., None]) / s_k[:, None, None]
+        ll = -0.5 * u * u
+        if self.eps > 0:
+            ll = np.logaddexp(math.log1p(-self.eps) + ll - np.log(s_k[:, None, None]) - 0.5 * math.log(2 * math.pi),
+                              math.log(self.eps / self.span))
+        ll = (ll * m[:, None, None]).sum(-1) - 0.5 * prec_off[:, :, None] * c * c
+        ll = ll - 0.5 * np.log1p(W[..., 0] / prec_off)[:, :, None]
+        np.add.at(self.score, slots, ll.max(-1) / (self.temperature * st.epochs_per_sample))
+        # ---- conjugate update of each grid value's [delta, gains]
+        e0 = r[:, None, :] - mu0_post  # (T, M, K)
+        w = w_post[..., None]
+        me, mL = (w * e0).sum(1), (w * L_post).sum(1)  # (T, K)
+        ve = (w * (e0 - me[:, None]) ** 2).sum(1)
+        vL = (w * (L_post - mL[:, None]) ** 2).sum(1)
+        cv = (w * (e0 - me[:, None]) * (L_post - mL[:, None])).sum(1)
+        y = me[:, None] + 10.0 * dg[None, :, None] * mL[:, None]  # (T, G, K)
+        D = (s_k**2)[:, None] + ve[:, None] + 20.0 * dg[None, :, None] * cv[:, None] \
+            + 100.0 * dg[None, :, None] ** 2 * vL[:, None]
+        D = np.maximum(D, 1e-6)
+        z = np.abs(y - pred) / np.sqrt(D + tau2[:, None, None] + self.var0[slots][..., None])
+        prec = m[:, None] * np.minimum(1.0, st.huber_k / np.maximum(z, 1e-12)) / D  # (T, G, K)
+        tot = prec.sum(-1, keepdims=True)
+        # the epoch's common residual under the grid value in use: what tau^2 is learned from
+        jb = np.argmax(self.score[slots], -1)
+        pb, rb = prec[np.arange(T), jb], (y - pred)[np.arange(T), jb]
+        tb = np.maximum(pb.sum(-1), 1e-12)
+        np.add.at(self._tau_stats, slots, np.column_stack([((pb * rb).sum(-1) / tb) ** 2, 1.0 / tb, np.ones(T)]))
+        A = -prec[..., :, None] * prec[..., None, :] / (1.0 / tau2[:, None, None] + tot)[..., None]
+        A = A + prec[..., :, None] * np.eye(K)  # C^-1 (T, G, K, K)
+        H = np.zeros((T, K, self.P))
+        H[:, :, 0] = m
+        np.put_along_axis(H[:, :, 1:], idx[..., None], m[..., None], -1)
+        f = 1.0 / st.epochs_per_sample
+        self._add(slots, f * np.einsum("tkp,tgkl,tlq->tgpq", H, A, H), f * np.einsum("tkp,tgkl,tgl->tgp", H, A, y))
+
+    def _add(self, slots: np.ndarray, dlam: np.ndarray, deta: np.ndarray) -> None:
+        np.add.at(self.lam, slots, dlam)
+        np.add.at(self.eta, slots, deta)
+        np.add.at(self.n, slots, 1)
+        u = np.unique(slots)
+        self.beta[u] = np.linalg.solve(self.lam[u], self.eta[u][..., None])[..., 0]
+        e0 = np.zeros(self.P)
+        e0[0] = 1.0
+        self.var0[u] = np.linalg.solve(self.lam[u], np.broadcast_to(e0, self.eta[u].shape)[..., None])[..., 0, 0]
+
+    # ---- reporting and persistence
+    def summary(self, group: str = "") -> dict | None:
+        """The estimate of one group: offset and its sd (dB), exponent (None: the calibration's), gains (dB,
+        one per anchor), epochs learned from; None for a group that has seen nothing."""
+        s = self.groups.get(group)
+        if s is None:
+            return None
+        j = int(self.best(np.array([s]))[0])
+        b = self.beta[s, j]
+        return {"offset_db": round(float(b[0]), 2), "offset_sd_db": round(math.sqrt(float(self.var0[s, j])), 2),
+                "gamma_delta": round(float(self.dgamma[j]), 3), "gains_db": np.round(b[1:], 2).tolist(),
+                "epoch_offset_sd_db": round(math.sqrt(float(self.tau2(np.array([s]))[0])), 2),
+                "epochs": int(self.n[s])}
+
+    def to_dict(self) -> dict:
+        return {"groups": dict(self.groups), "dgamma": self.dgamma.tolist(), "lam": self.lam.tolist(),
+                "tau_stats": self._tau_stats.tolist(),
+                "eta": self.eta.tolist(), "score": self.score.tolist(), "n": self.n.tolist()}
+
+    def load_dict(self, data: dict) -> None:
+        """Restore :meth:`to_dict`'s state; raises ValueError when it belongs to other anchors or grid."""
+        lam = np.asarray(data["lam"], float)
+        if lam.shape[1:] != (self.G, self.P, self.P) or not np.allclose(data["dgamma"], self.dgamma):
+            raise ValueError(f"self-calibration state of shape {lam.shape[1:]} does not fit this engine's "
+                             f"{(self.G, self.P, self.P)}")
+        self.groups = {str(k): int(v) for k, v in data["groups"].items()}
+        self.lam, self.eta = lam, np.asarray(data["eta"], float)
+        self.score, self.n = np.asarray(data["score"], float), np.asarray(data["n"], np.int64)
+        self._tau_stats = np.asarray(data["tau_stats"], float).reshape(-1, 3)
+        self.beta = np.zeros_like(self.eta)
+        self.var0 = np.zeros(self.score.shape)
+        if len(self.groups):
+            self._add(np.arange(len(self.n)), np.zeros_like(self.lam), np.zeros_like(self.eta))
+            self.n -= 1
