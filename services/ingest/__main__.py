@@ -23,19 +23,23 @@ def _build(settings: IngestSettings, site, keys):
 
 
 def _mqtt_inputs(settings: IngestSettings, site) -> list:
-    """The ESPresense MQTT input when --mqtt-url is given (gateway-mode sites only)."""
+    """The MQTT input (ESPresense; OpenMQTTGateway / Theengs with --theengs-base-topic) when --mqtt-url is
+    given (gateway-mode sites only)."""
     if settings.mqtt_url is None:
+        if settings.theengs_base_topic is not None:
+            raise ConfigError("--theengs-base-topic reads gateways from an MQTT broker: give --mqtt-url too")
         return []
     if site.mode != "gateway":
-        raise ConfigError(f"--mqtt-url reads ESPresense gateways: the site {site.site_id!r} must be in "
+        raise ConfigError(f"--mqtt-url reads gateways (ESPresense, OpenMQTTGateway, Theengs): the site {site.site_id!r} must be in "
                           f"gateway mode, it is in {site.mode!r} mode")
     from blepos.services.ingest.mqtt import MqttInput, mqtt_client_module
 
     mqtt_client_module("--mqtt-url")  # a clear error if the MQTT client is missing
     inp = MqttInput(settings.mqtt_url, settings.mqtt_base_topic,
-                    settings.mqtt_client_id or f"blepos-ingest-{settings.instance_id}")
-    log.info("ESPresense MQTT input", extra={"event": "config", "broker": f"{inp.broker.host}:{inp.broker.port}",
-                                             "topic": inp.topic})
+                    settings.mqtt_client_id or f"blepos-ingest-{settings.instance_id}",
+                    theengs_base=settings.theengs_base_topic)
+    log.info(f"MQTT input: {', '.join(inp.topics)}", extra={
+        "event": "config", "broker": f"{inp.broker.host}:{inp.broker.port}", "topics": inp.topics})
     return [inp]
 
 

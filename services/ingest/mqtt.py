@@ -1,11 +1,12 @@
-"""The MQTT input of ingest: ESPresense messages from a broker into the ingest queue (paho-mqtt).
+"""The MQTT input of ingest: gateway messages from a broker into the ingest queue (paho-mqtt).
 
 :class:`MqttInput` is a :class:`blepos.runtime.messages.Input`: ``start`` connects, subscribes
-to ``{base}/#`` and waits (up to ``ready_timeout_s``) for the broker to confirm
-the subscription; paho's network thread then hands every message to the
+to its topic filters (ESPresense's ``{base}/#``; OpenMQTTGateway / Theengs Gateway's
+``{base}/+/BTtoMQTT/+`` when asked) and waits (up to ``ready_timeout_s``) for the broker to
+confirm them; paho's network thread then hands every message to the
 runtime's queue as an :class:`~blepos.runtime.messages.Incoming` whose ``key`` is the MQTT
-topic, ``encoding`` :data:`.espresense.ENCODING` and ``t_recv_s`` the arrival
-time. The callback only copies and queues (never blocks); the ingest handler
+topic, ``encoding`` that of the first filter the topic matches (:data:`.espresense.ENCODING`,
+:data:`.theengs.ENCODING`) and ``t_recv_s`` the arrival time. The callback only copies and queues (never blocks); the ingest handler
 converts and validates on its own thread. Lost connections are retried by
 paho (1 s doubling to 30 s) and the subscription is renewed on reconnect.
 QoS 0, as ESPresense publishes.
@@ -22,7 +23,7 @@ from urllib.parse import unquote, urlsplit
 
 from blepos.runtime.messages import Incoming
 
-from blepos.runtime import espresense
+from blepos.runtime import espresense, theengs
 
 log = logging.getLogger("blepos.ingest.mqtt")
 
@@ -74,20 +75,25 @@ def parse_broker_url(url: str) -> BrokerUrl:
 
 
 class MqttInput:
-    """ESPresense over MQTT as an input of a :class:`blepos.runtime.service.ServiceRuntime`.
+    """Gateways over MQTT as an input of a :class:`blepos.runtime.service.ServiceRuntime`.
 
     url: broker (see :func:`parse_broker_url`); base: ESPresense topic base
-    (``espresense/devices``); client_id: MQTT client id; ready_timeout_s:
-    how long ``start`` waits for the subscription (then it goes on, and
+    (``espresense/devices``); theengs_base: OpenMQTTGateway / Theengs Gateway topic base
+    (``home``; None: not subscribed); client_id: MQTT client id; ready_timeout_s:
+    how long ``start`` waits for the subscriptions (then it goes on, and
     paho keeps trying in the background).
     """
 
     def __init__(self, url: str, base: str = espresense.DEFAULT_BASE, client_id: str = "blepos-ingest",
-                 ready_timeout_s: float = 10.0):
+                 ready_timeout_s: float = 10.0, theengs_base: str | None = None):
         mqtt = mqtt_client_module("the MQTT input")
         self._mqtt = mqtt
         self.broker = parse_broker_url(url)
         self.topic = base.rstrip("/") + "/#"
+        # (topic filter, encoding): a message takes the encoding of the first filter its topic matches
+        self.subscriptions: list[tuple[str, str]] = [(self.topic, espresense.ENCODING)]
+        if theengs_base is not None:
+            self.subscriptions.insert(0, (theengs.topic_filter(theengs_base), theengs.ENCODING))
         self.ready_timeout_s = ready_timeout_s
         self._subscribed = threading.Event()
         self._submit: Callable[[Incoming], bool] | None = None
@@ -112,13 +118,13 @@ class MqttInput:
             log.warning("MQTT connect refused", extra={"event": "mqtt_refused", "reason": str(reason_code)})
             return
         self.connects += 1
-        client.subscribe(self.topic, qos=0)
+        client.subscribe([(topic, 0) for topic, _ in self.subscriptions])
 
     def _on_subscribe(self, _client, _userdata, _mid, reason_codes, _properties) -> None:
         if any(rc.is_failure for rc in reason_codes):
-            log.warning("MQTT subscription refused", extra={"event": "mqtt_refused", "topic": self.topic})
+            log.warning("MQTT subscription refused", extra={"event": "mqtt_refused", "topics": self.topics})
             return
-        log.info("MQTT subscribed", extra={"event": "mqtt_subscribed", "topic": self.topic,
+        log.info("MQTT subscribed", extra={"event": "mqtt_subscribed", "topics": self.topics,
                                            "broker": f"{self.broker.host}:{self.broker.port}"})
         self._subscribed.set()
 
@@ -129,7 +135,18 @@ class MqttInput:
     def _on_message(self, _client, _userdata, msg) -> None:
         self.received += 1
         if self._submit is not None:
-            self._submit(Incoming(msg.topic, bytes(msg.payload), espresense.ENCODING, time.time()))
+            self._submit(Incoming(msg.topic, bytes(msg.payload), self.encoding_of(msg.topic), time.time()))
+
+    def encoding_of(self, topic: str) -> str:
+        """The encoding of the first subscription ``topic`` matches (the last one's if none does)."""
+        for filt, encoding in self.subscriptions:
+            if self._mqtt.topic_matches_sub(filt, topic):
+                return encoding
+        return self.subscriptions[-1][1]
+
+    @property
+    def topics(self) -> list[str]:
+        return [topic for topic, _ in self.subscriptions]
 
     # Input protocol
     def start(self, submit: Callable[[Incoming], bool]) -> None:

@@ -23,10 +23,11 @@ Pipeline for each received scan (docs/architecture.md, "Processes and data flow"
 6. **flush**: with no accepted scan for ``idle_flush_s`` of wall time (0.5 s more than the window), or on
    ``tick(inf)`` (shutdown), everything pending is released and emitted.
 
-ESPresense gateways over MQTT (``--mqtt-url``, :mod:`.mqtt`) enter the same
+ESPresense gateways over MQTT (``--mqtt-url``, :mod:`.mqtt`), and with
+``--theengs-base-topic`` OpenMQTTGateway / Theengs Gateway ones, enter the same
 queue: each message is turned into a one-reading gateway scan first
-(:mod:`.espresense`; arrival time as ``t_s``) and then takes the steps above;
-a message that cannot be turned into a scan is rejected like a bad scan.
+(:mod:`.espresense`, :mod:`.theengs`; arrival time as ``t_s``) and then takes the
+steps above; a message that cannot be turned into a scan is rejected like a bad scan.
 
 Nothing valid is lost and nothing bad is silent: every rejection is an
 :class:`~blepos.wire.schemas.ErrorReport` on ``errors/ingest`` plus a counter, and
@@ -63,7 +64,7 @@ from blepos.wire.schemas import MAX_READINGS, Observations, ScanReport, trusted
 from blepos.runtime.settings import BusSettings
 from blepos.wire.site import Site
 
-from blepos.runtime import espresense
+from blepos.runtime import espresense, theengs
 
 __all__ = [
     "GATEWAY_WINDOW_S",
@@ -138,8 +139,9 @@ class IngestSettings(BusSettings):
         json_schema_extra={"cli": "main", "metavar": "ID"},
     )
     mqtt_url: str | None = Field(
-        None, description="also read ESPresense gateways from this MQTT broker, mqtt://[user:pass@]host[:port] "
-        "or mqtts://... (a gateway-mode site); null: Zenoh scans only",
+        None, description="also read gateways from this MQTT broker, mqtt://[user:pass@]host[:port] or "
+        "mqtts://... (a gateway-mode site): ESPresense nodes, and OpenMQTTGateway / Theengs Gateway with "
+        "--theengs-base-topic; null: Zenoh scans only",
         json_schema_extra={"cli": "main", "metavar": "URL"},
     )
     espresense_reference: Literal["rssi@1m", "distance", "none"] = Field(
@@ -150,6 +152,16 @@ class IngestSettings(BusSettings):
         espresense.DEFAULT_BASE, description="ESPresense topic base: messages on {base}/{device_id}/{node_id}",
         json_schema_extra={"cli": "main", "metavar": "TOPIC"},
     )
+    theengs_base_topic: str | None = Field(
+        None, description="OpenMQTTGateway / Theengs Gateway topic base (their default: home): with --mqtt-url also "
+        "read BLE advertisements on {base}/{gateway}/BTtoMQTT/{address}, the gateway an anchor of the site, the "
+        "payload's id (the address without one) the target; null: off; docs/gateways.md",
+        json_schema_extra={"cli": "main", "metavar": "TOPIC"},
+    )
+    theengs_reference: Literal["none", "txpower", "distance"] = Field(
+        "none", description="OpenMQTTGateway / Theengs readings: the RSSI as heard (none), referred to the tag's "
+        "advertised RSSI at 1 m (txpower: rssi - txpower + the site's path loss at 1 m), or the gateway's distance "
+        "(as the RSSI the site's path loss gives there); docs/gateways.md")
     mqtt_client_id: str | None = Field(None, description="MQTT client id (default: blepos-ingest-{instance_id})")
 
     @model_validator(mode="after")
@@ -355,13 +367,16 @@ class IngestHandler:
         self.scans_received += 1
         key = getattr(inc, "key", "")
         key = key if isinstance(key, str) else repr(key)
-        from_mqtt = getattr(inc, "encoding", None) == espresense.ENCODING
+        encoding = getattr(inc, "encoding", None)
+        from_mqtt = encoding in (espresense.ENCODING, theengs.ENCODING)
         if from_mqtt:
             key = f"mqtt:{key}"  # where a rejected MQTT message came from
         n_counted = 0  # readings of this scan already added to readings_received
         try:
             try:
-                if from_mqtt:
+                if encoding == theengs.ENCODING:
+                    scan, bad, key = self._from_theengs(inc)
+                elif from_mqtt:
                     scan, bad, key = self._from_espresense(inc)
                 else:
                     scan, bad = decode_scan_partial(inc.payload, inc.encoding)
@@ -401,6 +416,21 @@ class IngestHandler:
         reference = self.settings.espresense_reference if r.node_id in self.anchors else "none"
         scan = espresense.site_scan(r, max(float(inc.t_recv_s), 0.0), seq, self.site, reference)
         return scan, (), self.keys.scan(r.node_id)
+
+    def _from_theengs(self, inc: Incoming) -> tuple[ScanReport, tuple[RejectedReading, ...], str]:
+        """An MQTT message of an OpenMQTTGateway / Theengs gateway -> (scan, no bad readings, its scan key);
+        as :meth:`_from_espresense` (arrival time, seq per gateway, rejections under ``mqtt:{topic}``)."""
+        self.mqtt_messages += 1
+        try:
+            r = theengs.parse_message(inc.key, inc.payload, self.settings.theengs_base_topic or theengs.DEFAULT_BASE)
+        except theengs.TheengsError as exc:
+            raise DecodeError(exc.reason_code, f"BTtoMQTT message: {exc.detail}") from exc
+        seq = self._mqtt_seq.get(r.gateway_id, 0)
+        if r.gateway_id in self.anchors:  # bounded: unknown gateways are rejected, their counter never kept
+            self._mqtt_seq[r.gateway_id] = seq + 1
+        reference = self.settings.theengs_reference if r.gateway_id in self.anchors else "none"
+        scan = theengs.site_scan(r, max(float(inc.t_recv_s), 0.0), seq, self.site, reference)
+        return scan, (), self.keys.scan(r.gateway_id)
 
     def _scan_problem(self, scan: ScanReport, key: str, now_s: float) -> tuple[str, str] | None:
         """Why the whole scan is rejected, or None. Registers (source, seq) only for scans that pass."""

@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "train": ("blepos.tools.train", "main", "learn a site's filter and classifier, spec by cross-validation: `blepos train --data F --site S --out M`"),
     "eval": ("blepos.tools.eval", "main", "score a recording offline against the baselines: `blepos eval REC [--model M] [--seeds 5]`"),
     "replay": ("blepos.tools.replay", "replay_main", "publish a recording's scans: `blepos replay REC [--speed X] [--loop]`"),
-    "tail": ("blepos.tools.replay", "tail_main", "print live messages: `blepos tail pose|obs|los|scan|truth|calib|errors|model|alive`"),
+    "tail": ("blepos.tools.replay", "tail_main", "print live messages: `blepos tail pose|obs|los|scan|truth|calib|errors|model|selfcal|alive`"),
     "record": ("blepos.tools.record", "record_main", "the live bus into a recording: `blepos record --site S --out REC`"),
     "mark": ("blepos.tools.record", "mark_main", "publish where a target is now: `blepos mark X,Y --target T --site S`"),
     "sim": ("blepos.tools.sim.scenario", "main", "simulate the ICRA 2018 office set-up: `blepos sim --out DIR [--seed S]`"),

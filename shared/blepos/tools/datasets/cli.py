@@ -21,6 +21,12 @@ IMPORTERS: dict[str, tuple[str, str, str]] = {
         "main",
         "a captured ESPresense MQTT stream (mosquitto_sub -v -F %j) as a recording: CAPTURE --site S --out REC",
     ),
+    "theengs-capture": (
+        "blepos.tools.datasets.theengs_capture",
+        "main",
+        "a captured OpenMQTTGateway / Theengs Gateway stream (home/+/BTtoMQTT/+) as a recording: "
+        "CAPTURE --site S --out REC",
+    ),
 }
 
 
@@ -28,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     from blepos.tools.cli import dispatch, usage
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    text = usage(["usage: blepos import NAME DIR --out OUT [options]"], IMPORTERS, "data sets",
+    text = usage(["usage: blepos import NAME INPUT --out OUT [options]"], IMPORTERS, "importers",
                  "`blepos import NAME --help` explains each importer.")
     return dispatch("blepos import", IMPORTERS, argv, text)
 

@@ -21,7 +21,10 @@ Lines that cannot become a scan are counted by reason and reported:
 time, a bad topic or payload), ``too_large``, ``out_of_range`` (RSSI), and
 ``unknown_anchor`` (a node the site does not have); messages on other topics
 (``espresense/rooms/...``, settings, telemetry) are counted as
-``other_topic``. Every valid device message of a known node is written.
+``other_topic``. Every valid device message of a known node is written; a
+capture of which nothing converts writes no file (and the command exits 1).
+The same conversion reads OpenMQTTGateway / Theengs Gateway captures
+(:mod:`blepos.tools.datasets.theengs_capture`) through :func:`convert_stream`.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from blepos.wire.recording import RecordingWriter
 from blepos.wire.site import SiteError, load_site
 from blepos.runtime.helpfmt import DefaultsHelpFormatter
 
-__all__ = ["CaptureResult", "convert_capture", "main", "parse_tst"]
+__all__ = ["CaptureResult", "convert_capture", "convert_stream", "main", "parse_truth", "parse_tst", "report"]
 
 
 def parse_tst(text: str) -> float:
@@ -74,10 +77,27 @@ def _payload_bytes(payload) -> bytes:
 
 def convert_capture(capture: Path, site, out: Path, *, truth_xyz=None, base: str | None = None,
                     device: str | None = None, reference: str = "rssi@1m") -> CaptureResult:
-    """Convert ``capture`` (JSON lines, see the module docstring) into the recording ``out``."""
+    """Convert ``capture`` (JSON lines, see the module docstring) into the recording ``out`` (not written
+    when nothing converts)."""
     from blepos.runtime import espresense
 
     base = espresense.DEFAULT_BASE if base is None else base
+    return convert_stream(
+        capture, site, out, under_base=lambda topic: topic.startswith(base.rstrip("/") + "/"),
+        parse=lambda topic, payload: espresense.parse_message(topic, payload, base),
+        ids=lambda r: (r.node_id, r.device_id), error=espresense.EspresenseError,
+        scan=lambda r, t_s, seq: espresense.site_scan(r, t_s, seq, site, reference, site.site_id),
+        truth_xyz=truth_xyz, device=device, description="ESPresense MQTT capture",
+        meta={"base_topic": base, "reference": reference})
+
+
+def convert_stream(capture: Path, site, out: Path, *, under_base, parse, ids, error, scan, truth_xyz=None,
+                   device: str | None = None, description: str, meta: dict) -> CaptureResult:
+    """A capture of one-reading gateway messages -> the recording ``out``, written only if a scan converts.
+
+    under_base(topic): whether a topic is one of the format's (others are counted as ``other_topic``);
+    parse(topic, payload bytes): the reading, or raises ``error`` (with ``reason_code``, ``detail``);
+    ids(reading): (anchor, target); scan(reading, t_s, seq): its gateway scan."""
     anchors = set(site.anchor_ids())
     res = CaptureResult()
     seq: Counter = Counter()
@@ -97,7 +117,7 @@ def convert_capture(capture: Path, site, out: Path, *, truth_xyz=None, base: str
                 res.reject("schema", lineno, "expected an object with tst, topic and payload (mosquitto_sub -F %j)")
                 continue
             topic = str(obj["topic"])
-            if not topic.startswith(base.rstrip("/") + "/"):
+            if not under_base(topic):
                 res.rejected["other_topic"] += 1
                 continue
             try:
@@ -106,33 +126,66 @@ def convert_capture(capture: Path, site, out: Path, *, truth_xyz=None, base: str
                 res.reject("schema", lineno, f"tst: {exc}")
                 continue
             try:
-                r = espresense.parse_message(topic, _payload_bytes(obj["payload"]), base)
-            except espresense.EspresenseError as exc:
+                r = parse(topic, _payload_bytes(obj["payload"]))
+            except error as exc:
                 res.reject(exc.reason_code, lineno, exc.detail)
                 continue
-            if device is not None and r.device_id != device:
+            anchor, target = ids(r)
+            if device is not None and target != device:
                 res.rejected["other_device"] += 1
                 continue
-            if r.node_id not in anchors:
-                res.reject("unknown_anchor", lineno, f"node {r.node_id!r} is not an anchor of site {site.site_id!r}")
+            if anchor not in anchors:
+                res.reject("unknown_anchor", lineno, f"{anchor!r} is not an anchor of site {site.site_id!r}")
                 continue
-            scans.append(espresense.site_scan(r, t_s, seq[r.node_id], site, reference, site.site_id))
-            seq[r.node_id] += 1
-            res.devices[r.device_id] += 1
-            fl = first_last.setdefault(r.device_id, [t_s, t_s])
+            scans.append(scan(r, t_s, seq[anchor]))
+            seq[anchor] += 1
+            res.devices[target] += 1
+            fl = first_last.setdefault(target, [t_s, t_s])
             fl[0], fl[1] = min(fl[0], t_s), max(fl[1], t_s)
+    res.scans = len(scans)
+    if not scans:
+        return res
     scans.sort(key=lambda s: s.t_s)
-    meta = {"source_file": capture.name, "format": "mosquitto_sub -F %j", "base_topic": base, "reference": reference,
-            "rejected": dict(res.rejected)}
-    with RecordingWriter(out, site_id=site.site_id, description="ESPresense MQTT capture", meta=meta) as w:
+    meta = {"source_file": capture.name, "format": "mosquitto_sub -F %j", **meta, "rejected": dict(res.rejected)}
+    with RecordingWriter(out, site_id=site.site_id, description=description, meta=meta) as w:
         if truth_xyz is not None:
             for dev, (t0, t1) in sorted(first_last.items()):
                 for t in sorted({t0, t1}):
                     w.write_truth(dev, t, truth_xyz[0], truth_xyz[1], truth_xyz[2] if len(truth_xyz) > 2 else None)
-        for scan in scans:
-            w.write_scan(scan)
-    res.scans = len(scans)
+        for sc in scans:
+            w.write_scan(sc)
     return res
+
+
+def parse_truth(prog: str, text: str | None):
+    """``--truth X,Y[,Z]`` -> a tuple, None without it; raises SystemExit(2) with a message when bad."""
+    if not text:
+        return None
+    try:
+        truth = tuple(float(v) for v in text.split(","))
+        if len(truth) not in (2, 3):
+            raise ValueError
+    except ValueError:
+        print(f"{prog}: error: --truth {text!r}: give X,Y or X,Y,Z in m", file=sys.stderr)
+        raise SystemExit(2) from None
+    return truth
+
+
+def report(prog: str, out: Path, res: CaptureResult, truth_text: str | None, what: str) -> int:
+    """Print what a conversion did; 0 when it wrote scans, 1 when nothing converted (no file written)."""
+    if res.scans:
+        print(f"wrote {out}: {res.scans} scans of {len(res.devices)} device(s) "
+              f"({', '.join(f'{d} {n}' for d, n in res.devices.most_common(5))}) from {res.lines} lines"
+              + (f"; truth ({truth_text}) for each device" if truth_text else ""))
+    else:
+        print(f"{prog}: nothing converted from {res.lines} lines, so no {out} written: the capture holds no "
+              f"valid {what} of an anchor of the site (the lines below say why)", file=sys.stderr)
+    if res.rejected:
+        stream = sys.stdout if res.scans else sys.stderr
+        print("lines not converted: " + ", ".join(f"{r} {n}" for r, n in res.rejected.most_common()), file=stream)
+        for reason, ex in res.examples.items():
+            print(f"  {reason}: {ex}", file=stream)
+    return 0 if res.scans else 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -154,16 +207,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="refer each RSSI to the node's rssi@1m calibration, use the node's distance, or take the "
                         "RSSI as sent: as ingest's --espresense-reference (default %(default)s)")
     args = p.parse_args(argv)
-    truth = None
-    if args.truth:
-        try:
-            truth = tuple(float(v) for v in args.truth.split(","))
-            if len(truth) not in (2, 3):
-                raise ValueError
-        except ValueError:
-            print(f"blepos import espresense-capture: error: --truth {args.truth!r}: give X,Y or X,Y,Z in m",
-                  file=sys.stderr)
-            return 2
+    truth = parse_truth(p.prog, args.truth)
     try:
         site = load_site(args.site)
         res = convert_capture(args.capture, site, args.out, truth_xyz=truth, base=args.base_topic,
@@ -171,11 +215,4 @@ def main(argv: list[str] | None = None) -> int:
     except (SiteError, OSError) as exc:
         print(f"blepos import espresense-capture: error: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {args.out}: {res.scans} scans of {len(res.devices)} device(s) "
-          f"({', '.join(f'{d} {n}' for d, n in res.devices.most_common(5))}) from {res.lines} lines"
-          + (f"; truth ({args.truth}) for each device" if truth else ""))
-    if res.rejected:
-        print("lines not converted: " + ", ".join(f"{r} {n}" for r, n in res.rejected.most_common()))
-        for reason, ex in res.examples.items():
-            print(f"  {reason}: {ex}")
-    return 0 if res.scans else 1
+    return report(p.prog, args.out, res, args.truth, "device message")
