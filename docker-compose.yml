@@ -107,6 +107,8 @@ services:
       # without the file: the default spec and the site's path loss, logged (restart once it is there)
       BLEPOS_MODEL: /data/model.npz
       BLEPOS_MODEL_OPTIONAL: "true"
+      # what self-calibration (the default spec) learned of the building's radio survives a restart
+      BLEPOS_SELFCAL_STATE: /data/selfcal.json
     depends_on:
       router:
         condition: service_started

@@ -19,7 +19,7 @@ EXAMPLES = re.findall(r"<!-- schema: (\w+) -->\n```json\n(.*?)\n```", DOC.read_t
 def test_examples_found():
     names = {n for n, _ in EXAMPLES}
     assert names == {"ScanReport", "PoseEstimate", "Observations", "LosObservations", "ClassifierModelInfo",
-                     "CalibBatch", "ErrorReport", "ServiceStats", "BeaconHealth", "TruthPosition"}
+                     "CalibBatch", "ErrorReport", "ServiceStats", "BeaconHealth", "TruthPosition", "SelfCalEstimate"}
 
 
 @pytest.mark.parametrize("name, text", EXAMPLES, ids=[f"{n}-{i}" for i, (n, _) in enumerate(EXAMPLES)])

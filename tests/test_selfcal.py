@@ -85,7 +85,7 @@ def test_a_filter_learns_the_offset_the_site_file_does_not_know():
     within 3 dB, and its track beats the same filter that trusts the site file."""
     from blepos.tools.experiments.selfcal import Truth, building, simulate
 
-    site = building("office").model_copy(update={"walls": []})  # walls would bias what a no-walls mean learns
+    site = building("office").model_copy(update={"walls": ()})  # walls would bias what a no-walls mean learns
     rng = np.random.default_rng(11)
     K = len(site.anchors)
     gamma = float(np.median(EngineParams.from_site(site).global_pl.gamma))
@@ -107,3 +107,82 @@ def test_a_filter_learns_the_offset_the_site_file_does_not_know():
     level = learned["offset_db"] + np.mean(learned["gains_db"]) - 10.0 * learned["gamma_delta"] * L5
     assert abs(level - (10.0 + truth.gains_db.mean())) < 3.0, learned
     assert rmse["PFL+per-anchor+selfcal+tuned"] < rmse["PFL+per-anchor+tuned"], rmse
+
+
+def test_the_live_localizer_publishes_what_it_learned_and_keeps_it_across_a_restart(tmp_path):
+    """A real router and `blepos localizer` (the default spec, no model) on the simulated office whose
+    anchors are 10 dB louder than its site file says: the localizer publishes SelfCalEstimate on
+    selfcal/{instance}, writes --selfcal-state, and a restarted localizer starts from that state (its
+    first estimate counts the earlier epochs)."""
+    import threading
+
+    import zenoh
+    from zenoh_helpers import (client_config, free_port, messages, service_output, start_router, start_service,
+                               stop_service, wait_alive, wait_for)
+
+    from blepos.tools.experiments.selfcal import Truth, building, simulate
+    from blepos.wire import codec
+    from blepos.wire.keys import Keys
+    from blepos.wire.schemas import ObsReading, Observations, SelfCalEstimate
+    from blepos.wire.site import save_site
+
+    site = building("office").model_copy(update={"walls": ()})
+    rng = np.random.default_rng(4)
+    truth = Truth(float(np.median(EngineParams.from_site(site).global_pl.gamma)), 10.0,
+                  rng.uniform(-4.0, 4.0, len(site.anchors)))
+    t, _, _, rssi = simulate(site, truth, rng, 120.0)
+    ids, pl = site.anchor_ids(), site.pathloss
+    keys = Keys(site.site_id)
+    site_path, state = tmp_path / "site.json", tmp_path / "selfcal.json"
+    save_site(site, site_path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = start_router(endpoint)
+    lock, got = threading.Lock(), []
+
+    def keep(sample):
+        with lock:
+            got.extend(messages(SelfCalEstimate, str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding)))
+
+    def localizer():
+        return start_service(["blepos.services.localizer", "--site", str(site_path), "--connect", endpoint,
+                              "--log-format", "text", "--stats-interval-s", "0", "--selfcal-interval-s", "0.5",
+                              "--selfcal-state", str(state), "--seed", "0"])
+
+    def feed(session, rows):
+        for i in rows:
+            heard = np.flatnonzero(np.isfinite(rssi[i]))
+            obs = Observations(target_id="tag", t_s=float(t[i]) + 1000.0, source_ids=("gw",), readings=tuple(
+                ObsReading(anchor_id=ids[k], rssi_dbm=float(rssi[i, k]), count=1,
+                           range_m=float(pl.range_m(rssi[i, k]))) for k in heard))
+            if obs.readings:
+                session.put(keys.obs("tag"), codec.encode(obs), encoding=codec.ENCODING_MSGPACK)
+
+    try:
+        with zenoh.open(client_config(endpoint)) as session:
+            session.declare_subscriber(keys.selfcal(), keep)
+            proc = localizer()
+            try:
+                wait_alive(session, keys, "localizer", proc=proc)
+                feed(session, range(0, 60))
+                assert wait_for(lambda: any(m.epochs >= 50 for m in got) and state.exists(), 60.0), \
+                    service_output(proc)
+            finally:
+                assert stop_service(proc) == 0, service_output(proc)
+            with lock:
+                first = max(got, key=lambda m: m.epochs)
+                got.clear()
+            assert first.spec == "PFL+per-anchor+selfcal+tuned" and first.anchor_ids == tuple(ids)
+            assert first.offset_db > 3.0, first  # on its way to the +10 dB the site file does not know
+            proc = localizer()
+            try:
+                wait_alive(session, keys, "localizer", proc=proc)
+                feed(session, range(60, 70))
+                assert wait_for(lambda: bool(got), 60.0), service_output(proc)
+                assert "self-calibration state from" in service_output(proc)
+            finally:
+                assert stop_service(proc) == 0, service_output(proc)
+            with lock:
+                again = min(got, key=lambda m: m.epochs)
+            assert again.epochs > first.epochs, (first, again)
+    finally:
+        stop_service(router)

@@ -53,6 +53,7 @@ class SelfCalSettings:
     sd_gain_db: float = 2.0  # spread of the anchors' gain offsets (mounting, enclosure, hardware)
     tau_db: float = 2.0  # prior of an epoch's common offset beyond the static one (learned, see tau2)
     tau_prior_epochs: float = 20.0  # weight of tau_db's prior, in epochs
+    tau_min_db: float = 0.5  # the least an epoch's common offset may vary
     sd_gamma: float = 0.75  # the exponent's prior about the mean's
     huber_k: float = 2.5  # standardised residual beyond which a reading is down-weighted
     subset: int = 48  # particles of a cloud the learner reads (moments and the profile)
@@ -118,7 +119,8 @@ class SelfCalibration:
         st = self.settings
         c2, v, n = self._tau_stats[slots].T
         n0 = st.tau_prior_epochs
-        return np.maximum(0.25, (c2 - v + n0 * st.tau_db**2) / (n + n0))
+        return np.maximum(st.tau_min_db**2, (c2 - v + n0 * st.tau_db**2) / (n + n0))
+
     def best(self, slots: np.ndarray) -> np.ndarray:
         """Each slot's grid index in use (T,)."""
         return np.argmax(self.score[slots], axis=-1)

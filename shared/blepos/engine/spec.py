@@ -54,10 +54,11 @@ _OFFSETS: dict[str, Offset] = {o.token: o for o in (EpochOffset(), LearnedOffset
 
 BASES = tuple(_BASES)
 OPTIONS = (*_MEANS, "walls", *_OFFSETS, "tuned")
-DEFAULT_SPEC = "PFL+per-anchor+relative+tuned"
-"""The spec used when no model names one: dB-domain log-normal ranging with the site's path loss, blind to
-a common offset of the epoch's readings (an uncalibrated site's reference power is a guess), motion noise
-per second and the outlier share; it needs no calibration, no classifier and no walls."""
+DEFAULT_SPEC = "PFL+per-anchor+selfcal+tuned"
+"""The spec used when no model names one: dB-domain log-normal ranging that starts from the site's path
+loss and learns the building's reference-power offset, path-loss exponent and anchor gains from the live
+traffic (an uncalibrated site's reference power is a guess), motion noise per second and the outlier share;
+it needs no calibration, no classifier and no walls."""
 
 
 @dataclass(frozen=True)

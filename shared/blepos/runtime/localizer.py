@@ -36,11 +36,14 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import logging
 import math
+import os
 from array import array
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -62,7 +65,8 @@ from blepos.runtime.messages import (
 from blepos.wire.keys import KeyParseError, Keys
 from blepos.engine import DEFAULT_SPEC, Engine, EngineParams, Geometry, parse_spec
 from blepos.runtime.health import BeaconHealthTracker
-from blepos.wire.schemas import UNCLASSIFIED, BeaconHealth, ClassifierModelInfo, LosObservations, Observations, PoseEstimate
+from blepos.wire.schemas import (UNCLASSIFIED, BeaconHealth, ClassifierModelInfo, LosObservations, Observations,
+                                 PoseEstimate, SelfCalEstimate)
 from blepos.runtime.settings import BusSettings
 from blepos.wire.site import Site
 from blepos.core.surface import Grid
@@ -121,6 +125,13 @@ class LocalizerSettings(BusSettings):
         "(the rest are filtered as usual, just not counted for health)")
     health_interval_s: float = Field(
         5.0, ge=0.0, description="publish each anchor's BeaconHealth on health/{anchor} every N s (0: never)")
+    selfcal_interval_s: float = Field(
+        10.0, ge=0.0, description="publish what self-calibration (+selfcal, the default spec) has learned on "
+        "selfcal/{instance}, and write --selfcal-state, every N s (0: never)")
+    selfcal_state: Path | None = Field(
+        None, description="file that keeps self-calibration's estimate across restarts: read at start, "
+        "written every selfcal_interval_s (default: none, each start learns from scratch)",
+        json_schema_extra={"metavar": "FILE"})
     obs_watch_s: float = Field(
         1.0, gt=0.0, description="subscribe to obs/** (the fallback) when no los came for this long, s (wall clock); "
         "also while no classifier is alive")
@@ -265,6 +276,9 @@ class LocalizerHandler:
         self.tracker = Tracker.from_engine(self.engine,
                                            rng if rng is not None else np.random.default_rng(self.settings.seed))
         self.targets: dict[str, _Target] = {}
+        self._next_selfcal_s: float | None = None
+        self._newest_t_s = 0.0  # data time of the newest epoch filtered
+        self._load_selfcal()
         self.health = BeaconHealthTracker.for_site(site)
         self._next_health_s: float | None = None
         self._health_sec, self._health_n = None, 0
@@ -632,6 +646,7 @@ class LocalizerHandler:
                     continue
                 for (e, msg, t_recv), res in zip(part, results):
                     o = self._pose(res, msg, e, now_s, t_recv)
+                    self._newest_t_s = max(self._newest_t_s, e.t_s)
                     out.append(o)
                     self._update_health(o.message, msg)
         self._evict_over_capacity()
@@ -697,6 +712,57 @@ class LocalizerHandler:
             out.append(Outgoing(msg.key_expr(self.keys), msg))
         return out
 
+    # ------------------------------------------------------ self-calibration
+    SELFCAL_FORMAT = "blepos-selfcal/1"
+
+    def selfcal_message(self) -> SelfCalEstimate | None:
+        """What self-calibration has learned from the live targets, None without +selfcal or before the
+        first epoch."""
+        sc = self.engine.selfcal
+        s = None if sc is None else sc.summary("")
+        if s is None:
+            return None
+        gamma0 = float(np.median(self.engine.measurement.mean.line.gamma))
+        return SelfCalEstimate(
+            instance_id=self.instance_id, t_s=self._newest_t_s, spec=self.spec_name, offset_db=s["offset_db"],
+            offset_sd_db=s["offset_sd_db"], gamma=round(gamma0 + s["gamma_delta"], 3), gamma_delta=s["gamma_delta"],
+            anchor_ids=tuple(self.anchor_ids), gains_db=tuple(s["gains_db"]),
+            epoch_offset_sd_db=s["epoch_offset_sd_db"], epochs=s["epochs"])
+
+    def _load_selfcal(self) -> None:
+        path, sc = self.settings.selfcal_state, self.engine.selfcal
+        if path is None or sc is None or not path.exists():
+            return
+        try:
+            data = json.loads(path.read_text())
+            if data.get("format") != self.SELFCAL_FORMAT:
+                raise ValueError(f"format {data.get('format')!r}, not {self.SELFCAL_FORMAT!r}")
+            if data.get("anchors") != list(self.anchor_ids) or data.get("spec") != self.spec_name:
+                raise ValueError(f"it was learned by {data.get('spec')} on anchors {data.get('anchors')}, "
+                                 f"not {self.spec_name} on this site's")
+            sc.load_dict(data["state"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            bad = path.with_name(path.name + ".unusable")
+            os.replace(path, bad)
+            log.warning(f"self-calibration state {path} not used ({exc}); kept as {bad}, learning from scratch",
+                        extra={"event": "selfcal_state_unusable", "path": str(path)})
+            return
+        s = sc.summary("")
+        log.info(f"self-calibration state from {path}: offset {s['offset_db']:+.1f} dB, {s['epochs']} epochs"
+                 if s else f"self-calibration state from {path}: nothing learned yet",
+                 extra={"event": "selfcal_state_loaded", "path": str(path)})
+
+    def save_selfcal(self) -> None:
+        """Write self-calibration's state to ``selfcal_state`` (atomically), when both are there."""
+        path, sc = self.settings.selfcal_state, self.engine.selfcal
+        if path is None or sc is None:
+            return
+        data = {"format": self.SELFCAL_FORMAT, "spec": self.spec_name, "anchors": list(self.anchor_ids),
+                "state": sc.to_dict()}
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(data))
+        os.replace(tmp, path)
+
     def cfg_plain_name(self) -> str:
         return self.spec.plain.name
 
@@ -723,6 +789,19 @@ class LocalizerHandler:
             if self._next_health_s is None or now_s >= self._next_health_s:
                 out += self.health_messages()
                 self._next_health_s = now_s + self.settings.health_interval_s
+        if self.settings.selfcal_interval_s > 0 and np.isfinite(now_s) and self.engine.selfcal is not None:
+            if self._next_selfcal_s is None:
+                self._next_selfcal_s = now_s + self.settings.selfcal_interval_s
+            elif now_s >= self._next_selfcal_s:
+                self._next_selfcal_s = now_s + self.settings.selfcal_interval_s
+                msg = self.selfcal_message()
+                if msg is not None:
+                    out.append(Outgoing(msg.key_expr(self.keys), msg))
+                    try:
+                        self.save_selfcal()
+                    except OSError as exc:
+                        log.warning(f"self-calibration state not written to {self.settings.selfcal_state}: {exc}",
+                                    extra={"event": "selfcal_state_not_written"})
         if np.isfinite(now_s):
             self._switch_log.flush(now_s)
             if now_s >= self._next_idle_check_s:  # once a second: a pass over every target

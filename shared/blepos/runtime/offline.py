@@ -44,9 +44,11 @@ def annotate_offline(obs: list[Observations], model: LosModel, site: Site, keys:
 
 
 def localize_offline(msgs: list, site: Site, keys: Keys, spec: str | None, seed: int, model=None,
-                     **loc_kw) -> list[PoseEstimate]:
+                     learned: list | None = None, **loc_kw) -> list[PoseEstimate]:
     """Run the localizer handler over los (or obs) messages in order (``model``: a loaded
-    :class:`blepos.engine.model.Model` whose engine parameters and spec it uses)."""
+    :class:`blepos.engine.model.Model` whose engine parameters and spec it uses). The handler starts cold,
+    as a fresh deployment would; ``learned``: a list to which what its self-calibration learned is
+    appended at the end (a :class:`blepos.wire.schemas.SelfCalEstimate`, or None without +selfcal)."""
     h = LocalizerHandler(site, keys, LocalizerSettings(spec=spec, **loc_kw), rng=np.random.default_rng(seed),
                          model=model)
     poses = []
@@ -57,6 +59,8 @@ def localize_offline(msgs: list, site: Site, keys: Keys, spec: str | None, seed:
         out += h.tick(m.t_s + 2 * h.settings.fallback_timeout_s) if isinstance(m, Observations) else []
         poses += [o.message for o in out if isinstance(o.message, PoseEstimate)]
     poses += [o.message for o in h.tick(float("inf")) if isinstance(o.message, PoseEstimate)]
+    if learned is not None:
+        learned.append(h.selfcal_message())
     return poses
 
 

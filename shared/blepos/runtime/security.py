@@ -12,9 +12,10 @@ ingest         subscribe ``scan/**``; put ``obs/**``, ``errors/ingest``
 classifier     subscribe ``obs/**``, ``calib/**``; put ``los/**``,
                ``model/**``, ``errors/classifier``; answer ``model/**``
 localizer      subscribe ``los/**``, ``obs/**``, ``model/**``; put
-               ``pose/**``, ``health/**``, ``errors/localizer``; ask ``model/**``
+               ``pose/**``, ``health/**``, ``selfcal/**``, ``errors/localizer``;
+               ask ``model/**``
 dashboard      subscribe ``pose/**``, ``truth/**``, ``model/**``, ``errors/**``,
-               ``health/**``; read the liveliness tokens and the services' ``stats``
+               ``health/**``, ``selfcal/**``; read the liveliness tokens and the services' ``stats``
 homeassistant  subscribe ``pose/**``; put ``errors/homeassistant`` (the MQTT bridge)
 ops            subscribe and ask everything, publish nothing (`blepos tail`)
 =============  ==========================================================
@@ -91,11 +92,11 @@ def _role_rules(role: str, prefix: str) -> list[dict]:
         return [*subscribe("obs/**", "calib/**"), *publish("los/**", "model/**", "errors/classifier"),
                 *answer("model/**"), *alive("classifier")]
     if role == "localizer":
-        return [*subscribe("los/**", "obs/**", "model/**"), *publish("pose/**", "health/**", "errors/localizer"),
+        return [*subscribe("los/**", "obs/**", "model/**"), *publish("pose/**", "health/**", "selfcal/**", "errors/localizer"),
                 *ask("model/**"), *alive("localizer"),
                 *watch_alive("alive/localizer/*", "alive/classifier/*")]
     if role == "dashboard":
-        return [*subscribe("pose/**", "truth/**", "model/**", "errors/**", "health/**"), *ask("model/**", "stats/**"),
+        return [*subscribe("pose/**", "truth/**", "model/**", "errors/**", "health/**", "selfcal/**"), *ask("model/**", "stats/**"),
                 *watch_alive("alive/**"), *alive("dashboard")]
     if role == "homeassistant":
         return [*subscribe("pose/**"), *publish("errors/homeassistant"), *alive("homeassistant")]

@@ -111,6 +111,19 @@ def score_baselines(obs: list[Observations], rec: Recording, site: Site, params,
     return out
 
 
+def selfcal_line(learned: list) -> str:
+    """One line on what self-calibration learned over the runs (SelfCalEstimate each, cold starts)."""
+    off = np.array([x.offset_db for x in learned])
+    gam = np.array([x.gamma for x in learned])
+    gains = np.array([x.gains_db for x in learned]).mean(0)
+    big = sorted(zip(learned[0].anchor_ids, gains), key=lambda t: -abs(t[1]))[:3]
+    return (f"self-calibration learned (from a cold start, over {len(learned)} runs of {learned[0].epochs} epochs): "
+            f"reference power {np.mean(off):+.1f} dB from the site file's (sd {learned[0].offset_sd_db:.1f} dB, "
+            f"spread over runs {np.ptp(off):.1f} dB), exponent {np.mean(gam):.2f} "
+            f"({learned[0].gamma - learned[0].gamma_delta:.2f} to start), largest anchor gains "
+            + ", ".join(f"{a} {g:+.1f}" for a, g in big) + " dB")
+
+
 def main(argv=None) -> int:
     from blepos.runtime.helpfmt import DefaultsHelpFormatter
 
@@ -163,9 +176,10 @@ def main(argv=None) -> int:
         if use_c and los is None:
             print(f"blepos eval: {spec} needs a model with a classifier (--model)", file=sys.stderr)
             return 2
-        rm, allerr, inside, hits = [], [], [], []
+        rm, allerr, inside, hits, learned = [], [], [], [], []
         for seed in range(args.seeds):
-            poses = localize_offline(los if use_c else obs, site, keys, spec, seed, model=model, **loc_kw)
+            poses = localize_offline(los if use_c else obs, site, keys, spec, seed, model=model, learned=learned,
+                                     **loc_kw)
             s = score(poses, rec, site)
             rm.append(s["rmse_m"])
             allerr.append(s["errors"])
@@ -184,6 +198,10 @@ def main(argv=None) -> int:
         if hits:
             print(f"        on the truth's floor {np.mean(hits):.0%} of the poses")
             result["specs"][spec]["floor_hit"] = float(np.mean(hits))
+        learned = [x for x in learned if x is not None]
+        if learned:
+            print("        " + selfcal_line(learned))
+            result["specs"][spec]["selfcal"] = [x.model_dump() for x in learned]
     print(f"baselines at the same epochs (each anchor's latest reading of the last {BASELINE_MAX_AGE_S:g} s, "
           "ranges from the same path loss):")
     for name, b in score_baselines(obs, rec, site, params).items():

@@ -27,6 +27,7 @@ from blepos.wire.schemas import (
     Observations,
     PoseEstimate,
     ScanReport,
+    SelfCalEstimate,
     TruthPosition,
 )
 from blepos.runtime.settings import DEFAULT_ROUTER_ENDPOINT
@@ -241,6 +242,7 @@ def replay_main(argv=None) -> int:
 TAIL_KINDS = {
     "scan": ScanReport, "obs": Observations, "los": LosObservations, "pose": PoseEstimate,
     "errors": ErrorReport, "model": ClassifierModelInfo, "calib": CalibBatch, "truth": TruthPosition,
+    "selfcal": SelfCalEstimate,
 }
 
 

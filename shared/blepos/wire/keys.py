@@ -14,6 +14,7 @@ key                                    builder             payload
 ``{p}/{site}/errors/{service}``        ``Keys.errors``     ErrorReport
 ``{p}/{site}/alive/{service}/{id}``    ``Keys.alive``      liveliness token
 ``{p}/{site}/health/{anchor}``         ``Keys.health``     BeaconHealth
+``{p}/{site}/selfcal/{instance}``      ``Keys.selfcal``    SelfCalEstimate
 ``{p}/{site}/stats/{service}/{id}``    ``Keys.stats``      ServiceStats (queryable)
 ``{p}/{site}/obs/bundle/{id}``         ``Keys.bundle``     Columns of Observations
 ``{p}/{site}/los/bundle/{id}``         ``Keys.bundle``     Columns of LosObservations
@@ -77,6 +78,7 @@ KINDS: dict[str, int] = {
     "errors": 1,
     "alive": 2,
     "health": 1,
+    "selfcal": 1,
     "stats": 2,
 }
 
@@ -295,6 +297,9 @@ class Keys:
 
     def health(self, anchor: str = "*") -> str:
         return self.key("health", anchor)
+
+    def selfcal(self, instance: str = "*") -> str:
+        return self.key("selfcal", instance)
 
     def stats(self, service: str = "*", id: str = "*") -> str:  # noqa: A002 - as alive()
         return self.key("stats", service, id)

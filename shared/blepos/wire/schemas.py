@@ -43,6 +43,7 @@ __all__ = [
     "CalibBatch",
     "CalibReading",
     "ClassifierModelInfo",
+    "SelfCalEstimate",
     "Columns",
     "DistanceGrid",
     "ErrorReport",
@@ -497,7 +498,7 @@ class PoseEstimate(Message):
         default=(), max_length=MAX_READINGS, description="anchors whose readings were judged NLOS"
     )
     classifier_version: Version = Field(description=f"model version used, or {UNCLASSIFIED!r} (obs fallback)")
-    spec: KeyChunk = Field(description="the filter spec that made the pose, e.g. 'PFL+per-anchor+relative+tuned' "
+    spec: KeyChunk = Field(description="the filter spec that made the pose, e.g. 'PFL+per-anchor+selfcal+tuned' "
                            "(its plain twin's for an unclassified epoch)")
     latency_ms: float | None = Field(default=None, ge=0.0, description="scan time to publish time, ms")
     room: str | None = Field(default=None, max_length=128, description="the site's room holding (x, y), if any")
@@ -704,6 +705,37 @@ class BeaconHealth(Message):
 
     def key_id(self) -> tuple[str, ...]:
         return (self.anchor_id,)
+
+
+class SelfCalEstimate(Message):
+    """What a localizer's self-calibration (``+selfcal``, blepos.engine.selfcal) has learned of the
+    building's radio from its own traffic, on ``selfcal/{instance}``: the offset of the reference power
+    from the one the filter started with (the site file's, or the model's), the path-loss exponent in
+    use, and each anchor's gain offset."""
+
+    key_kind: ClassVar[str] = "selfcal"
+
+    instance_id: KeyChunk
+    t_s: TimeS = Field(description="time of the newest epoch learned from, s")
+    spec: KeyChunk
+    offset_db: float = Field(description="reference-power offset learned, dB (added to every anchor's a)")
+    offset_sd_db: float = Field(ge=0.0, description="its posterior standard deviation, dB")
+    gamma: float = Field(description="the path-loss exponent in use (the median anchor's)")
+    gamma_delta: float = Field(description="its change from the exponent the filter started with")
+    anchor_ids: KeyChunks = Field(max_length=MAX_READINGS)
+    gains_db: tuple[float, ...] = Field(max_length=MAX_READINGS, description="each anchor's gain offset learned, dB")
+    epoch_offset_sd_db: float = Field(ge=0.0, description="spread of one epoch's common offset about the "
+                                      "learned one (a body, a tag's momentary power), dB")
+    epochs: int = Field(ge=0, description="epochs learned from")
+
+    @model_validator(mode="after")
+    def _lengths(self) -> SelfCalEstimate:
+        if len(self.gains_db) != len(self.anchor_ids):
+            raise ValueError(f"{len(self.gains_db)} gains for {len(self.anchor_ids)} anchors")
+        return self
+
+    def key_id(self) -> tuple[str, ...]:
+        return (self.instance_id,)
 
 
 # --------------------------------------------------------------------------- errors

@@ -101,7 +101,7 @@ __all__ = [
 DATA_ENV = "BLEPOS_KOLAKOWSKI_DIR"
 """The environment variable that names the raw data set's folder (``--data`` overrides it)."""
 BOUNDS_SIGMA_M = 0.5  # the localizer's soft floor constraint (blepos.engine.tracker), for every filter
-TEMPERATURE_GRID = (2.0, 4.0, 8.0, 16.0)  # what `blepos train` searches (blepos.engine.learn.TEMPERATURES)
+TEMPERATURE_GRID = (2.0, 4.0, 8.0, 16.0)  # the experiment's grid (`blepos train` searches blepos.engine.learn.TEMPERATURE_RANGE)
 # The temperature of every tuned spec with --no-tune (otherwise each is chosen by tune_temperatures).
 DEFAULT_TEMPERATURE = 16.0
 TUNED_PARTICLES = 1000
