@@ -438,3 +438,100 @@ def test_map_draws_the_sites_rooms_in_chromium(router, tmp_path):  # noqa: F811 
     assert [name for name, _ in rooms] == [r.name for r in site.rooms]
     for (_, pts), r in zip(rooms, site.rooms):
         assert [tuple(map(float, p.split(","))) for p in pts.split()] == list(r.points)
+
+
+_LAYOUT_JS = """() => {
+  const r = (e) => e.getBoundingClientRect();
+  const h1 = document.querySelector('header h1');
+  const plot = document.getElementById('error-plot');
+  const label = plot.querySelector('.plot-label'), line = plot.querySelector('.error-line');
+  const ctm = plot.getScreenCTM();
+  return {
+    conn: document.getElementById('conn').textContent,
+    anchors: document.querySelectorAll('#layer-anchors g.anchor').length,
+    targets: document.querySelector('#targets tbody').textContent,
+    services: document.querySelector('#services tbody').textContent,
+    h1Height: r(h1).height, h1LineHeight: parseFloat(getComputedStyle(h1).lineHeight),
+    mapTop: r(document.getElementById('map')).top,
+    overflowX: document.querySelector('header').scrollWidth - document.querySelector('header').clientWidth,
+    model: document.getElementById('model').textContent,
+    classifier: Object.fromEntries([...document.querySelectorAll('#targets tbody tr[data-target]')]
+      .map(tr => [tr.dataset.target, (tr.querySelector('td.classifier') || tr.children[6]).textContent])),
+    plotPoints: +(plot.dataset.points || 0),
+    plot: plot.hidden || !label ? null : {svg: r(plot), label: r(label), line: r(line), scale: [ctm.a, ctm.d]},
+  };
+}"""
+
+
+@pytest.mark.integration
+def test_map_before_and_after_the_first_poses_in_chromium(router, tmp_path):  # noqa: F811 - fixture
+    """Right after the page loads the site is drawn and the page says it waits for poses (no "connecting",
+    no empty tables); a model badge does not wrap the title or move the map; the targets table says whether
+    a pose's filter uses the classifier instead of "unclassified"; the error plot's axis label is upright,
+    inside the plot and above the error line. The bundled flat's long name in a 1000 px window."""
+    require_tool("chromium", CHROMIUM)
+    from playwright.sync_api import sync_playwright
+
+    from blepos.runtime.classifier import model_info
+    from blepos.wire.schemas import TruthPosition
+
+    site = load_site(bundled("site"))
+    keys = Keys(site.site_id)
+    info = model_info(LosModel.load(bundled("model")))
+    port = free_port()
+    dash = start_cli(["dashboard", "--site", str(bundled("site")), "--connect", router, "--http-port", str(port),
+                      "--log-format", "text", "--stats-interval-s", "0"], name="dashboard")
+    try:
+        with zenoh.open(client_config(router)) as session, sync_playwright() as pw:
+            wait_alive(session, keys, "dashboard", proc=dash)
+            ctx = pw.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=CHROMIUM,
+                                                        headless=True, args=CHROMIUM_ARGS,
+                                                        viewport={"width": 1000, "height": 700})
+            try:
+                page = ctx.new_page()
+                page.goto(f"http://127.0.0.1:{port}/", wait_until="load")
+                first = page.evaluate(_LAYOUT_JS)
+                session.put(keys.model(), codec.encode(info), encoding=codec.ENCODING_MSGPACK)
+                specs = {"tag": ("PFL+radio-map+walls+tuned", "unclassified"),  # the demo's spec: no classifier
+                         "tag-c": ("PFL-C", info.model_version), "tag-f": ("PFL-C", "unclassified")}
+                for k in range(20):
+                    t = 1000.0 + k
+                    truth = TruthPosition(target_id="tag", t_s=t, x_m=2.0 + 0.1 * k, y_m=2.0)
+                    session.put(truth.key_expr(keys), codec.encode(truth), encoding=codec.ENCODING_MSGPACK)
+                    for target, (spec, version) in specs.items():
+                        pose = _pose(target, t, 2.0 + 0.1 * k, 2.5 + 0.4 * (k % 3)).model_copy(
+                            update={"spec": spec, "classifier_version": version})
+                        session.put(pose.key_expr(keys), codec.encode(pose), encoding=codec.ENCODING_MSGPACK)
+                    time.sleep(0.1)  # the dashboard keeps the latest pose per key: one epoch at a time
+                page.wait_for_function(
+                    "v => document.getElementById('model').textContent.includes(v)"
+                    " && document.querySelectorAll('#targets tbody tr[data-target]').length === 3"
+                    " && +(document.getElementById('error-plot').dataset.points || 0) >= 15",
+                    arg=info.model_version, timeout=30_000)
+                after = page.evaluate(_LAYOUT_JS)
+                ARTIFACTS.mkdir(exist_ok=True)
+                page.screenshot(path=str(ARTIFACTS / "dashboard-narrow.png"))
+            finally:
+                ctx.close()
+    finally:
+        assert stop_service(dash) == 0, service_output(dash)[-3000:]
+    # at first paint: the site, and words instead of blanks
+    assert first["anchors"] == len(site.anchors), first
+    assert first["conn"] == "waiting for poses" and first["targets"] == "waiting for poses", first
+    assert first["services"] != "", first
+    # one-line title before and after the badge; the map stays where it was; nothing sticks out of the header
+    for view in (first, after):
+        assert view["h1Height"] < 1.5 * view["h1LineHeight"], view
+        assert view["overflowX"] <= 0, view
+    assert after["h1Height"] == first["h1Height"] and after["mapTop"] == first["mapTop"], (first, after)
+    assert info.model_version in after["model"] and after["conn"] == "live"
+    # what filtered each pose, never a bare "unclassified" beside a loaded model
+    assert after["classifier"] == {"tag": "not in this filter", "tag-c": info.model_version,
+                                   "tag-f": "fallback: no p(LOS) in time"}, after["classifier"]
+    # the error plot: text not stretched, its label inside the plot, the line below the label
+    plot = after["plot"]
+    assert plot is not None and after["plotPoints"] >= 15, after
+    assert math.isclose(plot["scale"][0], plot["scale"][1], rel_tol=1e-6), plot["scale"]
+    svg, label, line = plot["svg"], plot["label"], plot["line"]
+    assert svg["top"] <= label["top"] and label["bottom"] <= svg["bottom"] and svg["left"] <= label["left"], plot
+    assert line["top"] >= label["bottom"] - 0.5 and line["bottom"] <= svg["bottom"], plot

@@ -3,11 +3,12 @@
 Routes (all GET):
 
 =====================  =============================================================
-``/``                  the page (static/index.html; plain JS + SVG, no build step)
+``/``                  the page (static/index.html with the site inline; plain JS + SVG, no build step)
 ``/static/...``        its script and style sheet
 ``/api/site``          the site file as JSON (anchors, bounds, walls, ...) plus ``key_base``
 ``/api/poses``         ``{"version", "targets": [...], "removed": []}``: every target's latest pose
-                       with ``ellipse`` (2-sigma) and ``trail``; ``?since=V`` only newer ones
+                       with ``ellipse`` (2-sigma), ``trail`` and ``uses_classifier`` (whether its
+                       spec uses the classifier); ``?since=V`` only newer ones
 ``/api/poses/{id}``    one target (404 if unknown)
 ``/api/model``         the classifier model's metadata without the surface (404 before one is seen)
 ``/api/health``        services alive (liveliness tokens), their rejection totals, counters
@@ -29,7 +30,7 @@ from pathlib import Path
 
 from starlette.applications import Starlette
 from starlette.requests import Request
-from starlette.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
@@ -37,6 +38,8 @@ from blepos.services.dashboard.state import DashboardState
 
 __all__ = ["build_app", "static_dir"]
 
+SITE_MARKER = "__BLEPOS_SITE_JSON__"
+"""Where index.html takes the site (/api/site's JSON) inline."""
 KEEPALIVE_S = 15.0
 HEALTH_EVERY_S = 1.0
 
@@ -56,9 +59,12 @@ def build_app(state: DashboardState, site_json: dict, *, connected: Callable[[],
     (open event streams end so the server can stop)."""
     root = static_dir()
 
+    # the site goes into the page itself, so that the map is drawn before the first event arrives
+    page = (root / "index.html").read_text(encoding="utf-8").replace(
+        SITE_MARKER, json.dumps(site_json, separators=(",", ":")).replace("</", "<\\/"))
+
     async def index(_request: Request) -> Response:
-        return FileResponse(root / "index.html", media_type="text/html; charset=utf-8",
-                            headers={"Cache-Control": "no-cache"})
+        return HTMLResponse(page, headers={"Cache-Control": "no-cache"})
 
     async def favicon(_request: Request) -> Response:
         return Response(status_code=204)

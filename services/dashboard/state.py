@@ -15,18 +15,30 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import Any
 
+from blepos.engine.spec import parse_spec
 from blepos.wire import codec
 from blepos.wire.keys import KeyParseError, Keys
 from blepos.wire.schemas import BeaconHealth, ClassifierModelInfo, ErrorReport, PoseEstimate, TruthPosition
 from blepos.wire.site import Site
 
 __all__ = ["DashboardState", "Inbox", "RawSample", "apply_samples", "ellipse_2sigma", "site_json"]
+
+@functools.lru_cache(maxsize=64)
+def uses_classifier(spec: str | None) -> bool | None:
+    """Whether the filter spec a pose names weighs readings by the classifier (None: a spec this build does not
+    know), so that the map can tell "the spec uses no classifier" from "the classifier was silent"."""
+    try:
+        return bool(parse_spec(spec).uses_classifier) if spec else None
+    except (ValueError, TypeError):
+        return None
+
 
 SIGMA_SCALE = 2.0
 """Ellipse scale: the 2-sigma ellipse of a 2-D Gaussian holds 1 - exp(-2) = 86.5 % of its mass."""
@@ -174,6 +186,7 @@ class DashboardState:
         a, b, angle = ellipse_2sigma(pose.cov_xy_m2)
         d = pose.model_dump(mode="json")
         d["ellipse"] = {"a_m": a, "b_m": b, "angle_rad": angle, "sigma": SIGMA_SCALE}
+        d["uses_classifier"] = uses_classifier(pose.spec)
         with self._lock:
             self.counts["poses"] += 1
             v = self._bump()

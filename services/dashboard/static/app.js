@@ -6,9 +6,10 @@
 const SVG_NS = "http://www.w3.org/2000/svg";
 const STALE_S = 10;  // a target without a pose for this long is drawn faded
 const ERROR_WINDOW_S = 120;  // data time shown in the error plot
+const PLOT_LABEL_PX = 11;  // the error plot's top margin holds its axis label (10 px text)
 
 const S = (window.bleposDashboard = {
-  site: null, targets: {}, health: null, model: null, events: 0, connected: false, lastRender: 0, floor: null,
+  site: null, targets: {}, health: null, model: null, events: 0, connected: false, streamErrors: 0, lastRender: 0, floor: null,
 });
 
 function el(name, attrs, parent) {
@@ -192,6 +193,7 @@ function render() {
   }
   renderTables(now);
   renderErrors();
+  showConnection();
   S.lastRender = now;
 }
 
@@ -206,15 +208,19 @@ function renderErrors() {
   const tEnd = errs[errs.length - 1][0];
   const pts = errs.filter((e) => e[0] >= tEnd - ERROR_WINDOW_S);
   const eMax = Math.max(1, ...pts.map((e) => e[1]));
-  const W = 300, H = 90;
+  // drawn in the element's own pixels (no stretched text), the axis label in a margin above the plot area
   const svg = document.getElementById("error-plot");
+  const W = Math.max(svg.clientWidth, 100), H = Math.max(svg.clientHeight, 60);
+  const top = PLOT_LABEL_PX + 4, bottom = H - 2, h = bottom - top;
+  svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
   svg.replaceChildren();
-  el("rect", { class: "plot-frame", x: 0, y: 0, width: W, height: H }, svg);
+  el("rect", { class: "plot-frame", x: 0.5, y: 0.5, width: W - 1, height: H - 1 }, svg);
+  el("line", { class: "plot-grid", x1: 0, y1: top, x2: W, y2: top }, svg);
   el("polyline", {
     class: "error-line",
-    points: pts.map((e) => [(W * (e[0] - tEnd + ERROR_WINDOW_S)) / ERROR_WINDOW_S, H - (H * e[1]) / eMax].join(",")).join(" "),
+    points: pts.map((e) => [(W * (e[0] - tEnd + ERROR_WINDOW_S)) / ERROR_WINDOW_S, bottom - (h * e[1]) / eMax].join(",")).join(" "),
   }, svg);
-  const ax = el("text", { class: "plot-label", x: 3, y: 11 }, svg);
+  const ax = el("text", { class: "plot-label", x: 4, y: PLOT_LABEL_PX + 1 }, svg);
   ax.textContent = `${eMax.toFixed(1)} m`;
   const rmse = Math.sqrt(pts.reduce((s, e) => s + e[1] * e[1], 0) / pts.length);
   const cap = document.getElementById("error-caption");
@@ -231,9 +237,27 @@ function cell(tr, text, cls) {
   tr.appendChild(td);
 }
 
+function placeholder(tbody, text, columns) {
+  const tr = document.createElement("tr");
+  tr.className = "placeholder";
+  const td = document.createElement("td");
+  td.colSpan = columns;
+  td.textContent = text;
+  tr.appendChild(td);
+  tbody.appendChild(tr);
+}
+
+function classifierText(t) {
+  // what weighed this pose's readings: "unclassified" alone would read as "no classifier loaded"
+  if (t.uses_classifier === false) return "not in this filter";
+  if (t.classifier_version === "unclassified") return t.uses_classifier ? "fallback: no p(LOS) in time" : "none";
+  return t.classifier_version;
+}
+
 function renderTables(now) {
   const tb = document.querySelector("#targets tbody");
   tb.replaceChildren();
+  if (Object.keys(S.targets).length === 0) placeholder(tb, "waiting for poses", 8);
   for (const id of Object.keys(S.targets).sort()) {
     const t = S.targets[id];
     const tr = document.createElement("tr");
@@ -244,14 +268,14 @@ function renderTables(now) {
     cell(tr, t.ellipse.a_m.toFixed(2));
     cell(tr, t.n_eff.toFixed(0));
     cell(tr, t.anchors_nlos.join(", ") || "-", "nlos");
-    cell(tr, t.classifier_version);
+    cell(tr, classifierText(t), "classifier");
     cell(tr, `${(t.age_s + (now - t.seen_s)).toFixed(1)} s`);
     tb.appendChild(tr);
   }
   const h = S.health;
+  if (!h) return;  // the page's "waiting for the services" row stays
   const sb = document.querySelector("#services tbody");
   sb.replaceChildren();
-  if (!h) return;
   for (const s of h.services) {
     const tr = document.createElement("tr");
     tr.dataset.service = s.service;
@@ -284,20 +308,30 @@ function onModel(m) {
     span.textContent = `model ${m.model_version}: p_los ${m.p_los.toFixed(2)}` +
       (m.auc != null ? `, AUC ${m.auc.toFixed(3)}` : "") + `, ${m.n_train} training points`;
     span.className = "status ok";
+    span.title = span.textContent;  // in full: a narrow header cuts the badge
   }
 }
 
 function setConnected(ok) {
   S.connected = ok;
+  showConnection();
+}
+
+function showConnection() {
+  // "waiting for poses" until the first one (the site is drawn already), then "live"
   const c = document.getElementById("conn");
-  c.textContent = ok ? "live" : "reconnecting";
-  c.className = `status ${ok ? "ok" : "bad"}`;
+  const text = !S.connected && S.streamErrors > 0 ? "reconnecting" : Object.keys(S.targets).length ? "live" : "waiting for poses";
+  if (c.textContent !== text) c.textContent = text;
+  c.className = `status${text === "live" ? " ok" : text === "reconnecting" ? " bad" : ""}`;
 }
 
 function connect() {
   const es = new EventSource("api/stream");
   es.onopen = () => setConnected(true);
-  es.onerror = () => setConnected(false);  // EventSource retries by itself
+  es.onerror = () => {  // EventSource retries by itself
+    S.streamErrors += 1;
+    setConnected(false);
+  };
   const handle = (fn) => (ev) => {
     S.events += 1;
     fn(JSON.parse(ev.data));
@@ -308,10 +342,18 @@ function connect() {
   S.source = es;
 }
 
-async function start() {
+async function loadSite() {
+  // the page carries the site inline (drawn before anything else arrives); api/site when it does not
+  const inline = document.getElementById("site-data");
+  if (inline && inline.textContent.trim().startsWith("{")) return JSON.parse(inline.textContent);
   const r = await fetch("api/site");
   if (!r.ok) throw new Error(`api/site: HTTP ${r.status}`);
-  drawSite(await r.json());
+  return r.json();
+}
+
+async function start() {
+  drawSite(await loadSite());
+  render();
   connect();
   // redraw at most ~10 times a second, whatever the event rate
   const loop = () => {
