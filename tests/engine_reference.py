@@ -1,8 +1,8 @@
 """Poses of every filter spec on fixed inputs, for tests/test_spec_reference.py.
 
-``python tests/engine_reference.py tests/data/engine_reference.npz`` writes the fixture. The stored file was
-written by the code before the package moved into layers (core, engine, wire, runtime, tools); the test
-checks that every spec still gives bit-identical poses and covariances for the same seed.
+``python tests/engine_reference.py tests/data/engine_reference.npz`` writes the fixture: the filters'
+reference output. A refactoring must keep every spec's poses and covariances bit-identical for the same
+seed; a change that alters the numbers on purpose regenerates the file, and its commit says why.
 
 - flat: every spec the engine accepts, through the localizer's handler (``blepos eval``'s path) on the
   first 60 epochs of the bundled Kolakowski robot track with the bundled model (classifier specs get the
@@ -35,7 +35,7 @@ def accepted_specs() -> list[str]:
     """Every base and option combination the spec parser accepts."""
     out = []
     for base, *opts in itertools.product(BASES, ["", "per-anchor"], ["", "wall-loss", "radio-map"], ["", "walls"],
-                                         ["", "relative"], ["", "tuned"]):
+                                         ["", "relative", "selfcal"], ["", "tuned"]):
         try:
             out.append(parse_spec("+".join([base, *(o for o in opts if o)])).name)
         except ValueError:

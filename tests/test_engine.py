@@ -258,3 +258,33 @@ def test_classifier_mixture_weighs_each_reading_by_the_clouds_average_p_los(rng)
                                            * stats.expon.pdf(L, scale=ln.nlos_db[k]), 0, 200, limit=200)
                 want[i] += math.log(wk[j] * f_los + (1 - wk[j]) * f_nlos)
         np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
+def test_a_particle_that_crosses_a_bound_is_reflected_and_stopped_across_it():
+    from blepos.engine.motion import reflect_into
+
+    x = np.array([-0.5, 0.2, 10.3, 5.0, -25.0])
+    v = np.array([-1.0, 0.5, 2.0, -0.3, -9.0])
+    reflect_into(x, v, 0.0, 10.0, np.random.default_rng(0))
+    np.testing.assert_allclose(x[:4], [0.5, 0.2, 9.7, 5.0])
+    np.testing.assert_allclose(v[:4], [0.0, 0.5, 0.0, -0.3])
+    assert 0.0 <= x[4] <= 10.0 and v[4] == 0.0  # mirrored, still outside: drawn anew inside
+
+
+def test_after_a_gap_the_cloud_spreads_over_the_site_instead_of_piling_on_its_edges():
+    """A tuned cloud at rest in one corner, predicted over 10 s without data (white-noise acceleration,
+    q = 0.5 m^2/s^3: 9 m of position spread on a 12 m x 9 m site): almost no particle within 5 cm of a
+    bound (a uniform cloud would put 1.9 % there; clipping put most of them on the bounds)."""
+    pl = PathLoss(np.full(2, -60.0), np.full(2, 2.0), np.full(2, 4.0), 1.78)
+    params = EngineParams(("a", "b"), pl, pl)
+    g = Geometry(("a", "b"), np.array([[0.0, 0.0, 2.5], [12.0, 9.0, 2.5]]), (0.0, 12.0, 0.0, 9.0),
+                 np.zeros((0, 4)), 1.0)
+    eng = Engine("PFL+tuned", params, g)
+    X = np.zeros((1, 4000, 4))
+    X[..., 0], X[..., 2] = 1.0, 1.0
+    Y = eng.predict_fn(X, 10.0, np.random.default_rng(2))
+    x, y = Y[0, :, 0], Y[0, :, 2]
+    assert ((x >= 0) & (x <= 12) & (y >= 0) & (y <= 9)).all()
+    near = (np.minimum(x, 12 - x) < 0.05) | (np.minimum(y, 9 - y) < 0.05)
+    assert near.mean() < 0.05, near.mean()
+    assert x.std() > 2.0 and y.std() > 2.0

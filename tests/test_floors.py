@@ -87,7 +87,7 @@ def test_floor_loss_weighs_anchors_on_other_floors():
     site = _house(floor_attenuation_db=10.0)
     params = EngineParams.from_site(site)
     eng = Engine("PFL+per-anchor+tuned", params, Geometry.of_site(site))
-    flat = Engine("PFL+per-anchor+tuned", params, Geometry.of_site(_house()))
+    flat = Engine("PFL+per-anchor+tuned", params, Geometry.of_site(_house(floor_attenuation_db=0.0)))
     X = np.array([[[5.0, 0, 5.0, 0, 1.0], [5.0, 0, 5.0, 0, 4.0]]])
     idx, mask = np.array([[2]]), np.array([[True]])
     rssi = np.array([[-60.0]])
@@ -184,3 +184,14 @@ def test_live_services_name_the_floor_of_each_device(router, tmp_path):  # noqa:
         assert [p.floor for p in last] == [want] * len(last), (dev, [(p.floor, p.x_m, p.y_m) for p in last])
         assert all(p.room == site.room_at(p.x_m, p.y_m, want) for p in last)
         assert all(p.z_m == pytest.approx(site.target_heights()[int(site.floor_index(z))]) for p in last)
+
+
+def test_a_site_file_without_a_floor_loss_takes_the_itu_value():
+    """ITU-R P.1238, Table 3 (floor penetration loss factor at 2.4 GHz, one floor): house 5 dB, apartment
+    10 dB, office 14 dB; a site file that gives none takes the middle one, not 0 dB."""
+    from blepos.wire.site import FLOOR_LOSS_PRIOR_DB
+
+    assert FLOOR_LOSS_PRIOR_DB == 10.0
+    site = _house()
+    assert site.floor_attenuation_db == 10.0
+    assert Geometry.of_site(site).floor_db == 10.0

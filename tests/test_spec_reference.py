@@ -1,7 +1,7 @@
-"""Every filter spec gives the same poses as the code before the package moved into layers.
+"""Every filter spec gives the same poses as its reference output.
 
-tests/data/engine_reference.npz was written by tests/engine_reference.py on that code (same inputs, same
-seeds); a refactoring of the engine, the tracker or the path-loss model that changes one number fails here.
+tests/data/engine_reference.npz was written by tests/engine_reference.py (same inputs, same seeds); a
+refactoring of the engine, the tracker or the path-loss model that changes one number fails here.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def house():
 
 def test_the_reference_covers_every_accepted_spec():
     specs = ref.accepted_specs()
-    assert len(specs) == 64
+    assert len(specs) == 76
     assert {k for k in REFERENCE.files} == {f"flat|{s}" for s in specs} | {f"house|{s}" for s in ref.house_specs()}
 
 

@@ -5,7 +5,7 @@ keeps a particle on the site.
   process noise once per step (:func:`blepos.core.pf.predict`), and a soft
   floor constraint in the likelihood (the untuned specs);
 - :class:`WhiteNoiseAcceleration`: noise that grows with the real time step
-  (density q, learned), positions clipped to the bounds (``+tuned``);
+  (density q, learned), particles that cross a bound reflected back (``+tuned``);
 - ``walls`` on either (``+walls``): a predicted move through a wall is undone
   (:class:`blepos.core.walls.WallConstraint`) and the first cloud is drawn
   inside the site's outline;
@@ -86,8 +86,10 @@ class ConstantVelocity(Motion):
 @dataclass(frozen=True)
 class WhiteNoiseAcceleration(Motion):
     """Constant velocity with white-noise acceleration of density q (Bar-Shalom et al. 2001, Sec. 6.2.2):
-    Q(dt) per axis = q [[dt^3/3, dt^2/2], [dt^2/2, dt]], dt per target; positions are then clipped to the
-    bounds (the velocity across a bound set to 0), so no particle and no pose leaves the site."""
+    Q(dt) per axis = q [[dt^3/3, dt^2/2], [dt^2/2, dt]], dt per target; a particle that crosses a bound is
+    reflected back (its velocity across it stopped), and one that would land beyond the far side is redrawn
+    uniformly across the site (:func:`reflect_into`): no particle and no pose leaves the site, and after a
+    gap the cloud spreads over it instead of piling up on its edges."""
 
     walls: bool = False
 
@@ -113,12 +115,24 @@ class WhiteNoiseAcceleration(Motion):
             out[..., 3] += l21 * e[..., 2] + l22 * e[..., 3]
             xmin, xmax, ymin, ymax = bounds_xy
             for c, v, lo, hi in ((0, 1, xmin, xmax), (2, 3, ymin, ymax)):
-                outside = (out[..., c] < lo) | (out[..., c] > hi)
-                if outside.any():
-                    np.clip(out[..., c], lo, hi, out=out[..., c])
-                    out[..., v][outside] = 0.0
+                reflect_into(out[..., c], out[..., v], lo, hi, rng)
             return out
         return predict
+
+
+def reflect_into(x: np.ndarray, v: np.ndarray, lo: float, hi: float, rng: np.random.Generator) -> None:
+    """In place: positions x outside [lo, hi] mirrored at the bound they crossed, their velocities v across
+    it set to 0 (a reversed one would send a cloud that meets a wall back across the room); those still
+    outside (an overshoot wider than the site) drawn uniformly in [lo, hi]."""
+    below, above = x < lo, x > hi
+    if not (below.any() or above.any()):
+        return
+    x[below] = 2.0 * lo - x[below]
+    x[above] = 2.0 * hi - x[above]
+    v[below | above] = 0.0
+    far = (x < lo) | (x > hi)
+    if far.any():
+        x[far] = rng.uniform(lo, hi, int(far.sum()))
 
 
 class FloorChanges:

@@ -22,7 +22,7 @@ from blepos.wire.keys import KeyChunk
 from blepos.core.pathloss import PathLoss
 from blepos.wire.schemas import WirePathLoss
 
-__all__ = ["Anchor", "Bounds", "Floor", "Room", "Site", "SiteError", "Wall", "floor_index",
+__all__ = ["FLOOR_LOSS_PRIOR_DB", "Anchor", "Bounds", "Floor", "Room", "Site", "SiteError", "Wall", "floor_index",
            "load_site", "parse_site", "save_site", "yaml_error_text"]
 
 
@@ -121,6 +121,12 @@ class Floor(_Frozen):
         return self
 
 
+FLOOR_LOSS_PRIOR_DB = 10.0
+"""The floor loss of a site file that gives none: Recommendation ITU-R P.1238, Table 3 (floor penetration
+loss factor L_f, one floor, 2.4 GHz) gives 5 dB for a house, 10 dB for an apartment block and 14 dB for an
+office; the middle value, until a calibration fits the building's own."""
+
+
 class Site(_Frozen):
     """One site file. ``mode`` says who hears whom (docs/architecture.md, "Words"):
 
@@ -138,7 +144,9 @@ class Site(_Frozen):
     floors: tuple[Floor, ...] = Field(
         default=(), description="storeys, lowest first; with two or more the filter also estimates the floor")
     floor_attenuation_db: float = Field(
-        default=0.0, ge=0.0, le=100.0, description="loss per floor between a target and an anchor, dB (0: none)")
+        default=FLOOR_LOSS_PRIOR_DB, ge=0.0, le=100.0,
+        description="loss per floor between a target and an anchor, dB (sites with floors; default: "
+        "ITU-R P.1238's floor penetration loss at 2.4 GHz, see FLOOR_LOSS_PRIOR_DB)")
     receiver_height_m: float = Field(
         default=1.0,
         ge=0.0,
@@ -344,7 +352,7 @@ def save_site(site: Site, path: str | Path) -> None:
     for key in ("rooms", "floors"):  # a one-floor site without rooms is written as before either existed
         if not data.get(key):
             data.pop(key, None)
-    if not data.get("floors") and data.get("floor_attenuation_db") == 0.0:
+    if not data.get("floors"):  # the floor loss means nothing on one floor
         data.pop("floor_attenuation_db", None)
     if fmt == "yaml":
         text = yaml.safe_dump(data, sort_keys=False, allow_unicode=True)

@@ -46,7 +46,8 @@ from typing import Any
 import yaml
 
 from blepos.wire.keys import chunk_problem
-from blepos.wire.site import Anchor, Bounds, Floor, Room, Site, SiteError, Wall, save_site, yaml_error_text
+from blepos.wire.site import (FLOOR_LOSS_PRIOR_DB, Anchor, Bounds, Floor, Room, Site, SiteError, Wall, save_site,
+                              yaml_error_text)
 from blepos.runtime.helpfmt import DefaultsHelpFormatter
 
 __all__ = ["DEFAULT_WALL_ATTENUATION_DB", "EspresenseConfigError", "load_config", "main", "site_from_config", "snake_id"]
@@ -193,7 +194,7 @@ def site_from_config(
     site_id: str = "espresense",
     wall_attenuation_db: float = DEFAULT_WALL_ATTENUATION_DB,
     receiver_height_m: float = 1.0,
-    floor_attenuation_db: float = 0.0,
+    floor_attenuation_db: float = FLOOR_LOSS_PRIOR_DB,
     source: str = "config.yaml",
 ) -> Site:
     """The gateway-mode site of a companion config: every floor (a site with floors, anchors at their z in
@@ -296,9 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="site file to write (.json, .yaml or .yml)")
     p.add_argument("--floor", help="import this floor only, as a one-floor site (default: every floor; a "
                                    "config with one floor gives a one-floor site)")
-    p.add_argument("--floor-attenuation-db", type=float, default=0.0,
+    p.add_argument("--floor-attenuation-db", type=float, default=FLOOR_LOSS_PRIOR_DB,
                    help="loss per floor between a device and a node, dB, for a site of several floors "
-                        "(default %(default)s: none; ranges are 3-D distances)")
+                        "(default %(default)s: ITU-R P.1238's floor penetration loss at 2.4 GHz, a house's 5 dB to an office's 14 dB)")
     p.add_argument("--site-id", default="espresense", help="site id for the keys (default %(default)s)")
     p.add_argument("--wall-attenuation-db", type=float, default=DEFAULT_WALL_ATTENUATION_DB,
                    help="assumed loss per wall, dB (default %(default)s; the config gives none)")
