@@ -195,3 +195,31 @@ def test_a_site_file_without_a_floor_loss_takes_the_itu_value():
     site = _house()
     assert site.floor_attenuation_db == 10.0
     assert Geometry.of_site(site).floor_db == 10.0
+
+
+def test_learning_on_two_floors_uses_each_epochs_floor_and_fits_the_floor_loss():
+    """Calibration epochs on both floors of a house whose readings lose 12 dB per floor crossed, on a
+    log-distance line (a = -60 dBm at d0, gamma 2.5, 2 dB noise): learn_params recovers the floor loss
+    and the exponent from each epoch's own floor height (the same data read as one floor would not)."""
+    from blepos.engine.fit import CalibTrack
+    from blepos.engine.learn import learn_params
+
+    site = _house(floor_attenuation_db=0.0)
+    g = Geometry.of_site(site)
+    rng = np.random.default_rng(0)
+    M = 600
+    xy = rng.uniform([0.5, 0.5], [9.5, 7.5], (M, 2))
+    floor = rng.integers(0, 2, M)
+    z = np.asarray(g.floor_z)[floor]
+    A = g.anchors_xyz
+    d = np.sqrt(((xy[:, None] - A[None, :, :2]) ** 2).sum(-1) + (z[:, None] - A[None, :, 2]) ** 2)
+    crossed = np.abs(floor[:, None] - g.floor_of(A[:, 2])[None])
+    rssi = -60.0 - 25.0 * np.log10(d / 1.78) - 12.0 * crossed + 2.0 * rng.standard_normal(d.shape)
+    track = CalibTrack(np.arange(M, dtype=float), xy, rssi, np.zeros(M, int), floor)
+    p = learn_params(track, site, radio_map=False)
+    assert p.floor_db == pytest.approx(12.0, abs=1.0)
+    np.testing.assert_allclose(p.anchor_pl.gamma, 2.5, atol=0.15)
+    flat = learn_params(CalibTrack(track.t_s, xy, rssi, track.session), site, radio_map=False)
+    assert flat.floor_db is None and np.max(np.abs(flat.anchor_pl.gamma - 2.5)) > 0.3
+    eng = Engine("PFL+per-anchor+tuned", p, g)
+    assert eng.geometry.floor_db == pytest.approx(p.floor_db)  # the engine takes the learned loss

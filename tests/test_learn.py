@@ -15,6 +15,7 @@ from blepos.tools import eval as pipeline
 from blepos.tools import train as training
 from blepos.engine.fit import CalibTrack, cv_folds, motion_noise_q, session_folds, spatial_cells
 from blepos.engine.learn import complexity, learn_params, one_se_choice
+from blepos.engine.spec import DEFAULT_SPEC
 from blepos.runtime.offline import calib_track
 from blepos.engine.model import Model
 from blepos.wire.recording import RecordingWriter, read_recording
@@ -95,7 +96,10 @@ def test_train_without_walls_skips_the_classifier_in_one_line_and_eval_uses_its_
     assert "Traceback" not in text and "chosen: PFL+per-anchor" in text
     model = Model.load(out)
     assert model.los is None and model.spec in ("PFL+per-anchor+tuned", "PFL+per-anchor+relative+tuned")
-    assert {r["spec"] for r in model.cv["table"]} == {"PFL+per-anchor+tuned", "PFL+per-anchor+relative+tuned"}
+    # the specs asked for, calibrated, and the uncalibrated default, scored on the same folds
+    assert {r["spec"] for r in model.cv["table"] if r["calibrated"]} == {"PFL+per-anchor+tuned",
+                                                                       "PFL+per-anchor+relative+tuned"}
+    assert [r["spec"] for r in model.cv["table"] if not r["calibrated"]] == [DEFAULT_SPEC]
     js = room["dir"] / "eval.json"
     assert pipeline.main([str(room["test"]), "--site", str(room["site"]), "--model", str(out), "--seeds", "2",
                           "--json", str(js)]) == 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import numpy as np
@@ -33,6 +35,8 @@ class Engine:
                  n_particles: int | None = None, p_los: float | None = None,
                  likelihood_dtype: str = "float64", bounds_sigma_m: float | None = BOUNDS_SIGMA_M):
         self.spec = spec = parse_spec(spec)
+        if params.floor_db is not None and geometry.n_floors > 1:  # a calibration's floor loss over the site's
+            geometry = dataclasses.replace(geometry, floor_db=float(params.floor_db))
         self.geometry = g = geometry
         if len(params.anchor_ids) == 0 or params.anchor_pl.a_dbm.shape[0] != len(params.anchor_ids):
             raise ValueError("engine parameters without anchors")

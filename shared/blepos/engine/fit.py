@@ -30,7 +30,7 @@ from blepos.core.geometry import anchor_distances
 from blepos.core.pathloss import D0_M, PathLoss, fit_site_pathloss, log_distance
 
 __all__ = ["CalibTrack", "Fold", "LosNlosModel", "RadioMap", "WallLoss", "coverage_gap_m", "cv_folds", "fit_anchor_pathloss",
-           "fit_los_nlos", "fit_radio_map", "fit_wall_loss", "log_emg", "motion_noise_q", "session_folds",
+           "fit_floor_loss", "fit_los_nlos", "fit_radio_map", "fit_wall_loss", "log_emg", "motion_noise_q", "session_folds",
            "spatial_blocks", "spatial_cells"]
 
 MIN_READINGS = 10  # per anchor, for its own fit (fewer: the global fit is used for it)
@@ -42,22 +42,56 @@ CV_BLOCK_M = 1.0
 
 @dataclass(frozen=True)
 class CalibTrack:
-    """Epochs with truth: t_s (M,), xy_m (M, 2), rssi_dbm (M, K) (NaN = not heard), session (M,) int."""
+    """Epochs with truth: t_s (M,), xy_m (M, 2), rssi_dbm (M, K) (NaN = not heard), session (M,) int;
+    floor (M,) int, the floor index of each epoch's truth on a site with floors (None: every epoch on the
+    first floor, or a site without floors)."""
 
     t_s: np.ndarray
     xy_m: np.ndarray
     rssi_dbm: np.ndarray
     session: np.ndarray
+    floor: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t_s.shape[0])
 
     def rows(self, idx) -> "CalibTrack":
-        return CalibTrack(self.t_s[idx], self.xy_m[idx], self.rssi_dbm[idx], self.session[idx])
+        return CalibTrack(self.t_s[idx], self.xy_m[idx], self.rssi_dbm[idx], self.session[idx],
+                          None if self.floor is None else self.floor[idx])
 
-    def distances(self, anchors_xyz: np.ndarray, height_m: float) -> np.ndarray:
-        """3-D anchor-tag distances (M, K), m, of the epochs' true positions at the tag height."""
-        return anchor_distances(self.xy_m[:, :1], self.xy_m[:, 1:], height_m, anchors_xyz)
+    def with_rssi(self, rssi_dbm: np.ndarray) -> "CalibTrack":
+        return CalibTrack(self.t_s, self.xy_m, rssi_dbm, self.session, self.floor)
+
+    def tag_heights(self, floor_z, height_m: float):
+        """The tag's height at each epoch, (M,) on a site with floors (``floor_z``: the tag height on each
+        floor), else the one ``height_m``."""
+        if self.floor is None or len(floor_z) < 2:
+            return height_m
+        return np.asarray(floor_z, float)[self.floor]
+
+    def floors_crossed(self, floor_z, anchor_floor: np.ndarray) -> np.ndarray:
+        """Floors between each epoch's tag and each anchor, int (M, K) (zeros without floors)."""
+        K = len(anchor_floor)
+        if self.floor is None or len(floor_z) < 2:
+            return np.zeros((len(self), K), int)
+        return np.abs(self.floor[:, None] - np.asarray(anchor_floor)[None, :])
+
+    def distances(self, anchors_xyz: np.ndarray, height_m) -> np.ndarray:
+        """3-D anchor-tag distances (M, K), m, of the epochs' true positions at the tag height (a float, or
+        one per epoch (M,): :meth:`tag_heights`)."""
+        h = height_m if np.ndim(height_m) == 0 else np.asarray(height_m, float)[:, None]
+        return anchor_distances(self.xy_m[:, :1], self.xy_m[:, 1:], h, anchors_xyz)
+
+
+def fit_floor_loss(rssi_dbm: np.ndarray, mean_dbm: np.ndarray, crossed: np.ndarray) -> tuple[float, int] | None:
+    """The loss per floor, dB, of the readings that cross floors: the median of (mean - rssi) / floors over
+    them, against ``mean_dbm`` (M, K) fitted on the same-floor readings; clipped to [0, 40]. Returns (loss,
+    readings), or None with fewer than MIN_READINGS such readings."""
+    use = np.isfinite(rssi_dbm) & (crossed > 0)
+    n = int(use.sum())
+    if n < MIN_READINGS:
+        return None
+    return float(np.clip(np.median((mean_dbm[use] - rssi_dbm[use]) / crossed[use]), 0.0, 40.0)), n
 
 
 def fit_anchor_pathloss(track: CalibTrack, anchors_xyz: np.ndarray, height_m: float,

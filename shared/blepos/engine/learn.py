@@ -32,8 +32,8 @@ import time
 import numpy as np
 
 from blepos.engine import TWO_SIGMA_COVERAGE, WALKING_Q_M2PS3, Engine, EngineParams, Geometry, parse_spec
-from blepos.engine.fit import (CalibTrack, cv_folds, fit_anchor_pathloss, fit_los_nlos, fit_radio_map,
-                               fit_wall_loss, motion_noise_q)
+from blepos.engine.fit import (CalibTrack, cv_folds, fit_anchor_pathloss, fit_floor_loss, fit_los_nlos,
+                               fit_radio_map, fit_wall_loss, motion_noise_q)
 from blepos.engine.spec import DEFAULT_SPEC
 from blepos.core.metrics import mahalanobis2
 from blepos.engine.tracker import Tracker, run_track
@@ -78,10 +78,31 @@ def params_from_readings(anchor_id: np.ndarray, rssi_dbm: np.ndarray, distance_m
 
 def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature: float | None = None,
                  log=None) -> EngineParams:
-    """Every parameter the engine's options need, learned from ``track`` (see the module docstring)."""
+    """Every parameter the engine's options need, learned from ``track`` (see the module docstring).
+
+    On a site with floors each epoch's distances use its own floor's tag height; with readings across
+    floors the path loss is fitted on the same-floor readings, the loss per floor on the others
+    (:func:`blepos.engine.fit.fit_floor_loss`), and every later fit sees the readings with that loss
+    added back, as the engine's mean subtracts it."""
     g = Geometry.of_site(site)
-    A, h = g.anchors_xyz, g.height_m
-    glob, per, notes = fit_anchor_pathloss(track, A, h)
+    A = g.anchors_xyz
+    h = track.tag_heights(g.floor_z, g.height_m)
+    cross = track.floors_crossed(g.floor_z, g.floor_of(A[:, 2]))
+    floor_db = None
+    notes = []
+    if cross.any():
+        same = track.with_rssi(np.where(cross == 0, track.rssi_dbm, np.nan))
+        _, per0, _ = fit_anchor_pathloss(same, A, h)
+        fl = fit_floor_loss(track.rssi_dbm, per0.mean_dbm(track.distances(A, h)), cross)
+        if fl is None:
+            floor_db = float(g.floor_db)
+            notes.append(f"too few readings across floors: the site's floor loss, {floor_db:g} dB")
+        else:
+            floor_db, n_cross = fl
+            notes.append(f"floor loss {floor_db:.1f} dB per floor from {n_cross} readings across floors")
+        track = track.with_rssi(track.rssi_dbm + floor_db * cross)
+    glob, per, more = fit_anchor_pathloss(track, A, h)
+    notes += more
     d = track.distances(A, h)
     walls = g.walls
     crossed = crossed_walls(site, track)
@@ -94,11 +115,10 @@ def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature
         except ValueError as exc:
             notes.append(f"no LOS/NLOS densities: {exc}")
     rm = None
-    if radio_map:
+    if radio_map and g.n_floors < 2:  # a radio map is of one floor (the engine refuses it on a site with floors)
         mu = wl.mean_dbm(d, crossed)
         rm = fit_radio_map(track, track.rssi_dbm - mu, g.bounds_xy)
     q = motion_noise_q(track)
-    heard = np.isfinite(track.rssi_dbm)
     err = glob.range_m(track.rssi_dbm)[heard] - d[heard]
     sigma_n = float(1.482602218505602 * np.median(np.abs(err - np.median(err))))
     info = {"n_epochs": len(track), "n_sessions": int(len(np.unique(track.session))),
@@ -109,7 +129,7 @@ def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature
             log(f"  note: {n}")
     return EngineParams(g.anchor_ids, glob, per, wl, rm, WALKING_Q_M2PS3 if q is None else float(q),
                         4.0 if temperature is None else temperature, sigma_n_m=max(sigma_n, 0.5), fitted=True,
-                        info=info, los_nlos=los_nlos)
+                        info=info, los_nlos=los_nlos, floor_db=floor_db)
 
 
 def candidate_specs(site, params: EngineParams) -> list[str]:
@@ -131,7 +151,7 @@ def _labels(track: CalibTrack, site) -> tuple[np.ndarray, np.ndarray, np.ndarray
     """Classifier inputs of a track's heard readings: X (n, 2) [rssi, true distance], y (+1 LOS), from the
     walls' geometry."""
     g = Geometry.of_site(site)
-    d = track.distances(g.anchors_xyz, g.height_m)
+    d = track.distances(g.anchors_xyz, track.tag_heights(g.floor_z, g.height_m))
     crossed = crossed_walls(site, track)
     heard = np.isfinite(track.rssi_dbm)
     return np.column_stack([track.rssi_dbm[heard], d[heard]]), np.where(crossed[heard] == 0, 1.0, -1.0), heard
@@ -181,12 +201,29 @@ def score_track(est: np.ndarray, cov: np.ndarray, truth_xy: np.ndarray, moving_m
 
 
 def crossed_walls(site, track: CalibTrack) -> np.ndarray:
-    """Walls crossed by each anchor-tag link of the track's epochs: int (M, K) (zeros without walls)."""
+    """Walls crossed by each anchor-tag link of the track's epochs: int (M, K) (zeros without walls). On a
+    site with floors a link crosses the walls of its tag's floor (and the walls that name no floor); a link
+    to another floor also crosses the floors between (:meth:`CalibTrack.floors_crossed`), not counted here."""
+    from blepos.core.geometry import walls_crossed
+
     A = site.anchor_positions()
     xy = track.xy_m
+    out = np.zeros((len(xy), len(A)), int)
     if not site.walls:
-        return np.zeros((len(xy), len(A)), int)
-    return np.stack([site.walls_crossed(xy, np.broadcast_to(A[k, :2], xy.shape)) for k in range(len(A))], -1)
+        return out
+    W = site.walls_array()
+    on = np.array([w.floor for w in site.walls], object)
+    if track.floor is None or len(site.floors) < 2:
+        parts = [(np.ones(len(xy), bool), W)]
+    else:
+        parts = [(track.floor == i, W[np.array([w in (None, f.id) for w in on], bool)])
+                 for i, f in enumerate(site.floors)]
+    for rows, walls in parts:
+        if rows.any() and len(walls):
+            p = xy[rows]
+            out[rows] = np.stack([walls_crossed(p, np.broadcast_to(A[k, :2], p.shape), walls)
+                                  for k in range(len(A))], -1)
+    return out
 
 
 def complexity(spec: str) -> int:

@@ -34,7 +34,8 @@ class EngineParams:
     temperature: the log-likelihood's divisor; sigma_n_m: the Gaussian range
     spread; cov_scale: factor on the reported covariance; outlier_share:
     weight of the uniform outlier density in the dB models; fitted: learned
-    from a calibration (else the site file's path loss and the defaults).
+    from a calibration (else the site file's path loss and the defaults);
+    floor_db: the loss per floor learned (None: the site file's).
     """
 
     anchor_ids: tuple[str, ...]
@@ -51,6 +52,7 @@ class EngineParams:
     fitted: bool = False
     info: dict = field(default_factory=dict)
     los_nlos: LosNlosModel | None = None
+    floor_db: float | None = None
 
     @classmethod
     def from_site(cls, site) -> "EngineParams":
@@ -100,7 +102,7 @@ class EngineParams:
                 "motion_q_m2ps3": self.motion_q, "temperature": self.temperature, "n_particles": self.n_particles,
                 "sigma_n_m": self.sigma_n_m, "cov_scale": self.cov_scale, "outlier_share": self.outlier_share,
                 "fitted": self.fitted, "info": self.info,
-                "los_nlos": None if self.los_nlos is None else self.los_nlos.to_dict()}
+                "los_nlos": None if self.los_nlos is None else self.los_nlos.to_dict(), "floor_db": self.floor_db}
         arrays = {}
         if self.radio_map is not None:
             r = self.radio_map
@@ -125,4 +127,5 @@ class EngineParams:
                    float(meta["sigma_n_m"]), float(meta.get("cov_scale", 1.0)),
                    float(meta.get("outlier_share", DEFAULT_OUTLIER_SHARE)), bool(meta.get("fitted", True)),
                    dict(meta.get("info", {})),
-                   None if meta.get("los_nlos") is None else LosNlosModel.from_dict(meta["los_nlos"]))
+                   None if meta.get("los_nlos") is None else LosNlosModel.from_dict(meta["los_nlos"]),
+                   None if meta.get("floor_db") is None else float(meta["floor_db"]))

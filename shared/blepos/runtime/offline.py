@@ -104,18 +104,28 @@ def calib_track(rec, site) -> CalibTrack | None:
     """Epochs with truth from a recording: its scans through the ingest handler (the live windows), each
     paired with the truth at the mean time of its window's readings (:func:`window_mean_times`; the RSSI
     is the window's median, so its last reading's time would lag), else its calib lines that carry
-    positions (one epoch per target and time); None when neither gives a position."""
+    positions (one epoch per target and time); None when neither gives a position.
+
+    On a site with floors an epoch's floor is its truth's z (:meth:`Site.floor_index`); when the truth
+    gives z, epochs without one are left out; when it never does, every epoch counts as the first floor's.
+    """
     index = site.anchor_index()
     if not rec.truth or not rec.scans:
         return _calib_lines_track(rec, index)
     obs, _ = ingest_offline(rec, site, Keys(site.site_id))
-    rows_t, rows_xy, rows_r = [], [], []
+    floors = len(site.floors) >= 2 and any(np.isfinite(tr.z_m).any() for tr in rec.truth.values())
+    rows_t, rows_xy, rows_r, rows_f = [], [], [], []
     for o, t_mean in zip(obs, window_mean_times(rec, obs, index)):
         if o.target_id not in rec.truth:
             continue
         xy = rec.truth_at(o.target_id, t_mean)
         if not np.all(np.isfinite(xy)):
             continue
+        if floors:
+            z = float(rec.truth[o.target_id].z_at(t_mean))
+            if not np.isfinite(z):
+                continue
+            rows_f.append(int(site.floor_index(z)))
         r = np.full(len(index), np.nan)
         for a, v in zip(o.anchor_ids, o.rssi_dbm):
             if a in index:
@@ -125,7 +135,7 @@ def calib_track(rec, site) -> CalibTrack | None:
         rows_r.append(r)
     if not rows_t:
         return _calib_lines_track(rec, index)
-    return _track(rows_t, rows_xy, rows_r)
+    return _track(rows_t, rows_xy, rows_r, rows_f if floors else None)
 
 
 def _calib_lines_track(rec, index: dict) -> CalibTrack | None:
@@ -152,12 +162,13 @@ def _calib_lines_track(rec, index: dict) -> CalibTrack | None:
     return _track(rows_t, rows_xy, rows_r)
 
 
-def _track(rows_t, rows_xy, rows_r) -> CalibTrack:
+def _track(rows_t, rows_xy, rows_r, rows_floor=None) -> CalibTrack:
     t = np.asarray(rows_t, float)
     order = np.argsort(t, kind="stable")
     t, xy, R = t[order], np.asarray(rows_xy)[order], np.asarray(rows_r)[order]
     session = np.concatenate([[0], np.cumsum(np.diff(t) > SESSION_GAP_S)])
-    return CalibTrack(t, xy, R, session.astype(int))
+    floor = None if rows_floor is None else np.asarray(rows_floor, int)[order]
+    return CalibTrack(t, xy, R, session.astype(int), floor)
 
 
 def readings_from_recording(path, site: Site) -> LabelledReadings:
