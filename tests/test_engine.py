@@ -288,3 +288,25 @@ def test_after_a_gap_the_cloud_spreads_over_the_site_instead_of_piling_on_its_ed
     near = (np.minimum(x, 12 - x) < 0.05) | (np.minimum(y, 9 - y) < 0.05)
     assert near.mean() < 0.05, near.mean()
     assert x.std() > 2.0 and y.std() > 2.0
+
+
+def test_the_default_spec_keeps_out_of_walls_only_where_the_rooms_connect():
+    """Two rooms side by side: with a door in the wall between them the default is the walls spec; drawn
+    as closed polygons without a door (as ESPresense room outlines are) the cloud would be trapped in a
+    room, so the default is the spec without walls; a site with two floors never takes the walls."""
+    from blepos.core.walls import walls_connect
+    from blepos.engine import DEFAULT_SPEC, DEFAULT_WALLS_SPEC, default_spec
+
+    outer = [[0, 0, 10, 0], [10, 0, 10, 5], [10, 5, 0, 5], [0, 5, 0, 0]]
+    door = np.array(outer + [[5, 0, 5, 2], [5, 3, 5, 5]], float)  # a 1 m door at y 2-3
+    closed = np.array(outer + [[5, 0, 5, 5]], float)
+    bounds = (-0.5, 10.5, -0.5, 5.5)
+    assert walls_connect(door, bounds) and not walls_connect(closed, bounds)
+
+    def geometry(walls, floors=()):
+        return Geometry(("a",), np.array([[1.0, 1.0, 2.5]]), bounds, walls, 1.0, *floors)
+
+    assert default_spec(geometry(door)) == DEFAULT_WALLS_SPEC
+    assert default_spec(geometry(closed)) == DEFAULT_SPEC
+    assert default_spec(geometry(np.zeros((0, 4)))) == DEFAULT_SPEC
+    assert default_spec(geometry(door, ((1.0, 4.0), (3.0,), 10.0))) == DEFAULT_SPEC

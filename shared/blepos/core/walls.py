@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike
 
 from blepos.core.geometry import walls_crossed
 
-__all__ = ["WallConstraint", "WallCountMap", "WallIndex", "apply_walls", "crossing_any", "inside_outline"]
+__all__ = ["WallConstraint", "WallCountMap", "WallIndex", "apply_walls", "crossing_any", "inside_outline", "walls_connect"]
 
 
 def _walls(walls: ArrayLike) -> np.ndarray:
@@ -203,6 +203,47 @@ class WallConstraint:
         return apply_walls(X_prev, X_new, self.walls, self.mode, self.log_penalty, self._index)
 
 
+def walls_connect(walls: ArrayLike, bounds_xy, step_m: float = 0.25, share: float = 0.8) -> bool:
+    """Whether one can walk between the places the walls leave open: on a raster of the bounds (cells of
+    ``step_m``), neighbouring cells join when the segment between their centres crosses no wall; the walls
+    connect when the largest region holds at least ``share`` of the cells, not counting the regions outside
+    the building (those that reach beyond the walls' bounding box, but the largest). A closed-off shaft or
+    store room leaves the rest connected; rooms drawn as closed polygons without doors do not connect."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    w = _walls(walls)
+    if not len(w):
+        return True
+    xmin, xmax, ymin, ymax = bounds_xy
+    xs = np.arange(xmin + step_m / 2, xmax, step_m)
+    ys = np.arange(ymin + step_m / 2, ymax, step_m)
+    nx, ny = len(xs), len(ys)
+    if nx == 0 or ny == 0:
+        return True
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    P = np.stack([gx, gy], -1)  # (nx, ny, 2)
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    a, b = [], []
+    for p, q, ia, ib in ((P[:-1], P[1:], idx[:-1], idx[1:]), (P[:, :-1], P[:, 1:], idx[:, :-1], idx[:, 1:])):
+        open_ = walls_crossed(p.reshape(-1, 2), q.reshape(-1, 2), w) == 0
+        a.append(ia.ravel()[open_])
+        b.append(ib.ravel()[open_])
+    a, b = np.concatenate(a), np.concatenate(b)
+    n = nx * ny
+    _, label = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
+    size = np.bincount(label)
+    largest = int(np.argmax(size))
+    lo = np.minimum(w[:, :2], w[:, 2:]).min(axis=0)
+    hi = np.maximum(w[:, :2], w[:, 2:]).max(axis=0)
+    flat = P.reshape(-1, 2)
+    beyond = np.any((flat < lo) | (flat > hi), axis=1)
+    outside = np.unique(label[beyond])
+    outside = outside[outside != largest]
+    counted = n - int(size[outside].sum())
+    return bool(size[largest] >= share * counted)
+
+
 def inside_outline(xy: ArrayLike, walls: ArrayLike, far_xy: ArrayLike | None = None) -> np.ndarray:
     """Even-odd rule: whether each point is inside the closed outline(s) the walls draw: bool (...).
 
@@ -253,9 +294,14 @@ class WallCountMap:
         counts = np.stack([walls_crossed(P, a, w) for a in A], axis=-1).astype(np.int16)
         return cls(np.array([xmin, ymin]), float(step_m), counts)
 
-    def lookup(self, x_m: ArrayLike, y_m: ArrayLike) -> np.ndarray:
-        """Wall counts at points (x_m, y_m) of the same shape (...): int (..., K)."""
+    def cells(self, x_m: ArrayLike, y_m: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """The raster cell (i, j) nearest each point, clamped to the raster: two int arrays of x_m's shape."""
         nx, ny = self.counts.shape[:2]
         i = np.clip(np.rint((np.asarray(x_m, float) - self.origin_xy[0]) / self.step_m), 0, nx - 1).astype(np.intp)
         j = np.clip(np.rint((np.asarray(y_m, float) - self.origin_xy[1]) / self.step_m), 0, ny - 1).astype(np.intp)
+        return i, j
+
+    def lookup(self, x_m: ArrayLike, y_m: ArrayLike) -> np.ndarray:
+        """Wall counts at points (x_m, y_m) of the same shape (...): int (..., K)."""
+        i, j = self.cells(x_m, y_m)
         return self.counts[i, j]

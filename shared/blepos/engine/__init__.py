@@ -20,8 +20,8 @@ from blepos.engine.engine import TWO_SIGMA_COVERAGE, Engine
 from blepos.engine.geometry import Geometry
 from blepos.engine.motion import BOUNDS_SIGMA_M, FLOOR_DWELL_S
 from blepos.engine.params import DEFAULT_OUTLIER_SHARE, DEFAULT_PARTICLES, DEFAULT_TEMPERATURE, WALKING_Q_M2PS3, EngineParams
-from blepos.engine.spec import BASES, DEFAULT_SPEC, OPTIONS, FilterSpec, parse_spec
+from blepos.engine.spec import BASES, DEFAULT_SPEC, DEFAULT_WALLS_SPEC, OPTIONS, FilterSpec, default_spec, parse_spec
 
 __all__ = ["BASES", "BOUNDS_SIGMA_M", "DEFAULT_OUTLIER_SHARE", "DEFAULT_PARTICLES", "DEFAULT_SPEC",
-           "DEFAULT_TEMPERATURE", "Engine", "EngineParams", "FLOOR_DWELL_S", "FilterSpec", "Geometry", "OPTIONS",
-           "TWO_SIGMA_COVERAGE", "WALKING_Q_M2PS3", "parse_spec"]
+           "DEFAULT_TEMPERATURE", "DEFAULT_WALLS_SPEC", "Engine", "EngineParams", "FLOOR_DWELL_S", "FilterSpec",
+           "Geometry", "OPTIONS", "TWO_SIGMA_COVERAGE", "WALKING_Q_M2PS3", "default_spec", "parse_spec"]

@@ -14,7 +14,7 @@ calibration recording alone.
    :class:`blepos.engine.tracker.Tracker` the localizer runs, at the particle
    count the model deploys, and score the RMSE. Every candidate spec is
    screened at a coarse log grid of temperatures, the close ones refined to a
-   factor 2 over 1-64; the uncalibrated default (``DEFAULT_SPEC`` on the site
+   factor 2 over 1-64; the uncalibrated default (``default_spec`` on the site
    file's parameters, nothing learned) is scored on the same folds. The
    choice is the one-standard-error rule (:func:`one_se_choice`): the simplest
    candidate, the uncalibrated default first, whose mean held-out RMSE is
@@ -34,7 +34,7 @@ import numpy as np
 from blepos.engine import TWO_SIGMA_COVERAGE, WALKING_Q_M2PS3, Engine, EngineParams, Geometry, parse_spec
 from blepos.engine.fit import (CalibTrack, cv_folds, fit_anchor_pathloss, fit_floor_loss, fit_los_nlos,
                                fit_radio_map, fit_wall_loss, motion_noise_q)
-from blepos.engine.spec import DEFAULT_SPEC
+from blepos.engine.spec import default_spec
 from blepos.core.metrics import mahalanobis2
 from blepos.engine.tracker import Tracker, run_track
 
@@ -139,7 +139,7 @@ def candidate_specs(site, params: EngineParams) -> list[str]:
     if params.radio_map is not None:
         bases += ["PFL+radio-map"] + (["PFL+radio-map+walls"] if walls else [])
     out = [f"{b}{r}+tuned" for b in bases for r in ("", "+relative")]
-    default = parse_spec(DEFAULT_SPEC).name  # the default spec on the learned parameters
+    default = parse_spec(default_spec(Geometry.of_site(site))).name  # the default spec on the learned parameters
     if default not in [parse_spec(s).name for s in out]:
         out.append(default)
     if params.los_nlos is not None:  # LOS/NLOS densities, without and with the classifier
@@ -392,7 +392,7 @@ def cross_validate(track: CalibTrack, site, specs: list[str], *, temperatures=No
     default_key = None
     if uncalibrated or not finalists:
         dp = EngineParams.from_site(site)
-        default_key = (parse_spec(DEFAULT_SPEC).name, float(dp.temperature), False)
+        default_key = (parse_spec(default_spec(Geometry.of_site(site))).name, float(dp.temperature), False)
         for _ in range(n_runs):
             runner.run(default_key[0], default_key[1], False, dp)
         show(default_key)

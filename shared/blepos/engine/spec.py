@@ -32,7 +32,7 @@ from blepos.engine.measurement import (ClassifierGate, ClassifierMixture, CloudC
                                        Mean, Noise, NoOffset, Offset, RadioMapMean, WallLossMean)
 from blepos.engine.motion import ConstantVelocity, Motion, WhiteNoiseAcceleration
 
-__all__ = ["BASES", "DEFAULT_SPEC", "FilterSpec", "OPTIONS", "parse_spec"]
+__all__ = ["BASES", "DEFAULT_SPEC", "DEFAULT_WALLS_SPEC", "FilterSpec", "OPTIONS", "default_spec", "parse_spec"]
 
 
 def _pfl(mean: Mean, tuned: bool) -> Noise:
@@ -55,10 +55,26 @@ _OFFSETS: dict[str, Offset] = {o.token: o for o in (EpochOffset(), LearnedOffset
 BASES = tuple(_BASES)
 OPTIONS = (*_MEANS, "walls", *_OFFSETS, "tuned")
 DEFAULT_SPEC = "PFL+per-anchor+selfcal+tuned"
-"""The spec used when no model names one: dB-domain log-normal ranging that starts from the site's path
-loss and learns the building's reference-power offset, path-loss exponent and anchor gains from the live
-traffic (an uncalibrated site's reference power is a guess), motion noise per second and the outlier share;
-it needs no calibration, no classifier and no walls."""
+"""The spec used when no model names one, on a site without walls one can walk between: dB-domain
+log-normal ranging that starts from the site's path loss and learns the building's reference-power offset,
+path-loss exponent and anchor gains from the live traffic (an uncalibrated site's reference power is a
+guess), motion noise per second and the outlier share; it needs no calibration and no classifier."""
+DEFAULT_WALLS_SPEC = "PFL+per-anchor+walls+selfcal+tuned"
+"""The default on a one-floor site whose walls leave its rooms connected (:func:`default_spec`): the same,
+with no move through a wall."""
+
+
+def default_spec(geometry) -> str:
+    """The spec used without a model on a site (a :class:`blepos.engine.geometry.Geometry`):
+    :data:`DEFAULT_WALLS_SPEC` when the site has one floor and walls between which one can walk
+    (:func:`blepos.core.walls.walls_connect`: rooms drawn as closed polygons without doors would trap the
+    cloud), else :data:`DEFAULT_SPEC`."""
+    from blepos.core.walls import walls_connect
+
+    walls = geometry.wall_array()
+    if len(walls) and geometry.n_floors < 2 and walls_connect(walls, geometry.bounds_xy):
+        return DEFAULT_WALLS_SPEC
+    return DEFAULT_SPEC
 
 
 @dataclass(frozen=True)

@@ -63,7 +63,7 @@ from blepos.runtime.messages import (
     peek_incoming_t_s,
 )
 from blepos.wire.keys import KeyParseError, Keys
-from blepos.engine import DEFAULT_SPEC, Engine, EngineParams, Geometry, parse_spec
+from blepos.engine import DEFAULT_SPEC, DEFAULT_WALLS_SPEC, Engine, EngineParams, Geometry, default_spec, parse_spec
 from blepos.runtime.health import BeaconHealthTracker
 from blepos.wire.schemas import (UNCLASSIFIED, BeaconHealth, ClassifierModelInfo, LosObservations, Observations,
                                  PoseEstimate, SelfCalEstimate)
@@ -99,7 +99,8 @@ class LocalizerSettings(BusSettings):
         "without a model (the default spec, the site's path loss), as without --model")
     spec: str | None = Field(
         None, description="filter spec, e.g. PFL+wall-loss+walls+tuned or the paper's PFG, PFG-C, PFL, PFL-C "
-        f"(default: the model's choice, else {DEFAULT_SPEC})", json_schema_extra={"cli": "main", "metavar": "SPEC"})
+        f"(default: the model's choice, else {DEFAULT_SPEC}, or {DEFAULT_WALLS_SPEC} on a one-floor site whose "
+        "walls leave its rooms connected)", json_schema_extra={"cli": "main", "metavar": "SPEC"})
     n_particles: int | None = Field(
         None, ge=1, description="particles per target (default: 100 for the paper's filters (Table I), the "
         "model's number for +tuned specs)", json_schema_extra={"cli": "main", "metavar": "N"})
@@ -259,7 +260,7 @@ class LocalizerHandler:
             model = Model.load(self.settings.model)
         params = model.params if model is not None and model.params is not None else EngineParams.from_site(site)
         self.spec = parse_spec(self.settings.spec or (model.spec if model is not None and model.spec else None)
-                               or DEFAULT_SPEC)
+                               or default_spec(Geometry.of_site(site)))
         self.spec_name = self.spec.name
         model_p_los = model.los.p_los if model is not None and model.los is not None else None
         self._default_p_los = next(p for p in (self.settings.p_los, model_p_los, 0.4) if p is not None)

@@ -146,14 +146,15 @@ def main(argv=None) -> int:
                    help="also write the results as JSON to this file (default: none)")
     args = p.parse_args(argv)
     from blepos.tools.demo import bundled
-    from blepos.engine import DEFAULT_SPEC, EngineParams, parse_spec
+    from blepos.engine import EngineParams, Geometry, default_spec, parse_spec
     from blepos.engine.model import Model
 
     try:
         rec = read_recording(args.recording)
         site = load_site(args.site) if args.site else load_site(bundled("site"))
         model = Model.load(args.model) if args.model else None
-        default = parse_spec((model.spec if model is not None and model.spec else None) or DEFAULT_SPEC).name
+        default = parse_spec((model.spec if model is not None and model.spec else None)
+                             or default_spec(Geometry.of_site(site))).name
         specs = [parse_spec(v).name for v in args.spec.split(",")] if args.spec else [default]
     except (OSError, ValueError) as exc:
         print(f"blepos eval: {exc}", file=sys.stderr)

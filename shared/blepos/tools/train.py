@@ -91,7 +91,7 @@ def main(argv=None) -> int:
                         "over the full 0-30 m box, where the GP extrapolates")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed")
     args = p.parse_args(argv)
-    from blepos.engine import DEFAULT_SPEC, EngineParams
+    from blepos.engine import EngineParams, Geometry, default_spec
     from blepos.engine.learn import choose
     from blepos.runtime.offline import calib_track
     from blepos.engine.model import Model
@@ -109,7 +109,7 @@ def main(argv=None) -> int:
     if track is None:
         from blepos.engine.learn import params_from_readings
 
-        spec, cv = DEFAULT_SPEC, {}
+        spec, cv = default_spec(Geometry.of_site(site)), {}
         known = np.isfinite(data.distance_m)
         if known.sum() >= 10:
             params = params_from_readings(data.anchor_id[known], data.rssi_dbm[known], data.distance_m[known], site,

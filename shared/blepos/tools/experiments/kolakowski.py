@@ -468,7 +468,7 @@ def calibration_effort(flat: Flat, robot: Track, n_runs: int, seed: int = 0, log
     """Accuracy against calibration effort, each row the user's flow (`blepos train`'s choice by
     cross-validation on the calibration rows it is given, then the engine's filter on the robot track):
     no calibration (the site file's path loss, the engine's default spec), one session, all four."""
-    from blepos.engine import DEFAULT_SPEC
+    from blepos.engine import Geometry, default_spec
 
     rows = {}
     site = flat.site
@@ -477,7 +477,7 @@ def calibration_effort(flat: Flat, robot: Track, n_runs: int, seed: int = 0, log
     for label, keep in cases:
         t0 = time.perf_counter()
         if keep is None:
-            spec, params = DEFAULT_SPEC, EngineParams.from_site(site)
+            spec, params = default_spec(Geometry.of_site(site)), EngineParams.from_site(site)
             n_rows = 0
         else:
             calib = flat.calib.rows(keep)

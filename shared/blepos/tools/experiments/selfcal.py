@@ -29,7 +29,7 @@ from blepos.core.baselines import multilaterate
 from blepos.core.geometry import attenuation_db
 from blepos.core.pathloss import PathLoss
 from blepos.engine import Engine, EngineParams, Geometry
-from blepos.engine.spec import DEFAULT_SPEC
+from blepos.engine.spec import default_spec
 from blepos.engine.tracker import Tracker, run_track
 from blepos.tools.sim.propagation import shadowing_field
 from blepos.tools.sim.trajectories import random_walk
@@ -42,8 +42,14 @@ CONDITIONS = tuple((g, o) for g in GAMMAS for o in OFFSETS_DB)
 GAIN_SPREAD_DB = 4.0
 FLOOR_LOSS_DB = 10.0
 SENSITIVITY_DBM = -95.0
-SPECS = {"relative": "PFL+per-anchor+relative+tuned", "absolute": "PFL+per-anchor+tuned",
-         "selfcal": "PFL+per-anchor+selfcal+tuned"}
+
+
+def specs_for(site) -> dict[str, str]:
+    """The filters compared on a building: its default spec (``selfcal``), the same with the per-epoch
+    offset (``relative``) or with none (``absolute``, and ``oracle``, which gets the true parameters)."""
+    selfcal = default_spec(Geometry.of_site(site))
+    return {"oracle": selfcal.replace("+selfcal", ""), "selfcal": selfcal,
+            "relative": selfcal.replace("+selfcal", "+relative"), "absolute": selfcal.replace("+selfcal", "")}
 WARMUP_S = 300.0
 
 
@@ -124,7 +130,8 @@ def _score(est, cov, xy, t, after_s: float) -> dict:
             "rmse_by_30s": [None if c is None else round(c, 3) for c in curve]}
 
 
-def run_condition(name: str, gamma: float, offset_db: float, seed: int, minutes: float, runs: int) -> dict:
+def run_condition(name: str, gamma: float, offset_db: float, seed: int, minutes: float, runs: int,
+                  warmup_s: float = WARMUP_S) -> dict:
     """One building and condition: every filter's score, the multilateration baseline and what
     self-calibration learned."""
     site = building(name)
@@ -138,11 +145,13 @@ def run_condition(name: str, gamma: float, offset_db: float, seed: int, minutes:
         np.full(K, np.median(oracle_pl.a_dbm)), oracle_pl.gamma, oracle_pl.sigma_db, oracle_pl.d0_m),
         anchor_pl=oracle_pl)
     out = {"building": name, "gamma": gamma, "offset_db": offset_db, "gains_db": np.round(truth.gains_db, 2).tolist(),
+           "site_gamma": float(np.median(site_params.global_pl.gamma)),
            "epochs": len(t), "readings_per_epoch": round(float(np.isfinite(rssi).sum(1).mean()), 2), "filters": {}}
-    for label, spec in [("oracle", "PFL+per-anchor+tuned"), *SPECS.items()]:
+    out["specs"] = specs_for(site)
+    for label, spec in out["specs"].items():
         t0 = time.perf_counter()
         est, cov, eng = _track(spec, oracle if label == "oracle" else site_params, site, t, rssi, seed + 1, runs)
-        s = _score(est, cov, xy, t, WARMUP_S)
+        s = _score(est, cov, xy, t, warmup_s)
         s["time_s"] = round(time.perf_counter() - t0, 2)
         if eng.selfcal is not None:
             s["learned"] = [eng.selfcal.summary(f"run{r}") for r in range(runs)]
@@ -150,25 +159,34 @@ def run_condition(name: str, gamma: float, offset_db: float, seed: int, minutes:
     g = Geometry.of_site(site)
     z = site.pathloss.range_m(rssi)
     ml = multilaterate(z, g.anchors_xyz, g.height_m, g.bounds_xy)
-    out["filters"]["multilateration"] = _score(ml[None], np.broadcast_to(np.eye(2), (1,) + ml.shape + (2,)), xy, t, WARMUP_S)
+    out["filters"]["multilateration"] = _score(ml[None], np.broadcast_to(np.eye(2), (1,) + ml.shape + (2,)), xy, t,
+                                               warmup_s)
     return out
 
 
 def _table(results: list[dict]) -> str:
     labels = ["oracle", "selfcal", "relative", "absolute", "multilateration"]
-    lines = ["| building | gamma | offset (dB) | " + " | ".join(labels) + " | selfcal / oracle | learned offset, gamma |",
-             "|---|---|---|" + "---|" * len(labels) + "---|---|"]
+    ratio = [r["filters"]["selfcal"]["rmse_m"] / r["filters"]["relative"]["rmse_m"] for r in results]
+    mean = {k: float(np.mean([r["filters"][k]["rmse_m"] for r in results])) for k in labels}
+    cover = [r["filters"]["selfcal"]["coverage_2sigma"] for r in results]
+    head = [f"- selfcal better than relative in {sum(x < 1 for x in ratio)} of {len(ratio)} conditions; median "
+            f"selfcal / relative {np.median(ratio):.2f} (range {min(ratio):.2f}-{max(ratio):.2f}).",
+            "- mean RMSE over the conditions: " + ", ".join(f"{k} {v:.2f} m" for k, v in mean.items()) + ".",
+            f"- selfcal's 2-sigma coverage: median {np.median(cover):.2f}, {sum(0.8 <= c <= 0.95 for c in cover)} of "
+            f"{len(cover)} conditions inside 0.80-0.95.", ""]
+    lines = head + ["| building | gamma | offset (dB) | " + " | ".join(labels)
+                    + " | selfcal / oracle | learned offset, gamma |", "|---|---|---|" + "---|" * len(labels) + "---|---|"]
     for r in results:
         f = r["filters"]
         cells = [f"{f[k]['rmse_m']:.2f} ({f[k]['coverage_2sigma']:.2f})" for k in labels]
         learned = f["selfcal"].get("learned", [{}])[0] or {}
-        lo = f"{learned.get('offset_db', float('nan')):+.1f} dB, {1.72 + learned.get('gamma_delta', float('nan')):.2f}"
+        lo = f"{learned.get('offset_db', float('nan')):+.1f} dB, {r['site_gamma'] + learned.get('gamma_delta', float('nan')):.2f}"
         lines.append(f"| {r['building']} | {r['gamma']:g} | {r['offset_db']:+g} | " + " | ".join(cells)
                      + f" | {f['selfcal']['rmse_m'] / f['oracle']['rmse_m']:.2f} | {lo} |")
     return "\n".join(lines)
 
 
-def _plot(results: list[dict], path: Path) -> bool:
+def _plot(results: list[dict], path: Path, warmup_min: float) -> bool:
     try:
         import matplotlib
 
@@ -184,7 +202,7 @@ def _plot(results: list[dict], path: Path) -> bool:
             curves = np.array([[np.nan if v is None else v for v in r["filters"][label]["rmse_by_30s"]] for r in rows])
             if curves.size:
                 ax.plot(np.arange(curves.shape[1]) * 0.5 + 0.25, np.nanmedian(curves, 0), color=color, label=label)
-        ax.axvline(WARMUP_S / 60, color="0.7", ls="--")
+        ax.axvline(warmup_min, color="0.7", ls="--")
         ax.set_title(f"{name}: median over {len(rows)} conditions")
         ax.set_xlabel("time since start (min)")
     axes[0].set_ylabel("RMSE per 30 s (m)")
@@ -204,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--minutes", type=float, default=10.0, help="length of each walk")
     ap.add_argument("--runs", type=int, default=2, help="filter runs per walk")
     ap.add_argument("--buildings", default="house,office", help="comma-separated: house, office")
+    ap.add_argument("--warmup-min", type=float, default=WARMUP_S / 60, help="minutes of each walk not scored")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     out = Path(args.out)
@@ -212,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     todo = [(b, g, o) for b in args.buildings.split(",") for g, o in CONDITIONS]
     for i, (b, g, o) in enumerate(todo):
-        r = run_condition(b, g, o, args.seed + i, args.minutes, args.runs)
+        r = run_condition(b, g, o, args.seed + i, args.minutes, args.runs, 60.0 * args.warmup_min)
         results.append(r)
         f = r["filters"]
         print(f"[{i + 1}/{len(todo)}] {b} gamma {g:g} offset {o:+g} dB: oracle {f['oracle']['rmse_m']:.2f} m, "
@@ -220,14 +239,19 @@ def main(argv: list[str] | None = None) -> int:
               f"{f['absolute']['rmse_m']:.2f}, multilateration {f['multilateration']['rmse_m']:.2f}",
               file=sys.stderr, flush=True)
     table = _table(results)
-    (out / "results.json").write_text(json.dumps({"default_spec": DEFAULT_SPEC, "minutes": args.minutes,
-                                                  "runs": args.runs, "warmup_s": WARMUP_S, "results": results,
+    (out / "results.json").write_text(json.dumps({"minutes": args.minutes,
+                                                  "runs": args.runs, "warmup_s": 60.0 * args.warmup_min, "results": results,
                                                   "wall_time_s": round(time.perf_counter() - t0, 1)}, indent=1))
-    plotted = _plot(results, out / "error_vs_time.png")
+    plotted = _plot(results, out / "error_vs_time.png", args.warmup_min)
     (out / "table.md").write_text(
         "# Self-calibration on simulated buildings (`blepos experiment selfcal`)\n\n"
-        f"RMSE (m) after the first {WARMUP_S / 60:g} minutes of each {args.minutes:g}-minute walk, 2-sigma coverage "
-        "in brackets; oracle: the same dB filter given the true parameters.\n\n" + table + "\n"
+        f"Command: `blepos experiment selfcal --minutes {args.minutes:g} --runs {args.runs}` (wall time "
+        f"{time.perf_counter() - t0:.0f} s). RMSE (m) after the first {args.warmup_min:g} minutes of each "
+        f"{args.minutes:g}-minute walk, over {args.runs} filter runs, 2-sigma coverage in brackets. oracle: the same "
+        "dB filter given the true path loss, offset and gains (not the walls' loss); selfcal: the building's "
+        "default spec (" + ", ".join(f"{b}: `{specs_for(building(b))['selfcal']}`" for b in args.buildings.split(","))
+        + "); relative: the same with `+relative` instead; absolute: without either, on the site file's path loss; "
+        "all from a cold start, no calibration.\n\n" + table + "\n"
         + ("\n![error against time](error_vs_time.png)\n" if plotted else ""))
     print(table)
     return 0
