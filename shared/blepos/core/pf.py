@@ -142,7 +142,8 @@ class FilterConfig:
     ``likelihood_dtype`` is the precision of the per-reading arithmetic of the
     range likelihood (the particle-anchor distances, the classifier lookup and
     the log-densities, arrays of T x N x K values). The particles, the weights
-    and each particle's summed log-likelihood stay float64 whatever it is.
+    and each particle's summed log-likelihood stay float64 whatever it is (the
+    engine's dB-domain models sum a particle's K terms in it, then convert).
     "float32" halves the memory those arrays take and doubles the SIMD lanes;
     the log-likelihood of a particle then differs from float64's by ~1e-6 of
     its value. The localizer uses it; the paper's experiments keep float64.

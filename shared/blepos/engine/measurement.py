@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from blepos.core import pf
-from blepos.core.pathloss import PathLoss, log_distance
+from blepos.core.pathloss import MIN_DISTANCE_M, PathLoss, log_distance
 from blepos.core.walls import WallCountMap
 from blepos.engine.fit import RadioMap, log_emg
 
@@ -145,14 +145,81 @@ class BoundMean:
             mu = line.mean_dbm(d)
             if floor is not None:
                 mu = mu - floor(X)
-            if cm is not None:
-                n = np.take_along_axis(cm.lookup(X[..., 0], X[..., 2]), np.broadcast_to(idx_b, d.shape), -1)
-                mu = mu - w_k * n
+            if cm is not None:  # the heard anchors' counts only
+                i, j = cm.cells(X[..., 0], X[..., 2])
+                mu = mu - w_k * cm.counts[i[..., None], j[..., None], idx_b]
             if rm is not None:
                 i, j = rm.cells(X[..., 0], X[..., 2])
-                mu = mu + np.take_along_axis(rm.residual_dbm[i, j], np.broadcast_to(idx_b, d.shape), -1)
+                mu = mu + rm.residual_dbm[i[..., None], j[..., None], idx_b]
             return mu
         return mean_dbm
+
+    def residuals(self, idx: np.ndarray, r: np.ndarray, anchors: np.ndarray, height_m: float, dtype,
+                  line: PathLoss | None = None, with_log: bool = False) -> Callable[[np.ndarray], np.ndarray]:
+        """The readings' residuals r - mu(X) of anchors idx (T, K), readings by particles: X (T, N, 4|5) -> a
+        new (T, K, N) array in ``dtype``; r (T, K) the RSSI; ``line``: as in :meth:`at`; ``with_log``:
+        X -> (residuals, the regressor log10(max(d, d_min) / d0) (T, K, N)) from the same log.
+
+        The log-distance part is a - 10 gamma log10(max(d, d_min) / d0) written as
+        (a + 10 gamma log10 d0) - (5 gamma / ln 10) ln max(d^2, d_min^2): one log of the squared distance
+        (no square root, no log10), every per-reading constant made once per batch in ``dtype`` (float32
+        arithmetic stays float32). The particles are the last axis, so each broadcast against a reading's
+        constant runs over N contiguous values. Only the heard anchors' wall counts and radio-map cells
+        are read.
+        """
+        dtype = np.dtype(dtype)
+        T, K = idx.shape
+        line = self.line.take(idx[:, None, :]) if line is None else line
+
+        def per_reading(v) -> np.ndarray:  # (T, 1, K) or broadcastable -> (T, K, 1)
+            return np.broadcast_to(v, (T, 1, K))[:, 0, :, None]
+
+        gamma = per_reading(line.gamma)
+        y0 = (r[..., None] - per_reading(line.a_dbm) - 10.0 * math.log10(line.d0_m) * gamma).astype(dtype)
+        slope = ((5.0 / math.log(10.0)) * gamma).astype(dtype)
+        A = anchors[idx]  # (T, K, 3)
+        ax, ay, az = (A[..., c, None].astype(dtype) for c in range(3))
+        hz2 = ((height_m - A[..., 2, None]) ** 2).astype(dtype)
+        d2_min = dtype.type(MIN_DISTANCE_M**2)
+        # the floor binds only where a particle can come within d_min: not when every anchor is further
+        # than that above or below the receiver (d^2 >= hz2 holds in floating point too)
+        floored = bool(hz2.size) and not bool(hz2.min() >= d2_min)
+        half_log10e, log10_d0 = dtype.type(0.5 / math.log(10.0)), dtype.type(math.log10(line.d0_m))
+        floor = None if self.floor_loss is None else self.floor_loss.at(idx)
+        cm, rm = self.count_map, self.residual_map
+        w_k = None if cm is None else self.wall_db[idx][..., None].astype(dtype)
+        idx_c = idx[:, :, None]
+
+        def residual(X: np.ndarray) -> np.ndarray:
+            d2 = np.subtract(X[:, None, :, 0].astype(dtype), ax)
+            d2 *= d2
+            t = np.subtract(X[:, None, :, 2].astype(dtype), ay)
+            t *= t
+            d2 += t
+            if X.shape[-1] == 5:
+                t = np.subtract(X[:, None, :, 4].astype(dtype), az, out=t)
+                t *= t
+                d2 += t
+            else:
+                d2 += hz2
+            if floored or X.shape[-1] == 5:
+                np.maximum(d2, d2_min, out=d2)
+            e = np.log(d2, out=d2)
+            if with_log:
+                L = e * half_log10e
+                L -= log10_d0
+            e *= slope
+            e += y0
+            if floor is not None:
+                e += np.swapaxes(floor(X), 1, 2).astype(dtype)
+            if cm is not None:
+                i, j = cm.cells(X[..., 0], X[..., 2])
+                e += w_k * cm.counts[i[:, None, :], j[:, None, :], idx_c].astype(dtype)
+            if rm is not None:
+                i, j = rm.cells(X[..., 0], X[..., 2])
+                e -= rm.residual_dbm[i[:, None, :], j[:, None, :], idx_c].astype(dtype, copy=False)
+            return (e, L) if with_log else e
+        return residual
 
     def ranges(self, readings: Readings, spec: FilterSpec) -> np.ndarray:
         """The readings' ranges (T, K), m: the line's inverse of the RSSI, clipped, or the ingest's."""
@@ -295,9 +362,10 @@ class Offset:
     """Base of the offset models: what an epoch's readings share beyond the mean.
 
     ``bind`` gives, for one batch, the line the mean uses (T, 1, K) and the
-    correction of the dB residuals e = r - mu (T, N, K): a function of (e, d)
-    returning the corrected residuals and a log-likelihood term (T, N) to add
-    (or None), or None to leave them as they are. ``learns``: the model keeps
+    correction of the dB residuals e = r - mu, readings by particles (T, K, N):
+    a function of e (which it may change in place) returning the corrected residuals and a
+    log-likelihood term (T, N) to add (or None), or None to leave them as
+    they are. ``learns``: the model keeps
     estimates across epochs (:class:`blepos.engine.selfcal.SelfCalibration`).
     """
 
@@ -329,20 +397,27 @@ def common_offset(s_k: np.ndarray, mask: np.ndarray, prior_precision: np.ndarray
     """The correction that integrates out an offset common to an epoch's readings, N(0, 1 / prior_precision)
     (None: a flat prior): e -> (e - c, -prior_precision c^2 / 2), c the offset's posterior mean
     sum(w e) / (prior_precision + sum(w)), w = 1 / s^2. Exact for the Gaussian part: the quadratic form of
-    N(e; 0, S + 11' / prior_precision) up to a constant per epoch."""
+    N(e; 0, S + 11' / prior_precision) up to a constant per epoch.
+
+    The returned function takes the residuals readings by particles, e (T, K, N), and corrects them in
+    place; c is one vector-matrix product per epoch in e's dtype."""
     wt_k = np.where(mask, 1.0 / s_k**2, 0.0)
     wt_sum = np.maximum(wt_k.sum(-1, keepdims=True), 1e-12)
-    if prior_precision is None:
-        def correct(e: np.ndarray, d: np.ndarray):
-            # the common offset's maximum-likelihood value (its flat-prior marginal up to a constant)
-            return e - (wt_k * e).sum(-1, keepdims=True) / wt_sum, None
-        return correct
-    den = prior_precision + wt_sum
+    den = wt_sum if prior_precision is None else prior_precision + wt_sum
+    v = wt_k / den  # (T, 1, K): c = v @ e
+    vs: dict = {}
 
-    def correct_prior(e: np.ndarray, d: np.ndarray):
-        c = (wt_k * e).sum(-1, keepdims=True) / den
-        return e - c, -0.5 * (prior_precision * c * c)[..., 0]
-    return correct_prior
+    def correct(e: np.ndarray):
+        vt = vs.get(e.dtype)
+        if vt is None:
+            vt = vs[e.dtype] = np.ascontiguousarray(v, e.dtype)
+        c = np.matmul(vt, e)  # (T, 1, N)
+        e -= c
+        if prior_precision is None:  # the offset's maximum-likelihood value (its flat-prior marginal)
+            return e, None
+        c = c[:, 0].astype(float)
+        return e, -0.5 * prior_precision[..., 0] * c * c
+    return correct
 
 
 @dataclass(frozen=True)
@@ -477,18 +552,54 @@ class DbGaussian(Noise):
         s_k = np.maximum(m.mean.sigma_db[readings.idx], MIN_SIGMA_DB)[:, None, :]
         base = m.mean.line.take(readings.idx[:, None, :])
         line_k, correct = m.spec.offset.bind(m, readings, base, s_k, mask)
-        mean_dbm = m.mean.at(readings.idx, None if line_k is base else line_k)
-        eps, distances = m.outlier_share, m.distances(readings, cfg)
+        residual = m.mean.residuals(readings.idx, r[:, 0], m.anchors, cfg.receiver_height_m, cfg.likelihood_dtype,
+                                    None if line_k is base else line_k)
+        density = db_density(s_k[:, 0, :, None], mask[:, 0, :, None], m.outlier_share, cfg.likelihood_dtype)
 
         def loglik(X: np.ndarray) -> np.ndarray:
-            d = distances(X)
-            e = r - mean_dbm(X, d)
+            e = residual(X)
             extra = None
             if correct is not None:
-                e, extra = correct(e, d)
-            ll = np.where(mask, _with_outliers(_log_gauss(e / s_k, s_k), eps), 0.0).sum(-1, dtype=float)
+                e, extra = correct(e)
+            ll = density(e)
             return ll if extra is None else ll + extra
         return loglik
+
+
+def db_density(s_k: np.ndarray, mask: np.ndarray, eps: float, dtype) -> Callable[[np.ndarray], np.ndarray]:
+    """The summed log-density of dB residuals under :class:`DbGaussian`: e (T, K, N) readings by particles,
+    in ``dtype`` (overwritten) -> (T, N) float64, the masked-out readings (mask (T, K, 1)) adding nothing;
+    s_k (T, K, 1).
+
+    Per reading log((1 - eps) N(e; 0, s^2) + eps / OUTLIER_SPAN_DB), computed as log(p exp(-(e g)^2) + q)
+    with per-reading constants g, p, q in ``dtype`` (a masked reading has p = 0, q = 1): one exp and one log
+    a value. With eps = 0 it is the Gaussian's quadratic form. The sum over the readings is a product with
+    ones in ``dtype``, converted to float64.
+    """
+    dtype = np.dtype(dtype)
+    g = np.where(mask, math.sqrt(0.5) / s_k, 0.0).astype(dtype)
+    ones = np.ones(mask.shape[-2], dtype)
+    if eps <= 0.0:
+        const = np.where(mask, -np.log(s_k) - _LOG_SQRT_2PI, 0.0).sum(-2)  # (T, 1)
+
+        def gaussian(e: np.ndarray) -> np.ndarray:
+            e *= g
+            e *= e
+            return const - np.matmul(ones, e).astype(float)
+        return gaussian
+    p = np.where(mask, (1.0 - eps) / (s_k * math.sqrt(2.0 * math.pi)), 0.0).astype(dtype)
+    q = np.where(mask, eps / OUTLIER_SPAN_DB, 1.0).astype(dtype)
+
+    def with_outliers(e: np.ndarray) -> np.ndarray:
+        e *= g
+        e *= e
+        np.negative(e, out=e)
+        np.exp(e, out=e)
+        e *= p
+        e += q
+        np.log(e, out=e)
+        return np.matmul(ones, e).astype(float)
+    return with_outliers
 
 
 class LosNlosMixture(Noise):
@@ -651,19 +762,20 @@ class MeasurementModel:
         r, mask = readings.rssi_dbm, readings.mask
         r = np.where(mask, r, PLACEHOLDER_DBM)
         s_k = np.maximum(self.mean.sigma_db[readings.idx], MIN_SIGMA_DB)
-        distances, mean_dbm = self.distances(readings, cfg), self.mean.at(readings.idx)
-        d0 = self.mean.line.d0_m
+        residual = self.mean.residuals(readings.idx, r, self.anchors, cfg.receiver_height_m,
+                                       cfg.likelihood_dtype, with_log=True)
 
         def at(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            d = distances(X).astype(float)
-            return mean_dbm(X, d), log_distance(d, d0)
+            e, L = residual(X)  # (T, K, M)
+            return np.swapaxes(r[..., None] - e, 1, 2), np.swapaxes(L, 1, 2)  # the mean and regressor (T, M, K)
 
         mu_pred, L_pred = at(X_pred[:, pick])
         mu_post, L_post = at(X_post[:, pick])
         w = lw_post[:, pick]
         w = np.exp(w - w.max(-1, keepdims=True))
         w /= w.sum(-1, keepdims=True)
-        sc.update(readings.cal_slots, readings.idx, r, mask, s_k, mu_pred, L_pred, mu_post, L_post, w)
+        sc.update(readings.cal_slots, readings.idx, r, mask, s_k, mu_pred, L_pred, mu_post, L_post, w,
+                  dtype=cfg.likelihood_dtype)
 
     def distances(self, readings: Readings, cfg: pf.FilterConfig) -> Callable[[np.ndarray], np.ndarray]:
         """X -> the particles' 3-D distances to the readings' anchors (T, N, K), in the likelihood's dtype."""

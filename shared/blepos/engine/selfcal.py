@@ -139,45 +139,67 @@ class SelfCalibration:
     # ---- learning
     def update(self, slots: np.ndarray, idx: np.ndarray, r: np.ndarray, mask: np.ndarray, s_k: np.ndarray,
                mu0_pred: np.ndarray, L_pred: np.ndarray, mu0_post: np.ndarray, L_post: np.ndarray,
-               w_post: np.ndarray) -> None:
+               w_post: np.ndarray, dtype="float64") -> None:
         """One epoch per row: idx, r, mask (T, K); s_k (T, K) the mean's spread; mu0_* and L_* (T, M, K) the
         mean on the base line and log10(d / d0) at M particles of the predicted (profile) and posterior
-        (moments, weights w_post (T, M) summing to 1) clouds."""
+        (moments, weights w_post (T, M) summing to 1) clouds. ``dtype``: of the profile's (T, G, M, K)
+        arithmetic (the filter's likelihood dtype); the moments and the posterior are float64."""
         st = self.settings
         T, K = idx.shape
+        G = self.G
         m = mask.astype(float)
         dg = self.dgamma  # (G,)
         # ---- prequential profile score of each grid value, before this epoch's update
         beta = self.beta[slots]  # (T, G, P)
-        pred = beta[:, :, 0, None] + np.take_along_axis(beta[:, :, 1:], np.broadcast_to(idx[:, None], (T, self.G, K)),
+        pred = beta[:, :, 0, None] + np.take_along_axis(beta[:, :, 1:], np.broadcast_to(idx[:, None], (T, G, K)),
                                                         -1)  # (T, G, K)
         wk = m / s_k**2  # (T, K)
         tau2 = self.tau2(slots)  # (T,)
-        prec_off = 1.0 / (self.var0[slots] + tau2[:, None])  # (T, G)
-        e = (r[:, None, None, :] - mu0_pred[:, None] - pred[:, :, None, :]
-             + 10.0 * dg[None, :, None, None] * L_pred[:, None])  # (T, G, M, K)
-        W = wk.sum(-1)[:, None, None]  # (T, 1, 1)
-        c = (wk[:, None, None] * e).sum(-1) / (prec_off[:, :, None] + W)  # (T, G, M)
-        u = (e - c[..., None]) / s_k[:, None, None]
-        ll = -0.5 * u * u
-        if self.eps > 0:
-            ll = np.logaddexp(math.log1p(-self.eps) + ll - np.log(s_k[:, None, None]) - 0.5 * math.log(2 * math.pi),
-                              math.log(self.eps / self.span))
-        ll = (ll * m[:, None, None]).sum(-1) - 0.5 * prec_off[:, :, None] * c * c
-        ll = ll - 0.5 * np.log1p(W[..., 0] / prec_off)[:, :, None]
-        np.add.at(self.score, slots, ll.max(-1) / (self.temperature * st.epochs_per_sample))
+        var0 = self.var0[slots]  # (T, G)
+        prec_off = 1.0 / (var0 + tau2[:, None])  # (T, G)
+        W = wk.sum(-1)  # (T,)
+        # the scaled residuals h_k (e_k - c), h = 1 / (sqrt(2) s_k) (0 where no reading), at each particle of
+        # the subset under each grid value: e = r - mu0 - pred + 10 dgamma L, and the epoch's common offset
+        # c = sum_k wk_k e_k / (prec_off + W), which is linear in e's three parts. Arrays are readings by
+        # particles, (T, G, K, M), so every broadcast runs over the M particles.
+        ft = np.dtype(dtype)
+        h = np.where(mask, math.sqrt(0.5) / s_k, 0.0)  # (T, K)
+        base = r[..., None] - np.swapaxes(mu0_pred, 1, 2)  # (T, K, M)
+        Lp = np.swapaxes(L_pred, 1, 2).astype(float)
+        den = prec_off + W[:, None]  # (T, G)
+        c = ((wk[:, None, :] @ base) - (pred * wk[:, None]).sum(-1)[..., None]
+             + 10.0 * dg[None, :, None] * (wk[:, None, :] @ Lp)) / den[..., None]  # (T, G, M)
+        e = np.multiply((10.0 * dg).astype(ft)[None, :, None, None], (Lp * h[..., None]).astype(ft)[:, None])
+        e += (base * h[..., None]).astype(ft)[:, None]
+        e -= (pred * h[:, None]).astype(ft)[..., None]
+        e -= c.astype(ft)[:, :, None, :] * h.astype(ft)[:, None, :, None]
+        e *= e
+        ones = np.ones(K, ft)
+        if self.eps > 0:  # log((1 - eps) N(u) / s + eps / span) as log(a exp(-u^2 / 2) + b), a = 0, b = 1 unread
+            a = np.where(mask, (1.0 - self.eps) / (s_k * math.sqrt(2.0 * math.pi)), 0.0).astype(ft)[:, None, :, None]
+            b = np.where(mask, self.eps / self.span, 1.0).astype(ft)[:, None, :, None]
+            np.negative(e, out=e)
+            np.exp(e, out=e)
+            e *= a
+            e += b
+            ll = np.matmul(ones, np.log(e, out=e))  # (T, G, M)
+        else:
+            ll = -np.matmul(ones, e)
+        ll = ll.astype(float) - 0.5 * prec_off[:, :, None] * c * c
+        best = ll.max(-1) - 0.5 * np.log1p(W[:, None] / prec_off)  # (T, G)
+        np.add.at(self.score, slots, best / (self.temperature * st.epochs_per_sample))
         # ---- conjugate update of each grid value's [delta, gains]
         e0 = r[:, None, :] - mu0_post  # (T, M, K)
-        w = w_post[..., None]
-        me, mL = (w * e0).sum(1), (w * L_post).sum(1)  # (T, K)
-        ve = (w * (e0 - me[:, None]) ** 2).sum(1)
-        vL = (w * (L_post - mL[:, None]) ** 2).sum(1)
-        cv = (w * (e0 - me[:, None]) * (L_post - mL[:, None])).sum(1)
+        Lq = L_post.astype(float, copy=False)
+        w = w_post[:, None, :]  # (T, 1, M): weighted sums over the subset as products
+        me, mL = (w @ e0)[:, 0], (w @ Lq)[:, 0]  # (T, K)
+        de, dL = e0 - me[:, None], Lq - mL[:, None]
+        ve, vL, cv = (w @ (de * de))[:, 0], (w @ (dL * dL))[:, 0], (w @ (de * dL))[:, 0]
         y = me[:, None] + 10.0 * dg[None, :, None] * mL[:, None]  # (T, G, K)
         D = (s_k**2)[:, None] + ve[:, None] + 20.0 * dg[None, :, None] * cv[:, None] \
             + 100.0 * dg[None, :, None] ** 2 * vL[:, None]
         D = np.maximum(D, 1e-6)
-        z = np.abs(y - pred) / np.sqrt(D + tau2[:, None, None] + self.var0[slots][..., None])
+        z = np.abs(y - pred) / np.sqrt(D + tau2[:, None, None] + var0[..., None])
         prec = m[:, None] * np.minimum(1.0, st.huber_k / np.maximum(z, 1e-12)) / D  # (T, G, K)
         tot = prec.sum(-1, keepdims=True)
         # the epoch's common residual under the grid value in use: what tau^2 is learned from
@@ -185,23 +207,48 @@ class SelfCalibration:
         pb, rb = prec[np.arange(T), jb], (y - pred)[np.arange(T), jb]
         tb = np.maximum(pb.sum(-1), 1e-12)
         np.add.at(self._tau_stats, slots, np.column_stack([((pb * rb).sum(-1) / tb) ** 2, 1.0 / tb, np.ones(T)]))
-        A = -prec[..., :, None] * prec[..., None, :] / (1.0 / tau2[:, None, None] + tot)[..., None]
-        A = A + prec[..., :, None] * np.eye(K)  # C^-1 (T, G, K, K)
-        H = np.zeros((T, K, self.P))
-        H[:, :, 0] = m
-        np.put_along_axis(H[:, :, 1:], idx[..., None], m[..., None], -1)
+        # C^-1 = diag(prec) - prec prec' / (1 / tau^2 + sum prec) (the epoch offset integrated out, Sherman-
+        # Morrison), seen through H = [m, m one-hot(idx)]: H' C^-1 H and H' C^-1 y, written out
         f = 1.0 / st.epochs_per_sample
-        self._add(slots, f * np.einsum("tkp,tgkl,tlq->tgpq", H, A, H), f * np.einsum("tkp,tgkl,tgl->tgp", H, A, y))
+        keep = f * (1.0 - tot / (1.0 / tau2[:, None, None] + tot))  # (T, G, 1)
+        A = prec[..., :, None] * (-f / (1.0 / tau2[:, None, None] + tot))[..., None] * prec[..., None, :]
+        A[..., np.arange(K), np.arange(K)] += f * prec  # f C^-1 (T, G, K, K), 0 where no reading
+        py = (prec * y).sum(-1, keepdims=True)  # (T, G, 1)
+        Ay = f * prec * y - (f * py / (1.0 / tau2[:, None, None] + tot)) * prec  # f C^-1 y (T, G, K)
+        # H' C^-1 H in the rows and columns [offset, 1 + idx_k] (T, G, K + 1, K + 1) and H' C^-1 y, summed
+        # into each slot's (G, P, P) and (G, P) by one bincount each; an unread slot's column is a spare one
+        # (P), dropped after the sum
+        Q = self.P + 1
+        V = np.empty((T, G, K + 1, K + 1))
+        V[..., 0, 0] = (keep * tot)[..., 0]
+        V[..., 0, 1:] = V[..., 1:, 0] = keep * prec
+        V[..., 1:, 1:] = A
+        v = np.empty((T, G, K + 1))
+        v[..., 0] = (keep * py)[..., 0]
+        v[..., 1:] = Ay
+        col = np.zeros((T, K + 1), np.intp)
+        col[:, 1:] = np.where(mask, idx + 1, self.P)
+        u, inv = np.unique(slots, return_inverse=True)
+        row = (inv[:, None] * G + np.arange(G)[None, :])[..., None] * Q  # (T, G, 1)
+        n = len(u) * G * Q
+        flat = (row + col[:, None, :])  # (T, G, K + 1)
+        dlam = np.bincount(((flat * Q)[..., None] + col[:, None, None, :]).ravel(), V.ravel(), n * Q)
+        deta = np.bincount(flat.ravel(), v.ravel(), n)
+        self._add(u, dlam.reshape(len(u), G, Q, Q)[..., :self.P, :self.P], deta.reshape(len(u), G, Q)[..., :self.P],
+                  np.bincount(inv, minlength=len(u)))
 
-    def _add(self, slots: np.ndarray, dlam: np.ndarray, deta: np.ndarray) -> None:
-        np.add.at(self.lam, slots, dlam)
-        np.add.at(self.eta, slots, deta)
-        np.add.at(self.n, slots, 1)
-        u = np.unique(slots)
-        self.beta[u] = np.linalg.solve(self.lam[u], self.eta[u][..., None])[..., 0]
-        e0 = np.zeros(self.P)
-        e0[0] = 1.0
-        self.var0[u] = np.linalg.solve(self.lam[u], np.broadcast_to(e0, self.eta[u].shape)[..., None])[..., 0, 0]
+    def _add(self, u: np.ndarray, dlam: np.ndarray, deta: np.ndarray, epochs) -> None:
+        """Add each of the distinct slots u its summed information dlam (U, G, P, P), deta (U, G, P) and
+        epochs, and solve its posterior mean and offset variance."""
+        self.lam[u] += dlam
+        self.eta[u] += deta
+        self.n[u] += epochs
+        rhs = np.zeros(self.eta[u].shape + (2,))
+        rhs[..., 0] = self.eta[u]
+        rhs[..., 0, 1] = 1.0
+        sol = np.linalg.solve(self.lam[u], rhs)
+        self.beta[u] = sol[..., 0]
+        self.var0[u] = sol[..., 0, 1]
 
     # ---- reporting and persistence
     def summary(self, group: str = "") -> dict | None:
@@ -235,5 +282,4 @@ class SelfCalibration:
         self.beta = np.zeros_like(self.eta)
         self.var0 = np.zeros(self.score.shape)
         if len(self.groups):
-            self._add(np.arange(len(self.n)), np.zeros_like(self.lam), np.zeros_like(self.eta))
-            self.n -= 1
+            self._add(np.arange(len(self.n)), np.zeros_like(self.lam), np.zeros_like(self.eta), 0)

@@ -7,7 +7,8 @@ localisation: particles uniform over the site bounds) and evicted by the
 caller. The targets given to one :meth:`Tracker.update` call are filtered
 in batched :func:`blepos.core.pf.sir_step` calls per group (classified / plain),
 with arrays (T, N, 4) ((T, N, 5) with the height on a site with floors), at
-most :attr:`Tracker.max_group` targets a call.
+most :attr:`Tracker.max_group` targets and :attr:`Tracker.max_group_particles`
+particles a call.
 """
 
 from __future__ import annotations
@@ -81,9 +82,12 @@ class Tracker:
     """
 
     max_group = 128
-    """Targets filtered in one vectorised step at most; larger updates go in several: the (T, N, K)
-    temporaries of 128 targets (100 particles, 9 readings: 0.9 MB each) stay in the core's cache,
-    which makes the step cheaper per target than larger groups."""
+    """Targets filtered in one vectorised step at most; larger updates go in several (see also
+    :attr:`max_group_particles`)."""
+    max_group_particles = 16_000
+    """Particles (targets x particles per target) filtered in one vectorised step at most: the (T, N, K)
+    temporaries of 128 targets of 100 particles or 32 of 500 (9 readings, float32: 0.6 MB each) stay in
+    the core's cache, which makes the step cheaper per target than larger groups."""
 
     def __init__(self, cfg: pf.FilterConfig, anchors_xyz: np.ndarray, bounds_xy, rng: np.random.Generator,
                  bounds_sigma_m: float | None = 0.5, engine: Engine | None = None):
@@ -178,7 +182,7 @@ class Tracker:
         for i, e in enumerate(epochs):
             key = ("c", e.grid) if (e.classified and self.cfg.use_classifier) else ("p",)
             groups.setdefault(key, []).append(i)
-        step = self.max_group
+        step = max(1, min(self.max_group, self.max_group_particles // self.cfg.n_particles))
         for key, idx in groups.items():
             for c0 in range(0, len(idx), step):
                 part = idx[c0:c0 + step]

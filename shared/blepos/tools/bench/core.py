@@ -5,8 +5,11 @@
    (Laplace), seconds and AUC on 20,000 test points.
 2. Decision-surface lookup (bilinear on a regular grid) vs the paper's
    kd-tree nearest-neighbour lookup (scipy cKDTree on the same grid).
-3. PFG-C update throughput (n_p = 100, 10 anchors, one core): one target and
-   1,000 targets batched.
+3. The live tracker step (the localizer's own: :class:`blepos.engine.tracker.Tracker`
+   over the engine) at 1,000 targets and 10 anchors, one core: first the
+   default spec (what a user's localizer runs without a model), then PFG-C
+   (100 particles, the paper's filter with the classifier); then the bare
+   PFG-C update (``pf.step``), one target and 1,000 targets batched.
 
 The baselines come from the optional ``bench`` extra (``pip install
 -e ".[bench]"``); a missing one is reported as such, never faked.
@@ -151,7 +154,8 @@ def bench_surface(seed: int = 0, log=print) -> list[Row]:
 
 
 def bench_pf(seed: int = 0, log=print, n_anchors: int = 10, n_particles: int = 100) -> list[Row]:
-    """PFG-C update throughput: one target, and 1,000 targets batched in one step call."""
+    """The live tracker step of the default spec and of PFG-C (:func:`bench_tracker`, the first rows), then
+    the bare PFG-C update: one target, and 1,000 targets batched in one step call."""
     from blepos.core import pf
     from blepos.core.surface import interp_curves
 
@@ -189,15 +193,15 @@ def bench_pf(seed: int = 0, log=print, n_anchors: int = 10, n_particles: int = 1
     rows.append(Row("PFG-C updates (pf.step), 1 target", rates[1], "-", None, "updates/s", "-"))
     rows.append(Row("PFG-C updates (pf.step), 1,000 targets batched", rates[1000], "1 target", rates[1],
                     "updates/s", "-"))
-    rows += bench_tracker(anchors, surf, model, seed, log, n_particles)
-    return rows
+    return bench_tracker(anchors, surf, model, seed, log, n_particles) + rows
 
 
 def bench_tracker(anchors, surf, model, seed: int, log, n_particles: int = 100) -> list[Row]:
     """The localizer's own step: blepos.engine.tracker.Tracker over the engine as the service builds it (float32
-    likelihood, at most Tracker.max_group targets a call, the NLOS pass at the estimate), 1,000 targets
-    with a new epoch each per update call; PFG-C with its LOS curves, and the default spec."""
-    from blepos.engine import DEFAULT_SPEC, Engine, EngineParams, Geometry
+    likelihood, Tracker's group caps, the NLOS pass at the estimate), 1,000 targets with a new epoch each
+    per update call: the default spec first (the site's path loss, its own particle count; with +selfcal
+    every target feeds the one live calibration group), then PFG-C with its LOS curves."""
+    from blepos.engine import Engine, EngineParams, Geometry, default_spec
     from blepos.engine.tracker import Epoch, Tracker
 
     rng = np.random.default_rng(seed + 1)
@@ -213,7 +217,7 @@ def bench_tracker(anchors, surf, model, seed: int, log, n_particles: int = 100) 
     curves = surf.slice_at(rssi.ravel()).reshape(T, K, -1).astype(np.float32)
     idx = np.arange(K)
     out = []
-    for spec, n in (("PFG-C", n_particles), (DEFAULT_SPEC, None)):
+    for spec, n in ((default_spec(geo), None), ("PFG-C", n_particles)):
         eng = Engine(spec, EngineParams(ids, row, row), geo, n_particles=n, likelihood_dtype="float32")
         tr = Tracker.from_engine(eng, rng)
         c = spec == "PFG-C"
@@ -230,7 +234,7 @@ def bench_tracker(anchors, surf, model, seed: int, log, n_particles: int = 100) 
         log(f"[pf] live tracker step, {spec}, {T} targets x {eng.cfg.n_particles} particles x {K} anchors: "
             f"{rate:,.0f} target-updates/s")
         out.append(Row(f"live tracker step, {spec} ({eng.cfg.n_particles} particles), 1,000 targets", rate, "-",
-                       None, "updates/s", ">= 20,000 /s" if c else "-"))
+                       None, "updates/s", ">= 20,000 /s" if c else ">= 30,000 /s"))
     return out
 
 
