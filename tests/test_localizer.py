@@ -90,6 +90,25 @@ def test_los_gives_pose_with_model_version(site, seed):
     assert c["los_received"] == 1 and c["poses_published"] == 1 and c["poses_unclassified"] == 0
 
 
+def test_poses_are_built_unvalidated_but_valid_and_name_their_room(site, seed):
+    # the handler makes its poses without validating them (trusted): each decodes, validated, to itself,
+    # and its room is the site's room_at of its position (the batched lookup), for plain and classified
+    from blepos.wire.site import Room
+
+    site = site.model_copy(update={"rooms": (Room(name="west", points=((0, 0), (5, 0), (5, 8), (0, 8))),
+                                             Room(name="east", points=((5, 0), (10, 0), (10, 8), (5, 8))))})
+    for spec in ("PFG-C", "PFL+per-anchor+selfcal+tuned"):
+        h = _handler(site, seed, spec=spec)
+        poses = []
+        for k in range(5):
+            msgs = [_los(site, f"t{i}", 100.0 + k, xy=(1.0 + 2 * i, 4.0)) for i in range(4)]
+            poses += _poses(h.handle([_in(m, 100.0 + k) for m in msgs], now_s=100.0 + k))
+        assert len(poses) == 20
+        for p in poses:
+            assert codec.decode(PoseEstimate, codec.encode(p)) == p
+            assert p.room == site.room_at(p.x_m, p.y_m) and p.room in ("west", "east")
+
+
 def test_readings_of_anchors_the_site_does_not_know_are_left_out(site, seed):
     """A los that also names an anchor the site lacks ('zz', among its own) gives the same poses,
     bit for bit, as the los without it, epoch after epoch (the anchor rows are cached by the

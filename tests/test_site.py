@@ -226,3 +226,32 @@ def test_crossing_agrees_with_parametric_solution(v):
         return  # touching within rounding: either answer is allowed
     want = 0 < t < 1 and 0 < u < 1
     assert bool(geometry.segments_cross(p, q, np.r_[a, b][None, :])[0]) == want
+
+
+def test_rooms_at_names_the_same_room_as_room_at_for_every_point():
+    # the batched lookup the localizer uses against the per-point one: star-shaped polygons, rooms on
+    # floors and on none, an axis-aligned room whose edges and corners some points lie on exactly
+    from blepos.wire.site import Anchor, Bounds, Floor, Room
+
+    rng = np.random.default_rng(0)
+    rooms = []
+    for i in range(12):
+        n = int(rng.integers(3, 9))
+        ang, (cx, cy), rad = np.sort(rng.uniform(0, 2 * np.pi, n)), rng.uniform(2, 18, 2), rng.uniform(1, 6, n)
+        rooms.append(Room(name=f"r{i}", points=tuple((float(cx + r * np.cos(a)), float(cy + r * np.sin(a)))
+                                                      for a, r in zip(ang, rad)), floor=[None, "g", "u"][i % 3]))
+    rooms.append(Room(name="box", points=((0, 0), (10, 0), (10, 10), (0, 10))))
+    site = Site(site_id="s", mode="receiver", bounds=Bounds(xmin_m=0, xmax_m=20, ymin_m=0, ymax_m=20),
+                anchors=(Anchor(id="a", x_m=1, y_m=1, z_m=1),), rooms=tuple(rooms),
+                floors=(Floor(id="g", z_min_m=0, z_max_m=3), Floor(id="u", z_min_m=3, z_max_m=6)))
+    x, y = rng.uniform(-1, 21, 3000), rng.uniform(-1, 21, 3000)
+    x[:100], y[100:200] = 10.0, 0.0
+    x[200:300], y[200:300] = np.round(x[200:300]), np.round(y[200:300])
+    floors = [[None, "g", "u"][i % 3] for i in range(len(x))]
+    rooms_at = site.rooms_at()
+    got = rooms_at(x, y, floors)
+    assert got == [site.room_at(a, b, f) for a, b, f in zip(x, y, floors)]
+    assert sum(r is not None for r in got) > 1000
+    assert rooms_at(x[:50], y[:50]) == [site.room_at(a, b) for a, b in zip(x[:50], y[:50])]
+    assert Site(site_id="s", mode="receiver", bounds=site.bounds, anchors=site.anchors).rooms_at()(x[:3], y[:3]) \
+        == [None] * 3

@@ -66,7 +66,7 @@ from blepos.wire.keys import KeyParseError, Keys
 from blepos.engine import DEFAULT_SPEC, DEFAULT_WALLS_SPEC, Engine, EngineParams, Geometry, default_spec, parse_spec
 from blepos.runtime.health import BeaconHealthTracker
 from blepos.wire.schemas import (UNCLASSIFIED, BeaconHealth, ClassifierModelInfo, LosObservations, Observations,
-                                 PoseEstimate, SelfCalEstimate)
+                                 PoseEstimate, SelfCalEstimate, trusted)
 from blepos.runtime.settings import BusSettings
 from blepos.wire.site import Site
 from blepos.core.surface import Grid
@@ -271,6 +271,7 @@ class LocalizerHandler:
         self.uses_classifier = self.spec.uses_classifier
         self.anchor_ids = site.anchor_ids()
         self._heights = site.target_heights().tolist()  # the pose's z on each floor
+        self._rooms_at = site.rooms_at() if site.rooms else None  # a batch's rooms in one array operation
         self.anchor_index = site.anchor_index()
         self._rows: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray | None]] = {}  # see _anchor_rows
         self._grids: dict[Any, Grid] = {}  # (start_m, stop_m, n) of a DistanceGrid -> Grid
@@ -645,35 +646,49 @@ class LocalizerHandler:
                     out += [self.rejections.reject("internal", f"filter: {type(exc).__name__}: {exc}",
                                                    msg.key_expr(self.keys), now_s) for _, msg, _ in part]
                     continue
-                for (e, msg, t_recv), res in zip(part, results):
-                    o = self._pose(res, msg, e, now_s, t_recv)
+                rooms = self._rooms(results)
+                for (e, msg, t_recv), res, room in zip(part, results, rooms):
+                    o = self._pose(res, msg, e, now_s, t_recv, room)
                     self._newest_t_s = max(self._newest_t_s, e.t_s)
                     out.append(o)
                     self._update_health(o.message, msg)
         self._evict_over_capacity()
         return out
 
-    def _pose(self, res, msg, e: Epoch, now_s: float, t_recv: float) -> Outgoing:
+    def _floor_id(self, res) -> str | None:
+        return self.site.floors[res.floor if res.floor is not None else 0].id if self.site.floors else None
+
+    def _rooms(self, results) -> list:
+        """The site's room holding each result's (x, y) on its floor (None: none, or a site without rooms)."""
+        if self._rooms_at is None or not results:
+            return [None] * len(results)
+        xy = np.array([r.mean[[0, 2]] for r in results])
+        return self._rooms_at(xy[:, 0], xy[:, 1], [self._floor_id(r) for r in results])
+
+    def _pose(self, res, msg, e: Epoch, now_s: float, t_recv: float, room: str | None = None) -> Outgoing:
         classified = isinstance(msg, LosObservations) and res.classified
         version = msg.model_version if isinstance(msg, LosObservations) else UNCLASSIFIED
         x, vx, y, vy = res.mean[:4].tolist()  # one conversion to floats, not one per element
         (c00, c01), (c10, c11) = res.cov_xy.tolist()
         cxy = 0.5 * (c01 + c10)
         f = res.floor if res.floor is not None else 0
-        floor = self.site.floors[f].id if self.site.floors else None
-        pose = PoseEstimate(
-            target_id=e.target_id, t_s=e.t_s, x_m=x, y_m=y, z_m=self._heights[f], floor=floor,
-            cov_xy_m2=((c00, cxy), (cxy, c11)), vx_mps=vx, vy_mps=vy,
-            n_eff=res.n_eff,
+        # not validated again (whoever receives a pose validates it): ids of a validated message and of
+        # the site, a filter's finite mean, a weighted covariance (symmetrised, PSD), n_eff in [1, N],
+        # the epoch's validated t_s, a latency >= 0, a room of the site
+        make = trusted if math.isfinite(x + y + vx + vy + c00 + cxy + c11) else _validated  # NaN: rejected
+        pose = make(PoseEstimate, {
+            "schema_version": 1, "target_id": e.target_id, "t_s": e.t_s, "x_m": x, "y_m": y,
+            "z_m": self._heights[f], "floor": self._floor_id(res),
+            "cov_xy_m2": ((c00, cxy), (cxy, c11)), "vx_mps": vx, "vy_mps": vy, "n_eff": float(res.n_eff),
             # the epoch's anchors are the message's known ones, in its order: all of them, mostly
-            anchors_used=(msg.anchor_ids if len(e.anchor_idx) == len(msg.anchor_ids)
-                          else tuple(self.anchor_ids[i] for i in e.anchor_idx.tolist())),
-            anchors_nlos=tuple([self.anchor_ids[i] for i in res.nlos_idx.tolist()]),
-            classifier_version=version,
-            spec=self.spec_name if classified else self.cfg_plain_name(),
-            latency_ms=max(0.0, (now_s - t_recv) * 1e3),
-            room=self.site.room_at(x, y, floor) if self.site.rooms else None,
-        )
+            "anchors_used": (tuple(msg.anchor_ids) if len(e.anchor_idx) == len(msg.anchor_ids)
+                             else tuple(self.anchor_ids[i] for i in e.anchor_idx.tolist())),
+            "anchors_nlos": tuple([self.anchor_ids[i] for i in res.nlos_idx.tolist()]),
+            "classifier_version": version,
+            "spec": self.spec_name if classified else self.cfg_plain_name(),
+            "latency_ms": max(0.0, (now_s - t_recv) * 1e3),
+            "room": room,
+        })
         self.n["poses_published"] += 1
         if version == UNCLASSIFIED:
             self.n["poses_unclassified"] += 1
@@ -817,3 +832,8 @@ class LocalizerHandler:
                 "classifiers": len(self.classifiers), "obs_subscribed": self._obs_wanted,
                 "rejected": self.rejections.total,
                 "rejected_by_reason": dict(self.rejections.by_reason), "spec": self.spec_name}
+
+
+def _validated(cls, fields: dict):
+    """A message of ``cls`` from ``fields``, validated (what :func:`blepos.wire.schemas.trusted` skips)."""
+    return cls(**fields)

@@ -9,6 +9,7 @@ its height range, and its anchors' z and the rooms' floor refer to them.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -222,6 +223,34 @@ class Site(_Frozen):
             if (floor is None or r.floor is None or r.floor == floor) and r.contains(x_m, y_m):
                 return r.name
         return None
+
+    def rooms_at(self) -> Callable[..., list[str | None]]:
+        """:meth:`room_at` for many points at once: (x (n,), y (n,), floors (n floor ids or None each, or
+        None for all)) -> n names or None, the same
+        even-odd test and arithmetic as :meth:`Room.contains` over every room's edges in one array
+        operation (no Python loop per point or room). Build it once per site."""
+        rooms = self.rooms
+        names = [r.name for r in rooms]
+        if rooms:  # every room's edges (x1, y1) -> (x2, y2), and which room each belongs to
+            p1 = np.concatenate([np.asarray(r.points, float) for r in rooms])
+            p2 = np.concatenate([np.roll(np.asarray(r.points, float), -1, axis=0) for r in rooms])
+            (x1, y1), (x2, y2) = p1.T, p2.T
+            owner = np.concatenate([np.full(len(r.points), i) for i, r in enumerate(rooms)])
+            member = (owner[:, None] == np.arange(len(rooms))[None, :]).astype(np.float64)  # (E, R)
+
+        def rooms_at(x_m: np.ndarray, y_m: np.ndarray, floors: Sequence[str | None] | None = None) -> list[str | None]:
+            if not rooms:
+                return [None] * len(x_m)
+            x, y = np.asarray(x_m, float)[:, None], np.asarray(y_m, float)[:, None]
+            with np.errstate(divide="ignore", invalid="ignore"):  # a level edge never crosses (first test)
+                cross = ((y1 > y) != (y2 > y)) & (x < x1 + (y - y1) * (x2 - x1) / (y2 - y1))  # (n, E)
+            inside = cross.astype(np.float64) @ member  # (n, R) edges crossed per room
+            on = {f: [f is None or r.floor is None or r.floor == f for r in rooms]
+                  for f in (set(floors) if floors is not None else {None})}
+            ok = (inside % 2 == 1) & np.array([on[f] for f in floors] if floors is not None else [on[None]])
+            first = ok.argmax(-1)
+            return [names[i] if hit else None for i, hit in zip(first.tolist(), ok.any(-1).tolist())]
+        return rooms_at
 
     def anchor_index(self) -> dict[str, int]:
         """Anchor id -> row in :meth:`anchor_positions`."""
