@@ -14,7 +14,7 @@ from blepos.runtime import offline
 from blepos.tools import eval as pipeline
 from blepos.tools import train as training
 from blepos.engine.fit import CalibTrack, cv_folds, motion_noise_q, session_folds, spatial_cells
-from blepos.engine.learn import complexity, learn_params, one_se_choice
+from blepos.engine.learn import complexity, cross_validate, first_rung, learn_params, one_se_choice
 from blepos.engine.spec import DEFAULT_SPEC
 from blepos.runtime.offline import calib_track
 from blepos.engine.model import Model
@@ -265,3 +265,94 @@ def test_train_from_calib_lines_learns_the_path_loss(room, positions, capsys):
         assert model.params.info["motion_q_source"].startswith("walking default")
     else:
         assert "no positions" in text and model.cv == {}
+
+
+@pytest.fixture(scope="module")
+def four_sessions(tmp_path_factory):
+    """The synthetic room walked in four sessions of different lengths (four folds to halve over)."""
+    tmp = tmp_path_factory.mktemp("four")
+    rng = np.random.default_rng(17)
+    rec = _recording(tmp / "calib.jsonl.gz", rng, ((0.0, 30.0), (500.0, 40.0), (1000.0, 60.0), (1500.0, 80.0)))
+    site = load_site(_site(tmp))
+    return calib_track(read_recording(rec), site), site
+
+
+def test_successive_halving_tracks_every_cell_on_the_smallest_folds_and_the_result_ignores_the_worker_count(
+        four_sessions):
+    track, site = four_sessions
+    specs = ["PFL+per-anchor+tuned", "PFL+per-anchor+relative+tuned", "PFL+tuned", "PFL+per-anchor+selfcal+tuned",
+             "PFG+tuned", "PFG+per-anchor+tuned"]
+    seen = []
+    cv1 = cross_validate(track, site, specs, workers=1, log=lambda s: None,
+                         progress=lambda stage, done, total: seen.append((stage, done, total)))
+    cv2 = cross_validate(track, site, specs, workers=2, log=lambda s: None)
+    assert cv1["workers"] == 1 and cv2["workers"] == 2
+    for key in ("table", "dropped", "candidates", "chosen", "cov_scale"):
+        assert cv1[key] == cv2[key], key
+    # the first rung: the smallest sessions, at least two and at least a quarter of the epochs
+    sizes = [int((cv_folds(track)[0][f].tracked).sum()) for f in range(4)]
+    rung = first_rung(np.array(sizes))
+    assert cv1["first_rung"] == [f + 1 for f in rung] and 2 <= len(rung) < 4
+    assert sum(sizes[f] for f in rung) >= 0.25 * sum(sizes)
+    # every spec screened; the ones left after the first rung were tracked on it alone
+    screened = {r["spec"] for r in cv1["table"]} | {r["spec"] for r in cv1["dropped"]}
+    assert set(specs) <= screened
+    assert cv1["dropped"] and all(r["folds"] == rung for r in cv1["dropped"])
+    assert all(len(r["rmse_m_per_fold"]) == 4 for r in cv1["table"])
+    # the progress: work done never shrinks and never passes the work planned
+    done = [d for s, d, t in seen if not s.startswith("fitting")]
+    assert done == sorted(done) and all(d <= t for s, d, t in seen)
+    assert seen[-1][1] == seen[-1][2]
+
+
+def test_first_rung_takes_the_smallest_folds_up_to_a_quarter_of_the_epochs():
+    assert first_rung(np.array([100, 100])) == [0, 1]
+    assert first_rung(np.array([400, 100, 300, 200])) == [1, 3]
+    assert first_rung(np.array([400, 100, 300, 120])) == [1, 2, 3]
+    assert first_rung(np.array([100, 100, 100, 100, 100, 100, 100, 100])) == [0, 1]
+    assert first_rung(np.array([10, 10, 500, 500])) == [0, 1, 2]
+
+
+def test_train_shows_a_progress_bar_with_the_time_left_in_a_terminal(room):
+    """`blepos train` under a pseudo-terminal: tqdm's bar on stderr, with its elapsed<remaining clock."""
+    import fcntl
+    import os
+    import pty
+    import re
+    import struct
+    import subprocess
+    import sys
+    import termios
+
+    out = room["dir"] / "pty.npz"
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 30, 120, 0, 0))  # a terminal 120 columns wide
+    proc = subprocess.Popen([sys.executable, "-m", "blepos.tools.cli", "train", "--data", str(room["calib"]),
+                             "--site", str(room["site"]), "--out", str(out), "--no-classifier",
+                             "--specs", "PFL+per-anchor+tuned,PFL+per-anchor+relative+tuned"],
+                            stdin=slave, stdout=slave, stderr=slave, close_fds=True)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            b = os.read(master, 4096)
+        except OSError:  # EIO: the child closed the terminal
+            break
+        if not b:
+            break
+        chunks.append(b)
+    os.close(master)
+    assert proc.wait(timeout=300) == 0
+    text = b"".join(chunks).decode("utf-8", "replace")
+    assert "cross-validation" in text and "epochs" in text
+    assert re.search(r"\d\d:\d\d<\d\d:\d\d", text) or re.search(r"\d\d:\d\d<\?", text), text[-2000:]
+    assert "Traceback" not in text and "wrote" in text
+
+
+def test_train_without_a_terminal_prints_no_bar(room, capsys):
+    out = room["dir"] / "nobar.npz"
+    assert training.main(["--data", str(room["calib"]), "--site", str(room["site"]), "--out", str(out),
+                          "--no-classifier", "--specs", "PFL+per-anchor+tuned"]) == 0
+    cap = capsys.readouterr()
+    assert "\r" not in cap.err and "cross-validation:" not in cap.err and "epochs/s" not in cap.err
+    assert "PFL+per-anchor+tuned" in cap.out

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from blepos.engine.los_training import train_from_readings
 from blepos.engine.model import LosModel
@@ -22,28 +22,67 @@ from blepos.runtime.helpfmt import DefaultsHelpFormatter
 
 
 class _Progress:
-    """One status line on stderr, rewritten in place, for the optimiser's evaluations."""
+    """The GP optimiser's evaluations: a tqdm counter on stderr when it is a terminal, else a line every
+    10 evaluations."""
 
     def __init__(self, stream=sys.stderr):
         self.stream = stream
         self.tty = stream.isatty()
-        self.last = 0.0
+        self.bar = None
 
     def __call__(self, info: dict) -> None:
-        now = time.monotonic()
-        if now - self.last < 0.2 and self.tty:
-            return
-        self.last = now
-        line = f"  optimising hyperparameters: {info['stage']}, evaluation {info['n_eval']}, log Z = {info['log_Z']:.2f}"
         if self.tty:
-            self.stream.write("\r" + line.ljust(100))
+            if self.bar is None:
+                self.bar = tqdm(desc="  classifier hyperparameters", unit=" evaluations", file=self.stream,
+                                leave=False, dynamic_ncols=True)
+            self.bar.set_postfix_str(f"{info['stage']}, log Z = {info['log_Z']:.2f}", refresh=False)
+            self.bar.update(info["n_eval"] - self.bar.n)
         elif info["n_eval"] % 10 == 1:
-            self.stream.write(line + "\n")
-        self.stream.flush()
+            self.stream.write(f"  optimising hyperparameters: {info['stage']}, evaluation {info['n_eval']}, "
+                              f"log Z = {info['log_Z']:.2f}\n")
+            self.stream.flush()
 
     def done(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+class _CvProgress:
+    """Cross-validation's progress: tqdm bars on stderr with the time left, shown only when stderr is a
+    terminal (a log gets the table's lines alone); the table's lines go above the bar."""
+
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.bar = None
+        self.kind = None
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if not self.tty:
+            return
+        kind = "fold" if stage.startswith("fitting") else "epoch"
+        if kind != self.kind:
+            self.close()
+            self.kind = kind
+            self.bar = tqdm(total=total, desc=f"  {stage}", unit=f" {kind}s" if kind == "fold" else " epochs",
+                            file=self.stream, dynamic_ncols=True, leave=False, smoothing=0.1)
+        self.bar.set_description_str(f"  cross-validation: {stage}" if kind == "epoch" else f"  {stage}",
+                                     refresh=False)
+        self.bar.total = max(total, done)
+        self.bar.update(done - self.bar.n)
+
+    def log(self, text: str) -> None:
+        if self.bar is not None:
+            tqdm.write(text, file=sys.stdout)
+        else:
+            print(text)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+            self.kind = None
 
 
 def site_with_pathloss(site: Site, model: LosModel) -> Site:
@@ -90,9 +129,13 @@ def main(argv=None) -> int:
                    help="sample the decision surface over the training readings only, clamped outside, or "
                         "over the full 0-30 m box, where the GP extrapolates")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed")
+    from blepos.engine.learn import choose, default_workers
+
+    p.add_argument("--workers", type=int, default=default_workers(), metavar="N",
+                   help="processes for the cross-validation (the cores this process may use; the result does "
+                        "not depend on it)")
     args = p.parse_args(argv)
     from blepos.engine import EngineParams, Geometry, default_spec
-    from blepos.engine.learn import choose
     from blepos.runtime.offline import calib_track
     from blepos.engine.model import Model
 
@@ -122,19 +165,26 @@ def main(argv=None) -> int:
     else:
         print(f"filter engine: {len(track)} epochs with truth in {int(track.session.max()) + 1} sessions; "
               "cross-validating the candidate specs (held-out RMSE):")
+        bar = _CvProgress()
         try:
             spec, params, cv = choose(track, site, specs=args.specs.split(",") if args.specs else None,
-                                      seed=args.seed, classifier=can_classify)
+                                      seed=args.seed, classifier=can_classify, workers=max(1, args.workers),
+                                      log=bar.log, progress=bar)
         except ValueError as exc:
+            bar.close()
             print(f"blepos train: {exc}", file=sys.stderr)
             return 2
+        bar.close()
         c, u, b = cv["chosen"], cv["uncalibrated"], cv["best"]
         if cv.get("classifier"):
             k = cv["classifier"]
+            on = k.get("folds")
+            where = f" on fold{'s' if len(on) > 1 else ''} {', '.join(map(str, on))}" if on else ""
             print(f"classifier in the filter: best with it {k['best_with']} {k['rmse_with_m']:.3f} m, best without "
-                  f"{k['best_without']} {k['rmse_without_m']:.3f} m: it {'pays' if k['pays'] else 'does not pay'} "
-                  "on this calibration")
-        folds = f"{cv['folds']} folds by {cv['fold_of']}, {cv['n_particles']} particles, {cv['time_s']:.0f} s"
+                  f"{k['best_without']} {k['rmse_without_m']:.3f} m{where}: it "
+                  f"{'pays' if k['pays'] else 'does not pay'} on this calibration")
+        folds = (f"{cv['folds']} folds by {cv['fold_of']}, {cv['n_particles']} particles, {cv['time_s']:.0f} s on "
+                 f"{cv['workers']} worker{'s' if cv['workers'] > 1 else ''}")
         if not cv["calibration_pays"]:
             cal = [r for r in cv["candidates"] if r["calibrated"]]
             if cal:
