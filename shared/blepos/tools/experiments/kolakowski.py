@@ -64,7 +64,7 @@ from blepos.tools.datasets import kolakowski as kol
 from blepos.engine import WALKING_Q_M2PS3, Engine, EngineParams, FilterSpec, Geometry, parse_spec
 from blepos.engine.fit import CalibTrack, RadioMap, fit_wall_loss
 from blepos.engine.fit import WallLoss as WallLossModel
-from blepos.engine.learn import choose, cross_validate
+from blepos.engine.learn import WorkerPool, choose, cross_validate, default_workers
 from blepos.engine.tracker import Tracker, run_track
 from blepos.core.metrics import mean_se, percentiles, roc_auc, roc_curve
 from blepos.engine.model import LosModel, train_los_model
@@ -361,6 +361,16 @@ def run_filter(v: FilterSpec, models: Models, track: Track, n_runs: int, seed: i
     return est
 
 
+def _spec_runs(v: FilterSpec, models: Models, robot: Track, walk: Track, n_runs: int, seed: int,
+               n_particles: int | None, T: float | None) -> tuple[np.ndarray, np.ndarray, float]:
+    """One spec's runs on the robot track and on the walk (a pool task): estimates of each, and the robot
+    track's seconds."""
+    t0 = time.perf_counter()
+    est = run_filter(v, models, robot, n_runs, seed, n_particles, T)
+    dt = time.perf_counter() - t0
+    return est, run_filter(v, models, walk, n_runs, seed, n_particles, T), dt
+
+
 # --------------------------------------------------------------------------- scores
 
 
@@ -378,22 +388,25 @@ def score(est: np.ndarray, truth_xy: np.ndarray) -> dict:
 
 
 def tune_temperatures(flat: Flat, specs: list[FilterSpec], *, grid=TEMPERATURE_GRID, seed: int = 0,
-                      log=print) -> dict:
+                      workers: int = 1, log=print) -> dict:
     """Each tuned spec's likelihood temperature by leave-one-session-out on the calibration set.
 
     One :func:`blepos.engine.learn.cross_validate` over every tuned spec (what `blepos train` runs): for each
     calibration session, everything is refitted on the other sessions (the classifier too, for the specs
     that use it) and each spec tracks the held-out session with the library's Tracker. The test track is
-    not used.
+    not used. Each spec tracks every temperature of ``grid`` on the smallest sessions first and its best
+    two on every session (successive halving, :func:`blepos.engine.learn.cross_validate`); the others
+    are in ``dropped_temperatures``.
     """
     names = list(dict.fromkeys(v.name for v in specs if v.tuned))
-    cv = cross_validate(flat.calib, flat.site, names, temperatures=grid, seed=seed, log=log)
+    cv = cross_validate(flat.calib, flat.site, names, temperatures=grid, seed=seed, workers=workers, log=log)
     out: dict[str, dict] = {}
     for name in names:
         rows = [r for r in cv["table"] if r["spec"] == name]
         best = min(rows, key=lambda r: r["rmse_m_mean"])
         out[name] = {"chosen": float(best["temperature"]), "cv_rmse_m": best["rmse_m_mean"],
-                     "rmse_m_per_temperature": {f"{r['temperature']:g}": r["rmse_m_mean"] for r in rows}}
+                     "rmse_m_per_temperature": {f"{r['temperature']:g}": r["rmse_m_mean"] for r in rows},
+                     "dropped_temperatures": [r["temperature"] for r in cv["dropped"] if r["spec"] == name]}
     return out
 
 
@@ -464,7 +477,7 @@ def classifier_pays(methods: dict) -> dict:
     return out
 
 
-def calibration_effort(flat: Flat, robot: Track, n_runs: int, seed: int = 0, log=print) -> dict:
+def calibration_effort(flat: Flat, robot: Track, n_runs: int, seed: int = 0, log=print, workers: int = 1) -> dict:
     """Accuracy against calibration effort, each row the user's flow (`blepos train`'s choice by
     cross-validation on the calibration rows it is given, then the engine's filter on the robot track):
     no calibration (the site file's path loss, the engine's default spec), one session, all four."""
@@ -481,7 +494,7 @@ def calibration_effort(flat: Flat, robot: Track, n_runs: int, seed: int = 0, log
             n_rows = 0
         else:
             calib = flat.calib.rows(keep)
-            spec, params, _ = choose(calib, site, seed=seed, log=lambda s: None)
+            spec, params, _ = choose(calib, site, seed=seed, workers=workers, log=lambda s: None)
             n_rows = int(keep.sum())
         params.n_particles = TUNED_PARTICLES
         eng = Engine(spec, params, Geometry.of_site(site))
@@ -553,8 +566,12 @@ def classifier_diagnostics(models: Models, track: Track, n_random: int = 2000, s
 
 def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | None = None,
                    specs: list[FilterSpec] | None = None, tune: bool = True, seed: int = 0,
-                   n_particles: int | None = None, effort: bool = True, log=print) -> dict:
-    """The whole experiment; returns the results dict (see :func:`write_report`) with estimates in ``_est``."""
+                   n_particles: int | None = None, effort: bool = True, workers: int | None = None,
+                   log=print) -> dict:
+    """The whole experiment; returns the results dict (see :func:`write_report`) with estimates in ``_est``.
+    ``workers``: processes for the cross-validations and the specs' runs (None: the cores; the numbers do not
+    depend on it)."""
+    workers = default_workers() if workers is None else max(1, workers)
     t_start = time.perf_counter()
     flat = load_flat(data_dir)
     robot = flat.robot if n_epochs is None else flat.robot.rows(slice(0, n_epochs))
@@ -594,7 +611,7 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
                      "source": "velocity structure function of the calibration trajectories"}
     if tune and any(v.tuned for v in specs):
         log("tuning each spec's likelihood temperature (leave-one-session-out on the calibration set):")
-        res["tuning"] = tune_temperatures(flat, specs, seed=seed, log=log)
+        res["tuning"] = tune_temperatures(flat, specs, seed=seed, workers=workers, log=log)
     else:
         res["tuning"] = {v.name: {"chosen": models.temperature, "from": "DEFAULT_TEMPERATURE (--no-tune)"}
                          for v in specs if v.tuned}
@@ -628,17 +645,20 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
         est = (nearest_anchor(walk_rssi, A) if name == "nearest-anchor" else
                multilaterate(models.ranges(walk_rssi, name.endswith("per-anchor")), A, flat.height_m, flat.bounds_xy))
         walk[name] = score_path(est, path)
-    for v in specs:
-        t0 = time.perf_counter()
-        T = res["tuning"].get(v.name, {}).get("chosen") if v.tuned else None
-        est = run_filter(v, models, robot, n_runs, seed, n_particles, T)
-        methods[v.name] = {**score(est, robot.xy_m), "time_s": round(time.perf_counter() - t0, 2),
+    walk_track = Track(walk_t, np.zeros((len(walk_t), 2)), walk_rssi, np.zeros(len(walk_t), int))
+    temps = [res["tuning"].get(v.name, {}).get("chosen") if v.tuned else None for v in specs]
+    pool = WorkerPool(min(workers, len(specs)) if workers > 1 else 1)
+    try:  # each spec's runs on the robot track and the walk, the specs in parallel (one task each)
+        runs = pool.map(_spec_runs, [(v, models, robot, walk_track, n_runs, seed, n_particles, T)
+                                     for v, T in zip(specs, temps)])
+    finally:
+        pool.close()
+    for v, T, (est, est_walk, dt) in zip(specs, temps, runs):
+        methods[v.name] = {**score(est, robot.xy_m), "time_s": round(dt, 2),
                            "uses_classifier": v.uses_classifier, "uses_map": v.uses_map,
                            **({"temperature": T} if T is not None else {})}
         est_all[v.name] = est
-        walk[v.name] = score_path(run_filter(v, models, Track(walk_t, np.zeros((len(walk_t), 2)), walk_rssi,
-                                                               np.zeros(len(walk_t), int)), n_runs, seed,
-                                             n_particles, T), path)
+        walk[v.name] = score_path(est_walk, path)
         s = methods[v.name]
         log(f"{v.name:34s} RMSE {s['rmse_m_mean']:.3f} +/- {s['rmse_m_se']:.3f} m, median {s['median_m']:.2f}, "
             f"p90 {s['p90_m']:.2f} ({s['time_s']:.1f} s)")
@@ -655,7 +675,7 @@ def run_experiment(data_dir: str | Path, *, n_runs: int = 20, n_epochs: int | No
     res["classifier_pays"] = classifier_pays(methods)
     res["walk"] = walk
     if effort:
-        res["calibration_effort"] = calibration_effort(flat, robot, n_runs, seed, log)
+        res["calibration_effort"] = calibration_effort(flat, robot, n_runs, seed, log, workers=workers)
     res["settings"] = {"n_runs": n_runs, "n_epochs": len(robot), "seed": seed,
                        "temperature": models.temperature, "tuned_particles": n_particles or TUNED_PARTICLES}
     res["run_time_s"] = round(time.perf_counter() - t_start, 1)
@@ -894,6 +914,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-effort", action="store_true",
                    help="skip the calibration-effort table (it runs `blepos train`'s cross-validation twice)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=default_workers(),
+                   help="processes for the cross-validations and the filters' runs (the numbers do not depend on it)")
     args = p.parse_args(argv)
     data = args.data if args.data is not None else default_data_dir()
     if data is None:
@@ -908,7 +930,7 @@ def main(argv: list[str] | None = None) -> int:
         specs = None if args.specs is None else [parse_spec(v) for v in args.specs.split(",") if v]
         res = run_experiment(data, n_runs=args.seeds, n_epochs=args.epochs, specs=specs,
                              tune=not args.no_tune, seed=args.seed, n_particles=args.particles,
-                             effort=not args.no_effort)
+                             effort=not args.no_effort, workers=args.workers)
     except (kol.DatasetError, ValueError, OSError) as exc:
         print(f"blepos experiment kolakowski: error: {exc}", file=sys.stderr)
         return 2
