@@ -150,3 +150,41 @@ def test_summary_explains_or_drops_the_classifier_count():
     text = out.getvalue()
     assert "poses 5 (2 filtered without the classifier's p(LOS): its los came too late)" in text, text
     assert "filter: PFL-C+tuned\n" in text, text
+
+
+def test_stages_split_the_latency_at_obs_los_and_pose():
+    """`blepos demo --stages`: each stage's latency from the same scan as the pose's (the last one published at
+    or before the epoch's t_s), from what the collector kept, bundles taken apart."""
+    import io
+
+    import numpy as np
+
+    from blepos.runtime.bundles import plan_puts
+    from blepos.runtime.messages import Outgoing
+    from blepos.tools.demo import Collector, print_summary, stage_latencies
+    from blepos.wire import codec
+    from blepos.wire.schemas import DistanceGrid, LosObservations, ObsReading, Observations, PoseEstimate
+
+    keys = Keys("lab")
+    col = Collector(stages=True)
+    published = [(100.0 + k, 1000.0 + k) for k in range(10)]  # scan k at data time 100 + k, wall 1000 + k
+    grid = DistanceGrid(start_m=0.0, stop_m=10.0, n=5)
+    for k in range(10):
+        obs = Observations(target_id="t", t_s=100.0 + k, source_ids=("t",),
+                           readings=(ObsReading(anchor_id="a", rssi_dbm=-70.0, count=1, range_m=2.0),))
+        los = LosObservations.from_observations(obs, np.ones((1, grid.n)), grid, "v1")
+        for kind, msg, dt in (("obs", obs, 0.010), ("los", los, 0.030)):
+            for key, payload, _ in plan_puts([Outgoing(msg.key_expr(keys), msg)], keys, kind, 256):
+                col.raw[kind].append((1000.0 + k + dt, key, payload if isinstance(payload, bytes) else codec.encode(payload)))
+        pose = PoseEstimate(target_id="t", t_s=100.0 + k, x_m=1.0, y_m=1.0, cov_xy_m2=((1.0, 0.0), (0.0, 1.0)),
+                            n_eff=10.0, classifier_version="v1", spec="PFG-C", latency_ms=2.0)
+        col.poses.append((1000.0 + k + 0.045, pose))
+    st = stage_latencies(col, published)
+    for name, ms in (("scan -> obs", 10.0), ("scan -> los", 30.0), ("scan -> pose", 45.0), ("obs -> los", 20.0),
+                     ("los -> pose", 15.0), ("localizer wait", 2.0)):
+        assert st[name]["p50"] == pytest.approx(ms, abs=1e-6) and st[name]["p99"] == pytest.approx(ms, abs=1e-6), name
+    out = io.StringIO()
+    print_summary({"scans_published": 10, "scans_in_recording": 10, "obs": 10, "los": 10, "poses": 10, "errors": 0,
+                   "unclassified_poses": 0, "rmse_m": 1.0, "latency_ms_p50": 45.0, "latency_ms_p99": 45.0, "lost": 0,
+                   "exit_codes": {}, "spec": "PFG-C", "stages_ms": st}, out)
+    assert "scan -> obs     p50    10.0 ms, p99    10.0 ms" in out.getvalue(), out.getvalue()

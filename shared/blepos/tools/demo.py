@@ -40,7 +40,7 @@ from blepos.wire.keys import Keys
 from blepos.core.metrics import percentiles, rmse
 from blepos.wire.recording import read_recording
 from blepos.tools.replay import replay
-from blepos.wire.schemas import ErrorReport, PoseEstimate
+from blepos.wire.schemas import ErrorReport, LosObservations, Observations, PoseEstimate
 from blepos.wire.site import load_site
 from blepos.runtime.helpfmt import DefaultsHelpFormatter
 
@@ -132,12 +132,14 @@ def wait_alive(session: zenoh.Session, keys: Keys, services, procs: Processes, t
 class Collector:
     """Subscriber callbacks that only append (never block), read after the run."""
 
-    def __init__(self):
+    def __init__(self, stages: bool = False):
         self.lock = threading.Lock()
         self.poses: list[tuple[float, PoseEstimate]] = []
         self.n_obs = 0
         self.n_los = 0
         self.errors: list[ErrorReport] = []
+        self.stages = stages  # keep each obs and los sample's arrival, read after the run
+        self.raw: dict[str, list[tuple[float, str, bytes]]] = {"obs": [], "los": []}
 
     def on_pose(self, s):
         msg = codec.decode(PoseEstimate, s.payload.to_bytes(), str(s.encoding))
@@ -145,14 +147,28 @@ class Collector:
             self.poses.append((time.time(), msg))
 
     def on_obs(self, s):
+        self._keep("obs", s)
         n = len(sample_items(str(s.key_expr), s.payload.to_bytes()))  # a bundle carries several
         with self.lock:
             self.n_obs += n
 
     def on_los(self, s):
+        self._keep("los", s)
         n = len(sample_items(str(s.key_expr), s.payload.to_bytes()))
         with self.lock:
             self.n_los += n
+
+    def _keep(self, kind: str, s) -> None:
+        if self.stages:
+            self.raw[kind].append((time.time(), str(s.key_expr), s.payload.to_bytes()))
+
+    def stage_times(self) -> dict[str, list[tuple[str, float, float]]]:
+        """(target, t_s, arrival wall time) of every obs and los received (with ``stages``)."""
+        out = {}
+        for kind, tp in (("obs", Observations), ("los", LosObservations)):
+            out[kind] = [(m.target_id, m.t_s, wall) for wall, key, payload in self.raw[kind]
+                         for _, b in sample_items(key, payload) for m in (codec.decode(tp, b),)]
+        return out
 
     def on_error(self, s):
         msg = codec.decode(ErrorReport, s.payload.to_bytes(), str(s.encoding))
@@ -163,10 +179,11 @@ class Collector:
 def run_demo(speed: float = 10.0, loop: bool = False, spec: str | None = None, recording: Path | None = None,
              site_path: Path | None = None, model_path: Path | None = None, quiet: bool = False,
              out=sys.stdout, dashboard: bool = True, dashboard_port: int = DASHBOARD_PORT,
-             open_browser: bool = False, keep_logs: bool = False) -> dict:
+             open_browser: bool = False, keep_logs: bool = False, stages: bool = False) -> dict:
     """Run router + ingest + classifier + localizer (+ the dashboard), replay a recording (again and
     again with ``loop``, each pass restamped to follow the last), return the summary. The service logs
-    are in a temporary folder, removed at the end unless a service failed or ``keep_logs``."""
+    are in a temporary folder, removed at the end unless a service failed or ``keep_logs``. ``stages``:
+    the summary also splits the latency at obs and los arrival (:func:`stage_latencies`)."""
     rec_path = recording or bundled("robot")
     site_path = site_path or bundled("site")
     model_path = model_path or bundled("model")
@@ -194,7 +211,7 @@ def run_demo(speed: float = 10.0, loop: bool = False, spec: str | None = None, r
         services = (*SERVICES, "dashboard")
     elif dashboard:
         say("live map: not available (starlette or uvicorn cannot be imported; reinstall blepos)")
-    col = Collector()
+    col = Collector(stages)
     published: list[tuple[float, float]] = []  # (t_s, wall) per scan
     try:
         with zenoh.open(zenoh_config("client", [endpoint])) as session:
@@ -268,6 +285,8 @@ def run_demo(speed: float = 10.0, loop: bool = False, spec: str | None = None, r
         if not keep_logs and all(c == 0 for c in codes.values()):
             shutil.rmtree(log_dir, ignore_errors=True)
     summary = summarize(col, published, rec, len(rec.scans), rec.scans[-1].t_s - rec.scans[0].t_s + LOOP_GAP_S)
+    if stages:
+        summary["stages_ms"] = stage_latencies(col, published)
     summary["exit_codes"] = codes
     summary["log_dir"] = str(log_dir) if log_dir.exists() else None
     if not quiet:
@@ -302,6 +321,37 @@ def summarize(col: Collector, published, rec, n_scans, period_s: float = math.in
     }
 
 
+def stage_latencies(col: Collector, published) -> dict[str, dict[str, float]]:
+    """Where the scan-to-pose latency goes, p50 / p99 ms each, measured from the same scan as the pose's
+    (the last published at or before the epoch's t_s): its obs leaving ingest (the window and the
+    re-order hold in data time, ingest's batching), its los (the classifier), its pose (the localizer);
+    and the localizer's own share (PoseEstimate.latency_ms: input received -> its batch's filter
+    starts)."""
+    pub_t = [t for t, _ in published]
+    pub_w = [w for _, w in published]
+
+    def since_scan(t_s: float, wall: float) -> float | None:
+        i = bisect.bisect_right(pub_t, t_s) - 1
+        return (wall - pub_w[i]) * 1e3 if i >= 0 else None
+
+    times = col.stage_times()
+    arrivals = {k: {(tid, t): w for tid, t, w in v} for k, v in times.items()}
+    rows = {"scan -> obs": [since_scan(t, w) for _, t, w in times["obs"]],
+            "scan -> los": [since_scan(t, w) for _, t, w in times["los"]],
+            "scan -> pose": [since_scan(p.t_s, w) for w, p in col.poses],
+            "obs -> los": [(w - arrivals["obs"][k]) * 1e3 for k, w in arrivals["los"].items() if k in arrivals["obs"]],
+            "los -> pose": [(w - arrivals["los"][(p.target_id, p.t_s)]) * 1e3 for w, p in col.poses
+                            if (p.target_id, p.t_s) in arrivals["los"]],
+            "localizer wait": [p.latency_ms for _, p in col.poses if p.latency_ms is not None]}
+    out = {}
+    for name, v in rows.items():
+        v = np.asarray([x for x in v if x is not None], float)
+        if len(v):
+            pc = percentiles(v, (50, 99))
+            out[name] = {"p50": pc[50], "p99": pc[99]}
+    return out
+
+
 def _uses_classifier(spec: str | None) -> bool:
     from blepos.engine.spec import parse_spec
 
@@ -325,6 +375,8 @@ def print_summary(s: dict, out=sys.stdout) -> None:
     print(f"  RMSE against ground truth: {s['rmse_m']:.2f} m", file=out)
     print(f"  scan-to-pose latency: p50 {s['latency_ms_p50']:.1f} ms, p99 {s['latency_ms_p99']:.1f} ms", file=out)
     print(f"  messages lost: {s['lost']}", file=out)
+    for name, v in s.get("stages_ms", {}).items():
+        print(f"    {name:15s} p50 {v['p50']:7.1f} ms, p99 {v['p99']:7.1f} ms", file=out)
     bad = {k: v for k, v in s["exit_codes"].items() if v != 0}
     if bad:
         print(f"  services that did not stop cleanly: {bad} (logs kept in {s['log_dir']})", file=out)
@@ -355,13 +407,15 @@ def main(argv=None) -> int:
     p.add_argument("--open", action="store_true", help="open the live map page in a browser")
     p.add_argument("--keep-logs", action="store_true",
                    help="keep the services' log folder (default: removed at a clean end, kept when one fails)")
+    p.add_argument("--stages", action="store_true",
+                   help="also say where the latency goes: scan to obs (ingest), to los (classifier), to pose")
     args = p.parse_args(argv)
     # SIGTERM stops the services as Ctrl-C does (run_demo's finally) instead of orphaning them
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         s = run_demo(args.speed, args.loop, args.spec, args.recording, args.site, args.model,
                      dashboard=not args.no_dashboard, dashboard_port=args.dashboard_port, open_browser=args.open,
-                     keep_logs=args.keep_logs)
+                     keep_logs=args.keep_logs, stages=args.stages)
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: run_demo has stopped the services already
         print("blepos demo: interrupted; router and services stopped", file=sys.stderr)
         return 130

@@ -3,7 +3,10 @@
 Router + ingest + classifier + localizer as real processes on this machine
 (fresh ones for every offered rate), a publisher in its own process (its own
 Zenoh session) playing T phones in a synthetic **receiver-mode** site, and a
-pose subscriber in this process. For each offered rate R:
+pose subscriber in this process. Each spec of ``--spec`` is measured in turn:
+by default the engine's default spec first (what a user's localizer runs
+without a model, with its own particle count), then PFG-C (the paper's filter
+with the bundled classifier, 100 particles). For each offered rate R:
 
 1. warm-up: one scan per phone (creates every filter and every key's route),
    not counted;
@@ -51,8 +54,8 @@ import numpy as np
 
 from blepos.core.geometry import anchor_distances
 
-TARGET_RATE = 2000.0  # scans/s sustained with no loss (issue)
-TARGET_P99_MS = 20.0  # p99 scan-to-pose latency at 1,000 scans/s (issue)
+TARGET_RATE = 3000.0  # scans/s sustained with no loss, the default spec (issue 28)
+TARGET_P99_MS = 25.0  # p99 scan-to-pose latency at 1,000 scans/s, the default spec (issue 28)
 SERVICES = ("ingest", "classifier", "localizer")
 
 # 10 beacons at 2.5 m on a 20 x 20 m floor: the corners, the edge midpoints and two inside
@@ -622,6 +625,15 @@ def search_rates(measure, fixed: list[float], start: float, step: float, resolut
     return [done[r] for r in sorted(done)]
 
 
+def spec_label(spec: str) -> str:
+    """The spec with the particle count its localizer runs here (no model: the spec's own)."""
+    from blepos.core import pf
+    from blepos.engine import DEFAULT_PARTICLES, parse_spec
+
+    tuned = parse_spec(spec).tuned
+    return f"{spec} with {DEFAULT_PARTICLES if tuned else pf.FilterConfig().n_particles} particles"
+
+
 def max_sustained(rows: list[RateResult]) -> float:
     """Highest sustained rate below the first failing one (a lucky pass above a failure does not count)."""
     best = 0.0
@@ -654,7 +666,7 @@ def format_table(rows: list[RateResult], meta: dict) -> str:
                      f"(target < {TARGET_P99_MS:.0f} ms: {'met' if ok else 'NOT met'})")
     lines.append(f"setup: {meta['targets']} phones publishing every {meta.get('tick_ms', TICK_MS):g} ms, "
                  f"{meta['seconds']:g} s per rate, ingest reorder_s "
-                 f"{meta['reorder_s']:g}, {meta['spec']} with 100 particles, {meta['cpus']} CPUs, "
+                 f"{meta['reorder_s']:g}, {meta['spec']}, {meta['cpus']} CPUs, "
                  f"load average at start {meta['load_start']}")
     fails = [r for r in rows if not r.sustained]
     for r in fails:
@@ -680,7 +692,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--drain-timeout-s", type=float, default=10.0, help="give up waiting when no pose came this long")
     p.add_argument("--reorder-s", type=float, default=0.0,
                    help="ingest re-order hold, s (its default 0.1 adds 100 ms to every scan by design)")
-    p.add_argument("--spec", default="PFG-C", help="the localizer's filter spec")
+    p.add_argument("--spec", default=None,
+                   help="the localizer's filter specs, comma-separated, each measured in turn (default: the "
+                        "engine's default spec, then PFG-C)")
     p.add_argument("--warm-rate", type=float, default=1000.0, help="warm-up rate (one scan per phone), scans/s")
     p.add_argument("--seed", type=int, default=0)
     add_tick_argument(p)
@@ -690,8 +704,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--keep-logs", action="store_true", help="keep the service logs (path printed)")
     args = p.parse_args(argv)
 
+    from blepos.engine import Geometry, default_spec, parse_spec
     from blepos.tools.demo import bundled
     from blepos.wire.site import save_site
+
+    default = default_spec(Geometry.of_site(bench_site()))  # what a localizer without a model runs there
+    specs = [parse_spec(x).name for x in (args.spec or f"{default},PFG-C").split(",") if x.strip()]
 
     def say(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
@@ -701,7 +719,7 @@ def main(argv: list[str] | None = None) -> int:
     save_site(bench_site(), site_path)
     model_path = bundled("model")
     meta = {
-        "targets": args.targets, "seconds": args.seconds, "reorder_s": args.reorder_s, "spec": args.spec,
+        "targets": args.targets, "seconds": args.seconds, "reorder_s": args.reorder_s, "specs": specs,
         "tick_ms": args.tick_ms, "cpus": os.cpu_count(), "load_start": " ".join(f"{x:.2f}" for x in os.getloadavg()),
         "python": platform.python_version(), "site": "10 beacons, 20 x 20 m, receiver mode",
         "model": str(model_path), "log_dir": str(log_root),
@@ -714,21 +732,29 @@ def main(argv: list[str] | None = None) -> int:
     say(f"[pipeline] {args.targets} phones, {args.seconds:g} s per rate; logs in {log_root}; "
         f"load average {meta['load_start']}")
     fixed = [float(x) for x in args.rates.split(",") if x.strip()]
-    def measure(rate: float) -> RateResult:
-        try:
-            return run_rate(rate, args, site_path, model_path, log_root, say)
-        except Exception as exc:  # noqa: BLE001 - a failed rate is a row, the search goes on
-            say(f"[pipeline] {rate:>7.0f}/s: FAILED: {type(exc).__name__}: {exc}")
-            return RateResult(rate=rate, why_not=f"run failed: {type(exc).__name__}: {exc}")
+    runs = []
+    for spec in specs:
+        spec_args = argparse.Namespace(**{**vars(args), "spec": spec})
+        say(f"[pipeline] spec {spec}")
 
-    rows = search_rates(measure, fixed,
-                        args.search_from, args.search_step, args.resolution, args.max_rate)
+        def measure(rate: float) -> RateResult:
+            try:
+                return run_rate(rate, spec_args, site_path, model_path, log_root, say)
+            except Exception as exc:  # noqa: BLE001 - a failed rate is a row, the search goes on
+                say(f"[pipeline] {rate:>7.0f}/s: FAILED: {type(exc).__name__}: {exc}")
+                return RateResult(rate=rate, why_not=f"run failed: {type(exc).__name__}: {exc}")
+
+        rows = search_rates(measure, fixed,
+                            args.search_from, args.search_step, args.resolution, args.max_rate)
+        runs.append((spec, rows))
     meta["load_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    print(format_table(rows, meta))
+    print("\n\n".join(f"{spec}:\n\n" + format_table(rows, {**meta, "spec": spec_label(spec)}) for spec, rows in runs))
     if args.json:
-        args.json.write_text(json.dumps({"meta": meta, "max_sustained": max_sustained(rows),
+        args.json.write_text(json.dumps({"meta": meta,
                                          "targets": {"rate": TARGET_RATE, "p99_ms_at_1000": TARGET_P99_MS},
-                                         "rows": [asdict(r) for r in rows]}, indent=2, default=str) + "\n")
+                                         "specs": [{"spec": spec, "max_sustained": max_sustained(rows),
+                                                    "rows": [asdict(r) for r in rows]} for spec, rows in runs]},
+                                        indent=2, default=str) + "\n")
     if not args.keep_logs:
         import shutil
 
