@@ -22,8 +22,11 @@ e_k ~ N(0, s_k^2) the mean's spread.
   epoch's readings under each value's prediction (a prequential profile likelihood, tempered like the
   filter's), plus a Gaussian prior on the exponent centred on the mean's.
 - The filter runs on the best value: its line (a + delta + g_k, gamma + dgamma), and per epoch a common
-  offset with the posterior's remaining variance plus tau^2, integrated out. With no data that variance
-  is the prior's, so a fresh deployment starts close to ``+relative`` and hardens as it learns.
+  offset with the posterior's remaining variance plus tau^2, integrated out. A group's first
+  ``burn_in_epochs`` integrate that offset under a flat prior, exactly as ``+relative`` does: a fresh
+  deployment localises on the readings' differences while it learns, and the learned level only then
+  moves the cloud (without it, a cloud that settled on the wrong side of the building could teach the
+  learner an offset that keeps it there).
 
 State is kept per calibration group (all live targets share one; an offline run of R independent
 runs gives each its own), and serialises with :meth:`SelfCalibration.to_dict`.
@@ -54,6 +57,8 @@ class SelfCalSettings:
     tau_db: float = 2.0  # prior of an epoch's common offset beyond the static one (learned, see tau2)
     tau_prior_epochs: float = 20.0  # weight of tau_db's prior, in epochs
     tau_min_db: float = 0.5  # the least an epoch's common offset may vary
+    burn_in_epochs: float = 120.0  # a group's first epochs run with a flat-prior epoch offset (as +relative):
+    # the cloud settles on the readings' differences before the learned level may move it
     sd_gamma: float = 0.75  # the exponent's prior about the mean's
     huber_k: float = 2.5  # standardised residual beyond which a reading is down-weighted
     subset: int = 48  # particles of a cloud the learner reads (moments and the profile)
@@ -134,6 +139,7 @@ class SelfCalibration:
         a = line_k.a_dbm + (beta[:, 0, None] + np.take_along_axis(beta[:, 1:], idx, -1))[:, None, :]
         gam = line_k.gamma + self.dgamma[j][:, None, None]
         prec = 1.0 / (self.var0[slots, j] + self.tau2(slots))
+        prec = np.where(self.n[slots] < self.settings.burn_in_epochs, 0.0, prec)
         return PathLoss(a, gam, line_k.sigma_db, line_k.d0_m), prec[:, None, None]
 
     # ---- learning
