@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from blepos.core.pathloss import PathLoss
 from blepos.engine import Engine, EngineParams, Geometry, parse_spec
 from blepos.engine.selfcal import GAMMA_GRID, SelfCalibration, SelfCalSettings
 from blepos.engine.tracker import Tracker, run_track
@@ -186,3 +187,23 @@ def test_the_live_localizer_publishes_what_it_learned_and_keeps_it_across_a_rest
             assert again.epochs > first.epochs, (first, again)
     finally:
         stop_service(router)
+
+
+def test_a_group_runs_with_a_flat_prior_offset_until_its_burn_in_is_over():
+    """line()'s epoch-offset precision is 0 (the flat prior of +relative) for a group's first
+    burn_in_epochs epochs, then 1 / (posterior variance + tau^2)."""
+    st = SelfCalSettings(burn_in_epochs=3.0)
+    sc = SelfCalibration(np.full(4, 2.0), fitted=True, temperature=1.0, outlier_share=0.0, settings=st)
+    sc.slots([""])
+    line = PathLoss(np.full((1, 1, 4), -60.0), np.full((1, 1, 4), 2.0), np.full((1, 1, 4), 4.0), 1.78)
+    idx = np.arange(4)[None]
+    rng = np.random.default_rng(1)
+    precs = []
+    for _ in range(5):
+        precs.append(float(sc.line(np.zeros(1, np.intp), idx, line)[1][0, 0, 0]))
+        _one_point_update(sc, rng)
+    assert precs[:3] == [0.0, 0.0, 0.0] and min(precs[3:]) > 0.0
+    slot = np.zeros(1, np.intp)
+    j = sc.best(slot)[0]
+    now = float(sc.line(slot, idx, line)[1][0, 0, 0])
+    assert now == pytest.approx(1.0 / (sc.var0[0, j] + sc.tau2(slot)[0]))
