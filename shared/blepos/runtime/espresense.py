@@ -45,6 +45,7 @@ __all__ = [
     "EspresenseError",
     "EspresenseReading",
     "parse_message",
+    "read_json_rssi",
     "parse_topic",
     "REFERENCES",
     "reference_at_1m",
@@ -109,25 +110,32 @@ def parse_topic(topic: str, base: str = DEFAULT_BASE) -> tuple[str, str]:
     return device_id, node_id
 
 
-def parse_message(topic: str, payload: bytes, base: str = DEFAULT_BASE) -> EspresenseReading:
-    """Validate one MQTT message; returns the reading or raises :class:`EspresenseError`."""
-    device_id, node_id = parse_topic(topic, base)
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise EspresenseError("too_large", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+def read_json_rssi(payload: bytes, error: type[ValueError], max_bytes: int) -> tuple[dict, float]:
+    """The JSON object of an MQTT gateway message and its ``rssi`` (dBm, in range); raises ``error(reason_code,
+    detail)`` (too_large, malformed, schema, out_of_range) otherwise."""
+    if len(payload) > max_bytes:
+        raise error("too_large", f"payload of {len(payload)} bytes exceeds {max_bytes}")
     try:
         obj = json.loads(payload.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
-        raise EspresenseError("malformed", f"not UTF-8 JSON: {exc}") from exc
+        raise error("malformed", f"not UTF-8 JSON: {exc}") from exc
     if not isinstance(obj, dict):
-        raise EspresenseError("schema", f"payload must be a JSON object, got {type(obj).__name__}")
+        raise error("schema", f"payload must be a JSON object, got {type(obj).__name__}")
     if "rssi" not in obj:
-        raise EspresenseError("schema", "payload has no 'rssi'")
+        raise error("schema", "payload has no 'rssi'")
     rssi = obj["rssi"]
     if isinstance(rssi, bool) or not isinstance(rssi, (int, float)):
-        raise EspresenseError("schema", f"'rssi' must be a number, got {type(rssi).__name__} {rssi!r:.40}")
+        raise error("schema", f"'rssi' must be a number, got {type(rssi).__name__} {rssi!r:.40}")
     rssi = float(rssi)
     if not math.isfinite(rssi) or not RSSI_MIN_DBM <= rssi <= RSSI_MAX_DBM:
-        raise EspresenseError("out_of_range", f"'rssi' {rssi} dBm is outside [{RSSI_MIN_DBM:g}, {RSSI_MAX_DBM:g}]")
+        raise error("out_of_range", f"'rssi' {rssi} dBm is outside [{RSSI_MIN_DBM:g}, {RSSI_MAX_DBM:g}]")
+    return obj, rssi
+
+
+def parse_message(topic: str, payload: bytes, base: str = DEFAULT_BASE) -> EspresenseReading:
+    """Validate one MQTT message; returns the reading or raises :class:`EspresenseError`."""
+    device_id, node_id = parse_topic(topic, base)
+    obj, rssi = read_json_rssi(payload, EspresenseError, MAX_PAYLOAD_BYTES)
     ref = obj.get("rssi@1m")
     ref = float(ref) if isinstance(ref, (int, float)) and not isinstance(ref, bool) else None
     if ref is not None and not (math.isfinite(ref) and RSSI_MIN_DBM <= ref <= RSSI_MAX_DBM):

@@ -31,11 +31,10 @@ not an object, ``rssi`` missing or not a number) or ``out_of_range`` (``rssi`` o
 
 from __future__ import annotations
 
-import json
 import math
 from typing import NamedTuple
 
-from blepos.runtime.espresense import reference_at_1m, rssi_at
+from blepos.runtime.espresense import read_json_rssi, reference_at_1m, rssi_at
 from blepos.wire.keys import chunk_problem
 from blepos.wire.schemas import RSSI_MAX_DBM, RSSI_MIN_DBM, ScanReading, ScanReport
 
@@ -118,22 +117,7 @@ def _number(obj: dict, name: str) -> float | None:
 def parse_message(topic: str, payload: bytes, base: str = DEFAULT_BASE) -> TheengsReading:
     """Validate one MQTT message; returns the reading or raises :class:`TheengsError`."""
     gateway, address = parse_topic(topic, base)
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise TheengsError("too_large", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
-    try:
-        obj = json.loads(payload.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
-        raise TheengsError("malformed", f"not UTF-8 JSON: {exc}") from exc
-    if not isinstance(obj, dict):
-        raise TheengsError("schema", f"payload must be a JSON object, got {type(obj).__name__}")
-    if "rssi" not in obj:
-        raise TheengsError("schema", "payload has no 'rssi'")
-    rssi = obj["rssi"]
-    if isinstance(rssi, bool) or not isinstance(rssi, (int, float)):
-        raise TheengsError("schema", f"'rssi' must be a number, got {type(rssi).__name__} {rssi!r:.40}")
-    rssi = float(rssi)
-    if not math.isfinite(rssi) or not RSSI_MIN_DBM <= rssi <= RSSI_MAX_DBM:
-        raise TheengsError("out_of_range", f"'rssi' {rssi} dBm is outside [{RSSI_MIN_DBM:g}, {RSSI_MAX_DBM:g}]")
+    obj, rssi = read_json_rssi(payload, TheengsError, MAX_PAYLOAD_BYTES)
     target = obj.get("id", address)
     if not isinstance(target, str):
         raise TheengsError("schema", f"'id' must be a string, got {type(target).__name__} {target!r:.40}")
