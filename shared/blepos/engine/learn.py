@@ -12,8 +12,7 @@ calibration recording alone.
    whole spatial cells with a buffer); for each fold, learn on its training
    epochs, track its held-out epochs with the same
    :class:`blepos.engine.tracker.Tracker` the localizer runs, at the particle
-   count the model deploys (a fold's segments side by side, as targets of
-   one tracker), and score the RMSE. Every candidate spec is screened at one
+   count the model deploys, and score the RMSE. Every candidate spec is screened at one
    temperature, the finalists tried on a coarse log grid and the best two
    refined to a factor 2 over 1-64, each stage by successive halving over
    the folds: a cell (spec, temperature) is tracked on the smallest folds
@@ -46,7 +45,7 @@ from blepos.engine.fit import (CalibTrack, cv_folds, fit_anchor_pathloss, fit_fl
                                fit_radio_map, fit_wall_loss, motion_noise_q)
 from blepos.engine.spec import default_spec
 from blepos.core.metrics import mahalanobis2
-from blepos.engine.tracker import Epoch, Tracker
+from blepos.engine.tracker import Tracker, run_track
 
 __all__ = ["WorkerPool", "candidate_specs", "choose", "complexity", "cross_validate", "default_workers", "first_rung",
            "learn_params", "one_se_choice", "score_track"]
@@ -286,41 +285,21 @@ class _Held:
 def _track_fold(spec: str, T: float, params: EngineParams, clf, held: _Held, g: Geometry,
                 n_particles: int | None, seed) -> tuple[float, np.ndarray, np.ndarray]:
     """One run of one spec at one temperature through one fold's held-out epochs: (RMSE, squared
-    Mahalanobis errors, those of the moving epochs). The segments of a fold run side by side, as targets
-    of one Tracker (each from its own first epoch); the seed alone decides the run."""
+    Mahalanobis errors, those of the moving epochs). The fold's segments go through one Tracker one after
+    the other, each a new target (a +selfcal spec carries what it learned from one to the next); the seed
+    alone decides the run."""
     params = dataclasses.replace(params, temperature=float(T))
     uses_c = parse_spec(spec).uses_classifier and clf is not None
     eng = Engine(spec, params, g, n_particles=n_particles, p_los=clf.p_los if uses_c else None)
     tr = Tracker.from_engine(eng, np.random.default_rng(seed))
     test = held.track
-    rssi = test.rssi_dbm
-    z_m = eng.params.global_pl.range_m(rssi, clipped=True)
-    M = len(test)
-    est = np.full((M, 2), np.nan)
-    cov = np.full((M, 2, 2), np.nan)
-    seg = held.segments
-    starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
-    lengths = np.diff(np.r_[starts, M])
-    grid = clf.surface.distance_grid if uses_c else None
-    for i in range(int(lengths.max()) if M else 0):  # the i-th epoch of every segment that has one
-        epochs, rows = [], []
-        for s0 in starts[lengths > i]:
-            m = s0 + i
-            ok = np.flatnonzero(np.isfinite(rssi[m]))
-            if ok.size == 0:  # nothing heard: the segment's last estimate stands
-                if i:
-                    est[m], cov[m] = est[m - 1], cov[m - 1]
-                continue
-            curves = clf.curves(rssi[m, ok]) if uses_c else None
-            epochs.append(Epoch(f"run0-s{seg[m]}", float(test.t_s[m]), ok, z_m[m, ok], curves,
-                                grid if uses_c else None, rssi[m, ok], cal_group="run0"))
-            rows.append(m)
-        if epochs:
-            for m, res in zip(rows, tr.update(epochs)):
-                est[m] = res.mean[[0, 2]]
-                cov[m] = res.cov_xy
+    curves = None
+    if uses_c:
+        def curves(m, ok, rssi=test.rssi_dbm):
+            return clf.curves(rssi[m, ok]), clf.surface.distance_grid
+    est, cov = run_track(tr, test.t_s, test.rssi_dbm, 1, held.segments, curves_fn=curves)
     sc = held.scored
-    s = score_track(est[None, sc], cov[None, sc], test.xy_m[sc], held.moving)
+    s = score_track(est[:, sc], cov[:, sc], test.xy_m[sc], held.moving)
     return s["rmse_m_mean"], s["_d2"], s["_d2_moving"]
 
 
