@@ -166,6 +166,25 @@ def test_state_keeps_the_newest_beacon_health(site):
     assert list(b) == [a] and b[a]["status"] == "drifting" and b[a]["readings"] == 9  # the late t=15 lost
 
 
+def test_state_shows_each_localizers_newest_self_calibration(site):
+    from blepos.wire.schemas import SelfCalEstimate
+
+    keys = Keys(site.site_id)
+    st = DashboardState(site, keys)
+    ids = site.anchor_ids()
+
+    def est(inst, t, off):
+        return RawSample("selfcal", keys.selfcal(inst), codec.encode(SelfCalEstimate(
+            instance_id=inst, t_s=t, spec="PFL+per-anchor+selfcal+tuned", offset_db=off, offset_sd_db=1.0,
+            gamma=2.5, gamma_delta=0.78, anchor_ids=ids, gains_db=(0.0,) * len(ids), epoch_offset_sd_db=2.0,
+            epochs=int(t))), codec.ENCODING_MSGPACK, 1.0)
+
+    assert apply_samples(st, [est("l1", 10.0, 3.0), est("l1", 20.0, 9.0), est("l1", 15.0, 5.0),
+                              est("l2", 5.0, -1.0)]) == []
+    sc = st.health(30.0)["selfcal"]
+    assert sorted(sc) == ["l1", "l2"] and sc["l1"]["offset_db"] == 9.0 and sc["l2"]["epochs"] == 5
+
+
 def test_apply_samples_rejects_with_a_reason(site):
     keys = Keys(site.site_id)
     st = DashboardState(site, keys)
@@ -468,12 +487,13 @@ def test_map_before_and_after_the_first_poses_in_chromium(router, tmp_path):  # 
     """Right after the page loads the site is drawn and the page says it waits for poses (no "connecting",
     no empty tables); a model badge does not wrap the title or move the map; the targets table says whether
     a pose's filter uses the classifier instead of "unclassified"; the error plot's axis label is upright,
-    inside the plot and above the error line. The bundled flat's long name in a 1000 px window."""
+    inside the plot and above the error line; what a localizer's self-calibration learned is shown. The bundled
+    flat's long name in a 1000 px window."""
     require_tool("chromium", CHROMIUM)
     from playwright.sync_api import sync_playwright
 
     from blepos.runtime.classifier import model_info
-    from blepos.wire.schemas import TruthPosition
+    from blepos.wire.schemas import SelfCalEstimate, TruthPosition
 
     site = load_site(bundled("site"))
     keys = Keys(site.site_id)
@@ -492,6 +512,10 @@ def test_map_before_and_after_the_first_poses_in_chromium(router, tmp_path):  # 
                 page.goto(f"http://127.0.0.1:{port}/", wait_until="load")
                 first = page.evaluate(_LAYOUT_JS)
                 session.put(keys.model(), codec.encode(info), encoding=codec.ENCODING_MSGPACK)
+                sc = SelfCalEstimate(instance_id="loc-1", t_s=1000.0, spec="PFL+per-anchor+walls+selfcal+tuned",
+                                     offset_db=14.0, offset_sd_db=1.0, gamma=2.5, gamma_delta=0.78,
+                                     anchor_ids=site.anchor_ids(), gains_db=(0.0,) * len(site.anchors),
+                                     epoch_offset_sd_db=2.0, epochs=716)
                 specs = {"tag": ("PFL+radio-map+walls+tuned", "unclassified"),  # the demo's spec: no classifier
                          "tag-c": ("PFL-C", info.model_version), "tag-f": ("PFL-C", "unclassified")}
                 for k in range(20):
@@ -502,11 +526,13 @@ def test_map_before_and_after_the_first_poses_in_chromium(router, tmp_path):  # 
                         pose = _pose(target, t, 2.0 + 0.1 * k, 2.5 + 0.4 * (k % 3)).model_copy(
                             update={"spec": spec, "classifier_version": version})
                         session.put(pose.key_expr(keys), codec.encode(pose), encoding=codec.ENCODING_MSGPACK)
+                    session.put(keys.selfcal("loc-1"), codec.encode(sc), encoding=codec.ENCODING_MSGPACK)
                     time.sleep(0.1)  # the dashboard keeps the latest pose per key: one epoch at a time
                 page.wait_for_function(
                     "v => document.getElementById('model').textContent.includes(v)"
                     " && document.querySelectorAll('#targets tbody tr[data-target]').length === 3"
-                    " && +(document.getElementById('error-plot').dataset.points || 0) >= 15",
+                    " && +(document.getElementById('error-plot').dataset.points || 0) >= 15"
+                    " && document.getElementById('selfcal').textContent.includes('+14.0 dB')",
                     arg=info.model_version, timeout=30_000)
                 after = page.evaluate(_LAYOUT_JS)
                 ARTIFACTS.mkdir(exist_ok=True)

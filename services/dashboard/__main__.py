@@ -128,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
                 session.declare_subscriber(keys.model_classifier(), _on_data(inbox, "model")),
                 session.declare_subscriber(keys.errors_all(), _on_data(inbox, "errors")),
                 session.declare_subscriber(keys.health_all(), _on_data(inbox, "health")),
+                session.declare_subscriber(keys.all("selfcal"), _on_data(inbox, "selfcal")),
                 session.liveliness().declare_subscriber(keys.alive_all(), _on_alive(inbox), history=True)]
         feeder = threading.Thread(target=_feed, args=(session, keys, state, inbox, stop), name="feed", daemon=True)
         feeder.start()

@@ -25,7 +25,7 @@ from typing import Any
 from blepos.engine.spec import parse_spec
 from blepos.wire import codec
 from blepos.wire.keys import KeyParseError, Keys
-from blepos.wire.schemas import BeaconHealth, ClassifierModelInfo, ErrorReport, PoseEstimate, TruthPosition
+from blepos.wire.schemas import BeaconHealth, ClassifierModelInfo, ErrorReport, PoseEstimate, SelfCalEstimate, TruthPosition
 from blepos.wire.site import Site
 
 __all__ = ["DashboardState", "Inbox", "RawSample", "apply_samples", "ellipse_2sigma", "site_json"]
@@ -172,9 +172,10 @@ class DashboardState:
         self._errors: dict[str, dict] = {}  # service -> latest report summary
         self._beacons: dict[str, dict] = {}  # anchor -> latest BeaconHealth (localizer)
         self._truth: OrderedDict[str, deque] = OrderedDict()  # target -> (t_s, x, y), time order; LRU
+        self._selfcal: dict[str, dict] = {}  # localizer instance -> its latest SelfCalEstimate
         self._health_version = 0
         self.counts = {"poses": 0, "models": 0, "alive_events": 0, "error_reports": 0, "rejected": 0,
-                       "beacon_health": 0, "truth": 0}
+                       "beacon_health": 0, "truth": 0, "selfcal": 0}
         self.rejected_by_reason: dict[str, int] = {}
 
     # ------------------------------------------------------------ updates
@@ -284,6 +285,16 @@ class DashboardState:
             self._beacons[h.anchor_id] = h.model_dump(mode="json")
             self._health_version = self._bump()
 
+    def apply_selfcal(self, est: SelfCalEstimate) -> None:
+        """What a localizer's self-calibration learned (the newest of each instance wins)."""
+        with self._lock:
+            self.counts["selfcal"] += 1
+            old = self._selfcal.get(est.instance_id)
+            if old is not None and est.t_s < old["t_s"]:
+                return
+            self._selfcal[est.instance_id] = est.model_dump(mode="json")
+            self._health_version = self._bump()
+
     def reject(self, reason: str) -> None:
         with self._lock:
             self.counts["rejected"] += 1
@@ -362,11 +373,12 @@ class DashboardState:
                 })
             return {"site_id": self.keys.site, "services": services, "targets": len(self._targets),
                     "beacons": {a: dict(b) for a, b in sorted(self._beacons.items())},
+                    "selfcal": {i: dict(e) for i, e in sorted(self._selfcal.items())},
                     "counts": dict(self.counts), "rejected_by_reason": dict(self.rejected_by_reason)}
 
 
 _DECODERS = {"pose": PoseEstimate, "model": ClassifierModelInfo, "errors": ErrorReport, "health": BeaconHealth,
-             "truth": TruthPosition}
+             "truth": TruthPosition, "selfcal": SelfCalEstimate}
 
 
 def _bisect_t(tr: deque, t_s: float) -> int:
@@ -408,6 +420,8 @@ def apply_samples(state: DashboardState, samples: list[RawSample]) -> list[tuple
             state.apply_beacon(msg)
         elif isinstance(msg, TruthPosition):
             state.apply_truth(msg)
+        elif isinstance(msg, SelfCalEstimate):
+            state.apply_selfcal(msg)
         else:
             state.apply_error(msg)
     return failed

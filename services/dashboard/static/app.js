@@ -286,6 +286,13 @@ function renderTables(now) {
     cell(tr, s.errors ? `${s.errors.count_rejected_total} (last: ${s.errors.last_reason})` : "0");
     sb.appendChild(tr);
   }
+  const sc = Object.values(h.selfcal || {});
+  const scEl = document.getElementById("selfcal");
+  scEl.hidden = sc.length === 0;
+  scEl.textContent = sc.map((e) =>
+    `self-calibration (${e.instance_id}): reference power ${e.offset_db >= 0 ? "+" : ""}${e.offset_db.toFixed(1)} ` +
+    `dB from the site file's (sd ${e.offset_sd_db.toFixed(1)}), exponent ${e.gamma.toFixed(2)}, ` +
+    `${e.epochs} epochs`).join("; ");
   document.getElementById("counts").textContent =
     `${h.targets} target(s); poses received ${h.counts.poses}; events ${S.events}` +
     (h.bus_connected ? "" : "; bus: no router");
