@@ -213,6 +213,28 @@ def _point(text: str) -> tuple[float, float, float | None]:
     return v[0], v[1], (v[2] if len(v) == 3 else None)
 
 
+HOLD_MARK_EVERY_S = 1.0
+"""How often ``blepos mark --hold-s`` marks the point it holds: the truth stays put between the marks."""
+
+
+def _hold(pub, first: TruthPosition, hold_s: float, stop: threading.Event) -> None:
+    """Mark ``first``'s point again every HOLD_MARK_EVERY_S until hold_s after it (or a stop), the last
+    mark at its end, with a countdown on a terminal."""
+    end = first.t_s + hold_s
+    tty = sys.stderr.isatty()
+    while not stop.is_set():
+        left = end - time.time()
+        if left <= 0:
+            break
+        if tty:
+            print(f"\r  holding: {left:5.0f} s left ", end="", file=sys.stderr, flush=True)
+        stop.wait(min(HOLD_MARK_EVERY_S, left))
+        t = min(time.time(), end)
+        pub.put(codec.encode(first.model_copy(update={"t_s": t})))
+    if tty:
+        print("", file=sys.stderr)
+
+
 def mark_main(argv=None) -> int:
     p = argparse.ArgumentParser(formatter_class=DefaultsHelpFormatter, 
         prog="blepos mark",
@@ -224,6 +246,9 @@ def mark_main(argv=None) -> int:
     p.add_argument("point", nargs="?", type=_point, help="X,Y[,Z] in m (or --waypoints)")
     p.add_argument("--target", required=True, help="the target's id (the phone, tag or watch carried); required")
     p.add_argument("--waypoints", type=Path, help="file of x,y[,z][,name] lines, marked one per Enter")
+    p.add_argument("--hold-s", type=float, default=0.0,
+                   help="a static survey: stay at each point this long, s; the point is marked again every "
+                        f"{HOLD_MARK_EVERY_S:g} s until then (0: one mark)")
     p.add_argument("--site", type=Path, help="site file (or --site-id)")
     p.add_argument("--site-id", help="site id, instead of --site")
     p.add_argument("--prefix", default="blepos", help="key prefix (default %(default)s)")
@@ -231,6 +256,8 @@ def mark_main(argv=None) -> int:
     args = p.parse_args(argv)
     if (args.point is None) == (args.waypoints is None):
         p.error("give one point X,Y or --waypoints FILE")
+    if not (args.hold_s >= 0.0):
+        p.error(f"--hold-s must be >= 0, got {args.hold_s}")
     try:
         points = ([(*args.point, "here")] if args.point is not None else read_waypoints(args.waypoints))
     except (OSError, ValueError) as exc:
@@ -256,6 +283,12 @@ def mark_main(argv=None) -> int:
                 msg = TruthPosition(target_id=args.target, t_s=time.time(), x_m=x, y_m=y, z_m=z, source="mark")
                 pub.put(codec.encode(msg))
                 print(f"marked {args.target} at ({x:g}, {y:g}) t_s {msg.t_s:.3f}", file=sys.stderr, flush=True)
+                if args.hold_s > 0:
+                    _hold(pub, msg, args.hold_s, stop)
+                    if stop.is_set():
+                        break
+                    print(f"held {args.hold_s:g} s at {name}" + (": move on" if k + 1 < len(points) else ""),
+                          file=sys.stderr, flush=True)
         finally:
             time.sleep(0.2)  # let the last put leave before the session closes
             pub.undeclare()
