@@ -522,7 +522,7 @@ def _validate(track, site, specs, kept, kind, fitted, note, temperatures, n_part
               pool, log, report, t0) -> dict:
     stage = ["screening"]
     runner = _FoldRunner(track, site, kept, fitted, n_particles, seed, pool,
-                         progress=lambda done: report(stage[0], done, plan[0]))
+                         progress=lambda done: report(stage[0], done, max(done, plan[0])))
     F, size = runner.F, runner.size
     rung = first_rung(size)
     rest = [f for f in range(F) if f not in rung]
@@ -537,9 +537,11 @@ def _validate(track, site, specs, kept, kind, fitted, note, temperatures, n_part
     # the work planned, in tracked epochs: an estimate (the cells that go past the first rung are not yet
     # known) that becomes exact at the last stage
     n_fin = min(MAX_FINALISTS, len(specs))
+    # (a new temperature is taken to go past the first rung half the time)
+    w_temp = w_rung + (w_all - w_rung) // 2
     if temperatures is None:
         plan = [len(specs) * w_rung + min(SCREEN_KEEP, len(specs)) * (w_all - w_rung)
-                + n_fin * len(COARSE_TEMPERATURES[::2]) * w_rung + min(MAX_REFINED, n_fin) * 2 * w_rung
+                + n_fin * 2 * w_temp + min(MAX_REFINED, n_fin) * 2 * w_temp
                 + (max(n_runs - 1, 0) * n_fin + int(uncalibrated)) * w_all]
     else:
         plan = [len(specs) * (len(temperatures) * w_rung + min(TUNE_KEEP, len(temperatures)) * (w_all - w_rung)
@@ -607,7 +609,7 @@ def _validate(track, site, specs, kept, kind, fitted, note, temperatures, n_part
                     drop(k, f"not among the best {SCREEN_KEEP} there, nor within {SCREEN_SE:g} s.e. of the best")
         else:
             go = cells
-        replan(len(go) * (w_all - w_rung) + n_fin * 2 * w_rung + min(MAX_REFINED, n_fin) * 2 * w_rung
+        replan(len(go) * (w_all - w_rung) + n_fin * 2 * w_temp + min(MAX_REFINED, n_fin) * 2 * w_temp
                + (max(n_runs - 1, 0) * n_fin + int(uncalibrated)) * w_all)
         runner.run(go)
         for key in go:
@@ -617,7 +619,7 @@ def _validate(track, site, specs, kept, kind, fitted, note, temperatures, n_part
         finalists = [r["spec"] for r in rows if r["rmse_m_mean"] <= limit][:MAX_FINALISTS]
         lo, hi = TEMPERATURE_RANGE
         stage[0] = "temperatures"
-        replan(len(finalists) * 2 * w_rung + min(MAX_REFINED, len(finalists)) * 2 * w_rung
+        replan(len(finalists) * 2 * w_temp + min(MAX_REFINED, len(finalists)) * 2 * w_temp
                + (max(n_runs - 1, 0) * len(finalists) + int(uncalibrated)) * w_all)
         halve_temperatures([(s, T, True) for s in finalists for T in COARSE_TEMPERATURES])  # the coarse grid
         ranked = sorted(finalists, key=lambda s: runner.row(best_key(s))["rmse_m_mean"])
@@ -625,7 +627,7 @@ def _validate(track, site, specs, kept, kind, fitted, note, temperatures, n_part
         for spec in ranked[:MAX_REFINED]:  # and the best of them to a factor 2
             T = best_key(spec)[1]
             refine += [(spec, T2, True) for T2 in (T / 2.0, T * 2.0) if lo <= T2 <= hi]
-        replan(len(refine) * w_rung + (max(n_runs - 1, 0) * len(finalists) + int(uncalibrated)) * w_all)
+        replan(len(refine) * w_temp + (max(n_runs - 1, 0) * len(finalists) + int(uncalibrated)) * w_all)
         halve_temperatures(refine, "  (refined)")
         runner.run([best_key(s) for s in finalists], n_runs=n_runs)
     default_key = None

@@ -65,7 +65,7 @@ class _CvProgress:
         if kind != self.kind:
             self.close()
             self.kind = kind
-            self.bar = tqdm(total=total, desc=f"  {stage}", unit=f" {kind}s" if kind == "fold" else " epochs",
+            self.bar = tqdm(total=total, desc=f"  {stage}", unit=kind,
                             file=self.stream, dynamic_ncols=True, leave=False, smoothing=0.1)
         self.bar.set_description_str(f"  cross-validation: {stage}" if kind == "epoch" else f"  {stage}",
                                      refresh=False)
