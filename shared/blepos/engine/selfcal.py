@@ -175,10 +175,11 @@ class SelfCalibration:
         den = prec_off + W[:, None]  # (T, G)
         c = ((wk[:, None, :] @ base) - (pred * wk[:, None]).sum(-1)[..., None]
              + 10.0 * dg[None, :, None] * (wk[:, None, :] @ Lp)) / den[..., None]  # (T, G, M)
-        e = np.multiply((10.0 * dg).astype(ft)[None, :, None, None], (Lp * h[..., None]).astype(ft)[:, None])
-        e += (base * h[..., None]).astype(ft)[:, None]
-        e -= (pred * h[:, None]).astype(ft)[..., None]
-        e -= c.astype(ft)[:, :, None, :] * h.astype(ft)[:, None, :, None]
+        e = np.multiply((10.0 * dg).astype(ft)[None, :, None, None], Lp.astype(ft)[:, None])
+        e += base.astype(ft)[:, None]
+        e -= pred.astype(ft)[..., None]
+        e -= c.astype(ft)[:, :, None, :]
+        e *= h.astype(ft)[:, None, :, None]
         e *= e
         ones = np.ones(K, ft)
         if self.eps > 0:  # log((1 - eps) N(u) / s + eps / span) as log(a exp(-u^2 / 2) + b), a = 0, b = 1 unread
@@ -213,35 +214,48 @@ class SelfCalibration:
         pb, rb = prec[np.arange(T), jb], (y - pred)[np.arange(T), jb]
         tb = np.maximum(pb.sum(-1), 1e-12)
         np.add.at(self._tau_stats, slots, np.column_stack([((pb * rb).sum(-1) / tb) ** 2, 1.0 / tb, np.ones(T)]))
-        # C^-1 = diag(prec) - prec prec' / (1 / tau^2 + sum prec) (the epoch offset integrated out, Sherman-
-        # Morrison), seen through H = [m, m one-hot(idx)]: H' C^-1 H and H' C^-1 y, written out
+        # C^-1 = diag(prec) - prec prec' / sc, sc = 1 / tau^2 + sum prec (the epoch offset integrated out,
+        # Sherman-Morrison), seen through H = [m, m one-hot(idx)] (columns [offset, 1 + idx_k]):
+        #   H' C^-1 H = D - w w' / sc,  w = H' prec = [sum prec, prec_k at 1 + idx_k],
+        #   D = H' diag(prec) H: w in row 0, in column 0 and on the diagonal;
+        #   H' C^-1 y = v - w (prec . y) / sc,  v = H' (prec y) = [prec . y, prec_k y_k at 1 + idx_k].
+        # Summed over a slot's epochs, D and v are sums of w and v, and the outer products one matrix
+        # product per grid value. An unread slot's column is a spare one (P), dropped at the end.
         f = 1.0 / st.epochs_per_sample
-        keep = f * (1.0 - tot / (1.0 / tau2[:, None, None] + tot))  # (T, G, 1)
-        A = prec[..., :, None] * (-f / (1.0 / tau2[:, None, None] + tot))[..., None] * prec[..., None, :]
-        A[..., np.arange(K), np.arange(K)] += f * prec  # f C^-1 (T, G, K, K), 0 where no reading
+        sc = 1.0 / tau2[:, None, None] + tot  # (T, G, 1)
         py = (prec * y).sum(-1, keepdims=True)  # (T, G, 1)
-        Ay = f * prec * y - (f * py / (1.0 / tau2[:, None, None] + tot)) * prec  # f C^-1 y (T, G, K)
-        # H' C^-1 H in the rows and columns [offset, 1 + idx_k] (T, G, K + 1, K + 1) and H' C^-1 y, summed
-        # into each slot's (G, P, P) and (G, P) by one bincount each; an unread slot's column is a spare one
-        # (P), dropped after the sum
-        Q = self.P + 1
-        V = np.empty((T, G, K + 1, K + 1))
-        V[..., 0, 0] = (keep * tot)[..., 0]
-        V[..., 0, 1:] = V[..., 1:, 0] = keep * prec
-        V[..., 1:, 1:] = A
-        v = np.empty((T, G, K + 1))
-        v[..., 0] = (keep * py)[..., 0]
-        v[..., 1:] = Ay
-        col = np.zeros((T, K + 1), np.intp)
-        col[:, 1:] = np.where(mask, idx + 1, self.P)
+        P, Q = self.P, self.P + 1
+        col = np.where(mask, idx + 1, P)[:, None, :]  # (T, 1, K)
+        tg = np.arange(T)[:, None, None], np.arange(G)[None, :, None]
+        w = np.zeros((T, G, Q))
+        w[..., 0] = tot[..., 0]
+        w[tg[0], tg[1], col] = prec
+        v = np.zeros((T, G, Q))
+        v[..., 0] = py[..., 0]
+        v[tg[0], tg[1], col] = prec * y
+        ws = w / np.sqrt(sc)
+        v -= w * (py / sc)
         u, inv = np.unique(slots, return_inverse=True)
-        row = (inv[:, None] * G + np.arange(G)[None, :])[..., None] * Q  # (T, G, 1)
-        n = len(u) * G * Q
-        flat = (row + col[:, None, :])  # (T, G, K + 1)
-        dlam = np.bincount(((flat * Q)[..., None] + col[:, None, None, :]).ravel(), V.ravel(), n * Q)
-        deta = np.bincount(flat.ravel(), v.ravel(), n)
-        self._add(u, dlam.reshape(len(u), G, Q, Q)[..., :self.P, :self.P], deta.reshape(len(u), G, Q)[..., :self.P],
-                  np.bincount(inv, minlength=len(u)))
+        U = len(u)
+        if U * 4 <= T:  # few slots (live: one): a matrix product per slot and grid value
+            outer = np.empty((U, G, Q, Q))
+            wsum, vsum = np.empty((U, G, Q)), np.empty((U, G, Q))
+            for j in range(U):
+                sel = slice(None) if U == 1 else inv == j
+                wj = np.swapaxes(ws[sel], 0, 1)  # (G, Tj, Q)
+                outer[j] = np.swapaxes(wj, 1, 2) @ wj
+                wsum[j], vsum[j] = w[sel].sum(0), v[sel].sum(0)
+        else:  # about one epoch per slot (offline runs side by side)
+            outer = np.zeros((U, G, Q, Q))
+            np.add.at(outer, inv, ws[..., :, None] * ws[..., None, :])
+            wsum, vsum = np.zeros((U, G, Q)), np.zeros((U, G, Q))
+            np.add.at(wsum, inv, w)
+            np.add.at(vsum, inv, v)
+        D = np.zeros((U, G, Q, Q))
+        D[..., 0, :] = wsum
+        D[..., :, 0] = wsum
+        D[..., np.arange(Q), np.arange(Q)] = wsum
+        self._add(u, (f * (D - outer))[..., :P, :P], (f * vsum)[..., :P], np.bincount(inv, minlength=U))
 
     def _add(self, u: np.ndarray, dlam: np.ndarray, deta: np.ndarray, epochs) -> None:
         """Add each of the distinct slots u its summed information dlam (U, G, P, P), deta (U, G, P) and
