@@ -17,6 +17,7 @@ The baselines come from the optional ``bench`` extra (``pip install
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import sys
@@ -218,6 +219,8 @@ def bench_tracker(anchors, surf, model, seed: int, log, n_particles: int = 100) 
     idx = np.arange(K)
     out = []
     for spec, n in ((default_spec(geo), None), ("PFG-C", n_particles)):
+        tr = eng = None
+        gc.collect()  # each spec starts from a clean heap, whichever ran before it
         eng = Engine(spec, EngineParams(ids, row, row), geo, n_particles=n, likelihood_dtype="float32")
         tr = Tracker.from_engine(eng, rng)
         c = spec == "PFG-C"
