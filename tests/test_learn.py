@@ -198,9 +198,15 @@ def test_the_one_standard_error_rule_prefers_the_default_then_fewer_options():
     assert chosen is pa  # the default is out; per-anchor has fewer options than radio-map+walls
     chosen, _ = one_se_choice([{**rm, "rmse_m_se": 0.02}, pa, default])
     assert chosen["spec"] == rm["spec"]  # nothing simpler within 1.32
-    assert complexity("PFL+per-anchor+tuned") < complexity("PFL+radio-map+walls+tuned") < \
-        complexity("PFL+radio-map+walls+relative+tuned")
+    assert complexity("PFL+per-anchor+tuned") < complexity("PFL+wall-loss+tuned") < complexity("PFL+radio-map+tuned")
+    # the site's walls and the traffic's offset are learned from no calibration: they add nothing
+    assert complexity("PFL+radio-map+tuned") == complexity("PFL+radio-map+walls+tuned") == \
+        complexity("PFL+radio-map+walls+relative+tuned") == complexity("PFL+radio-map+walls+selfcal+tuned")
     assert complexity("PFL-N+tuned") < complexity("PFL-NC+tuned")
+    # the Kolakowski flat's four sessions: the radio map with and without the walls within one s.e. of each
+    # other; the same pieces learned, so the lower mean wins
+    rmw, rmo = _row("PFL+radio-map+walls+tuned", 1.286, 0.046), _row("PFL+radio-map+tuned", 1.322, 0.084)
+    assert one_se_choice([rmo, rmw])[0] is rmw
 
 
 def _gateway_bursts(path, seconds=60.0, speed_mps=1.0):

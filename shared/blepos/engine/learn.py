@@ -240,11 +240,18 @@ def crossed_walls(site, track: CalibTrack) -> np.ndarray:
     return out
 
 
+LEARNED_PIECES = {"per-anchor": 1, "wall-loss": 2, "radio-map": 3}
+"""What each mean option learns from a calibration beyond the global line, for :func:`complexity`: a line
+per anchor; those and a loss per wall; those and a map of the residuals."""
+
+
 def complexity(spec: str) -> int:
-    """How much a calibrated spec adds to the plain tuned filter, for the one-standard-error rule: one per
-    option (``tuned`` aside), one for a base with its own LOS/NLOS fits, one more for the classifier."""
+    """How much a calibrated spec learns beyond the plain tuned filter, for the one-standard-error rule: its
+    mean's pieces (:data:`LEARNED_PIECES`), one for a base with its own LOS/NLOS fits, one more for the
+    classifier. Options that learn nothing from the calibration (``walls``: the site's geometry;
+    ``relative``, ``selfcal``: the live traffic's offset) add nothing."""
     v = parse_spec(spec)
-    return (len(v.options) - int(v.tuned) + int(v.base not in ("PFL", "PFG"))
+    return (sum(LEARNED_PIECES.get(o, 0) for o in v.options) + int(v.base not in ("PFL", "PFG"))
             + int(v.uses_classifier))
 
 
