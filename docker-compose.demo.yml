@@ -27,6 +27,7 @@ services:
     environment:
       <<: *demo-model
       BLEPOS_MODEL_OPTIONAL: "false"
+      BLEPOS_SELFCAL_STATE: /opt/blepos/demo/selfcal.json
 
   dashboard:
     environment:

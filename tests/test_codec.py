@@ -205,8 +205,15 @@ truth_positions = st.builds(
     source=st.sampled_from(["", "replay", "mark"]),
 )
 
+selfcal_estimates = st.integers(0, 6).flatmap(lambda k: st.builds(
+    S.SelfCalEstimate, instance_id=ids, t_s=t_s, spec=ids, offset_db=small, offset_sd_db=st.floats(0, 50),
+    gamma=small, gamma_delta=small, anchor_ids=st.lists(ids, min_size=k, max_size=k).map(tuple),
+    gains_db=st.lists(small, min_size=k, max_size=k).map(tuple), epoch_offset_sd_db=st.floats(0, 50),
+    epochs=st.integers(0, 10**9)))
+
 ALL_MESSAGES = {
     "BeaconHealth": beacon_health,
+    "SelfCalEstimate": selfcal_estimates,
     "ScanReport": scan_reports,
     "Observations": observations,
     "LosObservations": los_observations(),

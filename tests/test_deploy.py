@@ -57,6 +57,8 @@ DEMO_SERVICES = {**BLEPOS_SERVICES, "replay": None}
 SERVICES = {"router", "mosquitto", *BLEPOS_SERVICES}
 # the user's volume: the site (needed) and its model (optional)
 DATA_DIR, DATA_FILES = "/data/", {"site.json", "model.npz"}
+# what a service writes into its folder: the localizer's self-calibration state
+WRITTEN_FILES = {"selfcal.json"}
 # what the Dockerfile copies into the demo folder: file name -> blepos.tools.demo.bundled() name
 DEMO_DIR, DEMO_FILES = "/opt/blepos/demo/", {"site.json": "site", "model.npz": "model", "demo.jsonl.gz": "robot"}
 
@@ -154,7 +156,7 @@ def test_compose_structure(compose, demo):
             # your site reads only /data, the demo only the image's demo folder
             for path in _data_paths(svc):
                 if path.startswith(("/data/", "/opt/")):
-                    assert path.startswith(folder) and path[len(folder):] in files, (name, path)
+                    assert path.startswith(folder) and path[len(folder):] in {*files, *WRITTEN_FILES}, (name, path)
     # your site: the model is optional (the classifier waits for it, the localizer runs without);
     # the demo: the bundled model, whose absence is an error
     env = {n: services[n]["environment"] for n in ("classifier", "localizer")}
@@ -342,7 +344,7 @@ def test_compose_your_site_without_a_model_runs_natively(compose, tmp_path):
     """docker-compose.yml alone with a site and no model in /data: the localizer passes its
     healthcheck on its default filter and makes poses from the obs, the classifier waits for the
     model (logged, unhealthy) and starts once the file is there; every service stops with 0."""
-    from blepos.engine import DEFAULT_SPEC
+    from blepos.engine import Geometry, default_spec
 
     data = tmp_path / "data"
     data.mkdir()
@@ -355,7 +357,8 @@ def test_compose_your_site_without_a_model_runs_natively(compose, tmp_path):
         for name in ("ingest", "localizer", "dashboard", "homeassistant"):
             stack.wait_healthy(name)
         localizer = service_output(stack.procs["localizer"])
-        assert f"no model file {data}/model.npz" in localizer and f"localizer configured: {DEFAULT_SPEC}" in localizer
+        spec = default_spec(Geometry.of_site(load_site(data / "site.json")))  # the flat's walls connect its rooms
+        assert f"no model file {data}/model.npz" in localizer and f"localizer configured: {spec}" in localizer
         assert wait_for(lambda: "waiting for it" in service_output(stack.procs["classifier"]), timeout=30), \
             service_output(stack.procs["classifier"])
         r = stack.healthcheck("classifier")
