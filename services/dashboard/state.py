@@ -277,22 +277,20 @@ class DashboardState:
 
     def apply_beacon(self, h: BeaconHealth) -> None:
         """The localizer's health report of one anchor (the newest wins)."""
-        with self._lock:
-            self.counts["beacon_health"] += 1
-            old = self._beacons.get(h.anchor_id)
-            if old is not None and h.t_s < old["t_s"]:
-                return
-            self._beacons[h.anchor_id] = h.model_dump(mode="json")
-            self._health_version = self._bump()
+        self._keep_newest(self._beacons, h.anchor_id, h, "beacon_health")
 
     def apply_selfcal(self, est: SelfCalEstimate) -> None:
         """What a localizer's self-calibration learned (the newest of each instance wins)."""
+        self._keep_newest(self._selfcal, est.instance_id, est, "selfcal")
+
+    def _keep_newest(self, store: dict, key: str, msg, count: str) -> None:
+        """``store[key]`` = msg as JSON unless the one kept is newer (t_s); counted in ``counts[count]``."""
         with self._lock:
-            self.counts["selfcal"] += 1
-            old = self._selfcal.get(est.instance_id)
-            if old is not None and est.t_s < old["t_s"]:
+            self.counts[count] += 1
+            old = store.get(key)
+            if old is not None and msg.t_s < old["t_s"]:
                 return
-            self._selfcal[est.instance_id] = est.model_dump(mode="json")
+            store[key] = msg.model_dump(mode="json")
             self._health_version = self._bump()
 
     def reject(self, reason: str) -> None:
