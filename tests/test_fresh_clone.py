@@ -79,7 +79,8 @@ def _link_into(dists: dict[str, md.Distribution], site_packages: Path) -> None:
 def fresh(tmp_path_factory):
     """(clone, venv's bin) after `pip install -e .` in the clone."""
     if not (ROOT / ".git").exists() or shutil.which("git") is None:
-        pytest.skip("not a git checkout: nothing to clone")
+        pytest.skip("the fresh-clone test clones this checkout with git: a source archive without .git, or a "
+                    "machine without git, has nothing to clone (CI runs on a git checkout)")
     work = tmp_path_factory.mktemp("fresh")
     clone = work / "blepos"
     subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True, timeout=120)

@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from blepos.core import pf
-from blepos.core.pathloss import MIN_DISTANCE_M, PathLoss, log_distance
+from blepos.core.pathloss import MIN_DISTANCE_M, PathLoss
 from blepos.core.walls import WallCountMap
 from blepos.engine.fit import RadioMap, log_emg
 

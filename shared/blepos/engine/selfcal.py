@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from blepos.core.pathloss import PathLoss, log_distance
+from blepos.core.pathloss import PathLoss
 
 __all__ = ["GAMMA_GRID", "SelfCalibration", "SelfCalSettings"]
 
@@ -259,10 +259,14 @@ class SelfCalibration:
 
     def _add(self, u: np.ndarray, dlam: np.ndarray, deta: np.ndarray, epochs) -> None:
         """Add each of the distinct slots u its summed information dlam (U, G, P, P), deta (U, G, P) and
-        epochs, and solve its posterior mean and offset variance."""
+        epochs, and solve its posterior (:meth:`_solve`)."""
         self.lam[u] += dlam
         self.eta[u] += deta
         self.n[u] += epochs
+        self._solve(u)
+
+    def _solve(self, u: np.ndarray) -> None:
+        """The posterior mean (beta) and offset variance (var0) of slots u from their information form."""
         rhs = np.zeros(self.eta[u].shape + (2,))
         rhs[..., 0] = self.eta[u]
         rhs[..., 0, 1] = 1.0
@@ -302,4 +306,4 @@ class SelfCalibration:
         self.beta = np.zeros_like(self.eta)
         self.var0 = np.zeros(self.score.shape)
         if len(self.groups):
-            self._add(np.arange(len(self.n)), np.zeros_like(self.lam), np.zeros_like(self.eta), 0)
+            self._solve(np.arange(len(self.n)))
