@@ -59,7 +59,8 @@ class SelfCalSettings:
     tau_min_db: float = 0.5  # the least an epoch's common offset may vary
     burn_in_epochs: float = 120.0  # a group's first epochs run with a flat-prior epoch offset (as +relative):
     # the cloud settles on the readings' differences before the learned level may move it
-    sd_gamma: float = 0.75  # the exponent's prior about the mean's
+    sd_gamma: float = 1.5  # the exponent's prior about the mean's: wide, since indoor exponents run from 1.6 to 3.5
+    # and more (Rappaport, Table 4.2) and a site file's exponent is often a guess
     huber_k: float = 2.5  # standardised residual beyond which a reading is down-weighted
     subset: int = 48  # particles of a cloud the learner reads (moments and the profile)
     epochs_per_sample: float = 30.0  # consecutive epochs' errors are correlated (a walker's shadowing, the
