@@ -362,3 +362,38 @@ def test_train_without_a_terminal_prints_no_bar(room, capsys):
     cap = capsys.readouterr()
     assert "\r" not in cap.err and "cross-validation:" not in cap.err and "epochs/s" not in cap.err
     assert "PFL+per-anchor+tuned" in cap.out
+
+
+def test_a_radio_map_of_an_anchor_never_heard_has_a_finite_spread():
+    """An anchor no training epoch heard (a fold of a short walk) cannot be held out: its spread is the
+    pooled held-out RMS of the others, not NaN (which made every particle's likelihood NaN)."""
+    from blepos.engine.fit import fit_radio_map
+
+    rng = np.random.default_rng(3)
+    M = 200
+    xy = rng.uniform(0, 10, (M, 2))
+    track = CalibTrack(np.arange(M, dtype=float), xy, np.zeros((M, 3)), np.zeros(M, int))
+    R = rng.normal(0, 3.0, (M, 3))
+    R[:, 2] = np.nan  # never heard
+    R[5:, 1] = np.nan  # heard 5 times
+    rm = fit_radio_map(track, R, (0, 10, 0, 10))
+    assert np.all(np.isfinite(rm.sigma_db)) and np.all(rm.sigma_db > 0)
+    assert rm.sigma_db[2] == pytest.approx(math.sqrt((rm.sigma_db[0] ** 2 + rm.sigma_db[1] ** 2) / 2))
+
+
+def test_a_wall_loss_fit_over_too_short_a_span_of_distances_takes_the_fallback_line():
+    """An anchor heard only from one spot fits any exponent (here a negative one); it takes the fallback's
+    line and no wall term, as the per-anchor fit does (GAMMA_RANGE, MIN_SPAN_M)."""
+    from blepos.core.pathloss import PathLoss
+    from blepos.engine.fit import fit_wall_loss
+
+    rng = np.random.default_rng(4)
+    M = 100
+    d = np.column_stack([rng.uniform(1, 10, M), rng.uniform(3.0, 3.5, M)])
+    n = rng.integers(0, 2, (M, 2))
+    rssi = -60 - 22 * np.log10(d / 1.78) - 3 * n
+    rssi[:, 1] = -70 + 25 * np.log10(d[:, 1] / 1.78) + rng.normal(0, 2, M)  # exponent about -2.5
+    fb = PathLoss(np.array([-61.0, -62.0]), np.array([2.1, 2.3]), np.array([4.0, 5.0]), 1.78)
+    fit = fit_wall_loss(rssi, d, n, fallback=fb)
+    assert fit.los.gamma[0] == pytest.approx(2.2) and fit.wall_db[0] == pytest.approx(3.0)
+    assert (fit.los.a_dbm[1], fit.los.gamma[1], fit.los.sigma_db[1], fit.wall_db[1]) == (-62.0, 2.3, 5.0, 0.0)

@@ -34,6 +34,8 @@ __all__ = ["CalibTrack", "Fold", "LosNlosModel", "RadioMap", "WallLoss", "covera
            "spatial_blocks", "spatial_cells"]
 
 MIN_READINGS = 10  # per anchor, for its own fit (fewer: the global fit is used for it)
+GAMMA_RANGE = (0.5, 6.0)  # an anchor's own fitted exponent outside this is a fit to too little, not radio
+MIN_SPAN_M = 1.0  # an anchor's own fit needs its readings' distances to span this much
 RADIO_MAP_BANDWIDTHS_M = (0.15, 0.25, 0.5, 1.0, 2.0)
 RADIO_MAP_STEP_M = 0.05
 RADIO_MAP_MAX_CELLS = 400_000  # per anchor: the raster step grows on large sites to stay below this
@@ -118,7 +120,7 @@ def fit_anchor_pathloss(track: CalibTrack, anchors_xyz: np.ndarray, height_m: fl
         f, span = fits.get(k), float(np.ptp(d[heard[:, k], k])) if heard[:, k].any() else 0.0
         if f is None or f.is_fallback:
             notes.append(f"anchor {k}: {int(heard[:, k].sum())} readings, uses the global path loss")
-        elif not 0.5 <= f.model.gamma <= 6.0 or span < 1.0:
+        elif not GAMMA_RANGE[0] <= f.model.gamma <= GAMMA_RANGE[1] or span < MIN_SPAN_M:
             notes.append(f"anchor {k}: own fit gamma {f.model.gamma:.2f} over {span:.1f} m of distances, uses the "
                          "global path loss")
         else:
@@ -162,7 +164,8 @@ def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndar
     """Least-squares fit of :class:`WallLoss` per anchor (one lstsq each; wall_db clipped at 0, then refitted).
 
     rssi_dbm, distance_m, crossed: (M, K); NaN RSSI = not heard. An anchor with
-    fewer than MIN_READINGS readings takes ``fallback``'s row and no wall term.
+    fewer than MIN_READINGS readings, or whose own exponent falls outside GAMMA_RANGE or whose distances
+    span less than MIN_SPAN_M, takes ``fallback``'s row and no wall term.
     """
     K = rssi_dbm.shape[1]
     out = {k: np.zeros(K) for k in ("a", "g", "w", "s", "x")}
@@ -179,6 +182,10 @@ def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndar
         th, *_ = np.linalg.lstsq(X, y, rcond=None)
         if th[2] < 0.0 or not np.any(n > 0):
             th = np.r_[np.linalg.lstsq(X[:, :2], y, rcond=None)[0], 0.0]
+        if fallback is not None and (not GAMMA_RANGE[0] <= th[1] <= GAMMA_RANGE[1]
+                                     or float(np.ptp(distance_m[ok, k])) < MIN_SPAN_M):
+            out["a"][k], out["g"][k], out["s"][k] = fallback.a_dbm[k], fallback.gamma[k], fallback.sigma_db[k]
+            continue  # too little spread in distance to tell the exponent: the fallback's line, no wall term
         r = y - X @ th
         out["a"][k], out["g"][k], out["w"][k] = th
         out["s"][k] = math.sqrt(float(np.sum(r**2)) / max(len(r) - 3, 1))
@@ -246,6 +253,10 @@ def spatial_blocks(xy_m: np.ndarray, block_m: float, n_folds: int, seed: int = 0
     return (np.random.default_rng(seed).permutation(inv.max() + 1) % n_folds)[inv]
 
 
+RADIO_MAP_SIGMA_PRIOR_DB = 6.0  # spread of a map no reading could be held out from: indoor shadowing, 4-8 dB
+# (Rappaport, Wireless Communications, Sec. 4.9.2)
+
+
 def fit_radio_map(track: CalibTrack, residual_dbm: np.ndarray, bounds_xy, *,
                   bandwidths_m=RADIO_MAP_BANDWIDTHS_M, step_m: float = RADIO_MAP_STEP_M,
                   block_m: float = CV_BLOCK_M, n_folds: int = 5, seed: int = 0) -> RadioMap:
@@ -282,7 +293,10 @@ def fit_radio_map(track: CalibTrack, residual_dbm: np.ndarray, bounds_xy, *,
     res = np.stack([_kernel_smooth_grid(track.xy_m[np.isfinite(R[:, k])], R[np.isfinite(R[:, k]), k], gx, gy,
                                         step_m, best) if np.isfinite(R[:, k]).any() else np.zeros((len(gx), len(gy)))
                     for k in range(K)], -1)
-    sig = np.where(cv[best] > 0, cv[best], np.nanstd(R, axis=0))
+    # an anchor too rarely heard to be held out takes the pooled held-out RMS of the others (its map is flat)
+    valid = cv[best] > 0
+    pooled = float(np.sqrt(np.mean(cv[best][valid] ** 2))) if valid.any() else RADIO_MAP_SIGMA_PRIOR_DB
+    sig = np.where(valid, cv[best], pooled)
     return RadioMap(np.array([gx[0], gy[0]]), float(step_m), res.astype(np.float32), sig, float(best),
                     {f"{b:g}": [round(float(v), 3) for v in cv[b]] for b in cv})
 

@@ -29,7 +29,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "sim": ("blepos.tools.sim.scenario", "main", "simulate the ICRA 2018 office set-up: `blepos sim --out DIR [--seed S]`"),
     "import": ("blepos.tools.datasets.cli", "main", "convert a data set, a config or a captured MQTT stream: "
                "`blepos import kolakowski|espresense|espresense-capture|theengs-capture ...`"),
-    "experiment": ("blepos.tools.experiments", "main", "reproduce a study: `blepos experiment paper|kolakowski|espresense|selfcal [--out DIR]`"),
+    "experiment": ("blepos.tools.experiments", "main", "reproduce a study: `blepos experiment paper|kolakowski|espresense|selfcal|effort [--out DIR]`"),
     "credentials": ("blepos.runtime.security", "main", "access control: a password per role, the router's ACL config: "
                     "`blepos credentials --out DIR`"),
     "bench": ("blepos.tools.bench", "main", "benchmarks: `blepos bench core` (and more, see --help)"),

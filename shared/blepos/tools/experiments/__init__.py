@@ -19,6 +19,8 @@ EXPERIMENTS: dict[str, tuple[str, str, str]] = {
                    "ESPresense readings on a simulated two-floor house: rssi@1m, the nodes' distance or raw RSSI"),
     "selfcal": ("blepos.tools.experiments.selfcal", "main",
                 "self-calibration on simulated houses and offices whose radio the site file gets wrong"),
+    "effort": ("blepos.tools.experiments.effort", "main",
+               "calibration effort on a simulated office: none, a walk or a static survey, then the test walks"),
 }
 
 

@@ -33,7 +33,7 @@ from blepos.engine.tracker import Tracker, run_track
 from blepos.tools.sim.propagation import shadowing_field
 from blepos.tools.sim.trajectories import random_walk
 
-__all__ = ["CONDITIONS", "Truth", "building", "main", "simulate"]
+__all__ = ["CONDITIONS", "Truth", "building", "main", "readings", "simulate"]
 
 GAMMAS = (2.0, 2.75, 3.5)
 OFFSETS_DB = (-10.0, 0.0, 10.0)
@@ -84,12 +84,22 @@ def building(name: str):
 def simulate(site, truth: Truth, rng: np.random.Generator, duration_s: float):
     """A walk and its readings: t_s (M,), xy (M, 2), z (M,) the tag's height, rssi_dbm (M, K) (NaN unheard)."""
     t, xy = random_walk(site, rng, duration_s, speed_mps=0.7, rate_hz=1.0)
-    g = Geometry.of_site(site)
-    A = np.asarray(g.anchors_xyz, float)
     floors = site.floors
     level = int(rng.integers(len(floors))) if floors else 0
     z = np.full(len(t), (floors[level].z_min_m if floors else 0.0) + site.receiver_height_m)
-    d = np.sqrt(((xy[:, None, :] - A[None, :, :2]) ** 2).sum(-1) + (z[:, None] - A[None, :, 2]) ** 2)
+    shadow = shadowing_field(rng, site.bounds, len(site.anchors), 3.0, 3.0)
+    return t, xy, z, readings(site, truth, shadow, rng, xy, level)
+
+
+def readings(site, truth: Truth, shadow, rng: np.random.Generator, xy: np.ndarray, level: int = 0) -> np.ndarray:
+    """RSSI (M, K) of a tag at xy (M, 2) on floor ``level`` (NaN unheard), one epoch per row: the module
+    docstring's radio, with the building's shadowing field ``shadow``
+    (:func:`blepos.tools.sim.propagation.shadowing_field`, the same for every walk through one building)."""
+    g = Geometry.of_site(site)
+    A = np.asarray(g.anchors_xyz, float)
+    floors = site.floors
+    z = (floors[level].z_min_m if floors else 0.0) + site.receiver_height_m
+    d = np.sqrt(((xy[:, None, :] - A[None, :, :2]) ** 2).sum(-1) + (z - A[None, :, 2]) ** 2)
     pl = truth.pathloss(site)
     r = pl.a_dbm[None] - 10.0 * pl.gamma[None] * np.log10(np.maximum(d, 0.1) / pl.d0_m)
     walls = [w for w in site.walls if not floors or getattr(w, "floor", None) in (None, floors[level].id)]
@@ -101,10 +111,9 @@ def simulate(site, truth: Truth, rng: np.random.Generator, duration_s: float):
     if floors:
         fa = g.floor_of(A[:, 2])
         r -= site.floor_attenuation_db * np.abs(fa[None] - level)
-    shadow = shadowing_field(rng, site.bounds, len(A), 3.0, 3.0)
-    r += shadow.at(xy) + 2.5 * rng.standard_normal(r.shape) + 1.5 * rng.standard_normal((len(t), 1))
+    r += shadow.at(xy) + 2.5 * rng.standard_normal(r.shape) + 1.5 * rng.standard_normal((len(xy), 1))
     heard = (r > SENSITIVITY_DBM) & (rng.random(r.shape) < 0.9)
-    return t, xy, z, np.where(heard, np.round(r), np.nan)
+    return np.where(heard, np.round(r), np.nan)
 
 
 def _track(spec: str, params: EngineParams, site, t, rssi, seed: int, runs: int):

@@ -35,6 +35,7 @@ __all__ = [
     "roadmap",
     "robot_trajectory",
     "segment_clearance_m",
+    "survey_route",
 ]
 
 
@@ -463,3 +464,41 @@ def random_walk(
         clearance=clearance, start_xy=start,
     )
     return t_s, xy[0]
+
+
+def survey_route(site: Site, *, spacing_m: float = 5.0, hold_s: float = 20.0, speed_mps: float = 0.7,
+                 rate_hz: float = 1.0, clearance: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A static survey, as `blepos mark --hold-s` records one: the points of a square grid of ``spacing_m``,
+    each moved to the nearest place at least ``clearance`` from the walls (within half a spacing), in rows (each row the other way round), a stand of ``hold_s`` at
+    each, walked between along the roadmap's shortest paths at ``speed_mps``. Returns t_s (T,), xy (T, 2)
+    sampled at ``rate_hz``, and point (T,): the index of the point stood at, -1 while walking."""
+    b = site.bounds
+    xs = np.arange(b.xmin_m + spacing_m / 2, b.xmax_m, spacing_m)
+    ys = np.arange(b.ymin_m + spacing_m / 2, b.ymax_m, spacing_m)
+    grid = np.array([(x, y) for j, y in enumerate(ys) for x in (xs if j % 2 == 0 else xs[::-1])])
+    rm = roadmap(site, clearance=min(clearance, 0.35))
+    ok = rm.largest_component()
+    ok = ok[clearance_m(site.walls_array(), rm.nodes[ok]) >= clearance]
+    nodes = []
+    for p in grid:  # each grid point moved to the nearest free place within half a spacing
+        d = np.linalg.norm(rm.nodes[ok] - p, axis=1)
+        j = int(ok[np.argmin(d)]) if len(ok) else -1
+        if j >= 0 and d.min() <= spacing_m / 2 and j not in nodes:
+            nodes.append(j)
+    if not nodes:
+        raise ValueError(f"no survey point {clearance} m from the walls on a {spacing_m} m grid")
+    dt = 1.0 / rate_hz
+    xy, point = [rm.nodes[nodes[0]]] * int(round(hold_s * rate_hz)), [0] * int(round(hold_s * rate_hz))
+    for i in range(1, len(nodes)):
+        _, pred = dijkstra(rm.graph, directed=False, indices=nodes[i], return_predecessors=True)
+        path = [nodes[i - 1]]
+        while path[-1] != nodes[i]:
+            path.append(int(pred[path[-1]]))
+        P = rm.nodes[path]
+        length = float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum())
+        n = max(1, int(round(length / (speed_mps * dt))))
+        walk = _resample(P, length, n)[1:-1]
+        xy += list(walk) + [rm.nodes[nodes[i]]] * int(round(hold_s * rate_hz))
+        point += [-1] * len(walk) + [i] * int(round(hold_s * rate_hz))
+    xy = np.array(xy, float)
+    return np.arange(len(xy)) * dt, xy, np.array(point)
