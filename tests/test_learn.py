@@ -397,3 +397,33 @@ def test_a_wall_loss_fit_over_too_short_a_span_of_distances_takes_the_fallback_l
     fit = fit_wall_loss(rssi, d, n, fallback=fb)
     assert fit.los.gamma[0] == pytest.approx(2.2) and fit.wall_db[0] == pytest.approx(3.0)
     assert (fit.los.a_dbm[1], fit.los.gamma[1], fit.los.sigma_db[1], fit.wall_db[1]) == (-62.0, 2.3, 5.0, 0.0)
+
+
+def test_a_survey_recorded_as_blepos_mark_holds_teaches_no_motion_noise(tmp_path):
+    """A survey marks the truth only while the tag stands (every second of a hold); between points the
+    truth is a straight line between two marks, with no acceleration. calib_track gives each epoch the
+    time between its bracketing truth poses, and motion noise comes only from measured stretches: the
+    survey's are all holds, so the walking default is used (None), while the same epochs taken as
+    measured give a q far below a walker's."""
+    from blepos.tools.experiments.effort import write_recording
+    from blepos.tools.experiments.selfcal import Truth, building, readings
+    from blepos.tools.sim.propagation import shadowing_field
+    from blepos.tools.sim.trajectories import survey_route
+
+    site = building("office")
+    rng = np.random.default_rng(0)
+    K = len(site.anchors)
+    t, xy, point = survey_route(site, spacing_m=10.0, hold_s=5.0)
+    still = point >= 0
+    rssi = readings(site, Truth(2.0, 0.0, np.zeros(K)), shadowing_field(rng, site.bounds, K, 3.0, 3.0), rng, xy)
+    site_path = tmp_path / "site.json"
+    save_site(site, site_path)
+    write_recording(tmp_path / "survey.jsonl.gz", site, 100.0 + t, rssi, 100.0 + t[still], xy[still], "survey")
+    track = calib_track(read_recording(tmp_path / "survey.jsonl.gz"), load_site(site_path))
+    assert track.truth_gap_s is not None
+    walking = track.truth_gap_s > 2.0
+    assert 0.2 < walking.mean() < 0.9  # the walks between the points are interpolated over several seconds
+    assert motion_noise_q(track) is None
+    import dataclasses
+
+    assert motion_noise_q(dataclasses.replace(track, truth_gap_s=None)) < 0.1

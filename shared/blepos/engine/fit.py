@@ -21,6 +21,7 @@ one RSSI column per anchor (NaN = not heard) and a session number.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -46,23 +47,27 @@ CV_BLOCK_M = 1.0
 class CalibTrack:
     """Epochs with truth: t_s (M,), xy_m (M, 2), rssi_dbm (M, K) (NaN = not heard), session (M,) int;
     floor (M,) int, the floor index of each epoch's truth on a site with floors (None: every epoch on the
-    first floor, or a site without floors)."""
+    first floor, or a site without floors); truth_gap_s (M,), the time between the two truth poses that
+    bracket each epoch (0 at a pose; None: truth at every epoch): where it is long, the truth is a straight
+    line drawn between marks, not a path anyone measured."""
 
     t_s: np.ndarray
     xy_m: np.ndarray
     rssi_dbm: np.ndarray
     session: np.ndarray
     floor: np.ndarray | None = None
+    truth_gap_s: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t_s.shape[0])
 
     def rows(self, idx) -> "CalibTrack":
         return CalibTrack(self.t_s[idx], self.xy_m[idx], self.rssi_dbm[idx], self.session[idx],
-                          None if self.floor is None else self.floor[idx])
+                          None if self.floor is None else self.floor[idx],
+                          None if self.truth_gap_s is None else self.truth_gap_s[idx])
 
     def with_rssi(self, rssi_dbm: np.ndarray) -> "CalibTrack":
-        return CalibTrack(self.t_s, self.xy_m, rssi_dbm, self.session, self.floor)
+        return dataclasses.replace(self, rssi_dbm=rssi_dbm)
 
     def tag_heights(self, floor_z, height_m: float):
         """The tag's height at each epoch, (M,) on a site with floors (``floor_z``: the tag height on each
@@ -302,6 +307,8 @@ def fit_radio_map(track: CalibTrack, residual_dbm: np.ndarray, bounds_xy, *,
 
 
 MOTION_LAG_S = 1.0
+MOTION_MAX_TRUTH_GAP_S = 2.0  # motion noise is learned where truth poses are at most this far apart: between
+# the marks of a survey or a waypoint walk the truth is a straight line, which has no acceleration
 STILL_SPEED_MPS = 0.05  # a calibration whose median speed is below this stood still: no motion noise from it
 
 
@@ -314,11 +321,15 @@ def motion_noise_q(track: CalibTrack, lag_s: float = MOTION_LAG_S) -> float | No
     (2/3) q tau per axis, so q = 1.5 mean(dv^2) / tau, pooled over both axes
     and all sessions; windows that contain a time gap are skipped. None when
     no segment is long enough or the tag stood still (static calibration
-    points say nothing about how people move).
+    points say nothing about how people move). Only epochs whose truth poses
+    are at most MOTION_MAX_TRUTH_GAP_S apart count; a gap in them splits a
+    segment.
     """
     sum_sq, count, speeds = 0.0, 0, []
+    measured = (np.ones(len(track), bool) if track.truth_gap_s is None
+                else track.truth_gap_s <= MOTION_MAX_TRUTH_GAP_S)
     for s in np.unique(track.session):
-        idx = np.flatnonzero(track.session == s)
+        idx = np.flatnonzero((track.session == s) & measured)
         t, xy = track.t_s[idx], track.xy_m[idx]
         if len(t) < 4:
             continue

@@ -103,7 +103,8 @@ def window_mean_times(rec: Recording, obs: list[Observations], index: dict) -> l
 def calib_track(rec, site) -> CalibTrack | None:
     """Epochs with truth from a recording: its scans through the ingest handler (the live windows), each
     paired with the truth at the mean time of its window's readings (:func:`window_mean_times`; the RSSI
-    is the window's median, so its last reading's time would lag), else its calib lines that carry
+    is the window's median, so its last reading's time would lag) and the time between the truth poses
+    that bracket it (``truth_gap_s``), else its calib lines that carry
     positions (one epoch per target and time); None when neither gives a position.
 
     On a site with floors an epoch's floor is its truth's z (:meth:`Site.floor_index`); when the truth
@@ -114,13 +115,16 @@ def calib_track(rec, site) -> CalibTrack | None:
         return _calib_lines_track(rec, index)
     obs, _ = ingest_offline(rec, site, Keys(site.site_id))
     floors = len(site.floors) >= 2 and any(np.isfinite(tr.z_m).any() for tr in rec.truth.values())
-    rows_t, rows_xy, rows_r, rows_f = [], [], [], []
+    rows_t, rows_xy, rows_r, rows_f, rows_gap = [], [], [], [], []
     for o, t_mean in zip(obs, window_mean_times(rec, obs, index)):
         if o.target_id not in rec.truth:
             continue
         xy = rec.truth_at(o.target_id, t_mean)
         if not np.all(np.isfinite(xy)):
             continue
+        poses = rec.truth[o.target_id].t_s
+        j = int(np.searchsorted(poses, t_mean, "left"))
+        gap = 0.0 if j < len(poses) and poses[j] == t_mean else float(poses[min(j, len(poses) - 1)] - poses[max(j - 1, 0)])
         if floors:
             z = float(rec.truth[o.target_id].z_at(t_mean))
             if not np.isfinite(z):
@@ -133,9 +137,10 @@ def calib_track(rec, site) -> CalibTrack | None:
         rows_t.append(o.t_s)
         rows_xy.append(xy)
         rows_r.append(r)
+        rows_gap.append(gap)
     if not rows_t:
         return _calib_lines_track(rec, index)
-    return _track(rows_t, rows_xy, rows_r, rows_f if floors else None)
+    return _track(rows_t, rows_xy, rows_r, rows_f if floors else None, rows_gap)
 
 
 def _calib_lines_track(rec, index: dict) -> CalibTrack | None:
@@ -162,13 +167,14 @@ def _calib_lines_track(rec, index: dict) -> CalibTrack | None:
     return _track(rows_t, rows_xy, rows_r)
 
 
-def _track(rows_t, rows_xy, rows_r, rows_floor=None) -> CalibTrack:
+def _track(rows_t, rows_xy, rows_r, rows_floor=None, rows_gap=None) -> CalibTrack:
     t = np.asarray(rows_t, float)
     order = np.argsort(t, kind="stable")
     t, xy, R = t[order], np.asarray(rows_xy)[order], np.asarray(rows_r)[order]
     session = np.concatenate([[0], np.cumsum(np.diff(t) > SESSION_GAP_S)])
     floor = None if rows_floor is None else np.asarray(rows_floor, int)[order]
-    return CalibTrack(t, xy, R, session.astype(int), floor)
+    gap = None if rows_gap is None else np.asarray(rows_gap, float)[order]
+    return CalibTrack(t, xy, R, session.astype(int), floor, gap)
 
 
 def readings_from_recording(path, site: Site) -> LabelledReadings:
