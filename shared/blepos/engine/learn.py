@@ -61,6 +61,7 @@ SCREEN_KEEP = MAX_FINALISTS + 1  # screened specs that go past the first rung (a
 TUNE_KEEP = 2  # with a given temperature grid, each spec's best temperatures on the first rung that go on
 CV_CLASSIFIER_POINTS = 600  # GPC training points per fold (the model file's classifier takes 1,000)
 CV_RUNS = 1
+CV_WARM_EPOCHS = 600  # a +selfcal spec first runs through this many of a fold's training epochs (readings only)
 MIN_MOVING = 200  # held-out moving epochs (x runs) needed to narrow the covariance
 _LIMITS = None  # a pool worker's BLAS thread limit (kept for the worker's life)
 
@@ -147,12 +148,14 @@ def learn_params(track: CalibTrack, site, *, radio_map: bool = True, temperature
 
 
 def candidate_specs(site, params: EngineParams) -> list[str]:
-    """The specs cross-validation compares: dB-domain filters, with the site's walls when it has them."""
+    """The specs cross-validation compares: dB-domain filters, with the site's walls when it has them, each
+    as learned and with self-calibration on top (which follows an offset, gains or an exponent that
+    differ between the calibration and the traffic: another phone, another day)."""
     walls = len(site.walls) > 0
     bases = ["PFL+per-anchor"] + (["PFL+wall-loss+walls"] if walls else [])
     if params.radio_map is not None:
         bases += ["PFL+radio-map"] + (["PFL+radio-map+walls"] if walls else [])
-    out = [f"{b}{r}+tuned" for b in bases for r in ("", "+relative")]
+    out = [f"{b}{r}+tuned" for b in bases for r in ("", "+selfcal")]
     default = parse_spec(default_spec(Geometry.of_site(site))).name  # the default spec on the learned parameters
     if default not in [parse_spec(s).name for s in out]:
         out.append(default)
@@ -287,6 +290,33 @@ class _Held:
     segments: np.ndarray
     scored: np.ndarray
     moving: np.ndarray
+    warm: CalibTrack | None = None
+    warm_segments: np.ndarray | None = None
+
+
+def _segments(track: CalibTrack, rows: np.ndarray) -> np.ndarray:
+    """A segment number per epoch of ``rows`` (indices into ``track``, in time order): a new segment at
+    each gap in the rows and each new session."""
+    brk = (np.diff(rows) > 1) | (np.diff(track.session[rows]) != 0)
+    return np.concatenate([[0], np.cumsum(brk)]).astype(int)
+
+
+def _warm_rows(train: np.ndarray, track: CalibTrack, n: int = CV_WARM_EPOCHS) -> np.ndarray:
+    """The training epochs a +selfcal spec learns from before a fold's held-out epochs: whole runs of
+    consecutive training epochs, longest first, up to ``n`` epochs (the last run cut), in time order."""
+    i = np.flatnonzero(train)
+    if not len(i):
+        return i
+    seg = _segments(track, i)
+    runs = sorted(np.unique(seg), key=lambda s: -int((seg == s).sum()))
+    take, total = [], 0
+    for r in runs:
+        rows = i[seg == r][:max(n - total, 0)]
+        take.append(rows)
+        total += len(rows)
+        if total >= n:
+            break
+    return np.sort(np.concatenate(take))
 
 
 def _track_fold(spec: str, T: float, params: EngineParams, clf, held: _Held, g: Geometry,
@@ -294,9 +324,12 @@ def _track_fold(spec: str, T: float, params: EngineParams, clf, held: _Held, g: 
     """One run of one spec at one temperature through one fold's held-out epochs: (RMSE, squared
     Mahalanobis errors, those of the moving epochs). The fold's segments go through one Tracker one after
     the other, each a new target (a +selfcal spec carries what it learned from one to the next); the seed
-    alone decides the run."""
+    alone decides the run. A spec that learns its offset from the traffic (+selfcal) first runs through
+    the fold's warm-up epochs (:func:`_warm_rows`: training epochs, readings only), as a localizer that
+    has been running would have."""
     params = dataclasses.replace(params, temperature=float(T))
-    uses_c = parse_spec(spec).uses_classifier and clf is not None
+    v = parse_spec(spec)
+    uses_c = v.uses_classifier and clf is not None
     eng = Engine(spec, params, g, n_particles=n_particles, p_los=clf.p_los if uses_c else None)
     tr = Tracker.from_engine(eng, np.random.default_rng(seed))
     test = held.track
@@ -304,7 +337,13 @@ def _track_fold(spec: str, T: float, params: EngineParams, clf, held: _Held, g: 
     if uses_c:
         def curves(m, ok, rssi=test.rssi_dbm):
             return clf.curves(rssi[m, ok]), clf.surface.distance_grid
-    est, cov = run_track(tr, test.t_s, test.rssi_dbm, 1, held.segments, curves_fn=curves)
+    first = 0
+    if v.offset.learns and held.warm is not None and len(held.warm):
+        # as a localizer that has been running: it learns from the training epochs' readings (no truth)
+        # first, and carries that into the held-out ones (new targets, the same calibration group)
+        run_track(tr, held.warm.t_s, held.warm.rssi_dbm, 1, held.warm_segments)
+        first = int(held.warm_segments.max()) + 1
+    est, cov = run_track(tr, test.t_s, test.rssi_dbm, 1, held.segments + first, curves_fn=curves)
     sc = held.scored
     s = score_track(est[:, sc], cov[:, sc], test.xy_m[sc], held.moving)
     return s["rmse_m_mean"], s["_d2"], s["_d2_moving"]
@@ -376,11 +415,10 @@ class _FoldRunner:
         self.held = []
         for f in folds:
             test = track.rows(f.tracked)
-            i = np.flatnonzero(f.tracked)
-            brk = (np.diff(i) > 1) | (np.diff(track.session[i]) != 0)
             scored = f.test[f.tracked]
-            self.held.append(_Held(test, np.concatenate([[0], np.cumsum(brk)]).astype(int), scored,
-                                   moving(test)[scored]))
+            warm = _warm_rows(f.train, track)
+            self.held.append(_Held(test, _segments(track, np.flatnonzero(f.tracked)), scored, moving(test)[scored],
+                                   track.rows(warm), _segments(track, warm)))
         self.size = np.array([len(h.track) for h in self.held])  # a fold's work: its tracked epochs
         self.F = len(folds)
         self.done_work = 0
