@@ -24,6 +24,19 @@ EXPERIMENTS: dict[str, tuple[str, str, str]] = {
 }
 
 
+def experiment_parser(name: str, doc: str, contents: str):
+    """The argument parser of `blepos experiment NAME`: its description the first paragraph of ``doc``,
+    with ``--out`` (default reports/NAME), the report folder holding ``contents``."""
+    import argparse
+
+    from blepos.runtime.helpfmt import DefaultsHelpFormatter
+
+    ap = argparse.ArgumentParser(prog=f"blepos experiment {name}", description=doc.split("\n\n")[0],
+                                 formatter_class=DefaultsHelpFormatter)
+    ap.add_argument("--out", default=f"reports/{name}", help=f"report folder ({contents})")
+    return ap
+
+
 def main(argv: list[str]) -> int:
     text = usage(["usage: blepos experiment NAME [options]"], EXPERIMENTS, "experiments",
                  "`blepos experiment NAME --help` explains each experiment.")

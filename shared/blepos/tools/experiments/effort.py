@@ -13,7 +13,6 @@ test walks, 2-sigma coverage, the spec train chose, and what it said.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import json
@@ -68,7 +67,8 @@ def _quiet(fn, argv: list[str]) -> tuple[int, str]:
 
 
 def run_condition(gamma: float, offset_db: float, seed: int, out: Path, *, walk_min: float, spacing_m: float,
-                  hold_s: float, test_walks: int, test_min: float, seeds: int, workers: int, log=print) -> dict:
+                  hold_s: float, test_walks: int, test_min: float, seeds: int, workers: int, specs: str | None = None,
+                  log=print) -> dict:
     """One building condition: the recordings, the models and the evaluations (see the module docstring)."""
     from blepos.tools import eval as eval_cmd
     from blepos.tools import train as train_cmd
@@ -106,7 +106,7 @@ def run_condition(gamma: float, offset_db: float, seed: int, out: Path, *, walk_
             model = out / f"model_{label}.npz"
             rc, text = _quiet(train_cmd.main, ["--data", str(calib[label]), "--site", str(site_path), "--out",
                                                str(model), "--no-classifier", "--workers", str(workers),
-                                               "--seed", str(seed)])
+                                               "--seed", str(seed), *(["--specs", specs] if specs else [])])
             if rc != 0:
                 raise RuntimeError(f"blepos train on the {label} failed:\n{text}")
             model_args = ["--model", str(model)]
@@ -155,11 +155,9 @@ def _table(results: list[dict], args) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     from blepos.engine.learn import default_workers
-    from blepos.runtime.helpfmt import DefaultsHelpFormatter
+    from blepos.tools.experiments import experiment_parser
 
-    ap = argparse.ArgumentParser(prog="blepos experiment effort", description=__doc__.split("\n\n")[0],
-                                 formatter_class=DefaultsHelpFormatter)
-    ap.add_argument("--out", default="reports/effort", help="report folder (results.json, table.md, the recordings)")
+    ap = experiment_parser("effort", __doc__, "results.json, table.md, the recordings")
     ap.add_argument("--walk-min", type=float, default=10.0, help="length of the calibration walk")
     ap.add_argument("--spacing-m", type=float, default=5.0, help="survey grid spacing")
     ap.add_argument("--hold-s", type=float, default=20.0, help="time stood at each survey point")
@@ -168,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=2, help="filter runs per evaluation (blepos eval --seeds)")
     ap.add_argument("--conditions", type=int, default=len(CONDITIONS), help="how many of the conditions to run")
     ap.add_argument("--workers", type=int, default=default_workers(), help="blepos train --workers")
+    ap.add_argument("--specs", default=None, help="blepos train --specs (default: every candidate)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     out = Path(args.out)
@@ -178,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
         results.append(run_condition(g, o, args.seed + i, out / f"condition{i + 1}", walk_min=args.walk_min,
                                      spacing_m=args.spacing_m, hold_s=args.hold_s, test_walks=args.test_walks,
-                                     test_min=args.test_min, seeds=args.seeds, workers=args.workers,
+                                     test_min=args.test_min, seeds=args.seeds, workers=args.workers, specs=args.specs,
                                      log=lambda s: print(s, file=sys.stderr, flush=True)))
     wall = time.perf_counter() - t0
     table = _table(results, args)

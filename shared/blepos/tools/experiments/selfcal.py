@@ -15,7 +15,6 @@ probability 0.9.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -223,11 +222,9 @@ def _plot(results: list[dict], path: Path, warmup_min: float) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from blepos.runtime.helpfmt import DefaultsHelpFormatter
+    from blepos.tools.experiments import experiment_parser
 
-    ap = argparse.ArgumentParser(prog="blepos experiment selfcal", description=__doc__.split("\n\n")[0],
-                                 formatter_class=DefaultsHelpFormatter)
-    ap.add_argument("--out", default="reports/selfcal", help="report folder (results.json, table.md, error_vs_time.png)")
+    ap = experiment_parser("selfcal", __doc__, "results.json, table.md, error_vs_time.png")
     ap.add_argument("--minutes", type=float, default=10.0, help="length of each walk")
     ap.add_argument("--runs", type=int, default=2, help="filter runs per walk")
     ap.add_argument("--buildings", default="house,office", help="comma-separated: house, office")
