@@ -383,7 +383,7 @@ def test_a_radio_map_of_an_anchor_never_heard_has_a_finite_spread():
 
 def test_a_wall_loss_fit_over_too_short_a_span_of_distances_takes_the_fallback_line():
     """An anchor heard only from one spot fits any exponent (here a negative one); it takes the fallback's
-    line and no wall term, as the per-anchor fit does (GAMMA_RANGE, MIN_SPAN_M)."""
+    line and no wall term, as the per-anchor fit does (MIN_SPAN_M; an exponent at or below 0)."""
     from blepos.core.pathloss import PathLoss
     from blepos.engine.fit import fit_wall_loss
 

@@ -169,8 +169,9 @@ def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndar
     """Least-squares fit of :class:`WallLoss` per anchor (one lstsq each; wall_db clipped at 0, then refitted).
 
     rssi_dbm, distance_m, crossed: (M, K); NaN RSSI = not heard. An anchor with
-    fewer than MIN_READINGS readings, or whose own exponent falls outside GAMMA_RANGE or whose distances
-    span less than MIN_SPAN_M, takes ``fallback``'s row and no wall term.
+    fewer than MIN_READINGS readings, or whose own exponent is not positive or above GAMMA_RANGE's top
+    (a low one is fine: its walls carry part of the distance) or whose distances span less than
+    MIN_SPAN_M, takes ``fallback``'s row and no wall term.
     """
     K = rssi_dbm.shape[1]
     out = {k: np.zeros(K) for k in ("a", "g", "w", "s", "x")}
@@ -187,7 +188,7 @@ def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndar
         th, *_ = np.linalg.lstsq(X, y, rcond=None)
         if th[2] < 0.0 or not np.any(n > 0):
             th = np.r_[np.linalg.lstsq(X[:, :2], y, rcond=None)[0], 0.0]
-        if fallback is not None and (not GAMMA_RANGE[0] <= th[1] <= GAMMA_RANGE[1]
+        if fallback is not None and (not 0.0 < th[1] <= GAMMA_RANGE[1]
                                      or float(np.ptp(distance_m[ok, k])) < MIN_SPAN_M):
             out["a"][k], out["g"][k], out["s"][k] = fallback.a_dbm[k], fallback.gamma[k], fallback.sigma_db[k]
             continue  # too little spread in distance to tell the exponent: the fallback's line, no wall term
