@@ -261,14 +261,21 @@ def test_classifier_mixture_weighs_each_reading_by_the_clouds_average_p_los(rng)
 
 
 def test_a_particle_that_crosses_a_bound_is_reflected_and_stopped_across_it():
-    from blepos.engine.motion import reflect_into
-
-    x = np.array([-0.5, 0.2, 10.3, 5.0, -25.0])
-    v = np.array([-1.0, 0.5, 2.0, -0.3, -9.0])
-    reflect_into(x, v, 0.0, 10.0, np.random.default_rng(0))
-    np.testing.assert_allclose(x[:4], [0.5, 0.2, 9.7, 5.0])
-    np.testing.assert_allclose(v[:4], [0.0, 0.5, 0.0, -0.3])
-    assert 0.0 <= x[4] <= 10.0 and v[4] == 0.0  # mirrored, still outside: drawn anew inside
+    """The tuned move with dt = 0 (no motion, no noise) only mirrors what is outside the site."""
+    pl = PathLoss(np.full(2, -60.0), np.full(2, 2.0), np.full(2, 4.0), 1.78)
+    g = Geometry(("a", "b"), np.array([[0.0, 0.0, 2.5], [10.0, 10.0, 2.5]]), (0.0, 10.0, 0.0, 10.0),
+                 np.zeros((0, 4)), 1.0)
+    eng = Engine("PFL+tuned", EngineParams(("a", "b"), pl, pl), g)
+    X = np.zeros((1, 5, 4))
+    X[0, :, 0] = [-0.5, 0.2, 10.3, 5.0, -25.0]
+    X[0, :, 1] = [-1.0, 0.5, 2.0, -0.3, -9.0]
+    X[0, :, 2], X[0, :, 3] = X[0, :, 0][::-1], X[0, :, 1][::-1]
+    Y = eng.predict_fn(X, 0.0, np.random.default_rng(0))
+    for c, v, order in ((0, 1, slice(None)), (2, 3, slice(None, None, -1))):
+        x, vx = Y[0, order, c], Y[0, order, v]
+        np.testing.assert_allclose(x[:4], [0.5, 0.2, 9.7, 5.0])
+        np.testing.assert_allclose(vx[:4], [0.0, 0.5, 0.0, -0.3])
+        assert 0.0 <= x[4] <= 10.0 and vx[4] == 0.0  # mirrored, still outside: drawn anew inside
 
 
 def test_after_a_gap_the_cloud_spreads_over_the_site_instead_of_piling_on_its_edges():

@@ -41,7 +41,10 @@ def _modules_after(code: str) -> set[str]:
 
 
 def test_the_filter_loads_no_wire_schema_and_no_pydantic():
-    mods = _modules_after("import blepos.engine.tracker, blepos.engine.learn, blepos.engine.model")
+    """What the filter's modules load beyond numba (whose configuration reader loads yaml where it is
+    installed: the engine's compiled kernels, blepos.engine.kernels)."""
+    numba = _modules_after("import numba, numba.extending")
+    mods = _modules_after("import blepos.engine.tracker, blepos.engine.learn, blepos.engine.model") - numba
     assert "blepos.engine.tracker" in mods
     assert not {m for m in mods if m.startswith(("blepos.wire", "blepos.runtime", "pydantic", "zenoh", "yaml"))}
 

@@ -40,6 +40,7 @@ from blepos.core import pf
 from blepos.core.pathloss import MIN_DISTANCE_M, PathLoss
 from blepos.core.walls import WallCountMap
 from blepos.engine.fit import RadioMap, log_emg
+from blepos.engine.kernels import db_loglik, log_distance_residuals
 
 if TYPE_CHECKING:
     from blepos.engine.geometry import Geometry
@@ -163,23 +164,21 @@ class BoundMean:
         The log-distance part is a - 10 gamma log10(max(d, d_min) / d0) written as
         (a + 10 gamma log10 d0) - (5 gamma / ln 10) ln max(d^2, d_min^2): one log of the squared distance
         (no square root, no log10), every per-reading constant made once per batch in ``dtype`` (float32
-        arithmetic stays float32). The particles are the last axis, so each broadcast against a reading's
-        constant runs over N contiguous values. Only the heard anchors' wall counts and radio-map cells
-        are read.
+        arithmetic stays float32), the log-distance part one compiled pass
+        (:func:`blepos.engine.kernels.log_distance_residuals`). Only the heard anchors' wall counts and
+        radio-map cells are read.
         """
         dtype = np.dtype(dtype)
         T, K = idx.shape
         line = self.line.take(idx[:, None, :]) if line is None else line
 
-        def per_reading(v) -> np.ndarray:  # (T, 1, K) or broadcastable -> (T, K, 1)
-            return np.broadcast_to(v, (T, 1, K))[:, 0, :, None]
-
-        gamma = per_reading(line.gamma)
-        y0 = (r[..., None] - per_reading(line.a_dbm) - 10.0 * math.log10(line.d0_m) * gamma).astype(dtype)
+        gamma = np.broadcast_to(line.gamma, (T, 1, K))[:, 0]  # (T, K) per reading
+        a_dbm = np.broadcast_to(line.a_dbm, (T, 1, K))[:, 0]
+        y0 = (r - a_dbm - 10.0 * math.log10(line.d0_m) * gamma).astype(dtype)
         slope = ((5.0 / math.log(10.0)) * gamma).astype(dtype)
         A = anchors[idx]  # (T, K, 3)
-        ax, ay, az = (A[..., c, None].astype(dtype) for c in range(3))
-        hz2 = ((height_m - A[..., 2, None]) ** 2).astype(dtype)
+        ax, ay, az = (np.ascontiguousarray(A[..., c], dtype) for c in range(3))
+        hz2 = ((height_m - A[..., 2]) ** 2).astype(dtype)
         d2_min = dtype.type(MIN_DISTANCE_M**2)
         # the floor binds only where a particle can come within d_min: not when every anchor is further
         # than that above or below the receiver (d^2 >= hz2 holds in floating point too)
@@ -189,27 +188,15 @@ class BoundMean:
         cm, rm = self.count_map, self.residual_map
         w_k = None if cm is None else self.wall_db[idx][..., None].astype(dtype)
         idx_c = idx[:, :, None]
+        no_L = np.empty((0, 0, 0), dtype)
 
         def residual(X: np.ndarray) -> np.ndarray:
-            d2 = np.subtract(X[:, None, :, 0].astype(dtype), ax)
-            d2 *= d2
-            t = np.subtract(X[:, None, :, 2].astype(dtype), ay)
-            t *= t
-            d2 += t
-            if X.shape[-1] == 5:
-                t = np.subtract(X[:, None, :, 4].astype(dtype), az, out=t)
-                t *= t
-                d2 += t
-            else:
-                d2 += hz2
-            if floored or X.shape[-1] == 5:
-                np.maximum(d2, d2_min, out=d2)
-            e = np.log(d2, out=d2)
-            if with_log:
-                L = e * half_log10e
-                L -= log10_d0
-            e *= slope
-            e += y0
+            X = np.ascontiguousarray(X, float)
+            N, use_z = X.shape[1], X.shape[-1] == 5
+            e = np.empty((T, K, N), dtype)
+            L = np.empty((T, K, N), dtype) if with_log else no_L
+            log_distance_residuals(X, ax, ay, az, hz2, y0, slope, d2_min, floored or use_z, use_z, e, L,
+                                   half_log10e, log10_d0)
             if floor is not None:
                 e += np.swapaxes(floor(X), 1, 2).astype(dtype)
             if cm is not None:
@@ -362,10 +349,8 @@ class Offset:
     """Base of the offset models: what an epoch's readings share beyond the mean.
 
     ``bind`` gives, for one batch, the line the mean uses (T, 1, K) and the
-    correction of the dB residuals e = r - mu, readings by particles (T, K, N):
-    a function of e (which it may change in place) returning the corrected residuals and a
-    log-likelihood term (T, N) to add (or None), or None to leave them as
-    they are. ``learns``: the model keeps
+    correction of the dB residuals (a :class:`CommonOffset`), or None to
+    leave them as they are. ``learns``: the model keeps
     estimates across epochs (:class:`blepos.engine.selfcal.SelfCalibration`).
     """
 
@@ -393,31 +378,26 @@ class NoOffset(Offset):
         return line_k, None
 
 
-def common_offset(s_k: np.ndarray, mask: np.ndarray, prior_precision: np.ndarray | None = None):
+@dataclass(frozen=True)
+class CommonOffset:
     """The correction that integrates out an offset common to an epoch's readings, N(0, 1 / prior_precision)
-    (None: a flat prior): e -> (e - c, -prior_precision c^2 / 2), c the offset's posterior mean
+    (0: a flat prior): e -> (e - c, -prior_precision c^2 / 2), c = v . e the offset's posterior mean
     sum(w e) / (prior_precision + sum(w)), w = 1 / s^2. Exact for the Gaussian part: the quadratic form of
-    N(e; 0, S + 11' / prior_precision) up to a constant per epoch.
+    N(e; 0, S + 11' / prior_precision) up to a constant per epoch. v: (T, K), 0 where no reading;
+    prior_precision: (T,). :func:`blepos.engine.kernels.db_loglik` applies it to the residuals."""
 
-    The returned function takes the residuals readings by particles, e (T, K, N), and corrects them in
-    place; c is one vector-matrix product per epoch in e's dtype."""
+    v: np.ndarray
+    prior_precision: np.ndarray
+
+
+def common_offset(s_k: np.ndarray, mask: np.ndarray, prior_precision: np.ndarray | None = None) -> CommonOffset:
+    """The :class:`CommonOffset` of readings with spreads s_k and mask (T, 1, K); prior_precision (T, 1, 1),
+    None for the flat prior (the offset's maximum-likelihood value, its flat-prior marginal)."""
     wt_k = np.where(mask, 1.0 / s_k**2, 0.0)
     wt_sum = np.maximum(wt_k.sum(-1, keepdims=True), 1e-12)
     den = wt_sum if prior_precision is None else prior_precision + wt_sum
-    v = wt_k / den  # (T, 1, K): c = v @ e
-    vs: dict = {}
-
-    def correct(e: np.ndarray):
-        vt = vs.get(e.dtype)
-        if vt is None:
-            vt = vs[e.dtype] = np.ascontiguousarray(v, e.dtype)
-        c = np.matmul(vt, e)  # (T, 1, N)
-        e -= c
-        if prior_precision is None:  # the offset's maximum-likelihood value (its flat-prior marginal)
-            return e, None
-        c = c[:, 0].astype(float)
-        return e, -0.5 * prior_precision[..., 0] * c * c
-    return correct
+    prec = np.zeros(len(s_k)) if prior_precision is None else np.broadcast_to(prior_precision, (len(s_k), 1, 1))
+    return CommonOffset((wt_k / den)[:, 0], np.ascontiguousarray(prec.reshape(-1), float))
 
 
 @dataclass(frozen=True)
@@ -551,55 +531,44 @@ class DbGaussian(Noise):
         r, mask = m.rssi(readings)
         s_k = np.maximum(m.mean.sigma_db[readings.idx], MIN_SIGMA_DB)[:, None, :]
         base = m.mean.line.take(readings.idx[:, None, :])
-        line_k, correct = m.spec.offset.bind(m, readings, base, s_k, mask)
+        line_k, offset = m.spec.offset.bind(m, readings, base, s_k, mask)
         residual = m.mean.residuals(readings.idx, r[:, 0], m.anchors, cfg.receiver_height_m, cfg.likelihood_dtype,
                                     None if line_k is base else line_k)
-        density = db_density(s_k[:, 0, :, None], mask[:, 0, :, None], m.outlier_share, cfg.likelihood_dtype)
+        dtype = np.dtype(cfg.likelihood_dtype)
+        g, p, q, const = db_constants(s_k[:, 0], mask[:, 0], m.outlier_share, dtype)
+        T, K = g.shape
+        if offset is None:
+            v, prec = np.zeros((T, K), dtype), np.zeros(T)
+        else:
+            v, prec = np.ascontiguousarray(offset.v, dtype), offset.prior_precision
+        outliers = m.outlier_share > 0.0
 
         def loglik(X: np.ndarray) -> np.ndarray:
             e = residual(X)
-            extra = None
-            if correct is not None:
-                e, extra = correct(e)
-            ll = density(e)
-            return ll if extra is None else ll + extra
+            ll = np.empty((T, e.shape[-1]))
+            db_loglik(e, v, prec, g, p, q, outliers, ll)
+            if not outliers:
+                ll += const[:, None]
+            return ll
         return loglik
 
 
-def db_density(s_k: np.ndarray, mask: np.ndarray, eps: float, dtype) -> Callable[[np.ndarray], np.ndarray]:
-    """The summed log-density of dB residuals under :class:`DbGaussian`: e (T, K, N) readings by particles,
-    in ``dtype`` (overwritten) -> (T, N) float64, the masked-out readings (mask (T, K, 1)) adding nothing;
-    s_k (T, K, 1).
+def db_constants(s_k: np.ndarray, mask: np.ndarray, eps: float, dtype) -> tuple[np.ndarray, ...]:
+    """The per-reading constants of the summed log-density of dB residuals under :class:`DbGaussian`
+    (:func:`blepos.engine.kernels.db_loglik`), s_k and mask (T, K): g, p, q (T, K) in ``dtype`` and the
+    Gaussian's constant (T,) float64.
 
-    Per reading log((1 - eps) N(e; 0, s^2) + eps / OUTLIER_SPAN_DB), computed as log(p exp(-(e g)^2) + q)
-    with per-reading constants g, p, q in ``dtype`` (a masked reading has p = 0, q = 1): one exp and one log
-    a value. With eps = 0 it is the Gaussian's quadratic form. The sum over the readings is a product with
-    ones in ``dtype``, converted to float64.
-    """
-    dtype = np.dtype(dtype)
+    Per reading log((1 - eps) N(e; 0, s^2) + eps / OUTLIER_SPAN_DB) is log(p exp(-(e g)^2) + q) with
+    g = 1 / (sqrt(2) s), p = (1 - eps) / (sqrt(2 pi) s), q = eps / OUTLIER_SPAN_DB (a masked reading has
+    g = p = 0, q = 1: it adds nothing): one exp and one log a value. With eps = 0 it is the Gaussian's
+    quadratic form -(e g)^2 plus the constant sum(-log s - log sqrt(2 pi)) over the readings."""
     g = np.where(mask, math.sqrt(0.5) / s_k, 0.0).astype(dtype)
-    ones = np.ones(mask.shape[-2], dtype)
     if eps <= 0.0:
-        const = np.where(mask, -np.log(s_k) - _LOG_SQRT_2PI, 0.0).sum(-2)  # (T, 1)
-
-        def gaussian(e: np.ndarray) -> np.ndarray:
-            e *= g
-            e *= e
-            return const - np.matmul(ones, e).astype(float)
-        return gaussian
+        const = np.where(mask, -np.log(s_k) - _LOG_SQRT_2PI, 0.0).sum(-1)
+        return g, np.zeros_like(g), np.ones_like(g), const
     p = np.where(mask, (1.0 - eps) / (s_k * math.sqrt(2.0 * math.pi)), 0.0).astype(dtype)
     q = np.where(mask, eps / OUTLIER_SPAN_DB, 1.0).astype(dtype)
-
-    def with_outliers(e: np.ndarray) -> np.ndarray:
-        e *= g
-        e *= e
-        np.negative(e, out=e)
-        np.exp(e, out=e)
-        e *= p
-        e += q
-        np.log(e, out=e)
-        return np.matmul(ones, e).astype(float)
-    return with_outliers
+    return g, p, q, np.zeros(len(g))
 
 
 class LosNlosMixture(Noise):

@@ -27,6 +27,7 @@ import numpy as np
 
 from blepos.core import pf
 from blepos.core.walls import WallConstraint, inside_outline
+from blepos.engine.kernels import wna_move
 
 if TYPE_CHECKING:
     from blepos.engine.geometry import Geometry
@@ -88,7 +89,7 @@ class WhiteNoiseAcceleration(Motion):
     """Constant velocity with white-noise acceleration of density q (Bar-Shalom et al. 2001, Sec. 6.2.2):
     Q(dt) per axis = q [[dt^3/3, dt^2/2], [dt^2/2, dt]], dt per target; a particle that crosses a bound is
     reflected back (its velocity across it stopped), and one that would land beyond the far side is redrawn
-    uniformly across the site (:func:`reflect_into`): no particle and no pose leaves the site, and after a
+    uniformly across the site (:func:`blepos.engine.kernels.wna_move`): no particle and no pose leaves the site, and after a
     gap the cloud spreads over it instead of piling up on its edges."""
 
     walls: bool = False
@@ -99,6 +100,7 @@ class WhiteNoiseAcceleration(Motion):
 
     def plane_predict(self, params: EngineParams, bounds_xy) -> pf.PredictFn:
         q = params.motion_q
+        bounds = np.array(bounds_xy, float)
 
         def predict(X: np.ndarray, dt_s, rng: np.random.Generator) -> np.ndarray:
             T = X.shape[0]
@@ -108,31 +110,15 @@ class WhiteNoiseAcceleration(Motion):
             l21 = np.divide(c12, l11, out=np.zeros_like(c12), where=l11 > 0)
             l22 = np.sqrt(np.maximum(c22 - l21**2, 0.0))
             e = rng.standard_normal(X.shape[:-1] + (4,))
-            out = X.copy()
-            out[..., 0] += dt * X[..., 1] + l11 * e[..., 0]
-            out[..., 1] += l21 * e[..., 0] + l22 * e[..., 1]
-            out[..., 2] += dt * X[..., 3] + l11 * e[..., 2]
-            out[..., 3] += l21 * e[..., 2] + l22 * e[..., 3]
-            xmin, xmax, ymin, ymax = bounds_xy
-            for c, v, lo, hi in ((0, 1, xmin, xmax), (2, 3, ymin, ymax)):
-                reflect_into(out[..., c], out[..., v], lo, hi, rng)
+            X = np.ascontiguousarray(X, float)
+            out = np.empty_like(X)
+            far = wna_move(X, dt[:, 0], l11[:, 0], l21[:, 0], l22[:, 0], e, bounds, out)  # moved and mirrored
+            for c, lo, hi, n_far in ((0, *bounds[:2], far[0]), (2, *bounds[2:], far[1])):
+                if n_far:  # mirrored and still outside (an overshoot wider than the site): drawn anew
+                    x = out[..., c]
+                    x[(x < lo) | (x > hi)] = rng.uniform(lo, hi, n_far)
             return out
         return predict
-
-
-def reflect_into(x: np.ndarray, v: np.ndarray, lo: float, hi: float, rng: np.random.Generator) -> None:
-    """In place: positions x outside [lo, hi] mirrored at the bound they crossed, their velocities v across
-    it set to 0 (a reversed one would send a cloud that meets a wall back across the room); those still
-    outside (an overshoot wider than the site) drawn uniformly in [lo, hi]."""
-    below, above = x < lo, x > hi
-    if not (below.any() or above.any()):
-        return
-    x[below] = 2.0 * lo - x[below]
-    x[above] = 2.0 * hi - x[above]
-    v[below | above] = 0.0
-    far = (x < lo) | (x > hi)
-    if far.any():
-        x[far] = rng.uniform(lo, hi, int(far.sum()))
 
 
 class FloorChanges:

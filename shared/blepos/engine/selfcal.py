@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from blepos.core.pathloss import PathLoss
+from blepos.engine.kernels import profile_loglik, selfcal_information
 
 __all__ = ["GAMMA_GRID", "SelfCalibration", "SelfCalSettings"]
 
@@ -166,8 +167,8 @@ class SelfCalibration:
         W = wk.sum(-1)  # (T,)
         # the scaled residuals h_k (e_k - c), h = 1 / (sqrt(2) s_k) (0 where no reading), at each particle of
         # the subset under each grid value: e = r - mu0 - pred + 10 dgamma L, and the epoch's common offset
-        # c = sum_k wk_k e_k / (prec_off + W), which is linear in e's three parts. Arrays are readings by
-        # particles, (T, G, K, M), so every broadcast runs over the M particles.
+        # c = sum_k wk_k e_k / (prec_off + W), which is linear in e's three parts. The (T, G, K, M) values are
+        # one compiled pass in ``dtype`` (:func:`blepos.engine.kernels.profile_loglik`).
         ft = np.dtype(dtype)
         h = np.where(mask, math.sqrt(0.5) / s_k, 0.0)  # (T, K)
         base = r[..., None] - np.swapaxes(mu0_pred, 1, 2)  # (T, K, M)
@@ -175,82 +176,41 @@ class SelfCalibration:
         den = prec_off + W[:, None]  # (T, G)
         c = ((wk[:, None, :] @ base) - (pred * wk[:, None]).sum(-1)[..., None]
              + 10.0 * dg[None, :, None] * (wk[:, None, :] @ Lp)) / den[..., None]  # (T, G, M)
-        e = np.multiply((10.0 * dg).astype(ft)[None, :, None, None], Lp.astype(ft)[:, None])
-        e += base.astype(ft)[:, None]
-        e -= pred.astype(ft)[..., None]
-        e -= c.astype(ft)[:, :, None, :]
-        e *= h.astype(ft)[:, None, :, None]
-        e *= e
-        ones = np.ones(K, ft)
+        M = Lp.shape[-1]
         if self.eps > 0:  # log((1 - eps) N(u) / s + eps / span) as log(a exp(-u^2 / 2) + b), a = 0, b = 1 unread
-            a = np.where(mask, (1.0 - self.eps) / (s_k * math.sqrt(2.0 * math.pi)), 0.0).astype(ft)[:, None, :, None]
-            b = np.where(mask, self.eps / self.span, 1.0).astype(ft)[:, None, :, None]
-            np.negative(e, out=e)
-            np.exp(e, out=e)
-            e *= a
-            e += b
-            ll = np.matmul(ones, np.log(e, out=e))  # (T, G, M)
+            a = np.where(mask, (1.0 - self.eps) / (s_k * math.sqrt(2.0 * math.pi)), 0.0).astype(ft)
+            b = np.where(mask, self.eps / self.span, 1.0).astype(ft)
         else:
-            ll = -np.matmul(ones, e)
+            a, b = np.zeros((T, K), ft), np.ones((T, K), ft)
+        ll = np.empty((T, G, M), ft)
+        as_ft = lambda v: np.ascontiguousarray(v, ft)  # noqa: E731
+        profile_loglik(as_ft(base), as_ft(Lp), as_ft(pred), as_ft(c), as_ft(10.0 * dg), as_ft(h), a, b, self.eps > 0,
+                       ll)
         ll = ll.astype(float) - 0.5 * prec_off[:, :, None] * c * c
         best = ll.max(-1) - 0.5 * np.log1p(W[:, None] / prec_off)  # (T, G)
         np.add.at(self.score, slots, best / (self.temperature * st.epochs_per_sample))
         # ---- conjugate update of each grid value's [delta, gains]
-        e0 = r[:, None, :] - mu0_post  # (T, M, K)
-        Lq = L_post.astype(float, copy=False)
-        w = w_post[:, None, :]  # (T, 1, M): weighted sums over the subset as products
-        me, mL = (w @ e0)[:, 0], (w @ Lq)[:, 0]  # (T, K)
-        de, dL = e0 - me[:, None], Lq - mL[:, None]
-        ve, vL, cv = (w @ (de * de))[:, 0], (w @ (dL * dL))[:, 0], (w @ (de * dL))[:, 0]
-        y = me[:, None] + 10.0 * dg[None, :, None] * mL[:, None]  # (T, G, K)
-        D = (s_k**2)[:, None] + ve[:, None] + 20.0 * dg[None, :, None] * cv[:, None] \
-            + 100.0 * dg[None, :, None] ** 2 * vL[:, None]
-        D = np.maximum(D, 1e-6)
-        z = np.abs(y - pred) / np.sqrt(D + tau2[:, None, None] + var0[..., None])
-        prec = m[:, None] * np.minimum(1.0, st.huber_k / np.maximum(z, 1e-12)) / D  # (T, G, K)
-        tot = prec.sum(-1, keepdims=True)
-        # the epoch's common residual under the grid value in use: what tau^2 is learned from
-        jb = np.argmax(self.score[slots], -1)
-        pb, rb = prec[np.arange(T), jb], (y - pred)[np.arange(T), jb]
-        tb = np.maximum(pb.sum(-1), 1e-12)
-        np.add.at(self._tau_stats, slots, np.column_stack([((pb * rb).sum(-1) / tb) ** 2, 1.0 / tb, np.ones(T)]))
         # C^-1 = diag(prec) - prec prec' / sc, sc = 1 / tau^2 + sum prec (the epoch offset integrated out,
         # Sherman-Morrison), seen through H = [m, m one-hot(idx)] (columns [offset, 1 + idx_k]):
         #   H' C^-1 H = D - w w' / sc,  w = H' prec = [sum prec, prec_k at 1 + idx_k],
         #   D = H' diag(prec) H: w in row 0, in column 0 and on the diagonal;
         #   H' C^-1 y = v - w (prec . y) / sc,  v = H' (prec y) = [prec . y, prec_k y_k at 1 + idx_k].
-        # Summed over a slot's epochs, D and v are sums of w and v, and the outer products one matrix
-        # product per grid value. An unread slot's column is a spare one (P), dropped at the end.
+        # Summed over a slot's epochs, D and v are sums of w and v, and the outer products sums of
+        # (w / sqrt(sc)) (w / sqrt(sc))' (:func:`blepos.engine.kernels.selfcal_information`, which also adds
+        # the epoch's common residual under the grid value in use to what tau^2 is learned from). An unread
+        # slot's column is a spare one (P), dropped at the end.
         f = 1.0 / st.epochs_per_sample
-        sc = 1.0 / tau2[:, None, None] + tot  # (T, G, 1)
-        py = (prec * y).sum(-1, keepdims=True)  # (T, G, 1)
         P, Q = self.P, self.P + 1
-        col = np.where(mask, idx + 1, P)[:, None, :]  # (T, 1, K)
-        tg = np.arange(T)[:, None, None], np.arange(G)[None, :, None]
-        w = np.zeros((T, G, Q))
-        w[..., 0] = tot[..., 0]
-        w[tg[0], tg[1], col] = prec
-        v = np.zeros((T, G, Q))
-        v[..., 0] = py[..., 0]
-        v[tg[0], tg[1], col] = prec * y
-        ws = w / np.sqrt(sc)
-        v -= w * (py / sc)
+        col = np.where(mask, idx + 1, P).astype(np.intp)  # (T, K)
         u, inv = np.unique(slots, return_inverse=True)
         U = len(u)
-        if U * 4 <= T:  # few slots (live: one): a matrix product per slot and grid value
-            outer = np.empty((U, G, Q, Q))
-            wsum, vsum = np.empty((U, G, Q)), np.empty((U, G, Q))
-            for j in range(U):
-                sel = slice(None) if U == 1 else inv == j
-                wj = np.swapaxes(ws[sel], 0, 1)  # (G, Tj, Q)
-                outer[j] = np.swapaxes(wj, 1, 2) @ wj
-                wsum[j], vsum[j] = w[sel].sum(0), v[sel].sum(0)
-        else:  # about one epoch per slot (offline runs side by side)
-            outer = np.zeros((U, G, Q, Q))
-            np.add.at(outer, inv, ws[..., :, None] * ws[..., None, :])
-            wsum, vsum = np.zeros((U, G, Q)), np.zeros((U, G, Q))
-            np.add.at(wsum, inv, w)
-            np.add.at(vsum, inv, v)
+        outer, wsum, vsum = np.zeros((U, G, Q, Q)), np.zeros((U, G, Q)), np.zeros((U, G, Q))
+        jb = np.argmax(self.score[slots], -1)
+        selfcal_information(np.ascontiguousarray(r[:, None, :] - mu0_post), np.ascontiguousarray(L_post, float),
+                            np.ascontiguousarray(w_post, float), dg, np.ascontiguousarray(s_k**2, float),
+                            np.ascontiguousarray(pred), tau2, np.ascontiguousarray(var0), np.ascontiguousarray(m),
+                            float(st.huber_k), jb, col, inv.astype(np.intp), self._tau_stats,
+                            np.asarray(slots, np.intp), outer, wsum, vsum)
         D = np.zeros((U, G, Q, Q))
         D[..., 0, :] = wsum
         D[..., :, 0] = wsum
