@@ -225,3 +225,53 @@ def test_wna_move_is_the_numpy_expression_bit_for_bit():
         n_far.append(int(((x < lo) | (x > hi)).sum()))
     np.testing.assert_array_equal(out, want)
     assert tuple(far) == tuple(n_far)
+
+
+def test_weigh_gives_the_normalised_weights_the_estimate_and_n_eff():
+    """lw + ll normalised by scipy's logsumexp, the weighted mean and (x, y) covariance, 1 / sum w^2;
+    a target whose lw + ll is -inf everywhere keeps its prior weights (pf.correct)."""
+    from scipy.special import logsumexp
+
+    from blepos.core.pf_kernels import weigh
+
+    rng = np.random.default_rng(7)
+    T, N = 4, 300
+    X = rng.normal(0, 3, (T, N, 5))
+    lw = np.log(rng.dirichlet(np.ones(N), T))
+    ll = rng.normal(-20, 5, (T, N))
+    ll[1, :] = -np.inf
+    ll[2, :7] = -np.inf
+    out = [np.empty((T, N)), np.empty((T, N)), np.empty((T, 5)), np.empty((T, 2, 2)), np.empty(T), np.empty(T, bool)]
+    assert weigh(lw, ll, X, *out) == 0
+    lw_post, w, mean, cov, ess, skipped = out
+    a = lw + ll
+    a[1] = lw[1]
+    want_lw = a - logsumexp(a, axis=1, keepdims=True)
+    want_w = np.exp(want_lw)
+    want_mean = (want_w[..., None] * X).sum(1)
+    r = X[..., [0, 2]] - want_mean[:, None, [0, 2]]
+    want_cov = (want_w[..., None, None] * r[..., :, None] * r[..., None, :]).sum(1)
+    np.testing.assert_array_equal(skipped, [False, True, False, False])
+    np.testing.assert_allclose(lw_post, want_lw, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(w, want_w, rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(mean, want_mean, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(cov, want_cov, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ess, 1 / (want_w**2).sum(1), rtol=1e-12)
+
+
+def test_systematic_indices_are_searchsorted_on_the_cumulative_weights():
+    from blepos.core.pf_kernels import systematic_indices
+
+    rng = np.random.default_rng(8)
+    T, N = 6, 257
+    w = rng.dirichlet(np.full(N, 0.3), T)
+    w[0] = 0.0
+    w[0, 17] = 1.0
+    u = rng.random(T)
+    idx = np.empty((T, N), np.intp)
+    systematic_indices(w, u, idx)
+    for t in range(T):
+        c = np.cumsum(w[t]) / w[t].sum()
+        c[-1] = 1.0
+        np.testing.assert_array_equal(idx[t], np.searchsorted(c, (u[t] + np.arange(N)) / N, side="right"))
+    assert np.all(idx[0] == 17)

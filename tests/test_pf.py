@@ -597,9 +597,10 @@ def test_step_calls_los_fn_on_predicted_distances(seed):
     np.testing.assert_array_equal(seen[0], d)
     lw_post = pf.normalise(lw + log_likelihood(cfg, d, z, mask, np.full_like(d, 0.9)))
     mean, cov_xy = pf.estimate(Xp, lw_post)
-    np.testing.assert_array_equal(info.mean, mean)  # estimated before resampling
-    np.testing.assert_array_equal(info.cov_xy, cov_xy)
-    np.testing.assert_array_equal(info.n_eff, pf.n_eff(lw_post))
+    # estimated before resampling; to rounding, as the reference normalises the weights twice
+    np.testing.assert_allclose(info.mean, mean, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(info.cov_xy, cov_xy, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(info.n_eff, pf.n_eff(lw_post), rtol=1e-12)
     X_ref, lw_ref, resampled = pf.resample_if_needed(Xp, lw_post, cfg.n_threshold, ref_rng)
     np.testing.assert_array_equal(info.resampled, resampled)
     np.testing.assert_array_equal(X1, X_ref)

@@ -39,6 +39,7 @@ from numpy.typing import ArrayLike, DTypeLike
 
 from blepos.core.geometry import anchor_distances
 from blepos.core.pathloss import D0_M
+from blepos.core.pf_kernels import WEIGH_BAD_LOGLIK, WEIGH_BAD_WEIGHTS, WEIGH_NO_FINITE, systematic_indices, weigh
 from blepos.core.range_likelihood import log_likelihood
 
 __all__ = [
@@ -423,14 +424,8 @@ def n_eff(lw: ArrayLike) -> np.ndarray:
     the square (Kong-Liu ESS) is clearly meant. Always in [1, N]: N for uniform
     weights, 1 when one particle holds all the weight.
     """
-    return _n_eff_of(np.exp(normalise(lw)))
-
-
-def _n_eff_of(w: np.ndarray) -> np.ndarray:
-    # normalised weights: every one is <= 1 and the largest >= 1/N, so the plain sum neither over-
-    # nor underflows (no logsumexp needed, whose input checks cost more than the sum)
-    value = 1.0 / (w * w).sum(axis=1)
-    return np.clip(value, 1.0, w.shape[1])
+    lw = np.asarray(lw, dtype=float)
+    return _weigh(np.zeros(lw.shape + (4,)), lw, np.zeros_like(lw))[4]
 
 
 def systematic_resample(lw: ArrayLike, rng: np.random.Generator) -> np.ndarray:
@@ -449,15 +444,10 @@ def systematic_resample(lw: ArrayLike, rng: np.random.Generator) -> np.ndarray:
 def _systematic_of(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """:func:`systematic_resample` of normalised weights w (T, N)."""
     T, N = w.shape
-    c = np.cumsum(w, axis=1)
-    c /= c[:, -1:]
-    c[:, -1] = 1.0  # exact, so that every row's counts telescope to N
-    u = rng.random(T)[:, None]
-    edges = np.ceil(N * c - u)
-    edges = np.concatenate([np.zeros((T, 1)), edges], axis=1)  # ceil(0 - U) = 0
-    counts = np.diff(edges, axis=1).astype(np.intp)
-    flat = np.repeat(np.tile(np.arange(N), T), counts.ravel())
-    return flat.reshape(T, N)
+    u = rng.random(T)
+    idx = np.empty((T, N), np.intp)
+    systematic_indices(np.ascontiguousarray(w, float), u, idx)
+    return idx
 
 
 def resample_if_needed(
@@ -471,8 +461,8 @@ def resample_if_needed(
     """
     X = _check_particles(X)
     lw = np.asarray(lw, dtype=float)
-    w = np.exp(normalise(lw))
-    return _resample_where(X, lw, w, _n_eff_of(w) < n_threshold, rng)
+    _, w, _, _, ess, _ = _weigh(X, lw, np.zeros_like(lw))
+    return _resample_where(X, lw, w, ess < n_threshold, rng)
 
 
 def _resample_where(X: np.ndarray, lw: np.ndarray, w: np.ndarray, resampled: np.ndarray,
@@ -495,15 +485,32 @@ def estimate(X: np.ndarray, lw: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     weighted second central moment sum_i w_i (p_i - mu)(p_i - mu)^T (no
     small-sample correction).
     """
-    return _estimate_of(_check_particles(X), np.exp(normalise(lw)))
-
-
-def _estimate_of(X: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`estimate` with the normalised weights w (T, N)."""
-    mean = np.einsum("tn,tnd->td", w, X)
-    r = X[:, :, [0, 2]] - mean[:, None, [0, 2]]
-    cov_xy = np.einsum("tn,tni,tnj->tij", w, r, r)
+    X = _check_particles(X)
+    lw = np.asarray(lw, dtype=float)
+    if lw.shape != X.shape[:2]:
+        raise ValueError(f"lw must have shape {X.shape[:2]}, got {lw.shape}")
+    _, _, mean, cov_xy, _, _ = _weigh(X, lw, np.zeros_like(lw))
     return mean, cov_xy
+
+
+def _weigh(X: np.ndarray, lw: np.ndarray, ll: np.ndarray):
+    """lw + ll weighed (:func:`blepos.core.pf_kernels.weigh`): (lw_post, w, mean, cov_xy, n_eff, skipped),
+    raising ValueError for NaN or +inf values and for a target without a finite log-weight."""
+    X, lw, ll = (np.ascontiguousarray(a, float) for a in (X, lw, ll))
+    if lw.ndim != 2:
+        raise ValueError(f"lw must have shape (T, N), got {lw.shape}")
+    T, N = lw.shape
+    lw_post, w = np.empty((T, N)), np.empty((T, N))
+    mean, cov_xy, ess = np.empty((T, X.shape[-1])), np.empty((T, 2, 2)), np.empty(T)
+    skipped = np.empty(T, bool)
+    status = weigh(lw, ll, X, lw_post, w, mean, cov_xy, ess, skipped)
+    if status == WEIGH_BAD_LOGLIK:
+        raise ValueError("log-likelihood must not be NaN or +inf")
+    if status == WEIGH_BAD_WEIGHTS:
+        raise ValueError("log-weights must not be NaN or +inf")
+    if status == WEIGH_NO_FINITE:
+        raise ValueError("every target needs at least one particle with finite log-weight")
+    return lw_post, w, mean, cov_xy, ess, skipped
 
 
 # ---------------------------------------------------------------------------
@@ -550,16 +557,8 @@ def correct(
     ll = np.asarray(loglik_fn(X), dtype=float)
     if ll.shape != lw.shape:
         raise ValueError(f"loglik_fn must return shape {lw.shape}, got {ll.shape}")
-    if np.any(np.isnan(ll)) or np.any(np.isposinf(ll)):
-        raise ValueError("log-likelihood must not be NaN or +inf")
-    lw_post = lw + ll
-    skipped = ~np.isfinite(lw_post.max(axis=1))
-    lw_post[skipped] = lw[skipped]
-    lw_post = normalise(lw_post)
-    # the weights exponentiated once, shared by the estimate, n_eff and the resampling
-    w = np.exp(lw_post)
-    mean, cov_xy = _estimate_of(X, w)
-    ess = _n_eff_of(w)
+    # the weights, the estimate and n_eff in one compiled pass per target, before resampling
+    lw_post, w, mean, cov_xy, ess, skipped = _weigh(X, lw, ll)
     X, lw_post, resampled = _resample_where(X, lw_post, w, ess < cfg.n_threshold, rng)
     return X, lw_post, StepInfo(mean, cov_xy, ess, resampled, skipped)
 
