@@ -84,10 +84,11 @@ class Tracker:
     max_group = 128
     """Targets filtered in one vectorised step at most; larger updates go in several (see also
     :attr:`max_group_particles`)."""
-    max_group_particles = 16_000
-    """Particles (targets x particles per target) filtered in one vectorised step at most: the (T, N, K)
-    temporaries of 128 targets of 100 particles or 32 of 500 (9 readings, float32: 0.6 MB each) stay in
-    the core's cache, which makes the step cheaper per target than larger groups."""
+    max_group_particles = 64_000
+    """Particles (targets x particles per target) filtered in one vectorised step at most: 128 targets of
+    100 or of 500 particles. The compiled passes of the dB-domain step (:mod:`blepos.engine.kernels`) keep
+    one (T, K, N) array, so a larger group spreads the step's fixed cost over more targets (BENCHMARKS.md,
+    bench core: 1.35x per target for 128 targets of 500 particles against 32)."""
 
     def __init__(self, cfg: pf.FilterConfig, anchors_xyz: np.ndarray, bounds_xy, rng: np.random.Generator,
                  bounds_sigma_m: float | None = 0.5, engine: Engine | None = None):
