@@ -275,3 +275,16 @@ def test_systematic_indices_are_searchsorted_on_the_cumulative_weights():
         c[-1] = 1.0
         np.testing.assert_array_equal(idx[t], np.searchsorted(c, (u[t] + np.arange(N)) / N, side="right"))
     assert np.all(idx[0] == 17)
+
+
+def test_gather_rows_is_take_along_axis_on_the_rows():
+    from blepos.core.pf_kernels import gather_rows
+
+    rng = np.random.default_rng(9)
+    X = rng.normal(size=(5, 40, 5))
+    rows = np.array([0, 3])
+    idx = np.sort(rng.integers(0, 40, (2, 40)), axis=1)
+    want = X.copy()
+    want[rows] = np.take_along_axis(X[rows], idx[:, :, None], axis=1)
+    gather_rows(X, rows, idx)
+    np.testing.assert_array_equal(X, want)

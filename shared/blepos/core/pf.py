@@ -39,7 +39,8 @@ from numpy.typing import ArrayLike, DTypeLike
 
 from blepos.core.geometry import anchor_distances
 from blepos.core.pathloss import D0_M
-from blepos.core.pf_kernels import WEIGH_BAD_LOGLIK, WEIGH_BAD_WEIGHTS, WEIGH_NO_FINITE, systematic_indices, weigh
+from blepos.core.pf_kernels import (WEIGH_BAD_LOGLIK, WEIGH_BAD_WEIGHTS, WEIGH_NO_FINITE, gather_rows, systematic_indices,
+                                    weigh)
 from blepos.core.range_likelihood import log_likelihood
 
 __all__ = [
@@ -470,10 +471,10 @@ def _resample_where(X: np.ndarray, lw: np.ndarray, w: np.ndarray, resampled: np.
     """:func:`resample_if_needed` with the normalised weights w and the targets to resample given."""
     if not np.any(resampled):
         return X, lw, resampled
-    X = X.copy()
+    X = np.array(X, float, order="C")
     lw = lw.copy()
-    idx = _systematic_of(w[resampled], rng)
-    X[resampled] = np.take_along_axis(X[resampled], idx[:, :, None], axis=1)
+    rows = np.flatnonzero(resampled)
+    gather_rows(X, rows, _systematic_of(w[rows], rng))
     lw[resampled] = -math.log(lw.shape[1])
     return X, lw, resampled
 

@@ -11,7 +11,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["WEIGH_BAD_LOGLIK", "WEIGH_BAD_WEIGHTS", "WEIGH_NO_FINITE", "systematic_indices", "weigh"]
+__all__ = ["WEIGH_BAD_LOGLIK", "WEIGH_BAD_WEIGHTS", "WEIGH_NO_FINITE", "gather_rows", "systematic_indices", "weigh"]
 
 _JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
 
@@ -109,3 +109,19 @@ def systematic_indices(w, u, idx):
                 idx[t, j] = n
                 j += 1
             prev = edge
+
+
+@njit(**_JIT)
+def gather_rows(X, rows, idx):
+    """In place: X[rows[r]] = X[rows[r], idx[r]] for each r (X (T, N, D), idx (R, N) particle indices)."""
+    N, D = X.shape[1], X.shape[2]
+    tmp = np.empty((N, D))
+    for r in range(rows.shape[0]):
+        t = rows[r]
+        for n in range(N):
+            i = idx[r, n]
+            for d in range(D):
+                tmp[n, d] = X[t, i, d]
+        for n in range(N):
+            for d in range(D):
+                X[t, n, d] = tmp[n, d]
