@@ -147,8 +147,8 @@ def db_loglik(e, v, prec, g, p, q, outliers, ll):
     c = sum_k v_k e_k per particle (v (T, K) in e's dtype; zeros: no offset), u_k = (e_k - c) g_k and per
     reading log(p_k exp(-u_k^2) + q_k) with outliers, else -u_k^2 (the caller adds the Gaussian's
     constant), summed in e's dtype; plus -prec c^2 / 2 in float64 (prec (T,); 0: none). A masked-out
-    reading has v = g = p = 0 and q = 1, so it adds nothing. :func:`blepos.engine.measurement.db_density`
-    after :func:`blepos.engine.measurement.common_offset`, fused."""
+    reading has v = g = p = 0 and q = 1, so it adds nothing. The constants come from
+    :func:`blepos.engine.measurement.db_constants` and :func:`blepos.engine.measurement.common_offset`."""
     T, K, N = e.shape
     ft = e.dtype
     c = np.empty(N, ft)
