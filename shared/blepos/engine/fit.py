@@ -21,6 +21,7 @@ one RSSI column per anchor (NaN = not heard) and a session number.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -34,6 +35,8 @@ __all__ = ["CalibTrack", "Fold", "LosNlosModel", "RadioMap", "WallLoss", "covera
            "spatial_blocks", "spatial_cells"]
 
 MIN_READINGS = 10  # per anchor, for its own fit (fewer: the global fit is used for it)
+GAMMA_RANGE = (0.5, 6.0)  # an anchor's own fitted exponent outside this is a fit to too little, not radio
+MIN_SPAN_M = 1.0  # an anchor's own fit needs its readings' distances to span this much
 RADIO_MAP_BANDWIDTHS_M = (0.15, 0.25, 0.5, 1.0, 2.0)
 RADIO_MAP_STEP_M = 0.05
 RADIO_MAP_MAX_CELLS = 400_000  # per anchor: the raster step grows on large sites to stay below this
@@ -44,23 +47,27 @@ CV_BLOCK_M = 1.0
 class CalibTrack:
     """Epochs with truth: t_s (M,), xy_m (M, 2), rssi_dbm (M, K) (NaN = not heard), session (M,) int;
     floor (M,) int, the floor index of each epoch's truth on a site with floors (None: every epoch on the
-    first floor, or a site without floors)."""
+    first floor, or a site without floors); truth_gap_s (M,), the time between the two truth poses that
+    bracket each epoch (0 at a pose; None: truth at every epoch): where it is long, the truth is a straight
+    line drawn between marks, not a path anyone measured."""
 
     t_s: np.ndarray
     xy_m: np.ndarray
     rssi_dbm: np.ndarray
     session: np.ndarray
     floor: np.ndarray | None = None
+    truth_gap_s: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t_s.shape[0])
 
     def rows(self, idx) -> "CalibTrack":
         return CalibTrack(self.t_s[idx], self.xy_m[idx], self.rssi_dbm[idx], self.session[idx],
-                          None if self.floor is None else self.floor[idx])
+                          None if self.floor is None else self.floor[idx],
+                          None if self.truth_gap_s is None else self.truth_gap_s[idx])
 
     def with_rssi(self, rssi_dbm: np.ndarray) -> "CalibTrack":
-        return CalibTrack(self.t_s, self.xy_m, rssi_dbm, self.session, self.floor)
+        return dataclasses.replace(self, rssi_dbm=rssi_dbm)
 
     def tag_heights(self, floor_z, height_m: float):
         """The tag's height at each epoch, (M,) on a site with floors (``floor_z``: the tag height on each
@@ -118,7 +125,7 @@ def fit_anchor_pathloss(track: CalibTrack, anchors_xyz: np.ndarray, height_m: fl
         f, span = fits.get(k), float(np.ptp(d[heard[:, k], k])) if heard[:, k].any() else 0.0
         if f is None or f.is_fallback:
             notes.append(f"anchor {k}: {int(heard[:, k].sum())} readings, uses the global path loss")
-        elif not 0.5 <= f.model.gamma <= 6.0 or span < 1.0:
+        elif not GAMMA_RANGE[0] <= f.model.gamma <= GAMMA_RANGE[1] or span < MIN_SPAN_M:
             notes.append(f"anchor {k}: own fit gamma {f.model.gamma:.2f} over {span:.1f} m of distances, uses the "
                          "global path loss")
         else:
@@ -162,7 +169,8 @@ def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndar
     """Least-squares fit of :class:`WallLoss` per anchor (one lstsq each; wall_db clipped at 0, then refitted).
 
     rssi_dbm, distance_m, crossed: (M, K); NaN RSSI = not heard. An anchor with
-    fewer than MIN_READINGS readings takes ``fallback``'s row and no wall term.
+    fewer than MIN_READINGS readings, or whose own exponent falls outside GAMMA_RANGE or whose distances
+    span less than MIN_SPAN_M, takes ``fallback``'s row and no wall term.
     """
     K = rssi_dbm.shape[1]
     out = {k: np.zeros(K) for k in ("a", "g", "w", "s", "x")}
@@ -179,6 +187,10 @@ def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndar
         th, *_ = np.linalg.lstsq(X, y, rcond=None)
         if th[2] < 0.0 or not np.any(n > 0):
             th = np.r_[np.linalg.lstsq(X[:, :2], y, rcond=None)[0], 0.0]
+        if fallback is not None and (not GAMMA_RANGE[0] <= th[1] <= GAMMA_RANGE[1]
+                                     or float(np.ptp(distance_m[ok, k])) < MIN_SPAN_M):
+            out["a"][k], out["g"][k], out["s"][k] = fallback.a_dbm[k], fallback.gamma[k], fallback.sigma_db[k]
+            continue  # too little spread in distance to tell the exponent: the fallback's line, no wall term
         r = y - X @ th
         out["a"][k], out["g"][k], out["w"][k] = th
         out["s"][k] = math.sqrt(float(np.sum(r**2)) / max(len(r) - 3, 1))
@@ -246,6 +258,10 @@ def spatial_blocks(xy_m: np.ndarray, block_m: float, n_folds: int, seed: int = 0
     return (np.random.default_rng(seed).permutation(inv.max() + 1) % n_folds)[inv]
 
 
+RADIO_MAP_SIGMA_PRIOR_DB = 6.0  # spread of a map no reading could be held out from: indoor shadowing, 4-8 dB
+# (Rappaport, Wireless Communications, Sec. 4.9.2)
+
+
 def fit_radio_map(track: CalibTrack, residual_dbm: np.ndarray, bounds_xy, *,
                   bandwidths_m=RADIO_MAP_BANDWIDTHS_M, step_m: float = RADIO_MAP_STEP_M,
                   block_m: float = CV_BLOCK_M, n_folds: int = 5, seed: int = 0) -> RadioMap:
@@ -282,12 +298,17 @@ def fit_radio_map(track: CalibTrack, residual_dbm: np.ndarray, bounds_xy, *,
     res = np.stack([_kernel_smooth_grid(track.xy_m[np.isfinite(R[:, k])], R[np.isfinite(R[:, k]), k], gx, gy,
                                         step_m, best) if np.isfinite(R[:, k]).any() else np.zeros((len(gx), len(gy)))
                     for k in range(K)], -1)
-    sig = np.where(cv[best] > 0, cv[best], np.nanstd(R, axis=0))
+    # an anchor too rarely heard to be held out takes the pooled held-out RMS of the others (its map is flat)
+    valid = cv[best] > 0
+    pooled = float(np.sqrt(np.mean(cv[best][valid] ** 2))) if valid.any() else RADIO_MAP_SIGMA_PRIOR_DB
+    sig = np.where(valid, cv[best], pooled)
     return RadioMap(np.array([gx[0], gy[0]]), float(step_m), res.astype(np.float32), sig, float(best),
                     {f"{b:g}": [round(float(v), 3) for v in cv[b]] for b in cv})
 
 
 MOTION_LAG_S = 1.0
+MOTION_MAX_TRUTH_GAP_S = 2.0  # motion noise is learned where truth poses are at most this far apart: between
+# the marks of a survey or a waypoint walk the truth is a straight line, which has no acceleration
 STILL_SPEED_MPS = 0.05  # a calibration whose median speed is below this stood still: no motion noise from it
 
 
@@ -300,11 +321,15 @@ def motion_noise_q(track: CalibTrack, lag_s: float = MOTION_LAG_S) -> float | No
     (2/3) q tau per axis, so q = 1.5 mean(dv^2) / tau, pooled over both axes
     and all sessions; windows that contain a time gap are skipped. None when
     no segment is long enough or the tag stood still (static calibration
-    points say nothing about how people move).
+    points say nothing about how people move). Only epochs whose truth poses
+    are at most MOTION_MAX_TRUTH_GAP_S apart count; a gap in them splits a
+    segment.
     """
     sum_sq, count, speeds = 0.0, 0, []
+    measured = (np.ones(len(track), bool) if track.truth_gap_s is None
+                else track.truth_gap_s <= MOTION_MAX_TRUTH_GAP_S)
     for s in np.unique(track.session):
-        idx = np.flatnonzero(track.session == s)
+        idx = np.flatnonzero((track.session == s) & measured)
         t, xy = track.t_s[idx], track.xy_m[idx]
         if len(t) < 4:
             continue

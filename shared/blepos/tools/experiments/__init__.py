@@ -19,7 +19,22 @@ EXPERIMENTS: dict[str, tuple[str, str, str]] = {
                    "ESPresense readings on a simulated two-floor house: rssi@1m, the nodes' distance or raw RSSI"),
     "selfcal": ("blepos.tools.experiments.selfcal", "main",
                 "self-calibration on simulated houses and offices whose radio the site file gets wrong"),
+    "effort": ("blepos.tools.experiments.effort", "main",
+               "calibration effort on a simulated office: none, a walk or a static survey, then the test walks"),
 }
+
+
+def experiment_parser(name: str, doc: str, contents: str):
+    """The argument parser of `blepos experiment NAME`: its description the first paragraph of ``doc``,
+    with ``--out`` (default reports/NAME), the report folder holding ``contents``."""
+    import argparse
+
+    from blepos.runtime.helpfmt import DefaultsHelpFormatter
+
+    ap = argparse.ArgumentParser(prog=f"blepos experiment {name}", description=doc.split("\n\n")[0],
+                                 formatter_class=DefaultsHelpFormatter)
+    ap.add_argument("--out", default=f"reports/{name}", help=f"report folder ({contents})")
+    return ap
 
 
 def main(argv: list[str]) -> int:
