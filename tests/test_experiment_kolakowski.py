@@ -5,8 +5,8 @@ blepos.core.geometry's independent sign-based test), exact synthetic ranges (the
 least-squares fix must be the true position), noise-free synthetic RSSI (the
 linear wall-loss fit must return its parameters), a simulated
 white-noise-acceleration trajectory (q known). The real-data test reads
-the raw data set (CC BY 4.0, doi:10.5281/zenodo.5457591; where: tests/data_helpers.py)
-like tests/test_kolakowski.py: skipped without the data only outside CI.
+the raw data set (CC BY 4.0, doi:10.5281/zenodo.5457591; the copy in tests/data, see
+tests/data_helpers.py), as tests/test_kolakowski.py does.
 """
 
 from __future__ import annotations
@@ -22,10 +22,9 @@ from blepos.core import pf
 from blepos.engine import parse_spec
 from blepos.tools.experiments import kolakowski as exk
 from blepos.core.walls import WallConstraint, WallCountMap, WallIndex, apply_walls, crossing_any, inside_outline
-from data_helpers import KOLAKOWSKI_DIR, needs_kolakowski
+from data_helpers import KOLAKOWSKI_DIR
 
 DATA_DIR = KOLAKOWSKI_DIR
-needs_data = needs_kolakowski
 
 # a unit room [0, 4] x [0, 3] with an interior wall x = 2 from y = 0 to 2 (a doorway above y = 2)
 ROOM = np.array([
@@ -239,7 +238,6 @@ def test_cli_without_data_is_a_clear_error(tmp_path, capsys, monkeypatch):
 # --------------------------------------------------------------------------- real data
 
 
-@needs_data
 def test_short_real_track_best_spec_beats_multilateration(tmp_path, seed):
     """First 360 rows (120 s) of the robot track, 2 runs, the stored temperature: the best site-aware filter
     beats weighted least-squares multilateration (global and per-anchor path loss) run on the same rows."""
@@ -264,7 +262,6 @@ def test_short_real_track_best_spec_beats_multilateration(tmp_path, seed):
     assert "| multilateration |" in table and "zenodo.5457591" in table
 
 
-@needs_data
 def test_classifier_on_the_flat_and_the_classifier_specs_run(seed):
     """The GPC (300 training points here, 1,000 in the experiment) separates the geometric labels of
     spatially held-out calibration readings (the full experiment measures AUC 0.896); the classifier
@@ -284,9 +281,7 @@ def test_classifier_on_the_flat_and_the_classifier_specs_run(seed):
     assert set(diag["share_of_random_positions_beating_truth"]) == {"PFG", "PFG-C", "PFL", "PFL-C"}
 
 
-@needs_data
 def test_report_figures(tmp_path):
-    pytest.importorskip("matplotlib")
     argv = ["--data", str(DATA_DIR), "--out", str(tmp_path), "--seeds", "1", "--epochs", "30", "--no-tune",
             "--particles", "100", "--specs", "PFL,PFL+wall-loss+walls+tuned", "--no-effort"]
     assert exk.main(argv) == 0
@@ -295,7 +290,6 @@ def test_report_figures(tmp_path):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) < 300_000
 
 
-@needs_data
 def test_classifier_generalises_across_sessions_and_distance_bands(seed):
     """Leave-one-session-out AUC >= 0.90 on the calibration readings; on a held-out distance band the
     classifier (its training-domain surface, clamped outside) ranks as RSSI alone does, within 0.01 (it

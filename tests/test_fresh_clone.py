@@ -1,6 +1,7 @@
 """A new user's first minute: a fresh clone, a plain venv without any extra, the README's first command
 (`pip install -e . && blepos demo`) until the live map answers, and `blepos homeassistant --help`; no
-traceback anywhere. The clone is of this checkout's HEAD: what is committed is what is tested.
+traceback anywhere. The clone is of this checkout's HEAD: what is committed is what is tested (a source
+archive without git is copied as it is instead).
 
 What the venv holds: nothing but the core dependencies of the clone's pyproject.toml (and theirs,
 resolved from their metadata, markers evaluated), each linked into the venv's site-packages from this
@@ -78,12 +79,13 @@ def _link_into(dists: dict[str, md.Distribution], site_packages: Path) -> None:
 @pytest.fixture(scope="module")
 def fresh(tmp_path_factory):
     """(clone, venv's bin) after `pip install -e .` in the clone."""
-    if not (ROOT / ".git").exists() or shutil.which("git") is None:
-        pytest.skip("the fresh-clone test clones this checkout with git: a source archive without .git, or a "
-                    "machine without git, has nothing to clone (CI runs on a git checkout)")
     work = tmp_path_factory.mktemp("fresh")
     clone = work / "blepos"
-    subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True, timeout=120)
+    if (ROOT / ".git").exists() and shutil.which("git") is not None:
+        subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True, timeout=120)
+    else:  # a source archive: its files as they are, without what an install or a test run left
+        shutil.copytree(ROOT, clone, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info", ".pytest_cache",
+                                                                    "test-artifacts", "build", "dist"))
     venv = work / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     site_packages = next((venv / "lib").glob("python3*/site-packages"))

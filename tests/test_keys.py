@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import zenoh
 from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import BaseModel, ValidationError
@@ -145,7 +146,6 @@ def test_build_then_parse_round_trips(site, a, b):
 
 @given(chunks)
 def test_valid_chunks_are_canonical_zenoh_keys(c):
-    zenoh = pytest.importorskip("zenoh")
     key = Keys(site="lab").scan(c)
     assert str(zenoh.KeyExpr(key)) == key
     assert zenoh.KeyExpr(Keys(site="lab").scan_all()).intersects(zenoh.KeyExpr(key))

@@ -1,8 +1,8 @@
 """Kolakowski data set importer: counts, ranges, anchor mapping, round trips, geometric LOS labels, fixtures.
 
 The data-set tests read the real files (CC BY 4.0, doi:10.5281/zenodo.5457591)
-from the raw data set (tests/data_helpers.py: BLEPOS_KOLAKOWSKI_DIR, or the test machine's copy);
-they are skipped when neither exists. References are read independently here
+of the raw data set (tests/data/kolakowski_ble_calib2021, or BLEPOS_KOLAKOWSKI_DIR: tests/data_helpers.py).
+References are read independently here
 with csv.DictReader (by column name), not through the importer's loaders.
 """
 
@@ -18,10 +18,9 @@ from blepos.tools.datasets import cli as datasets_cli
 from blepos.tools.datasets import kolakowski as kol
 from blepos.wire.recording import read_recording
 from blepos.wire.site import Site, load_site
-from data_helpers import KOLAKOWSKI_DIR, needs_kolakowski
+from data_helpers import KOLAKOWSKI_DIR
 
 DATA_DIR = KOLAKOWSKI_DIR
-needs_data = needs_kolakowski
 
 TRACKS = {"calibration": kol.CALIBRATION_CSV, "robot": kol.ROBOT_CSV, "walk": kol.WALK_CSV}
 ROWS = {"calibration": 4104, "robot": 719, "walk": 876}
@@ -63,7 +62,6 @@ def recordings(imported):
 # --------------------------------------------------------------------------- loaders
 
 
-@needs_data
 @pytest.mark.parametrize("name", list(TRACKS))
 def test_counts_and_ranges(name):
     t_s, xy, rssi = kol.load_track(DATA_DIR / TRACKS[name])
@@ -86,14 +84,12 @@ def test_counts_and_ranges(name):
     np.testing.assert_allclose(t_s, [float(r["ts"]) / 1e9 for r in ref], rtol=0, atol=1e-6)
 
 
-@needs_data
 def test_robot_track_duration_and_full_hearing():
     t_s, _, rssi = kol.load_track(DATA_DIR / kol.ROBOT_CSV)
     assert t_s[-1] - t_s[0] == pytest.approx(352.0, abs=1e-3)
     assert not np.isnan(rssi).any()  # the data set kept only rows all six anchors heard
 
 
-@needs_data
 def test_anchor_mapping():
     ids, xyz = kol.load_anchors(DATA_DIR)
     assert ids == ("a1", "a2", "a3", "a4", "a5", "a6")
@@ -105,7 +101,6 @@ def test_anchor_mapping():
     assert all(a.role == "gateway" for a in site.anchors)
 
 
-@needs_data
 def test_rssi_column_k_is_strongest_near_anchor_k():
     """Physical check of the mapping: column k is >= 5 dB stronger within 2 m of anchor k than beyond 4 m."""
     _, xyz = kol.load_anchors(DATA_DIR)
@@ -116,7 +111,6 @@ def test_rssi_column_k_is_strongest_near_anchor_k():
         assert np.nanmean(near) > np.nanmean(far) + 5.0, f"rssi_{k + 1}"
 
 
-@needs_data
 def test_layout_is_one_closed_axis_aligned_polygon():
     polys = kol.load_layout(DATA_DIR)
     assert len(polys) == 1
@@ -142,7 +136,6 @@ def test_missing_files_are_named(tmp_path):
         kol.import_kolakowski(tmp_path, tmp_path / "out")
 
 
-@needs_data
 def test_reference_path():
     ref = kol.load_reference_path(DATA_DIR)
     assert ref.shape == (9, 4)
@@ -153,7 +146,6 @@ def test_reference_path():
 # --------------------------------------------------------------------------- written files
 
 
-@needs_data
 def test_site_file(imported):
     site = load_site(imported["site"])
     assert site == kol.build_site(DATA_DIR)
@@ -169,7 +161,6 @@ def test_site_file(imported):
     assert site.attenuation_db(np.array([1.1, 1.0]), np.array([1.1, 3.0])) == 0.0
 
 
-@needs_data
 def test_wall_attenuation_option(tmp_path):
     site = kol.build_site(DATA_DIR, wall_attenuation_db=8.0)
     assert all(w.attenuation_db == 4.0 for w in site.walls)
@@ -177,7 +168,6 @@ def test_wall_attenuation_option(tmp_path):
         kol.build_site(DATA_DIR, wall_attenuation_db=-1.0)
 
 
-@needs_data
 @pytest.mark.parametrize("name", list(TRACKS))
 def test_recordings_load_back_with_the_same_numbers(recordings, name):
     rec = recordings[name]
@@ -200,21 +190,18 @@ def test_recordings_load_back_with_the_same_numbers(recordings, name):
     np.testing.assert_array_equal(truth.z_m, 1.3)
 
 
-@needs_data
 def test_walk_header_carries_reference_path(recordings):
     meta = recordings["walk"].header.meta
     np.testing.assert_array_equal(meta["reference_path_segments_m"], kol.load_reference_path(DATA_DIR))
     assert meta["reference_path_chain_breaks"] == [6]
 
 
-@needs_data
 def test_calibration_sessions(recordings):
     sessions = recordings["calibration"].header.meta["sessions"]
     assert [s["first_row"] for s in sessions] == [0, 1707, 3078, 3568]
     assert sum(s["rows"] for s in sessions) == 4104
 
 
-@needs_data
 def test_attribution_file(imported):
     text = imported["attribution"].read_text()
     assert "CC BY 4.0" in text and "10.5281/zenodo.5457591" in text
@@ -246,7 +233,6 @@ def test_geometric_labels_hand_made():
         kol.geometric_labels(walls, tags)
 
 
-@needs_data
 def test_geometric_labels_in_the_flat():
     site = kol.build_site(DATA_DIR)
     tag = np.array([[4.0, 4.0]])  # middle of the living room
@@ -255,7 +241,6 @@ def test_geometric_labels_in_the_flat():
     assert crossed[1] == 2  # a2 (0.79, 6.75): behind the x = 2.58 / 2.70 wall (two faces)
 
 
-@needs_data
 def test_los_links_are_stronger_at_the_same_distance():
     """The geometric label carries signal: at every distance, LOS links are > 3 dB stronger than NLOS ones."""
     site = kol.build_site(DATA_DIR)
@@ -268,7 +253,6 @@ def test_los_links_are_stronger_at_the_same_distance():
         assert np.mean(rssi[m & los]) > np.mean(rssi[m & ~los]) + 3.0, (lo, hi)
 
 
-@needs_data
 def test_summary_los_shares():
     s = kol.summarize(DATA_DIR)
     assert s["layout"] == {"polylines": 1, "vertices": [38], "closed": [True], "walls": 37, "axis_aligned": True}
@@ -281,7 +265,6 @@ def test_summary_los_shares():
 # --------------------------------------------------------------------------- CLI
 
 
-@needs_data
 def test_cli(tmp_path, capsys):
     assert datasets_cli.main(["kolakowski", str(DATA_DIR), "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
@@ -321,7 +304,6 @@ def test_bundled_fixtures_load():
         assert needle in text
 
 
-@needs_data
 def test_bundled_fixtures_match_a_fresh_import(imported, recordings):
     assert load_site(kol.fixture_path("site")) == load_site(imported["site"])
     assert json.loads(kol.fixture_path("site").read_text()) == json.loads(imported["site"].read_text())

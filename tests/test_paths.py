@@ -16,12 +16,15 @@ TEXT = (".py", ".md", ".yml", ".yaml", ".toml", ".json5", ".js", ".html", ".cfg"
 PATH_RE = re.compile(r"(?<![\w/.])((?:shared/blepos|services|tests|docs|deploy)/[\w./-]*[\w/])")
 MODULE_RE = re.compile(r"(?<![\w.])(?<!getLogger\(\")(?<!logger=\")(blepos(?:\.[A-Za-z_]\w*)+)")
 DATASET_FILES = re.compile(r"^tests/\w+\.csv$")  # inside the Kolakowski data set's folder, not this repository
+DATASET_COPY = "tests/data/kolakowski_ble_calib2021/"  # the data set's own files and notices, verbatim: its paths
+# are the data set's (only our NOTICE.md there is checked)
 
 
 def _files() -> list[Path]:
     out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], capture_output=True, text=True, cwd=ROOT, check=True).stdout.split()
     return [ROOT / f for f in out if f.endswith(TEXT) and not f.startswith("docs/results/")
-            and f != "tests/test_paths.py" and (ROOT / f).is_file()]
+            and f != "tests/test_paths.py" and not (f.startswith(DATASET_COPY) and not f.endswith("/NOTICE.md"))
+            and (ROOT / f).is_file()]
 
 
 def _resolves(dotted: str) -> bool:
