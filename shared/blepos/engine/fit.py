@@ -191,7 +191,7 @@ def fit_wall_loss(rssi_dbm: np.ndarray, distance_m: np.ndarray, crossed: np.ndar
         if fallback is not None and (not 0.0 < th[1] <= GAMMA_RANGE[1]
                                      or float(np.ptp(distance_m[ok, k])) < MIN_SPAN_M):
             out["a"][k], out["g"][k], out["s"][k] = fallback.a_dbm[k], fallback.gamma[k], fallback.sigma_db[k]
-            continue  # too little spread in distance to tell the exponent: the fallback's line, no wall term
+            continue  # an exponent the readings cannot tell: the fallback's line, no wall term
         r = y - X @ th
         out["a"][k], out["g"][k], out["w"][k] = th
         out["s"][k] = math.sqrt(float(np.sum(r**2)) / max(len(r) - 3, 1))

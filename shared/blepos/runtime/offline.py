@@ -122,9 +122,9 @@ def calib_track(rec, site) -> CalibTrack | None:
         xy = rec.truth_at(o.target_id, t_mean)
         if not np.all(np.isfinite(xy)):
             continue
-        poses = rec.truth[o.target_id].t_s
+        poses = rec.truth[o.target_id].t_s  # t_mean lies within them (truth_at is finite)
         j = int(np.searchsorted(poses, t_mean, "left"))
-        gap = 0.0 if j < len(poses) and poses[j] == t_mean else float(poses[min(j, len(poses) - 1)] - poses[max(j - 1, 0)])
+        gap = 0.0 if poses[j] == t_mean else float(poses[j] - poses[j - 1])
         if floors:
             z = float(rec.truth[o.target_id].z_at(t_mean))
             if not np.isfinite(z):

@@ -133,7 +133,7 @@ def run_condition(gamma: float, offset_db: float, seed: int, out: Path, *, walk_
             "survey_points": int(point.max()) + 1, "survey_min": round(len(ts) / 60.0, 1), "rows": rows}
 
 
-def _table(results: list[dict], args) -> str:
+def _table(results: list[dict]) -> str:
     head = ("| gamma | offset (dB) | " + " | ".join(f"{k}: spec | {k}: RMSE (cov.)" for k in ("none", "walk", "survey"))
             + " |")
     lines = [head, "|---|---|" + "---|---|" * 3]
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
                                      test_min=args.test_min, seeds=args.seeds, workers=args.workers, specs=args.specs,
                                      log=lambda s: print(s, file=sys.stderr, flush=True)))
     wall = time.perf_counter() - t0
-    table = _table(results, args)
+    table = _table(results)
     (out / "results.json").write_text(json.dumps({"args": vars(args), "results": results,
                                                   "wall_time_s": round(wall, 1)}, indent=1))
     r0 = results[0]
