@@ -9,7 +9,7 @@ import numpy as np
 
 from blepos.core import pf
 from blepos.engine.geometry import Geometry
-from blepos.engine.measurement import MeasurementModel, Readings
+from blepos.engine.measurement import DbGaussian, MeasurementModel, Readings
 from blepos.engine.motion import BOUNDS_SIGMA_M, MotionModel
 from blepos.engine.params import EngineParams
 from blepos.engine.spec import FilterSpec, parse_spec
@@ -88,7 +88,7 @@ class Engine:
     # ---- measurement
     def loglik(self, idx: np.ndarray, z_m: np.ndarray, rssi_dbm: np.ndarray | None, mask: np.ndarray,
                los_fn=None, prior_lw: np.ndarray | None = None, *, plain: bool = False,
-               cal_slots: np.ndarray | None = None):
+               cal_slots: np.ndarray | None = None, silence=None):
         """The epochs' log-likelihood X (T, N, 4|5) -> (T, N), tempered, with the soft floor constraint.
 
         idx: (T, K) anchor indices; z_m: (T, K) the ingest's ranges (used by
@@ -98,10 +98,11 @@ class Engine:
         prior_lw: (T, N) the weights the predicted cloud carries (PFL-NC
         averages the classifier over it; default: equal); plain: score with the
         spec's plain twin (epochs without LOS curves); cal_slots: (T,) the
-        epochs' self-calibration groups (:meth:`cal_slots`; +selfcal).
+        epochs' self-calibration groups (:meth:`cal_slots`; +selfcal); silence: the anchors on the air that
+        the epochs did not hear (:class:`blepos.engine.measurement.Silence`), scored by the tuned dB filters.
         """
         model = self.plain_measurement if plain else self.measurement
-        readings = Readings(idx, z_m, rssi_dbm, mask, los_fn, prior_lw, cal_slots)
+        readings = Readings(idx, z_m, rssi_dbm, mask, los_fn, prior_lw, cal_slots, silence)
         inner = model.loglik(readings, self.cfg)
         temp, bounds_loglik = self.temperature, self.motion.bounds_loglik
         learns = model.selfcal is not None
@@ -115,6 +116,12 @@ class Engine:
             return ll + bounds_loglik(X)
 
         return loglik_fn
+
+    @property
+    def scores_silence(self) -> bool:
+        """The spec scores the anchors an epoch did not hear (a tuned dB filter)."""
+        return self.spec.tuned and any(isinstance(m.spec.noise, DbGaussian)
+                                       for m in (self.measurement, self.plain_measurement))
 
     # ---- self-calibration
     @property

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
+from scipy import special
 
 from blepos.core import pf
 from blepos.core.pathloss import MIN_DISTANCE_M, PathLoss
@@ -78,6 +79,21 @@ class Readings:
     los_fn: Callable[[np.ndarray], np.ndarray] | None = None
     prior_lw: np.ndarray | None = None
     cal_slots: np.ndarray | None = None  # (T,) each epoch's self-calibration group (+selfcal)
+    silence: Silence | None = None  # the anchors on the air that an epoch did not hear (tuned dB filters)
+
+
+@dataclass(frozen=True)
+class Silence:
+    """The anchors an epoch did not hear though they are on the air: a censored reading, weaker than what
+    the receivers report. idx, mask: (T, J) anchor indices, True where one is; floor_dbm: the weakest
+    level the receivers report; hear: (T, J) the probability that a reading above the floor is heard (a
+    scan misses packets). At a particle where anchor j's reading would be r ~ N(mu_j, s_j^2), not
+    hearing it has probability 1 - hear_j P(r > floor_dbm)."""
+
+    idx: np.ndarray
+    mask: np.ndarray
+    floor_dbm: float
+    hear: np.ndarray
 
 
 def _log_gauss(u: np.ndarray, s_k: np.ndarray) -> np.ndarray:
@@ -542,6 +558,7 @@ class DbGaussian(Noise):
         else:
             v, prec = np.ascontiguousarray(offset.v, dtype), offset.prior_precision
         outliers = m.outlier_share > 0.0
+        silent = _silence_loglik(m, readings, cfg, dtype) if readings.silence is not None else None
 
         def loglik(X: np.ndarray) -> np.ndarray:
             e = residual(X)
@@ -549,8 +566,33 @@ class DbGaussian(Noise):
             db_loglik(e, v, prec, g, p, q, outliers, ll)
             if not outliers:
                 ll += const[:, None]
+            if silent is not None:
+                ll += silent(X, np.einsum("tk,tkn->tn", v, e))
             return ll
         return loglik
+
+
+def _silence_loglik(m: MeasurementModel, readings: Readings, cfg: pf.FilterConfig, dtype):
+    """The log-probability of the epochs' silent anchors (:class:`Silence`) as a function of the particles
+    and the epoch offset c (T, N) the heard readings give them: X, c -> (T, N); None when no epoch has one.
+    A silent anchor's mean is the one its heard readings would be scored on (the learned line with
+    +selfcal), shifted by c; per silence log(1 - hear Phi((mu_j + c - floor) / s_j))."""
+    sil = readings.silence
+    if not sil.mask.any():
+        return None
+    s_j = np.maximum(m.mean.sigma_db[sil.idx], MIN_SIGMA_DB)
+    base = m.mean.line.take(sil.idx[:, None, :])
+    line = base if m.selfcal is None else m.selfcal.line(readings.cal_slots, sil.idx, base)[0]
+    floor = np.full(sil.idx.shape, sil.floor_dbm)
+    residual = m.mean.residuals(sil.idx, floor, m.anchors, cfg.receiver_height_m, dtype,
+                                None if line is base else line)
+    inv_s = np.where(sil.mask, 1.0 / s_j, 0.0).astype(dtype)[..., None]
+    hear = np.where(sil.mask, sil.hear, 0.0).astype(dtype)[..., None]
+
+    def loglik(X: np.ndarray, c: np.ndarray) -> np.ndarray:
+        u = (c[:, None, :] - residual(X)) * inv_s  # residual: floor - mu_j
+        return np.log1p(-hear * special.ndtr(u)).sum(1, dtype=float)
+    return loglik
 
 
 def db_constants(s_k: np.ndarray, mask: np.ndarray, eps: float, dtype) -> tuple[np.ndarray, ...]:
@@ -743,8 +785,16 @@ class MeasurementModel:
         w = lw_post[:, pick]
         w = np.exp(w - w.max(-1, keepdims=True))
         w /= w.sum(-1, keepdims=True)
+        silent = None
+        sil = readings.silence
+        if sil is not None and sil.mask.any():  # the silent anchors' base mean and regressor at the subset
+            floor = np.full(sil.idx.shape, sil.floor_dbm)
+            e, L = self.mean.residuals(sil.idx, floor, self.anchors, cfg.receiver_height_m, cfg.likelihood_dtype,
+                                       with_log=True)(X_pred[:, pick])
+            silent = (sil, np.maximum(self.mean.sigma_db[sil.idx], MIN_SIGMA_DB),
+                      np.swapaxes(floor[..., None] - e, 1, 2), np.swapaxes(L, 1, 2))
         sc.update(readings.cal_slots, readings.idx, r, mask, s_k, mu_pred, L_pred, mu_post, L_post, w,
-                  dtype=cfg.likelihood_dtype)
+                  dtype=cfg.likelihood_dtype, silent=silent)
 
     def distances(self, readings: Readings, cfg: pf.FilterConfig) -> Callable[[np.ndarray], np.ndarray]:
         """X -> the particles' 3-D distances to the readings' anchors (T, N, K), in the likelihood's dtype."""

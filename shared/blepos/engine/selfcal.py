@@ -38,6 +38,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import special
 
 from blepos.core.pathloss import PathLoss
 from blepos.engine.kernels import profile_loglik, selfcal_information
@@ -147,7 +148,7 @@ class SelfCalibration:
     # ---- learning
     def update(self, slots: np.ndarray, idx: np.ndarray, r: np.ndarray, mask: np.ndarray, s_k: np.ndarray,
                mu0_pred: np.ndarray, L_pred: np.ndarray, mu0_post: np.ndarray, L_post: np.ndarray,
-               w_post: np.ndarray, dtype="float64") -> None:
+               w_post: np.ndarray, dtype="float64", silent=None) -> None:
         """One epoch per row: idx, r, mask (T, K); s_k (T, K) the mean's spread; mu0_* and L_* (T, M, K) the
         mean on the base line and log10(d / d0) at M particles of the predicted (profile) and posterior
         (moments, weights w_post (T, M) summing to 1) clouds. ``dtype``: of the profile's (T, G, M, K)
@@ -188,6 +189,16 @@ class SelfCalibration:
         profile_loglik(as_ft(base), as_ft(Lp), as_ft(pred), as_ft(c), as_ft(10.0 * dg), as_ft(h), a, b, self.eps > 0,
                        ll)
         ll = ll.astype(float) - 0.5 * prec_off[:, :, None] * c * c
+        if silent is not None:  # the silent anchors' censored readings under each grid value
+            sil, s_s, mu0_s, L_s = silent  # Silence; (T, J); (T, M, J) at the predicted subset
+            J = sil.idx.shape[1]
+            pred_s = beta[:, :, 0, None] + np.take_along_axis(beta[:, :, 1:], np.broadcast_to(sil.idx[:, None],
+                                                                                             (T, G, J)), -1)
+            mu_s = (np.swapaxes(mu0_s, 1, 2)[:, None].astype(float) + pred_s[..., None]
+                    - 10.0 * dg[None, :, None, None] * np.swapaxes(L_s, 1, 2)[:, None] + c[:, :, None, :])
+            u = (mu_s - sil.floor_dbm) / s_s[:, None, :, None]  # (T, G, J, M)
+            hear = np.where(sil.mask, sil.hear, 0.0)[:, None, :, None]
+            ll = ll + np.log1p(-hear * special.ndtr(u)).sum(2)
         best = ll.max(-1) - 0.5 * np.log1p(W[:, None] / prec_off)  # (T, G)
         np.add.at(self.score, slots, best / (self.temperature * st.epochs_per_sample))
         # ---- conjugate update of each grid value's [delta, gains]
@@ -207,7 +218,10 @@ class SelfCalibration:
         U = len(u)
         outer, wsum, vsum = np.zeros((U, G, Q, Q)), np.zeros((U, G, Q)), np.zeros((U, G, Q))
         jb = np.argmax(self.score[slots], -1)
-        selfcal_information(np.ascontiguousarray(r[:, None, :] - mu0_post), np.ascontiguousarray(L_post, float),
+        r_info = r
+        if silent is not None:  # heard readings without the bias that being heard gives them
+            r_info = self._untruncated(r, mask, s_k, mu0_post, L_post, w_post, pred, jb, silent[0].floor_dbm)
+        selfcal_information(np.ascontiguousarray(r_info[:, None, :] - mu0_post), np.ascontiguousarray(L_post, float),
                             np.ascontiguousarray(w_post, float), dg, np.ascontiguousarray(s_k**2, float),
                             np.ascontiguousarray(pred), tau2, np.ascontiguousarray(var0), np.ascontiguousarray(m),
                             float(st.huber_k), jb, col, inv.astype(np.intp), self._tau_stats,
@@ -217,6 +231,20 @@ class SelfCalibration:
         D[..., :, 0] = wsum
         D[..., np.arange(Q), np.arange(Q)] = wsum
         self._add(u, (f * (D - outer))[..., :P, :P], (f * vsum)[..., :P], np.bincount(inv, minlength=U))
+
+    def _untruncated(self, r, mask, s_k, mu0_post, L_post, w_post, pred, jb, floor_dbm: float) -> np.ndarray:
+        """The readings r (T, K) less the bias that being heard gives them: only a reading above the floor is
+        reported, so a heard reading of mean mu exceeds it by s lambda((mu - floor) / s) on average (lambda
+        the inverse Mills ratio, the truncated normal's mean). mu: the estimate's prediction under the grid
+        value in use (jb (T,)), averaged over the posterior subset. Without it, where most readings sit near
+        the floor (a quiet tag, a large building), the learner takes the lucky strong ones for the level."""
+        T = len(r)
+        pj = pred[np.arange(T), jb]  # (T, K)
+        mu = np.einsum("tm,tmk->tk", w_post, mu0_post + pj[:, None, :]
+                       - 10.0 * self.dgamma[jb][:, None, None] * L_post)
+        a = (mu - floor_dbm) / s_k
+        lam = np.exp(-0.5 * a * a - 0.5 * math.log(2.0 * math.pi) - special.log_ndtr(a))
+        return np.where(mask, r - s_k * lam, r)
 
     def _add(self, u: np.ndarray, dlam: np.ndarray, deta: np.ndarray, epochs) -> None:
         """Add each of the distinct slots u its summed information dlam (U, G, P, P), deta (U, G, P) and

@@ -23,6 +23,7 @@ from blepos.core.geometry import anchor_distances
 from blepos.core.pathloss import PathLoss
 from blepos.core.surface import Grid, interp_curves
 from blepos.engine import Engine, EngineParams, Geometry
+from blepos.engine.silence import AirTime
 
 __all__ = ["Epoch", "TrackResult", "Tracker"]
 
@@ -115,6 +116,7 @@ class Tracker:
         self._X = np.empty((0, n, engine.state_dim))
         self._lw = np.empty((0, n))
         self._t = np.empty(0)
+        self.airtime = AirTime(len(self.anchors)) if engine.scores_silence else None
 
     @classmethod
     def from_engine(cls, engine: Engine, rng: np.random.Generator) -> "Tracker":
@@ -232,8 +234,13 @@ class Tracker:
                 return interp_curves(curves, grid, distance_m)
 
         cal = eng.cal_slots([e.cal_group for e in epochs])
-        loglik = eng.loglik(idx, z, rssi, mask, los_fn, prior_lw=lw, plain=not classified, cal_slots=cal)
+        air = self.airtime if rssi is not None else None
+        silence = None if air is None else air.silence(t_s, idx, mask)
+        loglik = eng.loglik(idx, z, rssi, mask, los_fn, prior_lw=lw, plain=not classified, cal_slots=cal,
+                            silence=silence)
         X, lw, info = pf.sir_step(X, lw, dt, loglik, cfg, self.rng, motion_hook=eng.hook, predict_fn=eng.predict_fn)
+        if air is not None:
+            air.observe(t_s, idx, mask, rssi)
         if cal is not None:
             eng.learn(X, lw, self.rng)
         cov_xy = eng.report_cov(info.cov_xy)
