@@ -132,6 +132,39 @@ def test_db_loglik_is_dbgaussians_density_after_the_epoch_offset(dtype, eps, pri
     np.testing.assert_allclose(ll, want, rtol=0, atol=tol)
 
 
+def test_the_logistic_normal_cdf_is_within_its_published_error():
+    """Bowling et al. (2009): 1 / (1 + exp(-(1.5976 u + 0.07056 u^3))) is within 1.42e-4 of Phi(u) for
+    every u, 1.4e-4 rounded (scipy.special.ndtr on a fine grid)."""
+    from scipy import special
+
+    u = np.linspace(-10, 10, 200_001)
+    approx = 1.0 / (1.0 + np.exp(-(kn.PHI_A * u + kn.PHI_B * u**3)))
+    assert np.abs(approx - special.ndtr(u)).max() < 1.42e-4  # 1.4145e-4 at u = 1.476
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_silence_loglik_is_the_censored_readings_log_probability(dtype):
+    """sum_j log(1 - hear_j Phi((c - e_j) / s_j)) over the silent anchors (scipy.special.ndtr), added to
+    what ll holds; hear 0 is an empty slot. The logistic Phi is within 1.42e-4, so each term within
+    hear 1.42e-4 / (1 - hear), plus float32 rounding."""
+    from scipy import special
+
+    rng = np.random.default_rng(5)
+    T, J, N = 3, 6, 400
+    ft = np.dtype(dtype)
+    e = rng.normal(0, 8, (T, J, N)).astype(ft)
+    c = rng.normal(0, 3, (T, N)).astype(ft)
+    s = rng.uniform(2, 7, (T, J))
+    hear = np.where(rng.random((T, J)) < 0.8, rng.uniform(0.3, 0.9, (T, J)), 0.0)
+    ll = np.full((T, N), 1.5)
+    kn.silence_loglik(e, c, (1 / s).astype(ft), hear.astype(ft), ll)
+    u = (c[:, None, :].astype(float) - e.astype(float)) / s[..., None]
+    want = 1.5 + np.log1p(-hear[..., None] * special.ndtr(u)).sum(1)
+    per_term = (hear * 1.42e-4 / (1 - hear)).sum(1)[:, None]
+    assert np.all(np.abs(ll - want) <= per_term + (1e-12 if dtype == "float64" else 3e-5))
+    assert np.ptp(ll) > 1.0
+
+
 @pytest.mark.parametrize("eps", [0.0, 0.05])
 def test_profile_loglik_is_the_profiles_density(eps):
     """sum_k log(a_k exp(-u^2) + b_k), u = (10 dgamma_g L + base - pred_g - c_g) h_k (SelfCalibration.update),

@@ -48,7 +48,7 @@ def _mu(eng: Engine, X, k: int) -> np.ndarray:
 
 def test_a_silent_anchor_adds_the_probability_of_not_hearing_it_tempered(rng):
     """PFL+per-anchor+tuned: with anchors 1 and 3 silent, the log-likelihood grows by
-    sum_j log(1 - hear_j Phi((mu_j(x) - floor) / s_j)) / T (scipy.stats.norm.cdf)."""
+    sum_j log(1 - hear_j Phi((mu_j(x) - floor) / s_j)) / T (scipy.stats.norm.cdf, the path-loss formula)."""
     eng = _engine("PFL+per-anchor+tuned", temperature=3.0, outlier_share=0.1)
     idx, r, mask = np.array([[0, 2]]), np.array([[-70.0, -66.0]]), np.ones((1, 2), bool)
     sil = Silence(np.array([[1, 3]]), np.ones((1, 2), bool), -88.0, np.array([[0.8, 0.6]]))
@@ -57,7 +57,8 @@ def test_a_silent_anchor_adds_the_probability_of_not_hearing_it_tempered(rng):
     got = eng.loglik(idx, np.ones((1, 2)), r, mask, silence=sil)(X)[0]
     s = eng.params.anchor_pl.sigma_db
     want = sum(np.log(1.0 - h * stats.norm.cdf((_mu(eng, X, k) - (-88.0)) / s[k])) for k, h in ((1, 0.8), (3, 0.6)))
-    np.testing.assert_allclose(got - plain, want / 3.0, rtol=1e-9)
+    # the kernel's Phi is the logistic approximation (test_kernels): within 1.42e-4 h / (1 - h) a silence
+    np.testing.assert_allclose(got - plain, want / 3.0, rtol=0, atol=(5.7e-4 + 2.2e-4) / 3.0)
     assert np.ptp(got - plain) > 0.1  # the silences do tell the particles apart
 
 
@@ -75,7 +76,7 @@ def test_with_relative_a_silent_anchors_mean_moves_with_the_epoch_offset(rng):
     w = 1.0 / s[[0, 2, 3]] ** 2
     c = sum(wk * (rk - _mu(eng, X, k)) for wk, rk, k in zip(w, r[0], (0, 2, 3))) / w.sum()
     want = np.log(1.0 - 0.8 * stats.norm.cdf((_mu(eng, X, 1) + c - (-85.0)) / s[1]))
-    np.testing.assert_allclose(got - plain, want, rtol=1e-9)
+    np.testing.assert_allclose(got - plain, want, rtol=0, atol=5.7e-4)
 
 
 def test_only_tuned_db_filters_score_silence():

@@ -20,7 +20,8 @@ from numba import njit
 from numba.core import types
 from numba.extending import overload
 
-__all__ = ["db_loglik", "exp32", "log32", "log_distance_residuals", "profile_loglik", "wna_move"]
+__all__ = ["PHI_A", "PHI_B", "db_loglik", "exp32", "log32", "log_distance_residuals", "profile_loglik", "silence_loglik",
+           "wna_move"]
 
 _JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
 
@@ -29,6 +30,9 @@ _LN2_HI = 0.693145751953125  # ln 2 to 15 bits: n * _LN2_HI is exact in float32 
 _LN2_LO = _LN2 - _LN2_HI
 _SQRT_HALF_BITS = 0x3F3504F3  # float32 bits of sqrt(1/2)
 _EXP_MIN = -87.0  # below this exp32 flushes to 0 (the float32 normal range ends at exp(-87.34))
+PHI_A, PHI_B = 1.5976, 0.07056  # Phi(u) ~ 1 / (1 + exp(-(PHI_A u + PHI_B u^3))), within 1.42e-4 for every u
+# (Bowling, Khasawneh, Kaewkuekool and Cho, J. Industrial Engineering and Management 2(1), 2009)
+_SILENT_U_MAX = 8.0  # |u| is clamped here (Phi is 0 or 1 to 6e-16 beyond it), which keeps exp in range
 
 
 @njit(inline="always", **_JIT)
@@ -177,6 +181,33 @@ def db_loglik(e, v, prec, g, p, q, outliers, ll):
         for n in range(N):
             cn = np.float64(c[n])
             ll[t, n] = np.float64(acc[n]) + (-0.5 * pt) * cn * cn
+
+
+@njit(**_JIT)
+def silence_loglik(e, c, inv_s, hear, ll):
+    """Into ll (T, N) float64, added: the silent anchors' sum of log(1 - hear_j Phi(u)), u = (c - e_j) inv_s_j,
+    in e's dtype: e (T, J, N) the floor less each anchor's mean at each particle, c (T, N) the epoch
+    offset, inv_s and hear (T, J) (hear 0: no anchor). Phi is the logistic approximation of PHI_A and
+    PHI_B: with E = exp(-(PHI_A u + PHI_B u^3)), 1 - hear Phi = (1 - hear + E) / (1 + E), one exp and two
+    logs a value (:func:`blepos.engine.measurement._silence_loglik`)."""
+    T, J, N = e.shape
+    ft = e.dtype
+    acc = np.empty(N, ft)
+    a, b = ft.type(PHI_A), ft.type(PHI_B)
+    lo, hi, one = ft.type(-_SILENT_U_MAX), ft.type(_SILENT_U_MAX), ft.type(1.0)
+    for t in range(T):
+        acc[:] = 0.0
+        for j in range(J):
+            h = hear[t, j]
+            if h == 0.0:
+                continue
+            s, q = inv_s[t, j], one - h
+            for n in range(N):
+                u = min(max((c[t, n] - e[t, j, n]) * s, lo), hi)
+                E = _exp(-(u * (a + b * (u * u))))
+                acc[n] += _log(q + E) - _log(one + E)
+        for n in range(N):
+            ll[t, n] += np.float64(acc[n])
 
 
 @njit(**_JIT)

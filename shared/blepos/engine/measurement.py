@@ -35,13 +35,12 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-from scipy import special
 
 from blepos.core import pf
 from blepos.core.pathloss import MIN_DISTANCE_M, PathLoss
 from blepos.core.walls import WallCountMap
 from blepos.engine.fit import RadioMap, log_emg
-from blepos.engine.kernels import db_loglik, log_distance_residuals
+from blepos.engine.kernels import db_loglik, log_distance_residuals, silence_loglik
 
 if TYPE_CHECKING:
     from blepos.engine.geometry import Geometry
@@ -576,7 +575,8 @@ def _silence_loglik(m: MeasurementModel, readings: Readings, cfg: pf.FilterConfi
     """The log-probability of the epochs' silent anchors (:class:`Silence`) as a function of the particles
     and the epoch offset c (T, N) the heard readings give them: X, c -> (T, N); None when no epoch has one.
     A silent anchor's mean is the one its heard readings would be scored on (the learned line with
-    +selfcal), shifted by c; per silence log(1 - hear Phi((mu_j + c - floor) / s_j))."""
+    +selfcal), shifted by c; per silence log(1 - hear Phi((mu_j + c - floor) / s_j)), one compiled pass
+    (:func:`blepos.engine.kernels.silence_loglik`)."""
     sil = readings.silence
     if not sil.mask.any():
         return None
@@ -586,12 +586,14 @@ def _silence_loglik(m: MeasurementModel, readings: Readings, cfg: pf.FilterConfi
     floor = np.full(sil.idx.shape, sil.floor_dbm)
     residual = m.mean.residuals(sil.idx, floor, m.anchors, cfg.receiver_height_m, dtype,
                                 None if line is base else line)
-    inv_s = np.where(sil.mask, 1.0 / s_j, 0.0).astype(dtype)[..., None]
-    hear = np.where(sil.mask, sil.hear, 0.0).astype(dtype)[..., None]
+    inv_s = np.where(sil.mask, 1.0 / s_j, 0.0).astype(dtype)
+    hear = np.where(sil.mask, sil.hear, 0.0).astype(dtype)
 
     def loglik(X: np.ndarray, c: np.ndarray) -> np.ndarray:
-        u = (c[:, None, :] - residual(X)) * inv_s  # residual: floor - mu_j
-        return np.log1p(-hear * special.ndtr(u)).sum(1, dtype=float)
+        e = residual(X)  # floor - mu_j
+        ll = np.zeros(e.shape[::2])
+        silence_loglik(e, np.ascontiguousarray(c, e.dtype), inv_s, hear, ll)
+        return ll
     return loglik
 
 

@@ -41,7 +41,7 @@ import numpy as np
 from scipy import special
 
 from blepos.core.pathloss import PathLoss
-from blepos.engine.kernels import profile_loglik, selfcal_information
+from blepos.engine.kernels import profile_loglik, selfcal_information, silence_loglik
 
 __all__ = ["GAMMA_GRID", "SelfCalibration", "SelfCalSettings"]
 
@@ -196,9 +196,13 @@ class SelfCalibration:
                                                                                              (T, G, J)), -1)
             mu_s = (np.swapaxes(mu0_s, 1, 2)[:, None].astype(float) + pred_s[..., None]
                     - 10.0 * dg[None, :, None, None] * np.swapaxes(L_s, 1, 2)[:, None] + c[:, :, None, :])
-            u = (mu_s - sil.floor_dbm) / s_s[:, None, :, None]  # (T, G, J, M)
-            hear = np.where(sil.mask, sil.hear, 0.0)[:, None, :, None]
-            ll = ll + np.log1p(-hear * special.ndtr(u)).sum(2)
+            TG = (T * G, J)
+            inv_s = np.broadcast_to(np.where(sil.mask, 1.0 / s_s, 0.0)[:, None], (T, G, J)).reshape(TG)
+            hear = np.broadcast_to(np.where(sil.mask, sil.hear, 0.0)[:, None], (T, G, J)).reshape(TG)
+            ll_s = np.zeros((T * G, M))
+            silence_loglik(np.ascontiguousarray((sil.floor_dbm - mu_s).reshape(T * G, J, M)), np.zeros((T * G, M)),
+                           np.ascontiguousarray(inv_s), np.ascontiguousarray(hear), ll_s)
+            ll = ll + ll_s.reshape(T, G, M)
         best = ll.max(-1) - 0.5 * np.log1p(W[:, None] / prec_off)  # (T, G)
         np.add.at(self.score, slots, best / (self.temperature * st.epochs_per_sample))
         # ---- conjugate update of each grid value's [delta, gains]
