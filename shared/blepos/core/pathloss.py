@@ -152,7 +152,16 @@ class PathLoss:
 
     def take(self, idx: Any) -> PathLoss:
         """The rows at anchor indices ``idx`` (any shape), e.g. (T, 1, K) to broadcast against (T, N, K)."""
-        return PathLoss(self.a_dbm[idx], self.gamma[idx], self.sigma_db[idx], self.d0_m)
+        return self.checked_rows(self.a_dbm[idx], self.gamma[idx], self.sigma_db[idx], self.d0_m)
+
+    @classmethod
+    def checked_rows(cls, a_dbm: np.ndarray, gamma: np.ndarray, sigma_db: np.ndarray, d0_m: float) -> PathLoss:
+        """A table of rows whose values come from tables already checked (:meth:`take`, a learned line made
+        of finite parts), without checking them again: the filter step makes several a batch."""
+        out = object.__new__(cls)
+        for name, value in (("a_dbm", a_dbm), ("gamma", gamma), ("sigma_db", sigma_db), ("d0_m", d0_m)):
+            object.__setattr__(out, name, value)
+        return out
 
     @classmethod
     def stack(cls, models: Sequence[PathLoss], d0_m: float) -> PathLoss:

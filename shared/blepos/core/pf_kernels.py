@@ -1,5 +1,5 @@
-"""Compiled loops of the SIR step's weighting and resampling (numba): one pass per target over its particles
-where numpy needs a dozen array operations on small arrays.
+"""Compiled loops of the SIR step's weighting and resampling and of its wall test (numba): one pass per target
+over its particles where numpy needs a dozen array operations on small arrays.
 
 numba without fastmath (no reassociation, no fused multiply-add); sums run in particle order.
 """
@@ -11,7 +11,8 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["WEIGH_BAD_LOGLIK", "WEIGH_BAD_WEIGHTS", "WEIGH_NO_FINITE", "gather_rows", "systematic_indices", "weigh"]
+__all__ = ["WEIGH_BAD_LOGLIK", "WEIGH_BAD_WEIGHTS", "WEIGH_NO_FINITE", "crossing_any_moves", "gather_rows",
+           "systematic_indices", "weigh"]
 
 _JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
 
@@ -125,3 +126,51 @@ def gather_rows(X, rows, idx):
         for n in range(N):
             for d in range(D):
                 X[t, n, d] = tmp[n, d]
+
+
+@njit(inline="always", **_JIT)
+def _crosses(px, py, qx, qy, ax, ay, bx, by) -> bool:
+    """Whether the move p -> q properly crosses the wall a -> b: p and q on either side of the wall's line,
+    and a and b on either side of the move's (a NaN wall never crosses)."""
+    ex, ey = bx - ax, by - ay
+    c_w = ex * ay - ey * ax
+    if not ((ex * py - ey * px - c_w) * (ex * qy - ey * qx - c_w) < 0.0):
+        return False
+    ux, uy = qx - px, qy - py
+    c_m = ux * py - uy * px
+    return (ux * ay - uy * ax - c_m) * (ux * by - uy * bx - c_m) < 0.0
+
+
+@njit(**_JIT)
+def crossing_any_moves(p, q, walls, table, origin, cell_m, margin_m, out):
+    """Into out (M,) bool: whether each move p -> q (M, 2) properly crosses one of walls (W, 4). A move no
+    longer than margin_m that starts inside the index's grid (table (nx, ny, Kmax, 4), NaN-padded, cell
+    (i, j) at origin + cell_m (i, j)) is tested against its cell's walls only, the others against all
+    walls: :func:`blepos.core.walls.crossing_any` with a :class:`blepos.core.walls.WallIndex` (an empty
+    table: every move against all walls)."""
+    M = p.shape[0]
+    nx, ny, kmax = table.shape[0], table.shape[1], table.shape[2]
+    W = walls.shape[0]
+    m2 = margin_m * margin_m
+    for i in range(M):
+        px, py, qx, qy = p[i, 0], p[i, 1], q[i, 0], q[i, 1]
+        dx, dy = qx - px, qy - py
+        ci, cj, cell = 0, 0, False
+        if nx > 0 and dx * dx + dy * dy <= m2:
+            fi = math.floor((px - origin[0]) / cell_m)
+            fj = math.floor((py - origin[1]) / cell_m)
+            if 0.0 <= fi < nx and 0.0 <= fj < ny:
+                ci, cj, cell = int(fi), int(fj), True
+        hit = False
+        if cell:
+            for k in range(kmax):
+                w = table[ci, cj, k]
+                if _crosses(px, py, qx, qy, w[0], w[1], w[2], w[3]):
+                    hit = True
+                    break
+        else:
+            for k in range(W):
+                if _crosses(px, py, qx, qy, walls[k, 0], walls[k, 1], walls[k, 2], walls[k, 3]):
+                    hit = True
+                    break
+        out[i] = hit

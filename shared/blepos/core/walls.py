@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from blepos.core.geometry import walls_crossed
+from blepos.core.pf_kernels import crossing_any_moves
 
 __all__ = ["WallConstraint", "WallCountMap", "WallIndex", "apply_walls", "crossing_any", "inside_outline", "walls_connect"]
 
@@ -43,22 +44,7 @@ def _walls(walls: ArrayLike) -> np.ndarray:
     return w
 
 
-def _cross_pairs(px, py, qx, qy, ax, ay, bx, by) -> np.ndarray:
-    """Proper crossing of moves and walls, elementwise over broadcast arrays (NaN walls never cross)."""
-    ex, ey = bx - ax, by - ay  # wall direction
-    c_w = ex * ay - ey * ax
-    # side of p and of q w.r.t. the wall line: cross(b - a, p - a) = ex py - ey px - (ex ay - ey ax)
-    out = (ex * py - ey * px - c_w) * (ex * qy - ey * qx - c_w) < 0.0
-    # few pairs pass the first test: the second (wall ends on both sides of the move) only there
-    idx = np.nonzero(out)
-    if idx[0].size:
-        px, py, qx, qy, ax, ay, bx, by = (np.broadcast_to(v, out.shape)[idx]
-                                          for v in (px, py, qx, qy, ax, ay, bx, by))
-        ux, uy = qx - px, qy - py  # move direction
-        c_m = ux * py - uy * px
-        # cross(q - p, a - p) = ux ay - uy ax - (ux py - uy px)
-        out[idx] = (ux * ay - uy * ax - c_m) * (ux * by - uy * bx - c_m) < 0.0
-    return out
+_NO_INDEX = (np.zeros((0, 0, 1, 4)), np.zeros(2), 1.0, 0.0)  # crossing_any without a WallIndex
 
 
 @dataclass(frozen=True)
@@ -114,27 +100,12 @@ def crossing_any(p: ArrayLike, q: ArrayLike, walls: ArrayLike, index: WallIndex 
     shape = p.shape[:-1]
     if w.shape[0] == 0 or p.size == 0:
         return np.zeros(shape, dtype=bool)
-    p2, q2 = p.reshape(-1, 2), q.reshape(-1, 2)
-    out = np.zeros(p2.shape[0], dtype=bool)
-    full = np.ones(p2.shape[0], dtype=bool)
-    if index is not None:
-        ij = np.floor((p2 - index.origin_xy) / index.cell_m).astype(np.intp)
-        nx, ny = index.table.shape[:2]
-        short = np.sum((q2 - p2) ** 2, axis=1) <= index.margin_m**2
-        ok = short & (ij[:, 0] >= 0) & (ij[:, 0] < nx) & (ij[:, 1] >= 0) & (ij[:, 1] < ny)
-        sel = np.flatnonzero(ok)
-        c = index.table[ij[sel, 0], ij[sel, 1]]  # (S, Kmax, 4)
-        ps, qs = p2[sel, None, :], q2[sel, None, :]
-        with np.errstate(invalid="ignore"):
-            hit = _cross_pairs(ps[..., 0], ps[..., 1], qs[..., 0], qs[..., 1],
-                               c[..., 0], c[..., 1], c[..., 2], c[..., 3])
-        out[sel] = hit.any(axis=1)
-        full[sel] = False
-    rest = np.flatnonzero(full)
-    if rest.size:
-        pr, qr = p2[rest, :, None], q2[rest, :, None]
-        hit = _cross_pairs(pr[:, 0], pr[:, 1], qr[:, 0], qr[:, 1], w[:, 0], w[:, 1], w[:, 2], w[:, 3])
-        out[rest] = hit.any(axis=1)
+    p2 = np.ascontiguousarray(p.reshape(-1, 2))
+    q2 = np.ascontiguousarray(q.reshape(-1, 2))
+    out = np.empty(p2.shape[0], dtype=bool)
+    table, origin, cell, margin = _NO_INDEX if index is None else (index.table, index.origin_xy, index.cell_m,
+                                                                     index.margin_m)
+    crossing_any_moves(p2, q2, w, table, np.asarray(origin, float), float(cell), float(margin), out)
     return out.reshape(shape)
 
 

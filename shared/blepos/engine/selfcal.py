@@ -143,7 +143,7 @@ class SelfCalibration:
         gam = line_k.gamma + self.dgamma[j][:, None, None]
         prec = 1.0 / (self.var0[slots, j] + self.tau2(slots))
         prec = np.where(self.n[slots] < self.settings.burn_in_epochs, 0.0, prec)
-        return PathLoss(a, gam, line_k.sigma_db, line_k.d0_m), prec[:, None, None]
+        return PathLoss.checked_rows(a, gam, line_k.sigma_db, line_k.d0_m), prec[:, None, None]
 
     # ---- learning
     def update(self, slots: np.ndarray, idx: np.ndarray, r: np.ndarray, mask: np.ndarray, s_k: np.ndarray,
