@@ -79,10 +79,13 @@ def test_with_relative_a_silent_anchors_mean_moves_with_the_epoch_offset(rng):
     np.testing.assert_allclose(got - plain, want, rtol=0, atol=5.7e-4)
 
 
-def test_only_tuned_db_filters_score_silence():
+def test_only_self_calibrating_filters_score_silence():
+    """Self-calibration takes the truncation bias out of the level it learns; a fitted or site-file line
+    alone is not corrected, and the paper's filters stay the paper's."""
     assert _engine("PFL+per-anchor+selfcal+tuned").scores_silence
-    assert _engine("PFL+per-anchor+tuned").scores_silence
-    assert not _engine("PFG-C").scores_silence  # the paper's filters stay the paper's
+    assert not _engine("PFL+per-anchor+tuned").scores_silence
+    assert not _engine("PFL+per-anchor+relative+tuned").scores_silence
+    assert not _engine("PFG-C").scores_silence
     assert not _engine("PFL").scores_silence
 
 

@@ -119,9 +119,12 @@ class Engine:
 
     @property
     def scores_silence(self) -> bool:
-        """The spec scores the anchors an epoch did not hear (a tuned dB filter)."""
-        return self.spec.tuned and any(isinstance(m.spec.noise, DbGaussian)
-                                       for m in (self.measurement, self.plain_measurement))
+        """The spec scores the anchors an epoch did not hear: a tuned dB filter that learns its level from the
+        traffic (+selfcal), whose learner takes the truncation bias out of the heard readings. A line fitted
+        to a calibration's heard readings alone is too strong where they sit near the floor, and would make
+        every silence look like distance."""
+        return self.spec.tuned and self.spec.offset.learns and any(
+            isinstance(m.spec.noise, DbGaussian) for m in (self.measurement, self.plain_measurement))
 
     # ---- self-calibration
     @property

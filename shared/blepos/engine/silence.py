@@ -1,11 +1,12 @@
 """Which anchors an epoch did not hear though they are on the air (:class:`blepos.engine.measurement.Silence`).
 
 A reading that is missing says something: the tag is probably too far from that anchor, or behind too
-much, for its packets to rise above what the receivers report. The tuned dB filters score it as a
-censored reading, and self-calibration weighs the path-loss exponents by it and takes the truncation
-bias out of the heard readings (:mod:`blepos.engine.selfcal`): where most readings sit near the floor (a
-quiet tag, a large building), the heard ones are the lucky strong ones. Three guards keep silence from
-pulling the cloud where it should not go:
+much, for its packets to rise above what the receivers report. The self-calibrating filters
+(:attr:`blepos.engine.Engine.scores_silence`) score it as a censored reading, and self-calibration weighs
+the path-loss exponents by it and takes the truncation bias out of the heard readings
+(:mod:`blepos.engine.selfcal`): where most readings sit near the floor (a quiet tag, a large building),
+the heard ones are the lucky strong ones. Three guards keep silence from pulling the cloud where it
+should not go:
 
 - an anchor counts as on the air only while some target heard it in the last ``window_s`` seconds of
   data time, so a gateway that is switched off, or a beacon whose battery is dead, soon stops counting;
