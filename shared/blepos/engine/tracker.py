@@ -92,7 +92,7 @@ class Tracker:
     bench core: 1.35x per target for 128 targets of 500 particles against 32)."""
 
     def __init__(self, cfg: pf.FilterConfig, anchors_xyz: np.ndarray, bounds_xy, rng: np.random.Generator,
-                 bounds_sigma_m: float | None = 0.5, engine: Engine | None = None):
+                 bounds_sigma_m: float | None = 0.5, engine: Engine | None = None, silences: bool | None = None):
         self.anchors = np.asarray(anchors_xyz, float)
         self.bounds_xy = tuple(float(b) for b in bounds_xy)
         self.rng = rng
@@ -116,12 +116,14 @@ class Tracker:
         self._X = np.empty((0, n, engine.state_dim))
         self._lw = np.empty((0, n))
         self._t = np.empty(0)
-        self.airtime = AirTime(len(self.anchors)) if engine.scores_silence else None
+        # silences: score the anchors an epoch did not hear (None: when the engine's spec does, scores_silence;
+        # True also serves a dB filter that runs on the true parameters)
+        self.airtime = AirTime(len(self.anchors)) if (engine.scores_silence if silences is None else silences) else None
 
     @classmethod
-    def from_engine(cls, engine: Engine, rng: np.random.Generator) -> "Tracker":
+    def from_engine(cls, engine: Engine, rng: np.random.Generator, silences: bool | None = None) -> "Tracker":
         g = engine.geometry
-        return cls(engine.cfg, g.anchors_xyz, g.bounds_xy, rng, engine.bounds_sigma_m, engine)
+        return cls(engine.cfg, g.anchors_xyz, g.bounds_xy, rng, engine.bounds_sigma_m, engine, silences)
 
     @property
     def cfg(self) -> pf.FilterConfig:

@@ -115,9 +115,9 @@ def readings(site, truth: Truth, shadow, rng: np.random.Generator, xy: np.ndarra
     return np.where(heard, np.round(r), np.nan)
 
 
-def _track(spec: str, params: EngineParams, site, t, rssi, seed: int, runs: int):
+def _track(spec: str, params: EngineParams, site, t, rssi, seed: int, runs: int, silences: bool | None = None):
     eng = Engine(spec, params, Geometry.of_site(site))
-    tr = Tracker.from_engine(eng, np.random.default_rng(seed))
+    tr = Tracker.from_engine(eng, np.random.default_rng(seed), silences)
     est, cov = run_track(tr, t, rssi, runs)
     return est, cov, eng
 
@@ -157,7 +157,9 @@ def run_condition(name: str, gamma: float, offset_db: float, seed: int, minutes:
     out["specs"] = specs_for(site)
     for label, spec in out["specs"].items():
         t0 = time.perf_counter()
-        est, cov, eng = _track(spec, oracle if label == "oracle" else site_params, site, t, rssi, seed + 1, runs)
+        # the oracle is the default's filter on the true line: it scores the silences as the default does
+        est, cov, eng = _track(spec, oracle if label == "oracle" else site_params, site, t, rssi, seed + 1, runs,
+                               True if label == "oracle" else None)
         s = _score(est, cov, xy, t, warmup_s)
         s["time_s"] = round(time.perf_counter() - t0, 2)
         if eng.selfcal is not None:
@@ -254,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         f"Command: `blepos experiment selfcal --minutes {args.minutes:g} --runs {args.runs}` (wall time "
         f"{time.perf_counter() - t0:.0f} s). RMSE (m) after the first {args.warmup_min:g} minutes of each "
         f"{args.minutes:g}-minute walk, over {args.runs} filter runs, 2-sigma coverage in brackets. oracle: the same "
-        "dB filter given the true path loss, offset and gains (not the walls' loss); selfcal: the building's "
+        "dB filter given the true path loss, offset and gains (not the walls' loss), scoring silent anchors as the default does; selfcal: the building's "
         "default spec (" + ", ".join(f"{b}: `{specs_for(building(b))['selfcal']}`" for b in args.buildings.split(","))
         + "); relative: the same with `+relative` instead; absolute: without either, on the site file's path loss; "
         "all from a cold start, no calibration.\n\n" + table + "\n"
