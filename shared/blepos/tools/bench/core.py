@@ -7,7 +7,9 @@
    kd-tree nearest-neighbour lookup (scipy cKDTree on the same grid).
 3. The live tracker step (the localizer's own: :class:`blepos.engine.tracker.Tracker`
    over the engine) at 1,000 targets and 10 anchors, one core: first the
-   default spec (what a user's localizer runs without a model), then PFG-C
+   default spec (what a user's localizer runs without a model), every
+   beacon heard, then hearing the 4 strongest (6 silent anchors scored),
+   and the same with the silences not scored, then PFG-C
    (100 particles, the paper's filter with the classifier); then the bare
    PFG-C update (``pf.step``), one target and 1,000 targets batched.
 
@@ -201,7 +203,9 @@ def bench_tracker(anchors, surf, model, seed: int, log, n_particles: int = 100) 
     """The localizer's own step: blepos.engine.tracker.Tracker over the engine as the service builds it (float32
     likelihood, Tracker's group caps, the NLOS pass at the estimate), 1,000 targets with a new epoch each
     per update call: the default spec first (the site's path loss, its own particle count; with +selfcal
-    every target feeds the one live calibration group), then PFG-C with its LOS curves."""
+    every target feeds the one live calibration group), with every beacon heard, then with the 4 strongest
+    heard (the other 6 are silences the default scores) and the same without scoring them, then PFG-C
+    with its LOS curves."""
     from blepos.engine import Engine, EngineParams, Geometry, default_spec
     from blepos.engine.tracker import Epoch, Tracker
 
@@ -216,28 +220,34 @@ def bench_tracker(anchors, surf, model, seed: int, log, n_particles: int = 100) 
     rssi = model.mean_dbm(d) + rng.normal(0, 4, d.shape)
     z = model.range_m(rssi)
     curves = surf.slice_at(rssi.ravel()).reshape(T, K, -1).astype(np.float32)
-    idx = np.arange(K)
+    every = np.tile(np.arange(K), (T, 1))
+    strongest = np.sort(np.argsort(-rssi, axis=1)[:, :4], axis=1)  # a sparse building: 4 of the beacons heard
     out = []
-    for spec, n in ((default_spec(geo), None), ("PFG-C", n_particles)):
+    spec0 = default_spec(geo)
+    for spec, n, heard, silences, what in (
+            (spec0, None, every, None, ""),
+            (spec0, None, strongest, None, f", 4 of {K} beacons heard"),
+            (spec0, None, strongest, False, f", 4 of {K} beacons heard, silences not scored"),
+            ("PFG-C", n_particles, every, None, "")):
         tr = eng = None
         gc.collect()  # each spec starts from a clean heap, whichever ran before it
         eng = Engine(spec, EngineParams(ids, row, row), geo, n_particles=n, likelihood_dtype="float32")
-        tr = Tracker.from_engine(eng, rng)
+        tr = Tracker.from_engine(eng, rng, silences)
         c = spec == "PFG-C"
         steps = 5
         rate = 0.0
         for step in range(steps + 1):  # the first call creates the targets (not timed)
-            epochs = [Epoch(f"t{t}", 0.14 * step, idx, z[t], curves[t] if c else None,
-                            surf.distance_grid if c else None, rssi[t]) for t in range(T)]
+            epochs = [Epoch(f"t{t}", 0.14 * step, heard[t], z[t, heard[t]], curves[t] if c else None,
+                            surf.distance_grid if c else None, rssi[t, heard[t]]) for t in range(T)]
             t0 = time.perf_counter()
             tr.update(epochs)
             if step:
                 rate += time.perf_counter() - t0
         rate = T * steps / rate
-        log(f"[pf] live tracker step, {spec}, {T} targets x {eng.cfg.n_particles} particles x {K} anchors: "
+        log(f"[pf] live tracker step, {spec}{what}, {T} targets x {eng.cfg.n_particles} particles x {K} anchors: "
             f"{rate:,.0f} target-updates/s")
-        out.append(Row(f"live tracker step, {spec} ({eng.cfg.n_particles} particles), 1,000 targets", rate, "-",
-                       None, "updates/s", ">= 20,000 /s" if c else ">= 30,000 /s"))
+        out.append(Row(f"live tracker step, {spec} ({eng.cfg.n_particles} particles){what}, 1,000 targets", rate,
+                       "-", None, "updates/s", ">= 20,000 /s" if c else ">= 30,000 /s"))
     return out
 
 
