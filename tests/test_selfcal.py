@@ -207,3 +207,84 @@ def test_a_group_runs_with_a_flat_prior_offset_until_its_burn_in_is_over():
     j = sc.best(slot)[0]
     now = float(sc.line(slot, idx, line)[1][0, 0, 0])
     assert now == pytest.approx(1.0 / (sc.var0[0, j] + sc.tau2(slot)[0]))
+
+
+def test_a_start_state_is_where_every_new_group_begins_and_survives_the_model_file():
+    """group_state of a group that learned is the start of new groups (the same posterior, no burn-in);
+    it survives EngineParams' file form, and a new anchor order carries each anchor's gain with it."""
+    rng = np.random.default_rng(4)
+    K = 4
+    sc = SelfCalibration(np.full(K, 2.0), fitted=False, temperature=4.0, outlier_share=0.05)
+    sc.slots(["learned"])
+    for _ in range(200):
+        _one_point_update(sc, rng, K)
+    state = sc.group_state("learned")
+    assert sc.group_state("unknown") is None
+    warm = SelfCalibration(np.full(K, 2.0), fitted=False, temperature=4.0, outlier_share=0.05, start=state)
+    warm.slots(["a", "b"])
+    want = {k: v for k, v in sc.summary("learned").items()}
+    for g in ("a", "b"):
+        assert warm.summary(g) == want
+    np.testing.assert_allclose(warm.beta[1], sc.beta[0])
+    line_k = PathLoss(np.full((1, 1, K), -60.0), np.full((1, 1, K), 2.0), np.full((1, 1, K), 4.0), 1.78)
+    _, prec = warm.line(np.array([0]), np.arange(K)[None], line_k)
+    assert prec[0, 0, 0] > 0  # past the burn-in: the learned level is used at once
+    cold = SelfCalibration(np.full(K, 2.0), fitted=False, temperature=4.0, outlier_share=0.05)
+    cold.slots(["a"])
+    assert cold.line(np.array([0]), np.arange(K)[None], line_k)[1][0, 0, 0] == 0.0
+    with pytest.raises(ValueError, match="does not fit"):
+        SelfCalibration(np.full(K + 1, 2.0), fitted=False, temperature=4.0, outlier_share=0.05, start=state)
+
+    row = PathLoss(d0_m=1.78).rows(K)
+    ids = ("a0", "a1", "a2", "a3")
+    params = EngineParams(ids, row, row, selfcal_start=state)
+    meta, arrays = params.to_meta()
+    import json
+
+    back = EngineParams.from_meta(json.loads(json.dumps(meta)), arrays)
+    assert back.selfcal_start == state
+    flipped = back.for_anchors(ids[::-1], EngineParams(ids[::-1], row, row))
+    re = SelfCalibration(np.full(K, 2.0), fitted=False, temperature=4.0, outlier_share=0.05,
+                         start=flipped.selfcal_start)
+    re.slots(["x"])
+    s = re.summary("x")
+    assert s["offset_db"] == want["offset_db"] and s["gains_db"] == want["gains_db"][::-1]
+    assert back.for_anchors(ids + ("new",), EngineParams(ids + ("new",), PathLoss(d0_m=1.78).rows(K + 1),
+                                                         PathLoss(d0_m=1.78).rows(K + 1))).selfcal_start is None
+
+
+def test_train_keeps_what_the_default_learned_on_the_calibration_and_eval_starts_there(tmp_path):
+    """selfcal_start (what choose() keeps with a +selfcal spec) on a walk through the simulated office whose
+    tags are 10 dB quieter than the site file says: the default learns on every epoch's readings, and an
+    engine from those parameters begins a new group at that level (not the prior's); other specs keep none."""
+    from blepos.engine.fit import CalibTrack
+    from blepos.engine.learn import selfcal_start
+    from blepos.tools.experiments.selfcal import Truth, building, simulate
+
+    site = building("office")
+    rng = np.random.default_rng(2)
+    truth = Truth(2.75, -10.0, rng.uniform(-4.0, 4.0, len(site.anchors)))
+    t, xy, _, rssi = simulate(site, truth, rng, 300.0)
+    track = CalibTrack(t, xy, rssi, np.zeros(len(t), int))
+    params = EngineParams.from_site(site)
+    spec = default_spec_for(site)
+    state = selfcal_start(spec, params, track, site, log=lambda *a: None)
+    heard = int(np.isfinite(rssi).any(1).sum())  # the epochs with a reading
+    assert state is not None and state["n"] == heard
+    assert selfcal_start("PFL+per-anchor+tuned", params, track, site, log=lambda *a: None) is None
+    import dataclasses
+
+    eng = Engine(spec, dataclasses.replace(params, selfcal_start=state), Geometry.of_site(site))
+    eng.selfcal.slots(["live"])
+    learned = eng.selfcal.summary("live")
+    # the level 5 m from an anchor, against the site file's: the truth's is 14.6 dB lower there
+    # (-10 dB and the exponent 2.75 for the file's 1.72); the prior's 0
+    L5 = np.log10(5.0 / params.global_pl.d0_m)
+    level = learned["offset_db"] + np.mean(learned["gains_db"]) - 10.0 * learned["gamma_delta"] * L5
+    assert learned["epochs"] == heard and level < -5.0, learned
+
+
+def default_spec_for(site) -> str:
+    from blepos.engine.spec import default_spec
+
+    return default_spec(Geometry.of_site(site))
