@@ -48,7 +48,7 @@ from blepos.core.metrics import mahalanobis2
 from blepos.engine.tracker import Tracker, run_track
 
 __all__ = ["WorkerPool", "candidate_specs", "choose", "complexity", "cross_validate", "default_workers", "first_rung",
-           "learn_params", "one_se_choice", "score_track", "selfcal_start"]
+           "learn_params", "one_se_choice", "score_track"]
 
 TEMPERATURE_RANGE = (1.0, 64.0)
 SCREEN_TEMPERATURE = 8.0  # every candidate is screened here (the middle of the range, in factors of 2)
@@ -726,37 +726,18 @@ def choose(track: CalibTrack, site, *, specs: list[str] | None = None, seed: int
     """Learn everything on the whole track, cross-validate the candidates (those with the classifier only
     when ``classifier``: the model file will hold one) and the uncalibrated default, return (spec, params,
     cv): the learned parameters and the chosen spec, or, when calibration does not pay, the default spec
-    with the site file's parameters; a +selfcal spec's with the start of its self-calibration learned on the
-    track's readings (:func:`selfcal_start`). ``workers`` and ``progress``: as :func:`cross_validate`'s."""
+    with the site file's parameters, nothing learned. ``workers`` and ``progress``: as
+    :func:`cross_validate`'s."""
     params = learn_params(track, site, log=log)
     specs = candidate_specs(site, params) if specs is None else [parse_spec(s).name for s in specs]
     specs = [s for s in specs if classifier or not parse_spec(s).uses_classifier]
     if not specs:
         raise ValueError("no candidate spec left (the ones given need the classifier, which is not trained)")
     cv = cross_validate(track, site, specs, seed=seed, workers=workers, log=log, progress=progress)
-    spec = cv["chosen"]["spec"]
     if not cv["chosen"]["calibrated"]:
-        params = EngineParams.from_site(site)
-        params.info = {**params.info, "calibration": "did not pay in cross-validation: the default kept"}
-    else:
-        params.temperature = float(cv["chosen"]["temperature"])
-        params.cov_scale = float(cv["cov_scale"])
-    params.selfcal_start = selfcal_start(spec, params, track, site, seed, log)
-    return spec, params, cv
-
-
-def selfcal_start(spec: str, params: EngineParams, track: CalibTrack, site, seed: int = 0, log=print) -> dict | None:
-    """What a +selfcal spec learns on the calibration's readings (every epoch in time order, each session a
-    new target; no truth), as the start of a deployment's self-calibration
-    (:meth:`blepos.engine.selfcal.SelfCalibration.group_state`): the cross-validation scored a +selfcal spec
-    after such a warm-up (:func:`_warm_rows`), so the model file carries it. None for other specs."""
-    if not parse_spec(spec).offset.learns or not len(track):
-        return None
-    eng = Engine(spec, params, Geometry.of_site(site))
-    rows = np.arange(len(track))
-    run_track(Tracker.from_engine(eng, np.random.default_rng([seed, 7])), track.t_s, track.rssi_dbm, 1,
-              _segments(track, rows))
-    got = eng.selfcal.summary("run0")
-    log(f"self-calibration starts from what it learned on the calibration's {got['epochs']} epochs: offset "
-        f"{got['offset_db']:+.1f} dB, exponent {got['gamma_delta']:+.2f} from the line's")
-    return eng.selfcal.group_state("run0")
+        default = EngineParams.from_site(site)
+        default.info = {**default.info, "calibration": "did not pay in cross-validation: the default kept"}
+        return cv["chosen"]["spec"], default, cv
+    params.temperature = float(cv["chosen"]["temperature"])
+    params.cov_scale = float(cv["cov_scale"])
+    return cv["chosen"]["spec"], params, cv

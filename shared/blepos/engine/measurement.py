@@ -749,8 +749,7 @@ class MeasurementModel:
 
             self.selfcal = SelfCalibration(self.mean.line.gamma, fitted=params.fitted,
                                            temperature=params.temperature if spec.tuned else 1.0,
-                                           outlier_share=self.outlier_share, outlier_span_db=OUTLIER_SPAN_DB,
-                                           start=params.selfcal_start)
+                                           outlier_share=self.outlier_share, outlier_span_db=OUTLIER_SPAN_DB)
 
     def loglik(self, readings: Readings, cfg: pf.FilterConfig) -> Callable[[np.ndarray], np.ndarray]:
         """The readings' log-likelihood, X (T, N, 4|5) -> (T, N) (untempered)."""

@@ -35,9 +35,7 @@ class EngineParams:
     spread; cov_scale: factor on the reported covariance; outlier_share:
     weight of the uniform outlier density in the dB models; fitted: learned
     from a calibration (else the site file's path loss and the defaults);
-    floor_db: the loss per floor learned (None: the site file's); selfcal_start: what self-calibration
-    learned on the calibration's traffic, where a +selfcal spec's new groups start
-    (:meth:`blepos.engine.selfcal.SelfCalibration.group_state`; None: the prior).
+    floor_db: the loss per floor learned (None: the site file's).
     """
 
     anchor_ids: tuple[str, ...]
@@ -55,7 +53,6 @@ class EngineParams:
     info: dict = field(default_factory=dict)
     los_nlos: LosNlosModel | None = None
     floor_db: float | None = None
-    selfcal_start: dict | None = None
 
     @classmethod
     def from_site(cls, site) -> "EngineParams":
@@ -93,17 +90,9 @@ class EngineParams:
             m = self.los_nlos
             ln = LosNlosModel(table(m.los, defaults.anchor_pl), pick(m.nlos_db, np.full(len(none), 6.0)),
                               pick(m.los_share, np.full(len(none), 0.5)))
-        start = self.selfcal_start
-        if start is not None:  # the gains' rows and columns (1 + anchor) in the new order; a new anchor: none
-            if all(a in mine for a in ids):
-                order = [0] + [1 + mine[a] for a in ids]
-                lam = np.asarray(start["lam"], float)[:, order][:, :, order]
-                start = {**start, "lam": lam.tolist(), "eta": np.asarray(start["eta"], float)[:, order].tolist()}
-            else:
-                start = None
         return dataclasses.replace(self, anchor_ids=ids, global_pl=table(self.global_pl, defaults.global_pl),
                                    anchor_pl=table(self.anchor_pl, defaults.anchor_pl), wall_loss=wl, radio_map=rm,
-                                   los_nlos=ln, selfcal_start=start)
+                                   los_nlos=ln)
 
     # ---- file form: JSON metadata and arrays (blepos.engine.model writes them into the model file)
     def to_meta(self) -> tuple[dict, dict[str, np.ndarray]]:
@@ -113,8 +102,7 @@ class EngineParams:
                 "motion_q_m2ps3": self.motion_q, "temperature": self.temperature, "n_particles": self.n_particles,
                 "sigma_n_m": self.sigma_n_m, "cov_scale": self.cov_scale, "outlier_share": self.outlier_share,
                 "fitted": self.fitted, "info": self.info,
-                "los_nlos": None if self.los_nlos is None else self.los_nlos.to_dict(), "floor_db": self.floor_db,
-                "selfcal_start": self.selfcal_start}
+                "los_nlos": None if self.los_nlos is None else self.los_nlos.to_dict(), "floor_db": self.floor_db}
         arrays = {}
         if self.radio_map is not None:
             r = self.radio_map
@@ -140,4 +128,4 @@ class EngineParams:
                    float(meta.get("outlier_share", DEFAULT_OUTLIER_SHARE)), bool(meta.get("fitted", True)),
                    dict(meta.get("info", {})),
                    None if meta.get("los_nlos") is None else LosNlosModel.from_dict(meta["los_nlos"]),
-                   None if meta.get("floor_db") is None else float(meta["floor_db"]), meta.get("selfcal_start"))
+                   None if meta.get("floor_db") is None else float(meta["floor_db"]))

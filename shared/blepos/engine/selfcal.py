@@ -78,7 +78,7 @@ class SelfCalibration:
     """
 
     def __init__(self, gamma_k: np.ndarray, *, fitted: bool, temperature: float, outlier_share: float,
-                 settings: SelfCalSettings | None = None, outlier_span_db: float = 60.0, start: dict | None = None):
+                 settings: SelfCalSettings | None = None, outlier_span_db: float = 60.0):
         s = self.settings = settings or SelfCalSettings()
         self.K = K = len(gamma_k)
         self.P = K + 1
@@ -99,14 +99,6 @@ class SelfCalibration:
         self.beta = np.zeros((0, self.G, self.P))
         self.var0 = np.zeros((0, self.G))
         self._tau_stats = np.zeros((0, 3))  # per slot: sum c^2, sum of c's sampling variance, epochs
-        self.start = None  # what a new group starts from: None, the prior; else :meth:`group_state`'s arrays
-        if start is not None:
-            lam = np.asarray(start["lam"], float)
-            if lam.shape != (self.G, self.P, self.P) or not np.allclose(start["dgamma"], self.dgamma):
-                raise ValueError(f"a self-calibration start of shape {lam.shape} does not fit this engine's "
-                                 f"{(self.G, self.P, self.P)}")
-            self.start = (lam, np.asarray(start["eta"], float), np.asarray(start["score"], float), int(start["n"]),
-                          np.asarray(start["tau_stats"], float))
 
     # ---- groups
     def slots(self, groups) -> np.ndarray:
@@ -121,20 +113,13 @@ class SelfCalibration:
         return out
 
     def _grow(self) -> None:
-        """A slot for a new group: the prior, or the start (:meth:`group_state` of a calibration's traffic)."""
-        if self.start is None:
-            lam, eta, score, n, tau = self._prior, np.zeros((self.G, self.P)), self._log_prior, 0, np.zeros(3)
-        else:
-            lam, eta, score, n, tau = self.start
-        self.lam = np.concatenate([self.lam, np.broadcast_to(lam, (1, self.G, self.P, self.P))])
-        self.eta = np.concatenate([self.eta, eta[None]])
-        self.score = np.concatenate([self.score, score[None].copy()])
-        self.n = np.concatenate([self.n, np.full(1, n, np.int64)])
+        self.lam = np.concatenate([self.lam, np.broadcast_to(self._prior, (1, self.G, self.P, self.P))])
+        self.eta = np.concatenate([self.eta, np.zeros((1, self.G, self.P))])
+        self.score = np.concatenate([self.score, self._log_prior[None].copy()])
+        self.n = np.concatenate([self.n, np.zeros(1, np.int64)])
         self.beta = np.concatenate([self.beta, np.zeros((1, self.G, self.P))])
         self.var0 = np.concatenate([self.var0, np.full((1, self.G), 1.0 / self._prior[0, 0])])
-        self._tau_stats = np.concatenate([self._tau_stats, tau[None]])
-        if self.start is not None:
-            self._solve(np.array([len(self.n) - 1]))
+        self._tau_stats = np.concatenate([self._tau_stats, np.zeros((1, 3))])
 
     def tau2(self, slots: np.ndarray) -> np.ndarray:
         """Each slot's variance of an epoch's common offset (T,), dB^2: the epochs' mean residuals about the
@@ -295,15 +280,6 @@ class SelfCalibration:
                 "gamma_delta": round(float(self.dgamma[j]), 3), "gains_db": np.round(b[1:], 2).tolist(),
                 "epoch_offset_sd_db": round(math.sqrt(float(self.tau2(np.array([s]))[0])), 2),
                 "epochs": int(self.n[s])}
-
-    def group_state(self, group: str = "") -> dict | None:
-        """One group's state as a start for new groups (``start``; a model file keeps it, so a deployment
-        starts from what self-calibration learned on the calibration's traffic); None for an unknown group."""
-        s = self.groups.get(group)
-        if s is None:
-            return None
-        return {"dgamma": self.dgamma.tolist(), "lam": self.lam[s].tolist(), "eta": self.eta[s].tolist(),
-                "score": self.score[s].tolist(), "n": int(self.n[s]), "tau_stats": self._tau_stats[s].tolist()}
 
     def to_dict(self) -> dict:
         return {"groups": dict(self.groups), "dgamma": self.dgamma.tolist(), "lam": self.lam.tolist(),

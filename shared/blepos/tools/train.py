@@ -194,10 +194,8 @@ def main(argv=None) -> int:
                        f"calibrated spec {bc['spec']} ({bc['rmse_m_mean']:.3f} +/- {bc['rmse_m_se']:.3f} m; {folds})")
             else:
                 why = cv["note"]
-            start = (" and self-calibration's start, learned on the recording's readings (no truth)"
-                     if params.selfcal_start is not None else ", nothing learned")
             print(f"calibration does not pay: {why}. The model keeps the default {spec}: the site file's path "
-                  f"loss{start}. To calibrate, record more: another session on another day, or a walk "
+                  "loss, nothing learned. To calibrate, record more: another session on another day, or a walk "
                   "or survey over every room (docs/calibrate.md)")
         else:
             print(f"calibration pays: {spec} with temperature {c['temperature']:g}, held-out RMSE "
