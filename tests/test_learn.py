@@ -427,17 +427,3 @@ def test_a_survey_recorded_as_blepos_mark_holds_teaches_no_motion_noise(tmp_path
     import dataclasses
 
     assert motion_noise_q(dataclasses.replace(track, truth_gap_s=None)) < 0.1
-
-
-def test_a_selfcal_spec_warms_up_on_training_epochs_whole_runs_longest_first():
-    """_warm_rows: the training epochs (readings only) a +selfcal spec runs through before a fold's
-    held-out epochs, as a localizer that has been running would have learned from them."""
-    from blepos.engine.learn import _warm_rows
-
-    M = 100
-    track = CalibTrack(np.arange(M, dtype=float), np.zeros((M, 2)), np.zeros((M, 1)), np.zeros(M, int))
-    train = np.zeros(M, bool)
-    train[0:10] = train[20:50] = train[60:65] = True  # runs of 10, 30 and 5 epochs
-    np.testing.assert_array_equal(_warm_rows(train, track, n=35), np.r_[np.arange(0, 5), np.arange(20, 50)])
-    np.testing.assert_array_equal(_warm_rows(train, track, n=1000), np.flatnonzero(train))
-    assert len(_warm_rows(np.zeros(M, bool), track)) == 0

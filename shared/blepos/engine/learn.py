@@ -61,7 +61,6 @@ SCREEN_KEEP = MAX_FINALISTS + 1  # screened specs that go past the first rung (a
 TUNE_KEEP = 2  # with a given temperature grid, each spec's best temperatures on the first rung that go on
 CV_CLASSIFIER_POINTS = 600  # GPC training points per fold (the model file's classifier takes 1,000)
 CV_RUNS = 1
-CV_WARM_EPOCHS = 600  # a +selfcal spec first runs through this many of a fold's training epochs (readings only)
 MIN_MOVING = 200  # held-out moving epochs (x runs) needed to narrow the covariance
 _LIMITS = None  # a pool worker's BLAS thread limit (kept for the worker's life)
 
@@ -290,8 +289,6 @@ class _Held:
     segments: np.ndarray
     scored: np.ndarray
     moving: np.ndarray
-    warm: CalibTrack | None = None
-    warm_segments: np.ndarray | None = None
 
 
 def _segments(track: CalibTrack, rows: np.ndarray) -> np.ndarray:
@@ -301,32 +298,13 @@ def _segments(track: CalibTrack, rows: np.ndarray) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(brk)]).astype(int)
 
 
-def _warm_rows(train: np.ndarray, track: CalibTrack, n: int = CV_WARM_EPOCHS) -> np.ndarray:
-    """The training epochs a +selfcal spec learns from before a fold's held-out epochs: whole runs of
-    consecutive training epochs, longest first, up to ``n`` epochs (the last run cut), in time order."""
-    i = np.flatnonzero(train)
-    if not len(i):
-        return i
-    seg = _segments(track, i)
-    runs = sorted(np.unique(seg), key=lambda s: -int((seg == s).sum()))
-    take, total = [], 0
-    for r in runs:
-        rows = i[seg == r][:max(n - total, 0)]
-        take.append(rows)
-        total += len(rows)
-        if total >= n:
-            break
-    return np.sort(np.concatenate(take))
-
-
 def _track_fold(spec: str, T: float, params: EngineParams, clf, held: _Held, g: Geometry,
                 n_particles: int | None, seed) -> tuple[float, np.ndarray, np.ndarray]:
     """One run of one spec at one temperature through one fold's held-out epochs: (RMSE, squared
     Mahalanobis errors, those of the moving epochs). The fold's segments go through one Tracker one after
     the other, each a new target (a +selfcal spec carries what it learned from one to the next); the seed
-    alone decides the run. A spec that learns its offset from the traffic (+selfcal) first runs through
-    the fold's warm-up epochs (:func:`_warm_rows`: training epochs, readings only), as a localizer that
-    has been running would have."""
+    alone decides the run. A +selfcal spec starts cold, as ``blepos eval`` and a fresh localizer run it
+    (the model file carries nothing it learned)."""
     params = dataclasses.replace(params, temperature=float(T))
     v = parse_spec(spec)
     uses_c = v.uses_classifier and clf is not None
@@ -337,13 +315,7 @@ def _track_fold(spec: str, T: float, params: EngineParams, clf, held: _Held, g: 
     if uses_c:
         def curves(m, ok, rssi=test.rssi_dbm):
             return clf.curves(rssi[m, ok]), clf.surface.distance_grid
-    first = 0
-    if v.offset.learns and held.warm is not None and len(held.warm):
-        # as a localizer that has been running: it learns from the training epochs' readings (no truth)
-        # first, and carries that into the held-out ones (new targets, the same calibration group)
-        run_track(tr, held.warm.t_s, held.warm.rssi_dbm, 1, held.warm_segments)
-        first = int(held.warm_segments.max()) + 1
-    est, cov = run_track(tr, test.t_s, test.rssi_dbm, 1, held.segments + first, curves_fn=curves)
+    est, cov = run_track(tr, test.t_s, test.rssi_dbm, 1, held.segments, curves_fn=curves)
     sc = held.scored
     s = score_track(est[:, sc], cov[:, sc], test.xy_m[sc], held.moving)
     return s["rmse_m_mean"], s["_d2"], s["_d2_moving"]
@@ -416,9 +388,7 @@ class _FoldRunner:
         for f in folds:
             test = track.rows(f.tracked)
             scored = f.test[f.tracked]
-            warm = _warm_rows(f.train, track)
-            self.held.append(_Held(test, _segments(track, np.flatnonzero(f.tracked)), scored, moving(test)[scored],
-                                   track.rows(warm), _segments(track, warm)))
+            self.held.append(_Held(test, _segments(track, np.flatnonzero(f.tracked)), scored, moving(test)[scored]))
         self.size = np.array([len(h.track) for h in self.held])  # a fold's work: its tracked epochs
         self.F = len(folds)
         self.done_work = 0
