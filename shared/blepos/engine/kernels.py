@@ -188,8 +188,8 @@ def silence_loglik(e, c, inv_s, hear, ll):
     """Into ll (T, N) float64, added: the silent anchors' sum of log(1 - hear_j Phi(u)), u = (c - e_j) inv_s_j,
     in e's dtype: e (T, J, N) the floor less each anchor's mean at each particle, c (T, N) the epoch
     offset, inv_s and hear (T, J) (hear 0: no anchor). Phi is the logistic approximation of PHI_A and
-    PHI_B: with E = exp(-(PHI_A u + PHI_B u^3)), 1 - hear Phi = (1 - hear + E) / (1 + E), one exp and two
-    logs a value (:func:`blepos.engine.measurement._silence_loglik`)."""
+    PHI_B: with E = exp(-(PHI_A u + PHI_B u^3)), 1 - hear Phi = 1 - hear / (1 + E), one exp and one log a
+    value (:func:`blepos.engine.measurement._silence_loglik`)."""
     T, J, N = e.shape
     ft = e.dtype
     acc = np.empty(N, ft)
@@ -201,11 +201,11 @@ def silence_loglik(e, c, inv_s, hear, ll):
             h = hear[t, j]
             if h == 0.0:
                 continue
-            s, q = inv_s[t, j], one - h
+            s = inv_s[t, j]
             for n in range(N):
                 u = min(max((c[t, n] - e[t, j, n]) * s, lo), hi)
                 E = _exp(-(u * (a + b * (u * u))))
-                acc[n] += _log(q + E) - _log(one + E)
+                acc[n] += _log(one - h / (one + E))
         for n in range(N):
             ll[t, n] += np.float64(acc[n])
 

@@ -199,9 +199,9 @@ class SelfCalibration:
             TG = (T * G, J)
             inv_s = np.broadcast_to(np.where(sil.mask, 1.0 / s_s, 0.0)[:, None], (T, G, J)).reshape(TG)
             hear = np.broadcast_to(np.where(sil.mask, sil.hear, 0.0)[:, None], (T, G, J)).reshape(TG)
-            ll_s = np.zeros((T * G, M))
-            silence_loglik(np.ascontiguousarray((sil.floor_dbm - mu_s).reshape(T * G, J, M)), np.zeros((T * G, M)),
-                           np.ascontiguousarray(inv_s), np.ascontiguousarray(hear), ll_s)
+            ll_s = np.zeros((T * G, M))  # in the profile's dtype, as its heard readings
+            silence_loglik(as_ft((sil.floor_dbm - mu_s).reshape(T * G, J, M)), np.zeros((T * G, M), ft),
+                           as_ft(inv_s), as_ft(hear), ll_s)
             ll = ll + ll_s.reshape(T, G, M)
         best = ll.max(-1) - 0.5 * np.log1p(W[:, None] / prec_off)  # (T, G)
         np.add.at(self.score, slots, best / (self.temperature * st.epochs_per_sample))
