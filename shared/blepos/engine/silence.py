@@ -18,6 +18,9 @@ should not go:
   particle at most log(1 - hear). The rate is a fixed prior, not learned: from the traffic alone a low
   rate and a low level explain the silences equally well, and learning it lets the rate absorb the
   level's bias.
+
+The state (last-heard times, the levels' histogram) lives in the tracker and is not kept across a
+restart: silences count again once 200 readings are in.
 """
 
 from __future__ import annotations

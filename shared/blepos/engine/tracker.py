@@ -79,7 +79,9 @@ class Tracker:
     xmax, ymin, ymax) for initialisation and the soft floor constraint
     (bounds_sigma_m; None turns it off, giving the paper's plain filter).
     engine: the filter of any spec (:meth:`from_engine`); without it, the
-    paper's filter named by cfg with Table I parameters.
+    paper's filter named by cfg with Table I parameters. silences: whether
+    the anchors an epoch did not hear are scored (:mod:`blepos.engine.silence`,
+    :attr:`airtime`); None: when the engine's spec does (``scores_silence``).
     """
 
     max_group = 128
