@@ -28,7 +28,7 @@ def test_the_test_command_names_its_system_packages_beside_it():
     ci = (ROOT / ".ci" / "run").read_text()
     ci_pkgs = re.search(r"apt-get install -y -q --no-install-recommends (.+)", ci).group(1).split()
     assert APT.split("--no-install-recommends ")[1].split() == ci_pkgs
-    assert "skipped" in qs and "CI" in qs
+    assert "fail and name that line" in qs and "skipped" not in qs  # a missing program fails its tests
 
 
 def test_demo_speed_zero_is_documented():

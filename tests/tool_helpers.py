@@ -1,12 +1,11 @@
 """Helpers for tests that need a program from Debian (mosquitto, chromium, docker-compose).
 
-.ci/run installs them with apt-get; in CI (``CI`` set) a missing one fails the
-test, on a developer's machine it skips it with the install command.
+.ci/run installs them with apt-get. A missing one fails the test with the install command: the tests
+that drive it test nothing without it, and a skip would read as a pass.
 """
 
 from __future__ import annotations
 
-import os
 import shutil
 import socket
 import subprocess
@@ -19,14 +18,11 @@ APT = "apt-get install -y --no-install-recommends chromium chromium-driver mosqu
 
 
 def require_tool(name: str, path: str | None = None) -> str:
-    """The program's path; fails in CI and skips elsewhere when it is not installed."""
+    """The program's path; fails the test, naming the install command, when it is not installed."""
     found = path if path is not None and Path(path).is_file() else shutil.which(name)
     if found:
         return found
-    msg = f"{name} is not installed (as root: {APT}; .ci/run does this)"
-    if os.environ.get("CI"):
-        pytest.fail(msg)
-    pytest.skip(msg)
+    pytest.fail(f"{name} is not installed (as root: {APT}; .ci/run does this)")
 
 
 def port_open(port: int, host: str = "127.0.0.1") -> bool:
