@@ -99,7 +99,8 @@ class Engine:
         averages the classifier over it; default: equal); plain: score with the
         spec's plain twin (epochs without LOS curves); cal_slots: (T,) the
         epochs' self-calibration groups (:meth:`cal_slots`; +selfcal); silence: the anchors on the air that
-        the epochs did not hear (:class:`blepos.engine.measurement.Silence`), scored by the tuned dB filters.
+        the epochs did not hear (:class:`blepos.engine.measurement.Silence`), which the dB Gaussian scores
+        (the Tracker passes it when :attr:`scores_silence`).
         """
         model = self.plain_measurement if plain else self.measurement
         readings = Readings(idx, z_m, rssi_dbm, mask, los_fn, prior_lw, cal_slots, silence)
